@@ -1,0 +1,165 @@
+"""Fitting one triad from per-segment mean outputs: the norm observation solved three ways
+(the paper's linearisation, the exact algebraic solution refined to maximum likelihood) and
+the traditional multi-position least squares that trusts the commanded attitudes.
+
+Inputs are mean outputs ``x`` (n, 3) in SI, the input norm ``r0`` (n,) and the per-axis
+variance of each mean ``var_x`` (n, 3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..frames import Array
+from ..measurement import jacobians, residual_variance
+from ..models import TRIAD_PARAMS, TriadModel, k_vector_rows
+
+MIN_POSITIONS = 9
+
+
+class CalibrationError(ValueError):
+    """The data cannot give the asked-for calibration; the message says why."""
+
+
+@dataclass
+class TriadFit:
+    """A fitted triad: model, covariance of its 9-vector (models.TRIAD_PARAMS order), and the
+    fit's statistics (chi2 of the normalised residuals, their degrees of freedom)."""
+
+    model: TriadModel
+    covariance: Array
+    residuals: Array
+    chi2: float
+    dof: int
+    iterations: int = 0
+
+    @property
+    def sigma(self) -> Array:
+        return np.sqrt(np.diag(self.covariance))
+
+
+def _check_positions(x: Array, what: str) -> None:
+    if x.shape[0] < MIN_POSITIONS:
+        raise CalibrationError(f"{what}: need at least {MIN_POSITIONS} usable positions, "
+                               f"got {x.shape[0]}")
+
+
+def _check_information(info: Array, what: str) -> None:
+    ev, vec = np.linalg.eigh(info)
+    if ev[0] <= ev[-1] * 1e-12:
+        weak = vec[:, 0]
+        names = [TRIAD_PARAMS[i] for i in np.argsort(-np.abs(weak))[:3] if abs(weak[i]) > 0.2]
+        raise CalibrationError(
+            f"{what}: rank-deficient plan (information condition {ev[-1] / max(ev[0], 1e-300):.1e});"
+            f" not observable: {', '.join(names)} (are all positions in one plane?)")
+
+
+def algebraic_k(x: ArrayLike, r0: ArrayLike, weights: ArrayLike | None = None) -> Array:
+    """Least squares of eqs 7/11 for K1..K9 with ``x / r0`` as the normalised outputs."""
+    xn = np.asarray(x, float) / np.asarray(r0, float)[:, None]
+    A = k_vector_rows(xn)
+    w = np.ones(len(xn)) if weights is None else np.asarray(weights, float)
+    sw = np.sqrt(w)
+    K, *_ = np.linalg.lstsq(A * sw[:, None], sw, rcond=None)
+    return K
+
+
+def fit_norm_linear(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike) -> TriadFit:
+    """The paper as printed: eqs 7/8 (11/12) by unweighted least squares, then the first-order
+    recovery formulas. The covariance propagates the noise through both steps."""
+    x, r0, var_x = np.asarray(x, float), np.asarray(r0, float), np.asarray(var_x, float)
+    _check_positions(x, "norm-linear")
+    rn = float(np.median(r0))
+    K = algebraic_k(x, r0)
+    model = TriadModel.from_k_vector_paper(K, rn)
+
+    def solve(xx: Array) -> Array:
+        return TriadModel.from_k_vector_paper(algebraic_k(xx, r0), rn).to_vector()
+
+    cov = _propagate(solve, x, var_x)
+    res = _normalised_residuals(model.to_vector(), x, r0, var_x)
+    return TriadFit(model, cov, res, float(res @ res), len(x) - 9)
+
+
+def _propagate(solve, x: Array, var_x: Array) -> Array:
+    """First-order covariance of ``solve(x)`` for independent per-axis noise on x."""
+    p0 = solve(x)
+    J = np.empty((p0.size, x.size))
+    step = np.sqrt(var_x).reshape(-1) * 1e-2 + 1e-15
+    for k in range(x.size):
+        dx = np.zeros(x.size)
+        dx[k] = step[k]
+        J[:, k] = (solve(x + dx.reshape(x.shape)) - solve(x - dx.reshape(x.shape))) / (2 * step[k])
+    return (J * var_x.reshape(-1)) @ J.T
+
+
+def _normalised_residuals(p: Array, x: Array, r0: Array, var_x: Array) -> Array:
+    h, _, _ = jacobians(p, x)
+    return (h - r0) / np.sqrt(residual_variance(p, x, var_x))
+
+
+def exact_initial(x: ArrayLike, r0: ArrayLike) -> TriadModel:
+    """The exact algebraic solution (METHOD.md): eqs 7/11 solved, then the exact recovery."""
+    x, r0 = np.asarray(x, float), np.asarray(r0, float)
+    rn = float(np.median(r0))
+    try:
+        return TriadModel.from_k_vector(algebraic_k(x * (rn / r0)[:, None], np.full(len(x), rn)), rn)
+    except np.linalg.LinAlgError:
+        raise CalibrationError("the outputs do not lie on an ellipsoid (is the data static "
+                               "and the plan spread over the sphere?)") from None
+
+
+def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int = 30,
+                   tol: float = 1e-10, init: TriadModel | None = None) -> TriadFit:
+    """Exact algebraic initialisation, then maximum likelihood by Gauss-Newton on the
+    orthogonal distance (the norm residual weighted by its first-order variance)."""
+    x, r0, var_x = np.asarray(x, float), np.asarray(r0, float), np.asarray(var_x, float)
+    _check_positions(x, "norm-exact")
+    if np.any(~np.isfinite(var_x)) or np.any(var_x <= 0):
+        raise CalibrationError("norm-exact: the noise variance of the outputs is unknown or zero")
+    p = (init or exact_initial(x, r0)).to_vector()
+    for it in range(1, max_iter + 1):
+        h, J, _ = jacobians(p, x)
+        w = 1.0 / residual_variance(p, x, var_x)
+        info = (J * w[:, None]).T @ J
+        if it == 1:
+            _check_information(info / np.max(np.diag(info)), "norm-exact")
+        step = np.linalg.solve(info, -(J * w[:, None]).T @ (h - r0))
+        p = p + step
+        scale = np.abs(p) + np.sqrt(np.diag(np.linalg.inv(info)))
+        if np.all(np.abs(step) <= tol * scale + 1e-300):
+            break
+    else:
+        raise CalibrationError(f"norm-exact: Gauss-Newton did not converge in {max_iter} "
+                               "iterations")
+    _, J, _ = jacobians(p, x)
+    w = 1.0 / residual_variance(p, x, var_x)
+    cov = np.linalg.inv((J * w[:, None]).T @ J)
+    res = _normalised_residuals(p, x, r0, var_x)
+    return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9, it)
+
+
+def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike, lower: bool) -> tuple[Array, Array, Array, Array]:
+    """The 'previous method': outputs regressed on the commanded inputs ``u_k`` (n, 3, SI), the
+    fixture frame taken as the sensor frame. Returns (M, b, cov, residuals) with M the full 3x3
+    matrix (``lower=True`` constrains it to lower-triangular, the accelerometer model) and cov
+    the covariance of [M entries used, b]."""
+    x, u, var_x = np.asarray(x, float), np.asarray(u_k, float), np.asarray(var_x, float)
+    n = len(x)
+    if 3 * n < (9 if lower else 12) + 3:
+        raise CalibrationError(f"traditional: need more positions, got {n}")
+    M = np.zeros((3, 3))
+    b = np.zeros(3)
+    covs, res = [], np.zeros_like(x)
+    for i in range(3):
+        cols = list(range(i + 1)) if lower else [0, 1, 2]
+        A = np.column_stack([u[:, cols], np.ones(n)])
+        sw = 1.0 / np.sqrt(var_x[:, i])
+        coef, *_ = np.linalg.lstsq(A * sw[:, None], x[:, i] * sw, rcond=None)
+        M[i, cols], b[i] = coef[:-1], coef[-1]
+        covs.append(np.linalg.inv((A * sw[:, None] ** 2).T @ A))
+        res[:, i] = (x[:, i] - A @ coef) * sw
+    return M, b, covs, res
