@@ -1,0 +1,83 @@
+"""Rotations and small-angle algebra.
+
+Rotations are active and right-handed; ``C_a_b`` maps coordinates in frame b to frame a
+(``v_a = C_a_b @ v_b``). All angles in rad. Arrays of vectors have shape ``(..., 3)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+Array = NDArray[np.float64]
+
+
+def rot_x(a: float) -> Array:
+    """Active rotation about x by ``a`` rad: ``[[1,0,0],[0,c,-s],[0,s,c]]``."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> Array:
+    """Active rotation about y by ``a`` rad."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> Array:
+    """Active rotation about z by ``a`` rad."""
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def skew(v: ArrayLike) -> Array:
+    """Cross-product matrix ``[v x]`` of a 3-vector, so ``skew(v) @ w == cross(v, w)``."""
+    x, y, z = np.asarray(v, dtype=float)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def exp_so3(phi: ArrayLike) -> Array:
+    """Rotation matrix ``expm([phi x])`` of a rotation vector ``phi`` (rad)."""
+    return Rotation.from_rotvec(np.asarray(phi, dtype=float)).as_matrix()
+
+
+def log_so3(C: ArrayLike) -> Array:
+    """Rotation vector ``phi`` with ``exp_so3(phi) == C``."""
+    return Rotation.from_matrix(np.asarray(C, dtype=float)).as_rotvec()
+
+
+def wahba(v_a: ArrayLike, v_b: ArrayLike, weights: ArrayLike | None = None) -> Array:
+    """Exact least-squares rotation ``C_a_b`` minimising ``sum w |v_a - C_a_b v_b|^2`` (SVD).
+
+    ``v_a``, ``v_b``: shape ``(n, 3)``, n >= 2 non-parallel directions.
+    """
+    C, _ = Rotation.align_vectors(np.asarray(v_a, float), np.asarray(v_b, float), weights)
+    return C.as_matrix()
+
+
+def flip_lower_cholesky(A: ArrayLike) -> Array:
+    """Lower-triangular ``L`` with positive diagonal and ``A = L.T @ L`` (a reversed Cholesky).
+
+    Used to recover ``T^-1`` from the ellipsoid matrix ``A = T^-T T^-1`` with T lower
+    triangular. Raises ``numpy.linalg.LinAlgError`` if A is not positive definite.
+    """
+    A = np.asarray(A, dtype=float)
+    J = np.eye(3)[::-1]
+    C = np.linalg.cholesky(J @ A @ J)  # J A J = C C^T, C lower
+    return (J @ C @ J).T
+
+
+def lower_times_rotation(M: ArrayLike) -> tuple[Array, Array]:
+    """Factor a 3x3 matrix as ``M = T @ C`` with T lower triangular (positive diagonal) and C
+    a proper rotation. This splits a body-frame gyro matrix ``M_g = T_g C_d_b`` (eq 24) into
+    the triad model and the frame rotation.
+    """
+    M = np.asarray(M, dtype=float)
+    # M^T = Q R (QR) -> M = R^T Q^T; R^T is lower triangular, Q^T orthogonal.
+    Q, R = np.linalg.qr(M.T)
+    D = np.diag(np.sign(np.diag(R)))
+    T, C = (D @ R).T, (Q @ D).T
+    if np.linalg.det(C) < 0:
+        raise ValueError("matrix has a negative determinant: not a scale and a rotation")
+    return T, C

@@ -1,0 +1,293 @@
+"""The turntable + SIMU simulator: a plan and a truth in, a session out, as a stream of chunks.
+
+Every sample is the integral of the sensor model over its interval: exact for dwells and for
+the constant-rate outer axis (closed-form integral of the rotating Earth rate and gravity), and
+to second order in the sample interval during moves, whose samples are labelled ``move``.
+White noise is specified as a density (SI units times sqrt(s)); ``NoiseSpec.position_sigma``
+converts the paper's reading (the sigma of one position's mean). Pulses are quantised to
+integers with the fraction carried, as real counters do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .earth import earth_rate_n, normal_gravity_mps2
+from .frames import Array
+from .models import ImuModel, PulseScale, TriadModel
+from .plans import Plan, Step, load_plan
+from .stream import MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks, rechunk
+from .turntable import Turntable, TurntableErrors, _stack_rot
+from .units import ARCMIN, ARCSEC, DEG, DEG_PER_H
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """White-noise densities of the outputs: accelerometer in m/s^2 sqrt(s) (= m/s^2/sqrt(Hz)),
+    gyro in rad/s sqrt(s) (= rad/sqrt(s), angle random walk)."""
+
+    accel_density: float = 0.0
+    gyro_density: float = 0.0
+
+    @classmethod
+    def position_sigma(cls, accel_g: float, accel_dwell_s: float, gyro_dph: float,
+                       gyro_run_s: float, gravity_mps2: float) -> NoiseSpec:
+        """Noise given as the sigma of a position's mean (the paper's reading): accel_g over a
+        dwell of accel_dwell_s, gyro_dph (deg/h) over a rate run of gyro_run_s."""
+        return cls(accel_g * gravity_mps2 * np.sqrt(accel_dwell_s),
+                   gyro_dph * DEG_PER_H * np.sqrt(gyro_run_s))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation settings. Angles in rad unless named otherwise; lever arm in k, m."""
+
+    sample_rate_hz: float = 100.0
+    latitude_deg: float = 45.0
+    gravity_mps2: float | None = None  # None: WGS-84 normal gravity at the latitude
+    noise: NoiseSpec = NoiseSpec()
+    quantise: bool = True
+    scale: PulseScale = field(default_factory=PulseScale)
+    lever_arm_k_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    slew_rate_dps: float = 30.0
+    slew_accel_dps2: float = 30.0
+    settle_s: float = 0.5
+
+    @property
+    def gravity(self) -> float:
+        if self.gravity_mps2 is not None:
+            return float(self.gravity_mps2)
+        return normal_gravity_mps2(self.latitude_deg * DEG)
+
+
+def _trapezoid(distance: float, vmax: float, amax: float, t: Array) -> tuple[Array, float]:
+    """Rest-to-rest profile over ``distance``: position at times t and the total duration."""
+    d = abs(distance)
+    if d == 0.0:
+        return np.zeros_like(t), 0.0
+    if d <= vmax**2 / amax:
+        ta = np.sqrt(d / amax)
+        T, v = 2 * ta, amax * ta
+    else:
+        ta, v = vmax / amax, vmax
+        T = d / vmax + ta
+    t = np.clip(t, 0.0, T)
+    s = np.where(t < ta, 0.5 * amax * t**2,
+                 np.where(t > T - ta, d - 0.5 * amax * (T - t) ** 2, 0.5 * amax * ta**2 + v * (t - ta)))
+    return np.sign(distance) * s, T
+
+
+class Simulator:
+    """Simulates a session of ``plan`` for the SIMU ``truth`` on ``turntable``.
+
+    ``chunks()`` streams it; ``run()`` returns it whole; ``meta`` is its sidecar. Randomness
+    comes only from ``rng``: the same seed gives the same session.
+    """
+
+    def __init__(self, plan: Plan, truth: ImuModel, turntable: Turntable, config: SimConfig,
+                 rng: np.random.Generator) -> None:
+        self.plan, self.truth, self.turntable, self.config = plan, truth, turntable, config
+        self.rng = rng
+        self.g = config.gravity
+        self.lat = config.latitude_deg * DEG
+        self.w_ie_n = earth_rate_n(self.lat)
+        self.lever_k = np.asarray(config.lever_arm_k_m, float)
+        self.dt = 1.0 / config.sample_rate_hz
+
+    @property
+    def meta(self) -> SessionMeta:
+        c = self.config
+        return SessionMeta(
+            latitude_deg=c.latitude_deg, gravity_mps2=self.g, sample_rate_hz=c.sample_rate_hz,
+            scale=c.scale, plan=self.plan.to_dict(),
+            description=f"simulated session of plan {self.plan.name}",
+            extra={"simulator": {
+                "noise_accel_density_mps2_sqrt_s": c.noise.accel_density,
+                "noise_gyro_density_radps_sqrt_s": c.noise.gyro_density,
+                "quantise": c.quantise, "lever_arm_k_m": list(c.lever_arm_k_m),
+                "turntable_errors_rad": vars(self.turntable.errors).copy()}})
+
+    def run(self) -> Chunk:
+        return concat_chunks(self.chunks())
+
+    def chunks(self, chunk_size: int = 10_000) -> Iterator[Chunk]:
+        """The session as chunks of ``chunk_size`` samples (the last may be shorter)."""
+        return rechunk(self._pieces(), chunk_size)
+
+    # -- schedule ---------------------------------------------------------------------------
+    def _pieces(self) -> Iterator[Chunk]:
+        c = self.config
+        self._t = 0.0
+        self._carry = {"acc": self.rng.uniform(size=3), "gyro": self.rng.uniform(size=3)}
+        angles = np.zeros(3)  # commanded gamma, alpha, beta, rad
+        errors = np.zeros(2)
+        rate = 0.0
+        for index, step in enumerate(self.plan.steps):
+            new_err = np.array(self.turntable.errors.draw_position_errors(self.rng))
+            target = np.array([step.gamma_deg, step.alpha_deg, step.beta_deg]) * DEG
+            w = step.rate_dps * DEG if step.mode == "rate" else 0.0
+            spin = w * abs(w) / (2 * c.slew_accel_dps2 * DEG)  # outer angle used to spin up
+            if rate != 0.0:  # spin down from the previous rate run
+                yield from self._spin(angles, errors, rate, 0.0)
+                angles[0] += rate * abs(rate) / (2 * c.slew_accel_dps2 * DEG)
+                rate = 0.0
+            start = target - np.array([spin, 0.0, 0.0])
+            start[0] = angles[0] + (start[0] - angles[0] + np.pi) % (2 * np.pi) - np.pi
+            yield from self._slew(angles, start, errors, new_err)
+            angles, errors = start, new_err
+            if w != 0.0:
+                yield from self._spin(angles, errors, 0.0, w)
+                angles = angles + np.array([spin, 0.0, 0.0])
+                rate = w
+            yield self._step(index, step, angles, errors, w)
+            if w != 0.0:
+                angles = angles + np.array([w * step.duration_s, 0.0, 0.0])
+        if rate != 0.0:
+            yield from self._spin(angles, errors, rate, 0.0)
+
+    def _times(self, duration: float) -> Array:
+        n = max(int(round(duration / self.dt)), 0)
+        return self._t + self.dt * np.arange(n + 1)  # sample boundaries
+
+    def _sensor(self, int_f_k: Array, int_w_k: Array, dt: Array) -> tuple[Array, Array]:
+        """Pulse increments from the integrals of f_k (m/s^2 s) and w_k (rad), shape (n, 3)."""
+        tr, c = self.truth, self.config
+        acc = int_f_k @ (tr.accel.T @ tr.C_b_k).T + np.outer(dt, tr.accel.bias)
+        gyr = int_w_k @ (tr.gyro.T @ tr.C_d_k).T + np.outer(dt, tr.gyro.bias)
+        sq = np.sqrt(dt)[:, None]
+        acc = acc + self.rng.standard_normal(acc.shape) * sq * c.noise.accel_density
+        gyr = gyr + self.rng.standard_normal(gyr.shape) * sq * c.noise.gyro_density
+        acc = acc * c.scale.accel_pulses_per_mps2_s(self.g)
+        gyr = gyr * c.scale.gyro_pulses_per_rad()
+        return self._quantise("acc", acc), self._quantise("gyro", gyr)
+
+    def _quantise(self, name: str, v: Array) -> Array:
+        if not self.config.quantise or len(v) == 0:
+            return v
+        cum = self._carry[name] + np.cumsum(v, axis=0)
+        q = np.floor(cum)
+        self._carry[name] = cum[-1] - q[-1]
+        return np.diff(q, axis=0, prepend=np.zeros((1, 3)))
+
+    def _chunk(self, tb: Array, segment: int, mode: int, cmd: Array, rate_dps: Array,
+               acc: Array, gyr: Array) -> Chunk:
+        n = len(tb) - 1
+        self._t = float(tb[-1])
+        return Chunk(
+            t_s=tb[1:].copy(), segment=np.full(n, segment, np.int64), mode=np.full(n, mode, np.int8),
+            outer_deg=cmd[:, 0] / DEG, middle_deg=cmd[:, 1] / DEG, inner_deg=cmd[:, 2] / DEG,
+            outer_rate_dps=np.broadcast_to(rate_dps, (n,)).astype(float), acc=acc, gyro=gyr)
+
+    def _step(self, index: int, step: Step, angles: Array, err: Array, w: float) -> Chunk:
+        tb = self._times(step.duration_s)
+        dt = np.diff(tb)
+        tt = self.turntable
+        C_o_k = tt.C_o_k(angles[1], angles[2], err[0], err[1])
+        C_n_o = tt.C_n_o
+        g_o = C_n_o.T @ np.array([0.0, 0.0, self.g])
+        we_o = C_n_o.T @ self.w_ie_n
+        if w == 0.0:
+            Iz = np.repeat(_stack_rot(2, angles[0]).T[None], len(dt), axis=0) * dt[:, None, None]
+        else:  # closed-form integral of Rz(gamma(t))^T over each sample
+            gam = angles[0] + w * (tb - tb[0])
+            sc, ss = np.diff(np.sin(gam)) / w, -np.diff(np.cos(gam)) / w
+            Iz = np.zeros((len(dt), 3, 3))
+            Iz[:, 0, 0] = Iz[:, 1, 1] = sc
+            Iz[:, 0, 1], Iz[:, 1, 0] = ss, -ss
+            Iz[:, 2, 2] = dt
+        int_f = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, g_o)
+        int_w = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, we_o)
+        if w != 0.0:
+            u_k = C_o_k.T[:, 2]
+            int_w = int_w + np.outer(dt, w * u_k)
+            centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
+            int_f = int_f + np.outer(dt, centripetal)
+        acc, gyr = self._sensor(int_f, int_w, dt)
+        n = len(dt)
+        cmd = np.tile(angles, (n, 1))
+        if w != 0.0:
+            cmd[:, 0] = angles[0] + w * (tb[1:] - tb[0])
+        mode = RATE if w != 0.0 else STATIC
+        return self._chunk(tb, index, mode, cmd, np.full(n, w / DEG), acc, gyr)
+
+    def _slew(self, a0: Array, a1: Array, e0: Array, e1: Array) -> Iterator[Chunk]:
+        c = self.config
+        d = a1 - a0
+        T = max([_trapezoid(x, c.slew_rate_dps * DEG, c.slew_accel_dps2 * DEG, np.zeros(1))[1]
+                 for x in d] + [0.0]) + c.settle_s
+        tb = self._times(T)
+        s = tb - tb[0]
+        prof = np.column_stack([_trapezoid(x, c.slew_rate_dps * DEG, c.slew_accel_dps2 * DEG, s)[0]
+                                for x in d])
+        cmd = a0 + prof
+        frac = np.clip(s / max(T, 1e-12), 0.0, 1.0)[:, None]
+        err = e0 + (e1 - e0) * frac
+        yield self._move(tb, cmd, err, np.gradient(cmd[:, 0], s) if len(s) > 1 else np.zeros(1))
+
+    def _spin(self, angles: Array, err: Array, w0: float, w1: float) -> Iterator[Chunk]:
+        a = self.config.slew_accel_dps2 * DEG
+        T = abs(w1 - w0) / a
+        tb = self._times(T)
+        s = np.clip(tb - tb[0], 0.0, T)
+        acc = np.sign(w1 - w0) * a
+        cmd = np.tile(angles, (len(tb), 1))
+        cmd[:, 0] = angles[0] + w0 * s + 0.5 * acc * s**2
+        yield self._move(tb, cmd, np.tile(err, (len(tb), 1)), w0 + acc * s)
+
+    def _move(self, tb: Array, cmd: Array, err: Array, outer_rate: Array) -> Chunk:
+        """Samples of a move between boundary angles ``cmd`` (gamma, alpha, beta; shape (n+1, 3))."""
+        dt = np.diff(tb)
+        C = self.turntable.C_n_k(cmd[:, 0], cmd[:, 1], cmd[:, 2], err[:, 0], err[:, 1])
+        dC = np.einsum("nji,njk->nik", C[:-1], C[1:])  # C_k_n(t0) C_n_k(t1)
+        rotvec = Rotation.from_matrix(dC).as_rotvec()  # k-frame increment of the turntable
+        mid = (Rotation.from_matrix(C[:-1]) * Rotation.from_rotvec(rotvec / 2)).as_matrix()
+        C_k_n_mid = np.swapaxes(mid, -1, -2)
+        int_w = rotvec + np.einsum("nij,j->ni", C_k_n_mid, self.w_ie_n) * dt[:, None]
+        w_k = rotvec / dt[:, None]
+        wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
+        lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
+        int_f = (np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g])) + lever) * dt[:, None]
+        acc, gyr = self._sensor(int_f, int_w, dt)
+        return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
+                           if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)
+
+
+# -- the paper's scenario (section 4) ---------------------------------------------------------
+
+def paper2018_truth() -> ImuModel:
+    """Table 3's real values with dtheta4 = (12', 2', -5'). The gyro frame is chosen so that the
+    body-frame matrix M_g has Table 3's diagonal 1 + dK and off-diagonals m12 ... m32."""
+    from .frames import log_so3, lower_times_rotation
+
+    accel = TriadModel([0.002, 0.008, 0.006], [1e-4, 1e-4, 1e-4],
+                       np.array([0.0008, -0.001, -0.0032]) * normal_gravity_mps2(45 * DEG))
+    theta4 = np.array([12.0, 2.0, -5.0]) * ARCMIN
+    M = np.array([[1.002, 0.0001, 0.0001], [0.0002, 0.9985, 0.0001], [-0.0006, 0.0005, 0.9985]])
+    T_g, C_d_b = lower_times_rotation(M)
+    bias_g = np.array([-0.34, 0.17, -0.02]) * DEG_PER_H
+    gyro = TriadModel.from_T(np.tril(T_g), bias_g)
+    C_b_k = ImuModel(theta4=theta4).C_b_k
+    lambda4 = -log_so3(C_d_b @ C_b_k)
+    return ImuModel(accel=accel, gyro=gyro, theta4=theta4, lambda4=lambda4)
+
+
+def paper2018_config(**overrides) -> SimConfig:
+    """Section 4: latitude 45 N, K_a = 10800/10400/10600 P/(g s), K_g = 1.1866 P/arcsec,
+    noise 1e-5 g and 0.01 deg/h as the sigma of a position's mean (10 s dwell, 36 s run)."""
+    g = normal_gravity_mps2(45 * DEG)
+    noise = NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, g)
+    return SimConfig(**{"latitude_deg": 45.0, "noise": noise, **overrides})
+
+
+def paper2018_simulator(rng: np.random.Generator, angle_error_rad: float = ARCMIN,
+                        plan: Plan | str = "paper2018", truth: ImuModel | None = None,
+                        **config_overrides) -> Simulator:
+    """The paper's section-4 scenario, ready to stream."""
+    plan = load_plan(plan) if isinstance(plan, str) else plan
+    return Simulator(plan, truth or paper2018_truth(),
+                     Turntable(TurntableErrors.paper2018(angle_error_rad)),
+                     paper2018_config(**config_overrides), rng)
