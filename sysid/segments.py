@@ -81,15 +81,28 @@ class SegmentStats:
 
 @dataclass
 class NoiseEstimate:
-    """White per-sample noise variance in counts^2 of each axis, pooled over segments.
+    """White per-sample noise variance in counts^2 of each axis.
 
-    acc_var, gyro_var: shape (3,); *_dof: degrees of freedom behind each.
+    acc_var, gyro_var: shape (3,); *_dof: degrees of freedom behind each (0 when stated);
+    source: ``data`` (pooled within-segment scatter) or ``stated`` (densities given by the
+    session's sidecar or the user).
     """
 
     acc_var: Array
     gyro_var: Array
     acc_dof: int
     gyro_dof: int
+    source: str = "data"
+
+    @classmethod
+    def from_densities(cls, accel_density: float, gyro_density: float,
+                       meta: SessionMeta) -> NoiseEstimate:
+        """From white-noise densities (m/s^2 sqrt(s), rad/s sqrt(s)) at the session's rate."""
+        dt = 1.0 / meta.sample_rate_hz
+        k_a = meta.scale.accel_pps_per_g / meta.gravity_mps2  # counts per (m/s^2 s)
+        k_g = meta.scale.gyro_pulses_per_arcsec / ARCSEC  # counts per rad
+        return cls((accel_density * np.sqrt(dt) * k_a) ** 2,
+                   (gyro_density * np.sqrt(dt) * k_g) ** 2, 0, 0, "stated")
 
     def sum_variance(self, seg: SegmentStats, sensor: str) -> Array:
         """Variance of a segment's pulse sum, counts^2, shape (3,)."""
@@ -302,3 +315,50 @@ def segment_stats(chunks, sample_rate_hz: float, block_samples: int = 100) -> li
         out.extend(acc.update(c))
     out.extend(acc.finish())
     return out
+
+
+@dataclass
+class SegmentArrays:
+    """Segment statistics as arrays, in SI, for the solvers (n segments).
+
+    acc, gyro: mean outputs N_a (m/s^2) and N_g (rad/s), shape (n, 3); acc_var, gyro_var:
+    variance of each mean, shape (n, 3); mode: (n,) codes; alpha, beta, gamma: commanded angles
+    at the segment start, rad; rate: commanded outer rate, rad/s; duration_s: (n,).
+    """
+
+    segment: np.ndarray
+    mode: np.ndarray
+    acc: Array
+    gyro: Array
+    acc_var: Array
+    gyro_var: Array
+    alpha: Array
+    beta: Array
+    gamma: Array
+    rate: Array
+    duration_s: Array
+
+    @classmethod
+    def from_stats(cls, segs: list[SegmentStats], meta: SessionMeta,
+                   noise: NoiseEstimate) -> SegmentArrays:
+        def arr(f):
+            return np.array([f(s) for s in segs], float).reshape(len(segs), -1)
+
+        return cls(
+            segment=np.array([s.segment for s in segs], np.int64),
+            mode=np.array([s.mode for s in segs], np.int8),
+            acc=arr(lambda s: s.acc_mean_mps2(meta)), gyro=arr(lambda s: s.gyro_mean_radps(meta)),
+            acc_var=arr(lambda s: noise.acc_mean_var(s, meta)),
+            gyro_var=arr(lambda s: noise.gyro_mean_var(s, meta)),
+            alpha=np.deg2rad(arr(lambda s: s.middle_deg)[:, 0]),
+            beta=np.deg2rad(arr(lambda s: s.inner_deg)[:, 0]),
+            gamma=np.deg2rad(arr(lambda s: s.outer_deg)[:, 0]),
+            rate=np.deg2rad(arr(lambda s: s.rate_dps)[:, 0]),
+            duration_s=arr(lambda s: s.duration_s)[:, 0],
+        )
+
+    def select(self, mask: np.ndarray) -> SegmentArrays:
+        return SegmentArrays(**{k: v[mask] for k, v in vars(self).items()})
+
+    def __len__(self) -> int:
+        return len(self.segment)

@@ -20,7 +20,17 @@ from .earth import earth_rate_n, normal_gravity_mps2
 from .frames import Array
 from .models import ImuModel, PulseScale, TriadModel
 from .plans import Plan, Step, load_plan
-from .stream import MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks, rechunk
+from .stream import (
+    ACCEL_NOISE_KEY,
+    GYRO_NOISE_KEY,
+    MOVE,
+    RATE,
+    STATIC,
+    Chunk,
+    SessionMeta,
+    concat_chunks,
+    rechunk,
+)
 from .turntable import Turntable, TurntableErrors, _stack_rot
 from .units import ARCMIN, ARCSEC, DEG, DEG_PER_H
 
@@ -105,9 +115,9 @@ class Simulator:
             latitude_deg=c.latitude_deg, gravity_mps2=self.g, sample_rate_hz=c.sample_rate_hz,
             scale=c.scale, plan=self.plan.to_dict(),
             description=f"simulated session of plan {self.plan.name}",
-            extra={"simulator": {
-                "noise_accel_density_mps2_sqrt_s": c.noise.accel_density,
-                "noise_gyro_density_radps_sqrt_s": c.noise.gyro_density,
+            extra={
+                ACCEL_NOISE_KEY: c.noise.accel_density, GYRO_NOISE_KEY: c.noise.gyro_density,
+                "simulator": {
                 "quantise": c.quantise, "lever_arm_k_m": list(c.lever_arm_k_m),
                 "turntable_errors_rad": vars(self.turntable.errors).copy()}})
 

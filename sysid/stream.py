@@ -23,6 +23,9 @@ COLUMNS = ("t_s", "segment", "mode", "outer_deg", "middle_deg", "inner_deg", "ou
            "acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
 
 SESSION_FORMAT = "sysid-session/1"
+#: Optional sidecar keys stating the white-noise densities (SI units times sqrt(s)).
+ACCEL_NOISE_KEY = "accel_noise_density_mps2_sqrt_s"
+GYRO_NOISE_KEY = "gyro_noise_density_radps_sqrt_s"
 
 
 class SessionError(ValueError):
@@ -144,3 +147,11 @@ class SessionMeta:
     @property
     def latitude_rad(self) -> float:
         return float(np.deg2rad(self.latitude_deg))
+
+    @property
+    def stated_noise(self) -> tuple[float, float] | None:
+        """(accel, gyro) white-noise densities if the sidecar states both, else None."""
+        a, g = self.extra.get(ACCEL_NOISE_KEY), self.extra.get(GYRO_NOISE_KEY)
+        if isinstance(a, int | float) and isinstance(g, int | float) and a > 0 and g > 0:
+            return float(a), float(g)
+        return None

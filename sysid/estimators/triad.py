@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike
 from ..frames import Array
 from ..measurement import jacobians, residual_variance
 from ..models import TRIAD_PARAMS, TriadModel, k_vector_rows
+from .lsq import propagate
 
 MIN_POSITIONS = 9
 
@@ -79,21 +80,9 @@ def fit_norm_linear(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike) -> TriadFit:
     def solve(xx: Array) -> Array:
         return TriadModel.from_k_vector_paper(algebraic_k(xx, r0), rn).to_vector()
 
-    cov = _propagate(solve, x, var_x)
+    cov = propagate(solve, x, var_x)
     res = _normalised_residuals(model.to_vector(), x, r0, var_x)
     return TriadFit(model, cov, res, float(res @ res), len(x) - 9)
-
-
-def _propagate(solve, x: Array, var_x: Array) -> Array:
-    """First-order covariance of ``solve(x)`` for independent per-axis noise on x."""
-    p0 = solve(x)
-    J = np.empty((p0.size, x.size))
-    step = np.sqrt(var_x).reshape(-1) * 1e-2 + 1e-15
-    for k in range(x.size):
-        dx = np.zeros(x.size)
-        dx[k] = step[k]
-        J[:, k] = (solve(x + dx.reshape(x.shape)) - solve(x - dx.reshape(x.shape))) / (2 * step[k])
-    return (J * var_x.reshape(-1)) @ J.T
 
 
 def _normalised_residuals(p: Array, x: Array, r0: Array, var_x: Array) -> Array:

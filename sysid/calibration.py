@@ -1,0 +1,320 @@
+"""The calibration document ``sysid-calibration/1``: what every method produces.
+
+A ``Calibration`` holds the estimated SIMU (accelerometer triad in the body frame b, gyro triad
+in its parameter frame d, the mounting angles), the body-frame gyro matrix M_g (eq 24), the
+outer-axis tilt, one-sigma uncertainties, and diagnostics. It saves and loads the JSON document,
+applies itself to pulses (-> specific force and rate in b), and diffs against another document.
+
+Every estimated quantity also has a flat name (``PARAMETERS``), used by tables, comparisons and
+Monte Carlo summaries; values there are in document units (g, deg/h, rad, dimensionless).
+A value that is not (yet) observable is NaN inside and ``null`` in the document.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .atomic import atomic_write_text
+from .frames import Array
+from .models import MISALIGNMENT_KEYS, ImuModel, PulseScale, TriadModel
+from .units import ARCSEC, DEG_PER_H
+
+CALIBRATION_FORMAT = "sysid-calibration/1"
+AXES = "xyz"
+M_KEYS = ("m12", "m13", "m21", "m23", "m31", "m32")
+M_INDEX = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
+
+
+def _names() -> list[tuple[str, str]]:
+    out = []
+    for s in ("accel", "gyro"):
+        out += [(f"{s}.dK{a}", "1") for a in AXES]
+        out += [(f"{s}.{k}", "rad") for k in MISALIGNMENT_KEYS]
+        out += [(f"{s}.b{a}", "g" if s == "accel" else "deg/h") for a in AXES]
+    out += [(f"body.theta4_{a}", "rad") for a in AXES]
+    out += [(f"body.lambda4_{a}", "rad") for a in AXES]
+    out += [("body.tilt_x0", "rad"), ("body.tilt_y0", "rad")]
+    out += [(f"body.{k}", "rad") for k in M_KEYS]
+    return out
+
+
+#: Flat parameter names in display order, with their document unit.
+PARAMETERS: tuple[tuple[str, str], ...] = tuple(_names())
+PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
+SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
+
+
+class CalibrationFormatError(ValueError):
+    """A calibration document that cannot be read; the message names the file and key."""
+
+
+def _nan3() -> Array:
+    return np.full(3, np.nan)
+
+
+@dataclass
+class Calibration:
+    """An estimated (or true) SIMU calibration.
+
+    accel: triad in b, bias in m/s^2; gyro: triad in d, bias in rad/s; theta4, lambda4 (rad);
+    outer_tilt_rad: (tilt_x0, tilt_y0); gyro_matrix: M_g = T_g C_d_b, shape (3, 3);
+    sigma: flat name -> one-sigma in document units (missing or NaN where not provided);
+    gravity_mps2: the local g that ``bias_g`` refers to.
+    """
+
+    method: str
+    accel: TriadModel
+    gyro: TriadModel
+    theta4: Array = field(default_factory=_nan3)
+    lambda4: Array = field(default_factory=_nan3)
+    outer_tilt_rad: Array = field(default_factory=lambda: np.full(2, np.nan))
+    gyro_matrix: Array | None = None
+    gravity_mps2: float = 9.80665
+    sigma: dict[str, float] = field(default_factory=dict)
+    covariance: dict[str, Array] = field(default_factory=dict)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.theta4 = np.asarray(self.theta4, float)
+        self.lambda4 = np.asarray(self.lambda4, float)
+        self.outer_tilt_rad = np.asarray(self.outer_tilt_rad, float)
+        if self.gyro_matrix is None:
+            self.gyro_matrix = self.imu.gyro_matrix if np.all(np.isfinite(self.lambda4)) \
+                and np.all(np.isfinite(self.theta4)) else np.full((3, 3), np.nan)
+        self.gyro_matrix = np.asarray(self.gyro_matrix, float)
+
+    # -- construction ---------------------------------------------------------------------
+    @property
+    def imu(self) -> ImuModel:
+        """The SIMU model (NaN mounting angles where unknown are replaced by zero)."""
+        return ImuModel(self.accel, self.gyro, np.nan_to_num(self.theta4),
+                        np.nan_to_num(self.lambda4))
+
+    @classmethod
+    def from_truth(cls, truth: ImuModel, gravity_mps2: float,
+                   outer_tilt_rad: ArrayLike = (0.0, 0.0), **diagnostics) -> Calibration:
+        return cls("truth", truth.accel, truth.gyro, truth.theta4, truth.lambda4,
+                   np.asarray(outer_tilt_rad, float), truth.gyro_matrix, gravity_mps2,
+                   diagnostics=dict(diagnostics))
+
+    # -- flat view -------------------------------------------------------------------------
+    def values(self) -> dict[str, float]:
+        """Flat name -> value in document units."""
+        out: dict[str, float] = {}
+        for s, tri, bscale in (("accel", self.accel, 1.0 / self.gravity_mps2),
+                               ("gyro", self.gyro, 1.0 / DEG_PER_H)):
+            for a, v in zip(AXES, tri.scale_factor_error, strict=True):
+                out[f"{s}.dK{a}"] = float(v)
+            for k, v in zip(MISALIGNMENT_KEYS, tri.misalignment, strict=True):
+                out[f"{s}.{k}"] = float(v)
+            for a, v in zip(AXES, tri.bias * bscale, strict=True):
+                out[f"{s}.b{a}"] = float(v)
+        for a, v in zip(AXES, self.theta4, strict=True):
+            out[f"body.theta4_{a}"] = float(v)
+        for a, v in zip(AXES, self.lambda4, strict=True):
+            out[f"body.lambda4_{a}"] = float(v)
+        out["body.tilt_x0"], out["body.tilt_y0"] = map(float, self.outer_tilt_rad)
+        for k, (i, j) in zip(M_KEYS, M_INDEX, strict=True):
+            out[f"body.{k}"] = float(self.gyro_matrix[i, j])
+        return out
+
+    def sigmas(self) -> dict[str, float]:
+        return {n: float(self.sigma.get(n, math.nan)) for n in PARAMETER_NAMES}
+
+    def set_triad_sigma(self, sensor: str, covariance: Array) -> None:
+        """Store a triad's 9x9 covariance (SI) and its one-sigmas in document units."""
+        scale = np.ones(9)
+        scale[6:] = 1.0 / self.gravity_mps2 if sensor == "accel" else 1.0 / DEG_PER_H
+        cov = np.asarray(covariance, float)
+        self.covariance[sensor] = cov
+        sig = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * scale
+        names = [n for n in SENSOR_PARAMETERS if n.startswith(sensor + ".")]
+        self.sigma.update({n: float(s) for n, s in zip(names, sig, strict=True)})
+
+    # -- apply -----------------------------------------------------------------------------
+    def apply(self, acc_pulses: ArrayLike, gyro_pulses: ArrayLike, dt_s: ArrayLike,
+              scale: PulseScale) -> tuple[Array, Array]:
+        """Compensate pulse increments: specific force f_b (m/s^2) and rate w_b (rad/s) in the
+        body frame, shape (n, 3). ``dt_s``: sample intervals, shape (n,) or scalar."""
+        dt = np.asarray(dt_s, float)
+        dt = dt[:, None] if dt.ndim else dt
+        N_a = np.asarray(acc_pulses, float) / dt * self.gravity_mps2 / scale.accel_pps_per_g
+        N_g = np.asarray(gyro_pulses, float) / dt * ARCSEC / scale.gyro_pulses_per_arcsec
+        if not np.all(np.isfinite(self.gyro_matrix)):
+            raise ValueError(f"calibration {self.method!r} has no body-frame gyro matrix")
+        f_b = self.accel.compensate(N_a)
+        w_b = np.linalg.solve(self.gyro_matrix, (N_g - self.gyro.bias).T).T
+        return f_b, w_b
+
+    # -- document --------------------------------------------------------------------------
+    def to_document(self) -> dict[str, Any]:
+        v, s = self.values(), self.sigmas()
+
+        def block(src: dict[str, float]) -> dict[str, Any]:
+            def vec(names: list[str]) -> list[float | None]:
+                return [_num(src[n]) for n in names]
+
+            return {
+                "accel": {"scale_factor_error": vec([f"accel.dK{a}" for a in AXES]),
+                          "misalignment_rad": {k: _num(src[f"accel.{k}"]) for k in MISALIGNMENT_KEYS},
+                          "bias_g": vec([f"accel.b{a}" for a in AXES])},
+                "gyro": {"scale_factor_error": vec([f"gyro.dK{a}" for a in AXES]),
+                         "misalignment_rad": {k: _num(src[f"gyro.{k}"]) for k in MISALIGNMENT_KEYS},
+                         "bias_deg_per_h": vec([f"gyro.b{a}" for a in AXES])},
+                "body": {"theta4_rad": vec([f"body.theta4_{a}" for a in AXES]),
+                         "lambda4_rad": vec([f"body.lambda4_{a}" for a in AXES]),
+                         "outer_tilt_rad": vec(["body.tilt_x0", "body.tilt_y0"]),
+                         "gyro_bias_deg_per_h": vec([f"gyro.b{a}" for a in AXES])},
+            }
+
+        doc = {"format": CALIBRATION_FORMAT, "method": self.method, **block(v)}
+        doc["body"]["gyro_matrix"] = [[_num(x) for x in row] for row in self.gyro_matrix]
+        sig = block(s)
+        sig["body"]["gyro_matrix_offdiag_rad"] = {k: _num(s[f"body.{k}"]) for k in M_KEYS}
+        doc["sigma"] = sig
+        doc["gravity_mps2"] = self.gravity_mps2
+        doc["model"] = ("N_a = T_a f_b + b_a, N_g = T_g w_d + b_g = M_g w_b + b_g; T lower "
+                        "triangular [[1+dKx,0,0],[yx,1+dKy,0],[zx,zy,1+dKz]]; M_g = T_g C_d_b; "
+                        "C_b_k = expm(-[theta4 x]), C_d_k = expm(-[lambda4 x])")
+        if self.covariance:
+            doc["covariance_si"] = {k: np.asarray(c).tolist() for k, c in self.covariance.items()}
+        if self.diagnostics:
+            doc["diagnostics"] = _jsonable(self.diagnostics)
+        return doc
+
+    def save(self, path: str | Path) -> None:
+        """Write the JSON document atomically."""
+        atomic_write_text(path, json.dumps(self.to_document(), indent=2, allow_nan=False) + "\n")
+
+    @classmethod
+    def from_document(cls, doc: dict[str, Any], source: str = "<document>") -> Calibration:
+        if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
+            found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+            raise CalibrationFormatError(f"{source}: format is {found!r}, expected "
+                                         f"{CALIBRATION_FORMAT!r}")
+        try:
+            g = float(doc.get("gravity_mps2", 9.80665))
+
+            def triad(d: dict, bias_key: str, bscale: float) -> TriadModel:
+                mis = [_val(d["misalignment_rad"][k]) for k in MISALIGNMENT_KEYS]
+                return TriadModel(_vals(d["scale_factor_error"]), mis,
+                                  _vals(d[bias_key]) * bscale)
+
+            accel = triad(doc["accel"], "bias_g", g)
+            gyro = triad(doc["gyro"], "bias_deg_per_h", DEG_PER_H)
+            body = doc["body"]
+            cal = cls(str(doc["method"]), accel, gyro, _vals(body["theta4_rad"]),
+                      _vals(body["lambda4_rad"]), _vals(body["outer_tilt_rad"]),
+                      np.array([[_val(x) for x in row] for row in body["gyro_matrix"]]), g,
+                      diagnostics=doc.get("diagnostics", {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationFormatError(f"{source}: malformed calibration document: "
+                                         f"{type(exc).__name__}: {exc}") from None
+        sig = doc.get("sigma")
+        if isinstance(sig, dict):
+            flat = Calibration._flatten_sigma(sig)
+            cal.sigma = {k: v for k, v in flat.items() if not math.isnan(v)}
+        for k, c in doc.get("covariance_si", {}).items():
+            cal.covariance[k] = np.asarray(c, float)
+        return cal
+
+    @staticmethod
+    def _flatten_sigma(sig: dict) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for s, bkey in (("accel", "bias_g"), ("gyro", "bias_deg_per_h")):
+            d = sig.get(s, {})
+            for a, v in zip(AXES, d.get("scale_factor_error", [None] * 3), strict=True):
+                out[f"{s}.dK{a}"] = _val(v)
+            for k in MISALIGNMENT_KEYS:
+                out[f"{s}.{k}"] = _val(d.get("misalignment_rad", {}).get(k))
+            for a, v in zip(AXES, d.get(bkey, [None] * 3), strict=True):
+                out[f"{s}.b{a}"] = _val(v)
+        b = sig.get("body", {})
+        for key, names in (("theta4_rad", [f"body.theta4_{a}" for a in AXES]),
+                           ("lambda4_rad", [f"body.lambda4_{a}" for a in AXES]),
+                           ("outer_tilt_rad", ["body.tilt_x0", "body.tilt_y0"])):
+            for n, v in zip(names, b.get(key, [None] * len(names)), strict=True):
+                out[n] = _val(v)
+        for k in M_KEYS:
+            out[f"body.{k}"] = _val(b.get("gyro_matrix_offdiag_rad", {}).get(k))
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path) -> Calibration:
+        p = Path(path)
+        try:
+            doc = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CalibrationFormatError(f"{p}: no such file") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CalibrationFormatError(f"{p}: not a JSON document: {exc}") from None
+        return cls.from_document(doc, str(p))
+
+    def diff(self, other: Calibration) -> dict[str, dict[str, float]]:
+        """Per flat parameter: this value, the other's, the difference (this - other), and the
+        difference in units of this calibration's sigma."""
+        a, b, s = self.values(), other.values(), self.sigmas()
+        return {n: {"value": a[n], "other": b[n], "difference": a[n] - b[n],
+                    "normalised": (a[n] - b[n]) / s[n] if s[n] > 0 else math.nan}
+                for n in PARAMETER_NAMES}
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _val(x: Any) -> float:
+    return math.nan if x is None else float(x)
+
+
+def _vals(xs: Any) -> Array:
+    return np.array([_val(x) for x in xs], float)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def format_table(cal: Calibration, truth: Calibration | None = None,
+                 names: tuple[str, ...] = PARAMETER_NAMES) -> str:
+    """A readable table: value, one-sigma and, with a truth, error and error / sigma."""
+    v, s = cal.values(), cal.sigmas()
+    t = truth.values() if truth is not None else None
+    head = f"{'parameter':<18}{'unit':>6}{'value':>16}{'sigma':>12}"
+    if t is not None:
+        head += f"{'truth':>16}{'error':>12}{'err/sigma':>10}"
+    lines = [f"method: {cal.method}", head]
+    units = dict(PARAMETERS)
+    for n in names:
+        row = f"{n:<18}{units[n]:>6}{_fmt(v[n], 16)}{_fmt(s[n], 12)}"
+        if t is not None:
+            err = v[n] - t[n]
+            row += f"{_fmt(t[n], 16)}{_fmt(err, 12)}"
+            row += f"{err / s[n]:>10.2f}" if s[n] > 0 and math.isfinite(err) else f"{'-':>10}"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def _fmt(x: float, width: int) -> str:
+    return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"
+
+
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "CalibrationFormatError", "PARAMETERS",
+           "PARAMETER_NAMES", "SENSOR_PARAMETERS", "format_table"]

@@ -1,0 +1,86 @@
+"""The streaming estimator protocol that the batch solver, the EKF and the factor graph share.
+
+    est = make_estimator("norm-exact", meta)
+    for chunk in stream:
+        est.update(chunk)            # any size, one sample up; ``move`` samples are skipped
+        cal = est.estimate()         # current Calibration with sigmas; NaN where unobservable
+    state = est.get_state()          # JSON-serialisable; resume with type(est).from_state(...)
+
+Every estimator sees the stream through a ``SegmentAccumulator``: what it learns from a chunk
+is the completion of segments (and the partial sums of the open one).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+from ..calibration import Calibration
+from ..segments import SegmentAccumulator, SegmentStats
+from ..stream import Chunk, SessionMeta
+
+
+@runtime_checkable
+class StreamingEstimator(Protocol):
+    name: str
+    meta: SessionMeta
+
+    def update(self, chunk: Chunk) -> list[SegmentStats]:
+        """Consume a chunk; return the segments it completed."""
+
+    def finish(self) -> list[SegmentStats]:
+        """End of stream: close the open segment."""
+
+    def estimate(self) -> Calibration:
+        """The current estimate with its uncertainty."""
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to resume, JSON-serialisable."""
+
+    @property
+    def segments(self) -> list[SegmentStats]:
+        """Completed segments so far."""
+
+
+class SegmentStreamMixin:
+    """Shared plumbing: a segment accumulator and the list of completed segments.
+    Subclasses implement ``_on_segment(seg)``."""
+
+    meta: SessionMeta
+
+    def _init_stream(self, meta: SessionMeta, block_samples: int = 100) -> None:
+        self.meta = meta
+        self._acc = SegmentAccumulator(meta.sample_rate_hz, block_samples)
+        self._segments: list[SegmentStats] = []
+        self.samples_seen = 0
+
+    @property
+    def segments(self) -> list[SegmentStats]:
+        return self._segments
+
+    def update(self, chunk: Chunk) -> list[SegmentStats]:
+        self.samples_seen += len(chunk)
+        done = self._acc.update(chunk)
+        for seg in done:
+            self._segments.append(seg)
+            self._on_segment(seg)
+        return done
+
+    def finish(self) -> list[SegmentStats]:
+        done = self._acc.finish()
+        for seg in done:
+            self._segments.append(seg)
+            self._on_segment(seg)
+        return done
+
+    def _on_segment(self, seg: SegmentStats) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _stream_state(self) -> dict[str, Any]:
+        return {"accumulator": self._acc.get_state(),
+                "segments": [s.to_dict() for s in self._segments],
+                "samples_seen": self.samples_seen}
+
+    def _restore_stream(self, state: dict[str, Any]) -> None:
+        self._acc = SegmentAccumulator.from_state(state["accumulator"])
+        self._segments = [SegmentStats.from_dict(d) for d in state["segments"]]
+        self.samples_seen = int(state["samples_seen"])

@@ -1,0 +1,289 @@
+"""Batch calibration from per-segment statistics: ``norm-linear`` (the paper as printed),
+``norm-exact`` (exact algebraic solution, maximum-likelihood refinement, exact unification) and
+``traditional`` (multi-position least squares trusting the commanded attitudes).
+
+``calibrate_segments`` is the solver; ``BatchEstimator`` wraps it in the streaming protocol.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from ..calibration import M_INDEX, M_KEYS, Calibration
+from ..earth import earth_rate_n
+from ..frames import Array, exp_so3, log_so3, lower_times_rotation
+from ..models import TriadModel
+from ..segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
+from ..stream import RATE, STATIC, SessionMeta
+from ..turntable import ideal_outer_axis_k, ideal_up_k
+from . import unify
+from .base import SegmentStreamMixin
+from .triad import CalibrationError, TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
+
+BATCH_METHODS = ("norm-exact", "norm-linear", "traditional")
+UNIFICATIONS = ("auto", *unify.VARIANTS)
+NOISE_SOURCES = ("auto", "data", "stated")
+
+
+def noise_for(segments: list[SegmentStats], meta: SessionMeta, source: str = "auto") -> NoiseEstimate:
+    """The noise model: densities stated in the sidecar (``stated``; ``auto`` prefers them when
+    present) or the pooled within-segment scatter (``data``)."""
+    if source not in NOISE_SOURCES:
+        raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {source!r}")
+    stated = meta.stated_noise
+    if source == "stated" and stated is None:
+        raise CalibrationError("noise 'stated': the sidecar states no noise densities")
+    if stated is not None and source in ("auto", "stated"):
+        return NoiseEstimate.from_densities(*stated, meta)
+    noise = estimate_noise(segments)
+    if noise.acc_dof == 0 or noise.gyro_dof == 0:
+        raise CalibrationError("noise: segments too short to estimate the noise from the data")
+    return noise
+
+
+def chi2_check(fit: TriadFit) -> dict[str, Any]:
+    """Do the fit's residuals agree with the noise model? Two-sided 1% test."""
+    if fit.dof <= 0:
+        return {"chi2": fit.chi2, "dof": fit.dof, "p_value": None, "consistent": None}
+    p = float(chi2_dist.sf(fit.chi2, fit.dof))
+    ok = 0.005 < p < 0.995
+    out = {"chi2": fit.chi2, "dof": fit.dof, "p_value": p, "consistent": ok}
+    if not ok:
+        out["warning"] = (f"residuals disagree with the noise model: chi2 = {fit.chi2:.3g} for "
+                          f"{fit.dof} dof (p = {p:.2g})")
+    return out
+
+
+def _rate_r0(seg: SegmentArrays, meta: SessionMeta) -> Array:
+    return unify.rate_norm(seg.rate, meta.latitude_rad)
+
+
+def _fit_triads(seg: SegmentArrays, meta: SessionMeta, method: str) -> tuple[TriadFit, TriadFit]:
+    st, rt = seg.select(seg.mode == STATIC), seg.select(seg.mode == RATE)
+    if len(rt) == 0:
+        raise CalibrationError("gyro: the session has no rate runs (the gyro norm observation "
+                               "needs the outer axis turning)")
+    fit = fit_norm_exact if method == "norm-exact" else fit_norm_linear
+    try:
+        fa = fit(st.acc, np.full(len(st), meta.gravity_mps2), st.acc_var)
+    except CalibrationError as exc:
+        raise CalibrationError(f"accelerometer: {exc}") from None
+    try:
+        fg = fit(rt.gyro, _rate_r0(rt, meta), rt.gyro_var)
+    except CalibrationError as exc:
+        raise CalibrationError(f"gyro: {exc}") from None
+    return fa, fg
+
+
+def _choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
+    if requested not in UNIFICATIONS:
+        raise ValueError(f"unification must be one of {UNIFICATIONS}, got {requested!r}")
+    if requested != "auto":
+        return requested
+    if method == "norm-linear":
+        return "table2-linear"
+    return "angle-free" if unify.angle_free_axes_ok(seg) else "table2-exact"
+
+
+def _unify(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
+           gyro: TriadFit) -> unify.Unification:
+    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad)
+
+
+def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Array) -> Array:
+    """One-sigma of the off-diagonals of M_g = T_g C_d_b (m12 ... m32), treating the triad and
+    the rotation as independent."""
+    p0 = gyro.to_vector()
+
+    def offdiag(q: Array) -> Array:
+        M = TriadModel.from_vector(q[:9]).T @ exp_so3(q[9:]) @ C_d_b
+        return np.array([M[i, j] for i, j in M_INDEX])
+
+    cov = np.zeros((12, 12))
+    cov[:9, :9], cov[9:, 9:] = gyro_cov, cov_C
+    J = np.empty((6, 12))
+    q0 = np.concatenate([p0, np.zeros(3)])
+    for k in range(12):
+        e = np.zeros(12)
+        e[k] = 1e-7
+        J[:, k] = (offdiag(q0 + e) - offdiag(q0 - e)) / 2e-7
+    return np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0.0, None))
+
+
+def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
+                       method: str = "norm-exact", unification: str = "auto",
+                       noise: str = "auto", partial: bool = False) -> Calibration:
+    """Calibrate from segment statistics. Raises CalibrationError with the reason when the data
+    cannot give the calibration; with ``partial=True`` it returns NaN for what cannot be
+    estimated yet and says why in ``diagnostics['unobservable']``."""
+    if method not in BATCH_METHODS:
+        raise ValueError(f"method must be one of {BATCH_METHODS}, got {method!r}")
+    nm = noise_for(segments, meta, noise) if not partial else _noise_or_nan(segments, meta, noise)
+    seg = SegmentArrays.from_stats(segments, meta, nm)
+    diag: dict[str, Any] = {
+        "segments": {"static": int(np.sum(seg.mode == STATIC)),
+                     "rate": int(np.sum(seg.mode == RATE))},
+        "noise": {"source": nm.source,
+                  "accel_density_mps2_sqrt_s": _density(nm.acc_var, meta, "acc"),
+                  "gyro_density_radps_sqrt_s": _density(nm.gyro_var, meta, "gyro")},
+    }
+    if method == "traditional":
+        return _traditional(seg, meta, diag)
+    unobservable: dict[str, str] = {}
+    try:
+        fa, fg = _fit_triads(seg, meta, method)
+    except CalibrationError as exc:
+        if not partial:
+            raise
+        unobservable["sensors"] = str(exc)
+        return _nan_calibration(method, meta, diag, unobservable)
+    diag["accel_fit"], diag["gyro_fit"] = chi2_check(fa), chi2_check(fg)
+    cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
+                      diagnostics=diag)
+    cal.set_triad_sigma("accel", fa.covariance)
+    cal.set_triad_sigma("gyro", fg.covariance)
+    try:
+        variant = _choose_unification(seg, method, unification)
+        u = _unify(seg, meta, variant, fa, fg)
+    except CalibrationError as exc:
+        if not partial:
+            raise
+        unobservable["body"] = str(exc)
+        diag["unobservable"] = unobservable
+        return cal
+    _set_body(cal, u, fg)
+    return cal
+
+
+def _set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
+    cal.theta4, cal.lambda4, cal.outer_tilt_rad = u.theta4, u.lambda4, u.tilt
+    cal.gyro_matrix = fg.model.T @ u.C_d_b
+    sig_m = gyro_matrix_sigma(fg.covariance, fg.model, u.C_d_b, u.cov_C_d_b)
+    cal.sigma.update({f"body.{k}": float(s) for k, s in zip(M_KEYS, sig_m, strict=True)})
+    st = np.sqrt(np.clip(np.diag(u.cov_theta4_tilt), 0.0, None))
+    sl = np.sqrt(np.clip(np.diag(u.cov_lambda4), 0.0, None))
+    for i, a in enumerate("xyz"):
+        cal.sigma[f"body.theta4_{a}"] = float(st[i])
+        cal.sigma[f"body.lambda4_{a}"] = float(sl[i])
+    cal.sigma["body.tilt_x0"], cal.sigma["body.tilt_y0"] = float(st[3]), float(st[4])
+    cal.covariance["C_d_b_rotvec"] = u.cov_C_d_b
+    cal.diagnostics["unification"] = {"variant": u.variant, **u.diagnostics}
+    if u.lever_arm_b_m is not None:
+        cal.diagnostics["unification"]["lever_arm_b_m"] = u.lever_arm_b_m.tolist()
+
+
+def _noise_or_nan(segments: list[SegmentStats], meta: SessionMeta, source: str) -> NoiseEstimate:
+    try:
+        return noise_for(segments, meta, source)
+    except CalibrationError:
+        return NoiseEstimate(np.full(3, np.nan), np.full(3, np.nan), 0, 0)
+
+
+def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
+    from ..units import ARCSEC
+
+    dt = 1.0 / meta.sample_rate_hz
+    k = (meta.scale.accel_pps_per_g / meta.gravity_mps2 if sensor == "acc"
+         else meta.scale.gyro_pulses_per_arcsec / ARCSEC)
+    return (np.sqrt(var_counts2) / k / np.sqrt(dt)).tolist()
+
+
+def _nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
+    nan = TriadModel.__new__(TriadModel)
+    for name in ("scale_factor_error", "misalignment", "bias"):
+        object.__setattr__(nan, name, np.full(3, np.nan))
+    diag["unobservable"] = why
+    return Calibration(method, nan, nan, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+
+
+def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) -> Calibration:
+    """Multi-position least squares on the commanded attitudes, k taken as b (theta4 = 0)."""
+    g = meta.gravity_mps2
+    st, rt = seg.select(seg.mode == STATIC), seg.select(seg.mode == RATE)
+    up = ideal_up_k(st.alpha, st.beta, st.gamma)
+    Ma, ba, cov_a, _ = fit_traditional(st.acc, g * up, st.acc_var, lower=True)
+    accel = TriadModel.from_T(Ma, ba)
+    # gyro: rate runs (outer axis plus the vertical Earth rate) and the dwells (Earth rate)
+    w_ie = earth_rate_n(meta.latitude_rad)
+    C_n_k = _ideal_C_n_k(st.alpha, st.beta, st.gamma)
+    w_static = np.einsum("nji,j->ni", C_n_k, w_ie)
+    w_rate = (rt.rate + w_ie[2])[:, None] * ideal_outer_axis_k(rt.alpha, rt.beta)
+    u = np.vstack([w_rate, w_static])
+    x = np.vstack([rt.gyro, st.gyro])
+    v = np.vstack([rt.gyro_var, st.gyro_var])
+    Mg, bg, cov_g, _ = fit_traditional(x, u, v, lower=False)
+    T_g, C_d_b = lower_times_rotation(Mg)
+    gyro = TriadModel.from_T(np.tril(T_g), bg)
+    cal = Calibration("traditional", accel, gyro, np.zeros(3), -log_so3(C_d_b), np.zeros(2),
+                      Mg, g, diagnostics={**diag, "unification": {
+                          "variant": "none (fixture frame taken as body frame)"}})
+    cal.set_triad_sigma("accel", _lower_cov(cov_a))
+    sig_g = _full_sigmas(cov_g)
+    gyro_cov = np.diag(np.concatenate([[sig_g[0][0], sig_g[1][1], sig_g[2][2]],
+                                       [sig_g[1][0], sig_g[2][0], sig_g[2][1]],
+                                       [sig_g[i][3] for i in range(3)]]) ** 2)
+    cal.set_triad_sigma("gyro", gyro_cov)
+    cal.sigma.update({f"body.{k}": float(sig_g[i][j]) for k, (i, j) in zip(M_KEYS, M_INDEX,
+                                                                          strict=True)})
+    return cal
+
+
+def _ideal_C_n_k(alpha: Array, beta: Array, gamma: Array) -> Array:
+    from ..turntable import Turntable
+
+    return Turntable().C_n_k(gamma, alpha, beta)
+
+
+def _lower_cov(covs: list[Array]) -> Array:
+    """Triad-vector covariance from the per-row covariances of a lower-triangular fit
+    (row i has coefficients T[i, :i+1] and b_i)."""
+    idx = [[0, 6], [3, 1, 7], [4, 5, 2, 8]]  # vector index of each row's coefficients
+    cov = np.zeros((9, 9))
+    for rows, c in zip(idx, covs, strict=True):
+        cov[np.ix_(rows, rows)] = c
+    return cov
+
+
+def _full_sigmas(covs: list[Array]) -> list[Array]:
+    return [np.sqrt(np.diag(c)) for c in covs]
+
+
+class BatchEstimator(SegmentStreamMixin):
+    """The batch solvers in the streaming protocol: ``estimate()`` solves on the segments seen so
+    far (plus nothing of the open one: a partial dwell is not a position yet)."""
+
+    def __init__(self, meta: SessionMeta, method: str = "norm-exact", unification: str = "auto",
+                 noise: str = "auto", block_samples: int = 100) -> None:
+        if method not in BATCH_METHODS:
+            raise ValueError(f"method must be one of {BATCH_METHODS}, got {method!r}")
+        self.name, self.method, self.unification, self.noise = method, method, unification, noise
+        self._init_stream(meta, block_samples)
+
+    def _on_segment(self, seg: SegmentStats) -> None:
+        pass  # the batch solver keeps the statistics and solves on demand
+
+    def estimate(self, partial: bool = True) -> Calibration:
+        return calibrate_segments(self._segments, self.meta, self.method, self.unification,
+                                  self.noise, partial=partial)
+
+    def get_state(self) -> dict[str, Any]:
+        from ..session import meta_to_dict
+
+        return {"estimator": "batch", "method": self.method, "unification": self.unification,
+                "noise": self.noise, "meta": meta_to_dict(self.meta), **self._stream_state()}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> BatchEstimator:
+        from ..session import meta_from_dict
+
+        est = cls(meta_from_dict(state["meta"], "<state>"), state["method"], state["unification"],
+                  state["noise"], state["accumulator"]["block_samples"])
+        est._restore_stream(state)
+        return est
+
+
+_ = (math, ideal_up_k)

@@ -1,0 +1,65 @@
+"""Small least-squares tools shared by the solvers: Gauss-Newton with a numerical Jacobian for
+problems of a few unknowns, and first-order covariance propagation (explicit and implicit)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..frames import Array
+
+Residual = Callable[[Array, Array], Array]
+
+
+def _as_cov(cov_x: Array) -> Array:
+    cov_x = np.asarray(cov_x, float)
+    return np.diag(cov_x.reshape(-1)) if cov_x.ndim != 2 or cov_x.shape[0] != cov_x.shape[1] \
+        or cov_x.size == 1 else cov_x
+
+
+def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float = 1e-7) -> Array:
+    """Central-difference Jacobian of f at x, shape (f.size, x.size)."""
+    x = np.asarray(x, float)
+    steps = np.broadcast_to(np.asarray(step, float), x.shape)
+    cols = []
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = steps[k]
+        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))).reshape(-1) / (2 * steps[k]))
+    return np.column_stack(cols)
+
+
+def gauss_newton(res: Residual, q0: Array, x: Array, max_iter: int = 30,
+                 tol: float = 1e-13) -> Array:
+    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian."""
+    q = np.asarray(q0, float).copy()
+    for _ in range(max_iter):
+        r = res(q, x)
+        J = numeric_jacobian(lambda qq: res(qq, x), q)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        q += step
+        if np.max(np.abs(step)) < tol:
+            break
+    return q
+
+
+def implicit_covariance(res: Residual, q: Array, x: Array, cov_x: Array,
+                        x_step: Array | float = 1e-7) -> Array:
+    """Covariance of the least-squares solution q(x) of whitened residuals ``res(q, x)`` when x
+    has covariance cov_x (full matrix or per-element variances): dq/dx = -(Jq^T Jq)^-1 Jq^T Jx."""
+    Jq = numeric_jacobian(lambda qq: res(qq, x), q)
+    Jx = numeric_jacobian(lambda xx: res(q, xx), x, x_step)
+    D = -np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx)
+    return D @ _as_cov(cov_x) @ D.T
+
+
+def propagate(f: Callable[[Array], Array], x: Array, cov_x: Array,
+              x_step: Array | float | None = None) -> Array:
+    """First-order covariance of ``f(x)`` for x (any shape) with covariance cov_x (full matrix
+    over the flattened x, or per-element variances), by central differences."""
+    x = np.asarray(x, float)
+    cov = _as_cov(cov_x)
+    step = np.sqrt(np.clip(np.diag(cov), 0, None)) * 1e-2 + 1e-15 if x_step is None else x_step
+    J = numeric_jacobian(lambda xf: f(xf.reshape(x.shape)), x.reshape(-1), step)
+    return J @ cov @ J.T
