@@ -1,1 +1,44 @@
-"""Estimators of the SIMU parameters. Each depends on models, measurement and data only."""
+"""Estimators of the SIMU parameters, all in the streaming protocol of ``base``.
+
+Each depends on models, measurement and data only; never on the CLI, the viewer or each other.
+``make_estimator(name, meta)`` builds one by method name.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import Any
+
+from ..stream import SessionMeta
+
+#: method name -> "module:class" (imported on first use: gtsam and filterpy load only if asked)
+METHODS: dict[str, str] = {
+    "norm-exact": "sysid.estimators.batch:BatchEstimator",
+    "norm-linear": "sysid.estimators.batch:BatchEstimator",
+    "traditional": "sysid.estimators.batch:BatchEstimator",
+    "ekf": "sysid.estimators.ekf:EkfEstimator",
+    "graph": "sysid.estimators.graph:GraphEstimator",
+    "graph-incremental": "sysid.estimators.graph:IncrementalGraphEstimator",
+}
+BATCH = ("norm-exact", "norm-linear", "traditional")
+
+
+def estimator_class(method: str) -> type:
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    module, cls = METHODS[method].split(":")
+    return getattr(import_module(module), cls)
+
+
+def make_estimator(method: str, meta: SessionMeta, **options: Any):
+    """A streaming estimator for ``method`` on a session with sidecar ``meta``."""
+    cls = estimator_class(method)
+    if method in BATCH:
+        return cls(meta, method=method, **options)
+    return cls(meta, **options)
+
+
+def restore_estimator(state: dict[str, Any]):
+    """Rebuild an estimator from ``get_state()`` output."""
+    method = state.get("method")
+    return estimator_class(method).from_state(state)

@@ -1,0 +1,60 @@
+"""Run an estimator over a stream: the one loop behind the CLI, the comparisons and the Monte
+Carlo. Observers (a rerun logger, a progress bar) see each chunk and each completed segment
+through callbacks; estimators know nothing of them."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from .calibration import Calibration
+from .estimators import make_estimator
+from .estimators.triad import CalibrationError
+from .segments import SegmentStats
+from .stream import Chunk, SessionMeta
+
+SegmentCallback = Callable[[Any, SegmentStats], None]
+ChunkCallback = Callable[[Any, Chunk], None]
+
+
+@dataclass
+class RunResult:
+    calibration: Calibration
+    estimator: Any
+    seconds: float
+    samples: int
+    segments: list[SegmentStats] = field(default_factory=list)
+
+
+def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback | None = None,
+                  on_chunk: ChunkCallback | None = None, final: bool = True) -> RunResult:
+    """Feed ``chunks`` to ``est``, finish the stream, and return its estimate.
+
+    With ``final=True`` an estimate that leaves something unobservable is refused with
+    ``CalibrationError`` (the reason is the estimator's own)."""
+    t0 = time.perf_counter()
+    for chunk in chunks:
+        done = est.update(chunk)
+        if on_chunk is not None:
+            on_chunk(est, chunk)
+        if on_segment is not None:
+            for seg in done:
+                on_segment(est, seg)
+    for seg in est.finish():
+        if on_segment is not None:
+            on_segment(est, seg)
+    cal = est.estimate()
+    seconds = time.perf_counter() - t0
+    why = cal.diagnostics.get("unobservable")
+    if final and why:
+        raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()))
+    cal.diagnostics.setdefault("timing", {})["estimate_s"] = seconds
+    return RunResult(cal, est, seconds, est.samples_seen, list(est.segments))
+
+
+def calibrate_stream(method: str, meta: SessionMeta, chunks: Iterable[Chunk],
+                     **options: Any) -> RunResult:
+    """Build the estimator for ``method`` and run it over ``chunks``."""
+    return run_estimator(make_estimator(method, meta, **options), chunks)
