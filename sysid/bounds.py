@@ -1,0 +1,56 @@
+"""The Cramer-Rao bound of the norm observation for any plan and noise level.
+
+The bound is the inverse Fisher information of the 9 parameters of each triad from the segment
+means, at the truth: ``I = sum J_i^T J_i / var_i`` with J the norm residual's Jacobian
+(``measurement.jacobians``) and ``var_i = w_i^T Sigma_i w_i`` the residual variance of segment i
+(white noise plus the 1/6 count^2 of quantisation when the counts are integers).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .calibration import SENSOR_PARAMETERS
+from .frames import Array
+from .measurement import information
+from .models import ImuModel
+from .segments import NoiseEstimate, SegmentArrays, segment_stats
+from .simulate import NoiseSpec, SimConfig, Simulator
+from .stream import RATE, STATIC, SessionMeta
+from .units import DEG_PER_H
+
+
+
+def triad_bounds(seg: SegmentArrays, truth: ImuModel) -> tuple[Array, Array]:
+    """CRB covariances (9x9, SI) of the accelerometer and gyro triads for these segments.
+
+    ``seg`` carries the segment means and their variances (at the truth, noise-free means)."""
+    st, rt = seg.mode == STATIC, seg.mode == RATE
+    info_a = information(truth.accel.to_vector(), seg.acc[st], seg.acc_var[st])
+    info_g = information(truth.gyro.to_vector(), seg.gyro[rt], seg.gyro_var[rt])
+    return np.linalg.inv(info_a), np.linalg.inv(info_g)
+
+
+def simulator_bounds(sim: Simulator) -> dict[str, float]:
+    """One-sigma CRB of the 18 sensor parameters (document units, flat names) for the session
+    that ``sim`` would produce: its plan, truth, turntable and noise densities."""
+    c = sim.config
+    quiet = Simulator(sim.plan, sim.truth, sim.turntable,
+                      SimConfig(**{**vars(c), "noise": NoiseSpec(), "quantise": False}),
+                      np.random.default_rng(0))
+    meta: SessionMeta = sim.meta
+    segs = segment_stats(quiet.chunks(), meta.sample_rate_hz)
+    for s in segs:
+        s.quantised = c.quantise
+    noise = NoiseEstimate.from_densities(c.noise.accel_density, c.noise.gyro_density, meta)
+    seg = SegmentArrays.from_stats(segs, meta, noise)
+    cov_a, cov_g = triad_bounds(seg, sim.truth)
+    return bounds_by_name(cov_a, cov_g, meta.gravity_mps2)
+
+
+def bounds_by_name(cov_a: Array, cov_g: Array, gravity_mps2: float) -> dict[str, float]:
+    """Flat sensor-parameter names -> one-sigma in document units."""
+    sa, sg = np.sqrt(np.diag(cov_a)), np.sqrt(np.diag(cov_g))
+    sa[6:] /= gravity_mps2
+    sg[6:] /= DEG_PER_H
+    return dict(zip(SENSOR_PARAMETERS, np.concatenate([sa, sg]).tolist(), strict=True))
