@@ -187,21 +187,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
                                                 {"noise": args.noise}))
     truth = _load_truth(session)
-    logger = None
+    logger = obs = None
     if args.rrd:
         from .viz import RunLogger
 
         logger = RunLogger(args.rrd, meta=meta, truth=truth)
+        obs = logger.observer(args.method)
     t0 = time.perf_counter()
     result = run_estimator(est, iter_session(session, args.chunk_rows),
-                           on_segment=logger.on_segment if logger else None,
-                           on_chunk=logger.on_chunk if logger else None)
+                           on_segment=obs.on_segment if obs else None,
+                           on_chunk=obs.on_chunk if obs else None)
     cal = result.calibration
     cal.diagnostics["session"] = str(session)
     out = Path(args.out) if args.out else session.with_suffix(f".{args.method}.json")
     cal.save(out)
     if logger:
-        logger.finish(est, cal)
+        obs.finish(est, cal)
+        logger.close()
     print(format_table(cal, truth))
     for key in ("accel_fit", "gyro_fit"):
         warn = cal.diagnostics.get(key, {}).get("warning")

@@ -30,8 +30,10 @@ class StreamingEstimator(Protocol):
     def finish(self) -> list[SegmentStats]:
         """End of stream: close the open segment."""
 
-    def estimate(self) -> Calibration:
-        """The current estimate with its uncertainty."""
+    def estimate(self, body: bool = True) -> Calibration:
+        """The current estimate with its uncertainty; NaN (with a reason in
+        ``diagnostics["unobservable"]``) for what the data seen so far cannot give.
+        ``body=False`` may skip the frame unification (cheap intermediate estimates)."""
 
     def get_state(self) -> dict[str, Any]:
         """Everything needed to resume, JSON-serialisable."""

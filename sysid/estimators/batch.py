@@ -116,10 +116,12 @@ def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Ar
 
 def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
                        method: str = "norm-exact", unification: str = "auto",
-                       noise: str = "auto", partial: bool = False) -> Calibration:
+                       noise: str = "auto", partial: bool = False,
+                       body: bool = True) -> Calibration:
     """Calibrate from segment statistics. Raises CalibrationError with the reason when the data
     cannot give the calibration; with ``partial=True`` it returns NaN for what cannot be
-    estimated yet and says why in ``diagnostics['unobservable']``."""
+    estimated yet and says why in ``diagnostics['unobservable']``. ``body=False`` skips the
+    frame unification (the body-frame values stay NaN), for cheap intermediate estimates."""
     if method not in BATCH_METHODS:
         raise ValueError(f"method must be one of {BATCH_METHODS}, got {method!r}")
     nm = noise_for(segments, meta, noise) if not partial else _noise_or_nan(segments, meta, noise)
@@ -146,6 +148,8 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
                       diagnostics=diag)
     cal.set_triad_sigma("accel", fa.covariance)
     cal.set_triad_sigma("gyro", fg.covariance)
+    if not body:
+        return cal
     try:
         variant = _choose_unification(seg, method, unification)
         u = _unify(seg, meta, variant, fa, fg)
@@ -266,9 +270,9 @@ class BatchEstimator(SegmentStreamMixin):
     def _on_segment(self, seg: SegmentStats) -> None:
         pass  # the batch solver keeps the statistics and solves on demand
 
-    def estimate(self, partial: bool = True) -> Calibration:
+    def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
         return calibrate_segments(self._segments, self.meta, self.method, self.unification,
-                                  self.noise, partial=partial)
+                                  self.noise, partial=partial, body=body)
 
     def get_state(self) -> dict[str, Any]:
         from ..session import meta_to_dict
