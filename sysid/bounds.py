@@ -20,7 +20,6 @@ from .stream import RATE, STATIC, SessionMeta
 from .units import DEG_PER_H
 
 
-
 def triad_bounds(seg: SegmentArrays, truth: ImuModel) -> tuple[Array, Array]:
     """CRB covariances (9x9, SI) of the accelerometer and gyro triads for these segments.
 

@@ -163,7 +163,8 @@ class Calibration:
 
             return {
                 "accel": {"scale_factor_error": vec([f"accel.dK{a}" for a in AXES]),
-                          "misalignment_rad": {k: _num(src[f"accel.{k}"]) for k in MISALIGNMENT_KEYS},
+                          "misalignment_rad": {k: _num(src[f"accel.{k}"])
+                                               for k in MISALIGNMENT_KEYS},
                           "bias_g": vec([f"accel.b{a}" for a in AXES])},
                 "gyro": {"scale_factor_error": vec([f"gyro.dK{a}" for a in AXES]),
                          "misalignment_rad": {k: _num(src[f"gyro.{k}"]) for k in MISALIGNMENT_KEYS},

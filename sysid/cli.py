@@ -213,7 +213,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if variant:
         print(f"frame unification: {variant}")
     print(f"{result.samples} samples, {len(result.segments)} segments in "
-          f"{time.perf_counter() - t0:.3f} s; wrote {out}" + (f" and {args.rrd}" if args.rrd else ""))
+          f"{time.perf_counter() - t0:.3f} s; wrote {out}"
+          + (f" and {args.rrd}" if args.rrd else ""))
     return 0
 
 

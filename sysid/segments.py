@@ -67,7 +67,7 @@ class SegmentStats:
     def to_dict(self) -> dict:
         d = asdict(self)
         for k, v in d.items():
-            if isinstance(v, np.ndarray):
+            if isinstance(v, np.ndarray | np.generic):
                 d[k] = v.tolist()
         return d
 
@@ -209,7 +209,8 @@ class SegmentAccumulator:
         n = len(chunk)
         if n == 0:
             return []
-        prev = self.last_t_s if self.last_t_s is not None else chunk.t_s[0] - 1.0 / self.sample_rate_hz
+        prev = (self.last_t_s if self.last_t_s is not None
+                else chunk.t_s[0] - 1.0 / self.sample_rate_hz)
         dt = np.diff(chunk.t_s, prepend=prev)
         self.last_t_s = float(chunk.t_s[-1])
         key = np.where(chunk.mode == MOVE, -1, chunk.segment)
@@ -221,7 +222,7 @@ class SegmentAccumulator:
             if self._open is not None and self._open.segment != seg_id:
                 done.append(self._close())
             if seg_id < 0:
-                self.move_samples += b - a
+                self.move_samples += int(b - a)
                 continue
             if self._open is None:
                 self._start(chunk, a, seg_id)
@@ -254,7 +255,7 @@ class SegmentAccumulator:
 
     def _add(self, part: Chunk, dt: Array) -> None:
         seg = self._open
-        seg.n += len(part)
+        seg.n += int(len(part))
         seg.duration_s += float(dt.sum())
         seg.t_end_s = float(part.t_s[-1])
         seg.acc_sum = seg.acc_sum + part.acc.sum(axis=0)

@@ -32,7 +32,7 @@ from .stream import (
     rechunk,
 )
 from .turntable import Turntable, TurntableErrors, _stack_rot
-from .units import ARCMIN, ARCSEC, DEG, DEG_PER_H
+from .units import ARCMIN, DEG, DEG_PER_H
 
 
 @dataclass(frozen=True)
@@ -86,8 +86,9 @@ def _trapezoid(distance: float, vmax: float, amax: float, t: Array) -> tuple[Arr
         ta, v = vmax / amax, vmax
         T = d / vmax + ta
     t = np.clip(t, 0.0, T)
+    cruise = 0.5 * amax * ta**2 + v * (t - ta)
     s = np.where(t < ta, 0.5 * amax * t**2,
-                 np.where(t > T - ta, d - 0.5 * amax * (T - t) ** 2, 0.5 * amax * ta**2 + v * (t - ta)))
+                 np.where(t > T - ta, d - 0.5 * amax * (T - t) ** 2, cruise))
     return np.sign(distance) * s, T
 
 
@@ -188,7 +189,8 @@ class Simulator:
         n = len(tb) - 1
         self._t = float(tb[-1])
         return Chunk(
-            t_s=tb[1:].copy(), segment=np.full(n, segment, np.int64), mode=np.full(n, mode, np.int8),
+            t_s=tb[1:].copy(), segment=np.full(n, segment, np.int64),
+            mode=np.full(n, mode, np.int8),
             outer_deg=cmd[:, 0] / DEG, middle_deg=cmd[:, 1] / DEG, inner_deg=cmd[:, 2] / DEG,
             outer_rate_dps=np.broadcast_to(rate_dps, (n,)).astype(float), acc=acc, gyro=gyr)
 
@@ -249,7 +251,7 @@ class Simulator:
         yield self._move(tb, cmd, np.tile(err, (len(tb), 1)), w0 + acc * s)
 
     def _move(self, tb: Array, cmd: Array, err: Array, outer_rate: Array) -> Chunk:
-        """Samples of a move between boundary angles ``cmd`` (gamma, alpha, beta; shape (n+1, 3))."""
+        """Samples of a move through boundary angles ``cmd`` (gamma, alpha, beta), (n+1, 3)."""
         dt = np.diff(tb)
         C = self.turntable.C_n_k(cmd[:, 0], cmd[:, 1], cmd[:, 2], err[:, 0], err[:, 1])
         dC = np.einsum("nji,njk->nik", C[:-1], C[1:])  # C_k_n(t0) C_n_k(t1)
@@ -260,7 +262,8 @@ class Simulator:
         w_k = rotvec / dt[:, None]
         wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
         lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
-        int_f = (np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g])) + lever) * dt[:, None]
+        up = np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g]))
+        int_f = (up + lever) * dt[:, None]
         acc, gyr = self._sensor(int_f, int_w, dt)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
                            if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)

@@ -75,7 +75,7 @@ class Turntable:
 
     def C_n_k(self, gamma: ArrayLike, alpha: ArrayLike, beta: ArrayLike,
               e_alpha: ArrayLike = 0.0, e_beta: ArrayLike = 0.0) -> Array:
-        """Fixture frame k to n for true gimbal angles (rad); arrays broadcast, shape (..., 3, 3)."""
+        """Fixture frame k to n for true gimbal angles (rad); arrays broadcast to (..., 3, 3)."""
         return self.C_n_o @ _stack_rot(2, gamma) @ self.C_o_k(alpha, beta, e_alpha, e_beta)
 
     def outer_axis_k(self, alpha: ArrayLike, beta: ArrayLike, e_alpha: ArrayLike = 0.0,

@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -19,17 +18,25 @@ from ..frames import Array, exp_so3, log_so3, lower_times_rotation
 from ..models import TriadModel
 from ..segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
 from ..stream import RATE, STATIC, SessionMeta
-from ..turntable import ideal_outer_axis_k, ideal_up_k
+from ..turntable import Turntable, ideal_outer_axis_k, ideal_up_k
+from ..units import ARCSEC
 from . import unify
 from .base import SegmentStreamMixin
-from .triad import CalibrationError, TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
+from .triad import (
+    CalibrationError,
+    TriadFit,
+    fit_norm_exact,
+    fit_norm_linear,
+    fit_traditional,
+)
 
 BATCH_METHODS = ("norm-exact", "norm-linear", "traditional")
 UNIFICATIONS = ("auto", *unify.VARIANTS)
 NOISE_SOURCES = ("auto", "data", "stated")
 
 
-def noise_for(segments: list[SegmentStats], meta: SessionMeta, source: str = "auto") -> NoiseEstimate:
+def noise_for(segments: list[SegmentStats], meta: SessionMeta,
+              source: str = "auto") -> NoiseEstimate:
     """The noise model: densities stated in the sidecar (``stated``; ``auto`` prefers them when
     present) or the pooled within-segment scatter (``data``)."""
     if source not in NOISE_SOURCES:
@@ -188,8 +195,6 @@ def _noise_or_nan(segments: list[SegmentStats], meta: SessionMeta, source: str) 
 
 
 def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
-    from ..units import ARCSEC
-
     dt = 1.0 / meta.sample_rate_hz
     k = (meta.scale.accel_pps_per_g / meta.gravity_mps2 if sensor == "acc"
          else meta.scale.gyro_pulses_per_arcsec / ARCSEC)
@@ -237,8 +242,6 @@ def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) ->
 
 
 def _ideal_C_n_k(alpha: Array, beta: Array, gamma: Array) -> Array:
-    from ..turntable import Turntable
-
     return Turntable().C_n_k(gamma, alpha, beta)
 
 
@@ -290,4 +293,3 @@ class BatchEstimator(SegmentStreamMixin):
         return est
 
 
-_ = (math, ideal_up_k)

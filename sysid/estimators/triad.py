@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..frames import Array
-from ..measurement import jacobians, residual_variance
+from ..measurement import information, jacobians, residual_variance
 from ..models import TRIAD_PARAMS, TriadModel, k_vector_rows
 from .lsq import propagate
 
@@ -43,9 +43,13 @@ class TriadFit:
 
 
 def _check_positions(x: Array, what: str) -> None:
+    """Enough positions, spread so that all 9 parameters are observable (the information of
+    the norm observation at the nominal model, from the directions of the outputs)."""
     if x.shape[0] < MIN_POSITIONS:
         raise CalibrationError(f"{what}: need at least {MIN_POSITIONS} usable positions, "
                                f"got {x.shape[0]}")
+    u = x / np.linalg.norm(x, axis=1)[:, None]
+    _check_information(information(np.zeros(9), u, np.ones_like(u)), what)
 
 
 def _check_information(info: Array, what: str) -> None:
@@ -54,8 +58,9 @@ def _check_information(info: Array, what: str) -> None:
         weak = vec[:, 0]
         names = [TRIAD_PARAMS[i] for i in np.argsort(-np.abs(weak))[:3] if abs(weak[i]) > 0.2]
         raise CalibrationError(
-            f"{what}: rank-deficient plan (information condition {ev[-1] / max(ev[0], 1e-300):.1e});"
-            f" not observable: {', '.join(names)} (are all positions in one plane?)")
+            f"{what}: rank-deficient plan (information condition "
+            f"{ev[-1] / max(ev[0], 1e-300):.1e}); not observable: {', '.join(names)} "
+            "(are all positions in one plane?)")
 
 
 def algebraic_k(x: ArrayLike, r0: ArrayLike, weights: ArrayLike | None = None) -> Array:
@@ -95,7 +100,8 @@ def exact_initial(x: ArrayLike, r0: ArrayLike) -> TriadModel:
     x, r0 = np.asarray(x, float), np.asarray(r0, float)
     rn = float(np.median(r0))
     try:
-        return TriadModel.from_k_vector(algebraic_k(x * (rn / r0)[:, None], np.full(len(x), rn)), rn)
+        K = algebraic_k(x * (rn / r0)[:, None], np.full(len(x), rn))
+        return TriadModel.from_k_vector(K, rn)
     except np.linalg.LinAlgError:
         raise CalibrationError("the outputs do not lie on an ellipsoid (is the data static "
                                "and the plan spread over the sphere?)") from None
@@ -114,8 +120,6 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
         h, J, _ = jacobians(p, x)
         w = 1.0 / residual_variance(p, x, var_x)
         info = (J * w[:, None]).T @ J
-        if it == 1:
-            _check_information(info / np.max(np.diag(info)), "norm-exact")
         step = np.linalg.solve(info, -(J * w[:, None]).T @ (h - r0))
         p = p + step
         scale = np.abs(p) + np.sqrt(np.diag(np.linalg.inv(info)))
@@ -131,11 +135,12 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
     return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9, it)
 
 
-def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike, lower: bool) -> tuple[Array, Array, Array, Array]:
+def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike,
+                    lower: bool) -> tuple[Array, Array, list[Array], Array]:
     """The 'previous method': outputs regressed on the commanded inputs ``u_k`` (n, 3, SI), the
     fixture frame taken as the sensor frame. Returns (M, b, cov, residuals) with M the full 3x3
     matrix (``lower=True`` constrains it to lower-triangular, the accelerometer model) and cov
-    the covariance of [M entries used, b]."""
+    the per-row covariances of [M row entries used, b_i]."""
     x, u, var_x = np.asarray(x, float), np.asarray(u_k, float), np.asarray(var_x, float)
     n = len(x)
     if 3 * n < (9 if lower else 12) + 3:

@@ -182,7 +182,8 @@ def _compensated_t2(x: Array, gravity: float) -> tuple[Array, Array]:
     return f, w / np.linalg.norm(w, axis=1)[:, None]
 
 
-def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float) -> tuple[Array, Array, Array]:
+def solve_attitude(seg: SegmentArrays, accel: TriadFit,
+                   gravity: float) -> tuple[Array, Array, Array]:
     """theta4 and the tilt from the Table 2 dwells alone (exact chain). Returns
     (theta4, tilt, covariance of [theta4, tilt])."""
     A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells")

@@ -1,0 +1,149 @@
+import numpy as np
+import pytest
+
+from conftest import ideal_simulator
+
+from sysid.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.estimators.batch import BatchEstimator, calibrate_segments
+from sysid.estimators.triad import CalibrationError, fit_norm_exact
+from sysid.models import ImuModel
+from sysid.plans import Plan, load_plan
+from sysid.segments import segment_stats
+from sysid.simulate import NoiseSpec, paper2018_simulator
+from sysid.stream import STATIC
+
+TINY = NoiseSpec(1e-13, 1e-16)  # "noise-free" but a finite noise model for the weights
+
+
+def _truth(sim):
+    e = sim.turntable.errors
+    return Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0))
+
+
+def test_noise_free_session_is_recovered_to_machine_precision():
+    sim = ideal_simulator(noise=TINY)
+    segs = segment_stats(sim.chunks(), 100.0)
+    cal = calibrate_segments(segs, sim.meta, "norm-exact")
+    assert cal.diagnostics["unification"]["variant"] == "angle-free"
+    want = _truth(sim).values()
+    # machine precision: 1e-11 of dimensionless / rad values; gyro biases in deg/h are
+    # read against a 36000 deg/h input, so 1e-9 deg/h is 3e-14 of it
+    tol = {n: 1e-9 if u == "deg/h" else 1e-11 for n, u in PARAMETERS}
+    for variant in ("auto", "table2-exact"):
+        got = calibrate_segments(segs, sim.meta, "norm-exact", unification=variant).values()
+        for n in PARAMETER_NAMES:
+            assert abs(got[n] - want[n]) < tol[n], (variant, n, got[n] - want[n])
+
+
+def test_norm_linear_bias_is_the_dropped_second_order_terms():
+    """On noise-free data the paper's recovery leaves dK about -6e-6 (accelerometer, where
+    (1+dK)^-2 is expanded to first order), far above the noise-free exact solution."""
+    sim = ideal_simulator(noise=TINY)
+    segs = segment_stats(sim.chunks(), 100.0)
+    err = {n: calibrate_segments(segs, sim.meta, "norm-linear").values()[n]
+           - _truth(sim).values()[n] for n in SENSOR_PARAMETERS}
+    for a in "xyz":
+        assert err[f"accel.dK{a}"] == pytest.approx(-5.9e-6, abs=0.15e-6)
+        assert abs(err[f"gyro.dK{a}"]) < 1e-6
+
+
+def test_traditional_is_exact_when_the_fixture_is_the_body_frame():
+    base = ideal_simulator(noise=TINY)
+    truth = ImuModel(base.truth.accel, base.truth.gyro)  # theta4 = lambda4 = 0
+    sim = ideal_simulator(noise=TINY)
+    sim.truth = truth
+    cal = calibrate_segments(segment_stats(sim.chunks(), 100.0), sim.meta, "traditional")
+    np.testing.assert_allclose(cal.accel.to_vector(), truth.accel.to_vector(), atol=1e-11)
+    np.testing.assert_allclose(cal.gyro_matrix, truth.gyro_matrix, atol=1e-11)
+
+
+def test_noisy_session_within_4_sigma(paper_session):
+    sim, segs = paper_session
+    cal = calibrate_segments(segs, sim.meta, "norm-exact")
+    v, s, t = cal.values(), cal.sigmas(), _truth(sim).values()
+    names = list(SENSOR_PARAMETERS) + [f"body.m{k}" for k in ("12", "13", "21", "23", "31", "32")]
+    for n in names:
+        assert abs(v[n] - t[n]) < 4 * s[n], (n, (v[n] - t[n]) / s[n])
+    assert cal.diagnostics["accel_fit"]["consistent"] and cal.diagnostics["gyro_fit"]["consistent"]
+
+
+def test_covariance_is_honest_over_a_seeded_monte_carlo():
+    z = []
+    for seed in range(40):
+        sim = paper2018_simulator(np.random.default_rng(100 + seed), plan="icosahedron12")
+        cal = calibrate_segments(segment_stats(sim.chunks(), 100.0), sim.meta, "norm-exact",
+                                 body=False)
+        v, s, t = cal.values(), cal.sigmas(), _truth(sim).values()
+        z.extend((v[n] - t[n]) / s[n] for n in SENSOR_PARAMETERS)
+    z = np.array(z)
+    assert abs(np.mean(z)) < 0.15
+    assert 0.8 < np.mean(z**2) < 1.25
+
+
+def _plan_subset(n_static: int, n_rate: int, name="icosahedron12") -> Plan:
+    p = load_plan(name)
+    return Plan("subset", tuple(p.static_steps[:n_static] + p.rate_steps[:n_rate]))
+
+
+def _segs(plan):
+    sim = paper2018_simulator(np.random.default_rng(0), plan=plan)
+    return sim.meta, segment_stats(sim.chunks(), 100.0)
+
+
+def test_refuses_fewer_than_nine_positions():
+    meta, segs = _segs(_plan_subset(8, 12))
+    with pytest.raises(CalibrationError, match="accelerometer: norm-exact: need at least 9 "
+                       "usable positions, got 8"):
+        calibrate_segments(segs, meta, "norm-exact")
+
+
+def test_refuses_a_coplanar_plan():
+    meta, segs = _segs(load_plan("coplanar12"))
+    with pytest.raises(CalibrationError, match="rank-deficient plan.*one plane"):
+        calibrate_segments(segs, meta, "norm-exact")
+
+
+def test_refuses_without_rate_runs():
+    meta, segs = _segs(_plan_subset(12, 0))
+    with pytest.raises(CalibrationError, match="gyro: the session has no rate runs"):
+        calibrate_segments(segs, meta, "norm-exact")
+
+
+def test_refuses_missing_unification_data():
+    meta, segs = _segs(_plan_subset(12, 12))
+    with pytest.raises(CalibrationError, match="lacks the four Table 2 dwells"):
+        calibrate_segments(segs, meta, "norm-exact", unification="table2-exact")
+
+
+def test_refuses_non_convergence(paper_session):
+    sim, segs = paper_session
+    st = [s for s in segs if s.mode == STATIC]
+    x = np.array([s.acc_mean_mps2(sim.meta) for s in st])
+    with pytest.raises(CalibrationError, match="did not converge in 1 iterations"):
+        fit_norm_exact(x, np.full(len(x), sim.meta.gravity_mps2), np.full_like(x, 1e-10),
+                       max_iter=1)
+
+
+def test_partial_estimate_says_what_is_unobservable():
+    meta, segs = _segs(_plan_subset(12, 0))
+    est = BatchEstimator(meta)
+    est._segments = segs
+    cal = est.estimate()
+    assert "no rate runs" in cal.diagnostics["unobservable"]["sensors"]
+    assert np.isnan(cal.values()["gyro.dKx"])
+
+
+def test_document_round_trip_and_apply(paper_session, tmp_path):
+    sim, segs = paper_session
+    cal = calibrate_segments(segs, sim.meta, "norm-exact")
+    path = tmp_path / "cal.json"
+    cal.save(path)
+    back = Calibration.load(path)
+    for n, d in back.diff(cal).items():
+        assert d["difference"] == 0.0 or (np.isnan(d["value"]) and np.isnan(d["other"])), n
+    assert back.sigmas() == pytest.approx(cal.sigmas())
+    # compensated static pulses have |f_b| = g
+    ch = paper2018_simulator(np.random.default_rng(0), plan="table2").run()
+    m = ch.segment == 0
+    f_b, w_b = cal.apply(ch.acc[m], ch.gyro[m], 0.01, sim.meta.scale)
+    assert np.linalg.norm(f_b.mean(axis=0)) == pytest.approx(sim.meta.gravity_mps2, rel=3e-5)

@@ -1,0 +1,61 @@
+import json
+
+import numpy as np
+import pytest
+
+from conftest import ideal_simulator
+
+from sysid.segments import NoiseEstimate, SegmentAccumulator, estimate_noise, segment_stats
+from sysid.simulate import Simulator, SimConfig, paper2018_config, paper2018_simulator
+from sysid.stream import concat_chunks, rechunk
+
+
+def _stats(chunks, fs=100.0):
+    return [s.to_dict() for s in segment_stats(chunks, fs)]
+
+
+def test_chunk_size_does_not_change_the_statistics():
+    whole = paper2018_simulator(np.random.default_rng(1), plan="table2").run()
+    ref = _stats([whole])
+    for size in (1, 7, 1000):
+        got = _stats(rechunk([whole], size) if size > 1 else (whole[i:i + 1]
+                     for i in range(len(whole))))
+        assert len(got) == len(ref)
+        for a, b in zip(got, ref, strict=True):
+            for k in a:
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-9, err_msg=k)
+
+
+def test_state_round_trip_mid_stream():
+    whole = paper2018_simulator(np.random.default_rng(2), plan="table2").run()
+    acc = SegmentAccumulator(100.0)
+    done = acc.update(whole[:12345])
+    acc2 = SegmentAccumulator.from_state(json.loads(json.dumps(acc.get_state())))
+    done += acc2.update(whole[12345:]) + acc2.finish()
+    ref = segment_stats([whole], 100.0)
+    assert [s.to_dict() for s in done] == [s.to_dict() for s in ref]
+
+
+def test_moves_never_enter_a_segment():
+    whole = paper2018_simulator(np.random.default_rng(3), plan="table2").run()
+    segs = segment_stats([whole], 100.0)
+    assert len(segs) == 6
+    assert sum(s.n for s in segs) == int(np.sum(whole.mode != 2))
+    assert all(s.segment >= 0 for s in segs)
+
+
+def test_noise_estimate_without_quantisation_matches_the_density():
+    ideal = ideal_simulator()
+    cfg = SimConfig(**{**vars(ideal.config), "noise": paper2018_config().noise})
+    sim = Simulator(ideal.plan, ideal.truth, ideal.turntable, cfg, np.random.default_rng(4))
+    noise = estimate_noise(segment_stats(sim.chunks(), 100.0))
+    stated = NoiseEstimate.from_densities(*sim.meta.stated_noise, sim.meta)
+    np.testing.assert_allclose(noise.acc_var / stated.acc_var, 1.0, atol=0.35)
+    np.testing.assert_allclose(noise.gyro_var / stated.gyro_var, 1.0, atol=0.25)
+
+
+def test_block_samples_validation():
+    with pytest.raises(ValueError, match="block_samples must be >= 2"):
+        SegmentAccumulator(100.0, block_samples=1)
+    assert len(concat_chunks([paper2018_simulator(np.random.default_rng(0),
+                                                  plan="table2").run()])) > 0
