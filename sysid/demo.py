@@ -1,0 +1,32 @@
+"""``sysid demo``: simulate the paper's session, calibrate it every way, print the comparison
+and write a rerun log of the convergence."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .calibration import Calibration
+from .session import write_session
+from .simulate import paper2018_simulator
+
+
+def run_demo(out_dir: Path, seed: int = 0) -> int:
+    from .compare import run_compare
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    session = out_dir / "paper2018.csv"
+    sim = paper2018_simulator(np.random.default_rng(seed))
+    e = sim.turntable.errors
+    truth = Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0),
+                                   seed=seed, plan=sim.plan.name)
+    t0 = time.perf_counter()
+    write_session(session, sim.meta, sim.chunks(), truth=truth.to_document())
+    print(f"simulated the paper2018 session (seed {seed}): {session} "
+          f"({time.perf_counter() - t0:.2f} s)")
+    rrd = out_dir / "paper2018.rrd"
+    run_compare(session, methods=None, rrd=rrd, out_dir=out_dir)
+    print(f"\nrerun log: {rrd}  (open it with `sysid review {rrd}` or `rerun {rrd}`)")
+    return 0
