@@ -30,13 +30,14 @@ def triad_bounds(seg: SegmentArrays, truth: ImuModel) -> tuple[Array, Array]:
     return np.linalg.inv(info_a), np.linalg.inv(info_g)
 
 
-def simulator_bounds(sim: Simulator) -> dict[str, float]:
+def simulator_bounds(sim: Simulator, seed: int = 0) -> dict[str, float]:
     """One-sigma CRB of the 18 sensor parameters (document units, flat names) for the session
-    that ``sim`` would produce: its plan, truth, turntable and noise densities."""
+    that ``sim`` would produce: its plan, truth, turntable and noise densities. ``seed`` draws
+    the angular-position errors (the geometry) of the noise-free session the bound is taken on."""
     c = sim.config
     quiet = Simulator(sim.plan, sim.truth, sim.turntable,
                       SimConfig(**{**vars(c), "noise": NoiseSpec(), "quantise": False}),
-                      np.random.default_rng(0))
+                      np.random.default_rng(seed))
     meta: SessionMeta = sim.meta
     segs = segment_stats(quiet.chunks(), meta.sample_rate_hz)
     for s in segs:
