@@ -26,6 +26,7 @@ from .stream import (
     MOVE,
     RATE,
     STATIC,
+    TURNTABLE_ANGLE_SIGMA_KEY,
     Chunk,
     SessionMeta,
     concat_chunks,
@@ -118,6 +119,8 @@ class Simulator:
             description=f"simulated session of plan {self.plan.name}",
             extra={
                 ACCEL_NOISE_KEY: c.noise.accel_density, GYRO_NOISE_KEY: c.noise.gyro_density,
+                # uniform in [-e, e]: sigma e / sqrt(3)
+                TURNTABLE_ANGLE_SIGMA_KEY: self.turntable.errors.angle_error_rad / np.sqrt(3),
                 "simulator": {
                 "quantise": c.quantise, "lever_arm_k_m": list(c.lever_arm_k_m),
                 "turntable_errors_rad": vars(self.turntable.errors).copy()}})

@@ -26,6 +26,8 @@ SESSION_FORMAT = "sysid-session/1"
 #: Optional sidecar keys stating the white-noise densities (SI units times sqrt(s)).
 ACCEL_NOISE_KEY = "accel_noise_density_mps2_sqrt_s"
 GYRO_NOISE_KEY = "gyro_noise_density_radps_sqrt_s"
+#: Optional sidecar key: one-sigma scatter of the turntable's angular positions, rad.
+TURNTABLE_ANGLE_SIGMA_KEY = "turntable_angle_sigma_rad"
 
 
 class SessionError(ValueError):

@@ -17,7 +17,7 @@ from ..earth import earth_rate_n
 from ..frames import Array, exp_so3, log_so3, lower_times_rotation
 from ..models import TriadModel
 from ..segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
-from ..stream import RATE, STATIC, SessionMeta
+from ..stream import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from ..turntable import Turntable, ideal_outer_axis_k, ideal_up_k
 from ..units import ARCSEC
 from . import unify
@@ -98,7 +98,8 @@ def _choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
 
 def _unify(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
            gyro: TriadFit) -> unify.Unification:
-    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad)
+    sigma = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
+    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, sigma)
 
 
 def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Array) -> Array:

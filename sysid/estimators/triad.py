@@ -116,7 +116,8 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
     if np.any(~np.isfinite(var_x)) or np.any(var_x <= 0):
         raise CalibrationError("norm-exact: the noise variance of the outputs is unknown or zero")
     p = (init or exact_initial(x, r0)).to_vector()
-    for it in range(1, max_iter + 1):
+    iterations = 0
+    for iterations in range(1, max_iter + 1):  # noqa: B007 - the count is reported
         h, J, _ = jacobians(p, x)
         w = 1.0 / residual_variance(p, x, var_x)
         info = (J * w[:, None]).T @ J
@@ -132,7 +133,8 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
     w = 1.0 / residual_variance(p, x, var_x)
     cov = np.linalg.inv((J * w[:, None]).T @ J)
     res = _normalised_residuals(p, x, r0, var_x)
-    return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9, it)
+    return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9,
+                    iterations)
 
 
 def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike,

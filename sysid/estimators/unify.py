@@ -13,7 +13,9 @@ Variants (each result says which it used):
   ``-w^2 (I - u u^T) r_b`` is estimated with it. Needs rate runs about >= 3 non-coplanar axes.
 
 Covariances propagate the output noise and the calibrated triads' covariances (treated as
-independent of the unification segments) to first order.
+independent of the unification segments) to first order, and, for the steps that trust the
+turntable's angles, the angular-position scatter stated in the sidecar
+(``turntable_angle_sigma_rad``; 0 when absent, i.e. the commanded angles are trusted).
 """
 
 from __future__ import annotations
@@ -80,11 +82,19 @@ def rate_norm(rate: Array, latitude_rad: float) -> Array:
     return np.abs(rate + earth_rate_n(latitude_rad)[2])
 
 
-def _means(x: Array, var: Array, masks: list[np.ndarray], what: str) -> tuple[Array, Array]:
+def _means(x: Array, var: Array, masks: list[np.ndarray], what: str,
+           angle_sigma_rad: float = 0.0) -> tuple[Array, Array]:
+    """Mean outputs over the segments of each mask and their variances. A turntable whose
+    angular positions scatter by ``angle_sigma_rad`` (one sigma per position) turns each mean
+    by that much: its variance adds ``sigma^2 (|x|^2 - x_i^2)`` per axis (the diagonal of the
+    perpendicular projector) to the noise."""
     if not all(m.any() for m in masks):
         raise CalibrationError(f"frame unification: the session lacks the {what}")
-    return (np.array([x[m].mean(axis=0) for m in masks]),
-            np.array([var[m].mean(axis=0) / m.sum() for m in masks]))
+    mean = np.array([x[m].mean(axis=0) for m in masks])
+    noise = np.array([var[m].mean(axis=0) / m.sum() for m in masks])
+    n = np.array([m.sum() for m in masks])[:, None]
+    turn = angle_sigma_rad**2 * ((mean**2).sum(axis=1, keepdims=True) - mean**2) / n
+    return mean, noise + turn
 
 
 def _split(x: Array) -> tuple[TriadModel, TriadModel, Array]:
@@ -102,10 +112,12 @@ def _steps(x: Array, cov: Array) -> Array:
 
 
 def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
-                  latitude_rad: float) -> Unification:
+                  latitude_rad: float, angle_sigma_rad: float = 0.0) -> Unification:
     """Eqs 25-27 as printed (METHOD.md reading) on raw outputs, first-order DCMs (eq 22)."""
-    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells")
-    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs")
+    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
+                   angle_sigma_rad)
+    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs",
+                   angle_sigma_rad)
     w = rate_norm(np.array([seg.rate[m].mean() for m in table2_runs(seg)]), latitude_rad)
 
     def solve(x: Array) -> Array:
@@ -143,10 +155,12 @@ def _attitude(theta4: Array, tilt: Array) -> Array:
 
 
 def table2_exact(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
-                 latitude_rad: float) -> Unification:
+                 latitude_rad: float, angle_sigma_rad: float = 0.0) -> Unification:
     """Compensated outputs; theta4, tilt and C_d_k solved jointly and exactly."""
-    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells")
-    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs")
+    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
+                   angle_sigma_rad)
+    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs",
+                   angle_sigma_rad)
     sign = np.array([np.sign(seg.rate[m].mean()) for m in table2_runs(seg)])
     u_k = sign[:, None] * np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
     x, cov_x = _inputs(accel, gyro, np.concatenate([A.reshape(-1), G.reshape(-1)]),
@@ -182,11 +196,12 @@ def _compensated_t2(x: Array, gravity: float) -> tuple[Array, Array]:
     return f, w / np.linalg.norm(w, axis=1)[:, None]
 
 
-def solve_attitude(seg: SegmentArrays, accel: TriadFit,
-                   gravity: float) -> tuple[Array, Array, Array]:
+def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
+                   angle_sigma_rad: float = 0.0) -> tuple[Array, Array, Array]:
     """theta4 and the tilt from the Table 2 dwells alone (exact chain). Returns
     (theta4, tilt, covariance of [theta4, tilt])."""
-    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells")
+    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
+                   angle_sigma_rad)
     x = np.concatenate([accel.model.to_vector(), A.reshape(-1)])
     cov_x = block_diag(accel.covariance, np.diag(vA.reshape(-1)))
     s_f = np.sqrt(vA.reshape(-1)) / gravity
@@ -211,7 +226,8 @@ def angle_free_axes_ok(seg: SegmentArrays) -> bool:
 
 
 def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
-               latitude_rad: float, estimate_lever_arm: bool = True) -> Unification:
+               latitude_rad: float, angle_sigma_rad: float = 0.0,
+               estimate_lever_arm: bool = True) -> Unification:
     """C_d_b from the rate runs without any turntable angle; theta4 and the tilt from the Table 2
     dwells when the session has them (NaN otherwise)."""
     if not angle_free_axes_ok(seg):
@@ -253,7 +269,7 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     r = res(q, x)
     diag = {"rate_runs": n, "chi2": float(r @ r), "dof": int(3 * n - k)}
     try:
-        theta4, tilt, cov_tt = solve_attitude(seg, accel, gravity)
+        theta4, tilt, cov_tt = solve_attitude(seg, accel, gravity, angle_sigma_rad)
         C_d_k = C_d_b @ mounting_dcm(theta4)
         lam = -log_so3(C_d_k)
         cov_lam = cov_q[:3, :3] + C_d_k @ cov_tt[:3, :3] @ C_d_k.T
