@@ -1,0 +1,609 @@
+"""Seeded Monte Carlo trials and sweeps, run through Dask (or serially).
+
+A *scenario* is one sweep point: the paper2018 simulator (section 4) with a plan, a
+half-width of the uniform angular-position error, noise levels and dwell/revolution settings.
+Trial ``i`` of sweep point ``p`` draws everything from ``numpy.random.default_rng([seed, p,
+i])``, so any trial can be re-run from ``(seed, p, i)`` alone and the result does not depend on
+where or in which order the trials ran. A trial simulates one session and runs every method on
+the same chunks (``pipeline.run_estimator``), recording per method and flat parameter the
+estimate, its sigma, the truth, the error (estimate - truth), the normalised error, the NEES of
+the 18 sensor parameters and the estimator's time.
+
+Results: one row per (point, trial, method, parameter), written to one Parquet file (atomic);
+``summarise`` gives per (point, method, parameter) the RMS error, the bias (mean error), the
+Cramer-Rao bound (``bounds.simulator_bounds``, averaged over geometry draws), the efficiency
+``(CRB / RMS)^2`` and ``RMS / CRB``, and per (point, method) the mean NEES with its 95%
+chi-square interval.
+
+Dask: ``dask_client()`` starts a ``distributed.LocalCluster`` (processes, one thread each) or
+connects to an existing scheduler; trials go out in batches (one task runs several trials) and
+come back as they complete (``distributed.as_completed``), with a counter on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from .atomic import atomic_open, atomic_write_text
+from .calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from .compare import available_methods, format_skipped
+from .estimators import make_estimator
+from .pipeline import run_estimator
+from .plans import Plan, load_plan
+from .simulate import NoiseSpec, Simulator, paper2018_simulator
+from .units import ARCSEC, DEG
+
+#: sweepable scenario settings (``--sweep NAME=V1,V2,...``)
+SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "revolutions")
+#: reference dwell / run over which the noise levels are stated (the paper's reading: the sigma
+#: of a position's mean); the density stays fixed, so a longer dwell averages more
+NOISE_DWELL_S, NOISE_RUN_S = 10.0, 36.0
+FORMAT = "sysid-montecarlo/1"
+UNITS = dict(PARAMETERS)
+NEES_DOF = len(SENSOR_PARAMETERS)
+
+Columns = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One sweep point. ``plan``: a plan name or a ``Plan``; ``angle_error_arcsec``: half-width
+    of the uniform angular-position error; noise as the sigma of a 10 s dwell's mean (g) and of a
+    36 s rate run's mean (deg/h), fixed densities; ``dwell_s`` / ``revolutions``: override the
+    plan's static dwells / rate-run revolutions (None: the plan's own)."""
+
+    plan: str | Plan = "paper2018"
+    angle_error_arcsec: float = 60.0
+    accel_noise_g: float = 1e-5
+    gyro_noise_dph: float = 0.01
+    dwell_s: float | None = None
+    revolutions: int | None = None
+
+    @property
+    def plan_name(self) -> str:
+        return self.plan if isinstance(self.plan, str) else self.plan.name
+
+    def resolved_plan(self) -> Plan:
+        plan = load_plan(self.plan) if isinstance(self.plan, str) else self.plan
+        if self.dwell_s is None and self.revolutions is None:
+            return plan
+        return plan.scaled(dwell_s=self.dwell_s, revolutions=self.revolutions)
+
+    def simulator(self, rng: np.random.Generator) -> Simulator:
+        from .earth import normal_gravity_mps2
+
+        noise = NoiseSpec.position_sigma(self.accel_noise_g, NOISE_DWELL_S, self.gyro_noise_dph,
+                                         NOISE_RUN_S, normal_gravity_mps2(45 * DEG))
+        return paper2018_simulator(rng, angle_error_rad=self.angle_error_arcsec * ARCSEC,
+                                   plan=self.resolved_plan(), noise=noise)
+
+    def with_setting(self, name: str, value: float) -> Scenario:
+        if name not in SWEEPS:
+            raise ValueError(f"cannot sweep {name!r}; choose from {', '.join(SWEEPS)}")
+        return replace(self, **{name: int(value) if name == "revolutions" else float(value)})
+
+    def to_dict(self) -> dict[str, Any]:
+        plan = self.plan if isinstance(self.plan, str) else self.plan.to_dict()
+        return {**asdict(replace(self, plan="")), "plan": plan}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Scenario:
+        plan = d["plan"] if isinstance(d["plan"], str) else Plan.from_dict(d["plan"])
+        return cls(**{**d, "plan": plan})
+
+
+def parse_sweep(text: str) -> tuple[str, list[float]]:
+    """``"NAME=V1,V2,..."`` -> (NAME, [V1, V2, ...]); the message names what is wrong."""
+    name, sep, values = text.partition("=")
+    name = name.strip()
+    if not sep or name not in SWEEPS:
+        raise ValueError(f"--sweep must be NAME=V1,V2,... with NAME one of {', '.join(SWEEPS)}; "
+                         f"got {text!r}")
+    try:
+        vals = [float(v) for v in values.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--sweep {name}: values must be numbers, got {values!r}") from None
+    if not vals:
+        raise ValueError(f"--sweep {name}: no values")
+    return name, vals
+
+
+def sweep_points(base: Scenario, name: str | None, values: Sequence[float]) -> list[Scenario]:
+    """The scenarios of a one-dimensional sweep (``name=None``: the base alone)."""
+    return [base] if name is None else [base.with_setting(name, v) for v in values]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Everything a trial needs: its seed triple and the scenario."""
+
+    seed: int
+    point: int
+    trial: int
+    scenario: Scenario
+    methods: tuple[str, ...]
+
+    def rng(self) -> np.random.Generator:
+        return np.random.default_rng([self.seed, self.point, self.trial])
+
+
+def _truth_of(sim: Simulator) -> Calibration:
+    e = sim.turntable.errors
+    return Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0))
+
+
+def nees(cal: Calibration, truth: Calibration) -> float:
+    """Normalised estimation error squared of the 18 sensor parameters: ``e^T P^-1 e`` with
+    each triad's 9x9 covariance (SI) when the method gives one, else its one-sigmas."""
+    total = 0.0
+    for sensor in ("accel", "gyro"):
+        e = getattr(cal, sensor).to_vector() - getattr(truth, sensor).to_vector()
+        P = cal.covariance.get(sensor)
+        if P is None:
+            names = [n for n in SENSOR_PARAMETERS if n.startswith(sensor + ".")]
+            v, t, s = cal.values(), truth.values(), cal.sigmas()
+            e = np.array([v[n] - t[n] for n in names])
+            P = np.diag([s[n] ** 2 for n in names])
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(P))):
+            return math.nan
+        try:
+            total += float(e @ np.linalg.solve(P, e))
+        except np.linalg.LinAlgError:
+            return math.nan
+    return total
+
+
+def run_trial(spec: TrialSpec) -> Columns:
+    """Simulate the trial's session and run every method on it. One row per (method,
+    parameter); a method that fails leaves NaN and its message in ``status``."""
+    sim = spec.scenario.simulator(spec.rng())
+    chunks = list(sim.chunks())  # the rng is consumed once; every method sees the same data
+    truth = _truth_of(sim)
+    tv = truth.values()
+    n = len(PARAMETER_NAMES)
+    parts: list[Columns] = []
+    for method in spec.methods:
+        est = make_estimator(method, sim.meta)
+        t0 = time.perf_counter()
+        try:
+            res = run_estimator(est, chunks, final=False)
+        except Exception as exc:  # one bad trial must not end a long sweep: record it
+            cal, seconds = None, time.perf_counter() - t0
+            status, variant = f"failed: {type(exc).__name__}: {exc}", ""
+        else:
+            cal, seconds = res.calibration, res.seconds
+            why = cal.diagnostics.get("unobservable")
+            status = ("unobservable: " + "; ".join(f"{k}: {v}" for k, v in why.items())
+                      if why else "ok")
+            variant = str(cal.diagnostics.get("unification", {}).get("variant", ""))
+        v = cal.values() if cal is not None else {}
+        s = cal.sigmas() if cal is not None else {}
+        estimate = np.array([v.get(p, math.nan) for p in PARAMETER_NAMES])
+        sigma = np.array([s.get(p, math.nan) for p in PARAMETER_NAMES])
+        true = np.array([tv[p] for p in PARAMETER_NAMES])
+        err = estimate - true
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(sigma > 0, err / sigma, math.nan)
+        parts.append({
+            "method": np.full(n, method, object), "parameter": np.array(PARAMETER_NAMES, object),
+            "estimate": estimate, "sigma": sigma, "truth": true, "error": err, "normalised": z,
+            "nees": np.full(n, nees(cal, truth) if cal is not None else math.nan),
+            "time_s": np.full(n, seconds), "status": np.full(n, status, object),
+            "variant": np.full(n, variant, object)})
+    out = concat_columns(parts)
+    rows = len(out["method"])
+    sc = spec.scenario
+    out.update({
+        "point": np.full(rows, spec.point, np.int32), "trial": np.full(rows, spec.trial, np.int32),
+        "seed": np.full(rows, spec.seed, np.int64), "plan": np.full(rows, sc.plan_name, object),
+        "angle_error_arcsec": np.full(rows, sc.angle_error_arcsec),
+        "accel_noise_g": np.full(rows, sc.accel_noise_g),
+        "gyro_noise_dph": np.full(rows, sc.gyro_noise_dph),
+        "dwell_s": np.full(rows, math.nan if sc.dwell_s is None else sc.dwell_s),
+        "revolutions": np.full(rows, math.nan if sc.revolutions is None else sc.revolutions)})
+    return out
+
+
+def run_batch(specs: Sequence[TrialSpec]) -> Columns:
+    """Several trials in one task (keeps the scheduler overhead small)."""
+    return concat_columns([run_trial(s) for s in specs])
+
+
+def concat_columns(parts: Sequence[Columns]) -> Columns:
+    if not parts:
+        return {}
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def point_bounds(scenario: Scenario, draws: int = 8) -> dict[str, float]:
+    """One-sigma CRB of the 18 sensor parameters at ``scenario``: the root of the mean CRB
+    variance over ``draws`` geometry draws (the angular-position errors move the positions,
+    which changes the information; negligible below a degree)."""
+    from .bounds import simulator_bounds
+
+    sim = scenario.simulator(np.random.default_rng(0))
+    var = [simulator_bounds(sim, seed=k) for k in range(draws)]
+    return {n: float(np.sqrt(np.mean([b[n] ** 2 for b in var]))) for n in SENSOR_PARAMETERS}
+
+
+# -- execution ------------------------------------------------------------------------------
+
+class Progress:
+    """A trial counter on stderr: rewritten in place on a terminal, every 10% otherwise."""
+
+    def __init__(self, total: int, label: str = "montecarlo", enabled: bool = True) -> None:
+        self.total, self.label, self.enabled = total, label, enabled
+        self.done, self.t0, self._shown = 0, time.perf_counter(), -1
+        self.tty = sys.stderr.isatty()
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        pct = int(100 * self.done / max(self.total, 1))
+        if not self.tty and pct // 10 == self._shown and self.done < self.total:
+            return
+        self._shown = pct // 10
+        dt = time.perf_counter() - self.t0
+        eta = dt / self.done * (self.total - self.done) if self.done else math.nan
+        msg = (f"{self.label}: {self.done}/{self.total} trials ({pct:3d}%) "
+               f"{dt:6.1f} s, eta {eta:5.0f} s")
+        sys.stderr.write(("\r" + msg) if self.tty else (msg + "\n"))
+        if self.tty and self.done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+@contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
+    """A ``distributed.Client``: connected to ``scheduler`` when an address is given, else on a
+    new ``LocalCluster`` of ``workers`` (default 2) processes with one thread each."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        client = Client(scheduler)
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = 2 if workers is None else workers
+    if n < 1:
+        raise ValueError(f"a local cluster needs >= 1 worker, got {n}")
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
+        yield client
+
+
+def _warm_up(methods: Sequence[str]) -> int:
+    """Import what a trial needs (run on every worker before timing)."""
+    from .estimators import estimator_class
+
+    for m in methods:
+        estimator_class(m)
+    return 0
+
+
+def worker_count(client: Any) -> int:
+    return max(1, sum(client.nthreads().values()))
+
+
+@dataclass
+class MonteCarloResult:
+    """All trials of a run: ``table`` (columns, one row per point, trial, method, parameter),
+    the scenarios, the CRB per point, the methods run and those skipped, the wall time."""
+
+    table: Columns
+    points: list[Scenario]
+    bounds: list[dict[str, float]]
+    methods: list[str]
+    runs: int
+    seed: int
+    skipped: dict[str, str] = field(default_factory=dict)
+    sweep: str | None = None
+    seconds: float = math.nan
+    workers: int = 0
+
+    def summary(self) -> Summary:
+        return summarise(self.table, self.bounds)
+
+    def metadata(self) -> dict[str, Any]:
+        return {"format": FORMAT, "runs": self.runs, "seed": self.seed, "methods": self.methods,
+                "skipped": self.skipped, "sweep": self.sweep,
+                "points": [p.to_dict() for p in self.points], "bounds": self.bounds,
+                "seconds": self.seconds, "workers": self.workers}
+
+    def write(self, path: str | Path) -> None:
+        """The per-trial table as Parquet (atomically), the run's settings in its metadata."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        cols = {k: pa.array(v.tolist() if v.dtype == object else v) for k, v in
+                self.table.items()}
+        tab = pa.table(cols).replace_schema_metadata({"sysid": json.dumps(self.metadata())})
+        with atomic_open(path, "wb") as f:
+            pq.write_table(tab, f)
+
+
+def load_results(path: str | Path) -> MonteCarloResult:
+    """Read a Parquet file written by ``MonteCarloResult.write``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tab = pq.read_table(path)
+    meta = json.loads(tab.schema.metadata[b"sysid"])
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} file")
+    table = {n: (np.array(c.to_pylist(), object) if pa.types.is_string(c.type) else
+                 c.to_numpy()) for n, c in zip(tab.column_names, tab.columns, strict=True)}
+    return MonteCarloResult(table, [Scenario.from_dict(p) for p in meta["points"]],
+                            meta["bounds"], meta["methods"], meta["runs"], meta["seed"],
+                            meta["skipped"], meta["sweep"], meta["seconds"], meta["workers"])
+
+
+def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str] | None = None,
+                   seed: int = 0, client: Any = None, batch_size: int | None = None,
+                   progress: bool = True, bound_draws: int = 8,
+                   sweep: str | None = None) -> MonteCarloResult:
+    """``runs`` trials at every scenario of ``points`` for ``methods`` (default: every importable
+    method). ``client``: a ``distributed.Client`` (None: serial, in this process).
+    The table's row order is (point, trial, method, parameter) whatever the execution order."""
+    if runs < 1:
+        raise ValueError(f"runs must be >= 1, got {runs}")
+    names, skipped = available_methods(methods)
+    if not names:
+        raise ValueError("no method to run")
+    specs = [TrialSpec(seed, p, i, sc, tuple(names)) for p, sc in enumerate(points)
+             for i in range(runs)]
+    workers = worker_count(client) if client is not None else 0
+    size = batch_size or max(1, min(8, math.ceil(len(specs) / (4 * max(workers, 1)))))
+    batches = [specs[i:i + size] for i in range(0, len(specs), size)]
+    bar = Progress(len(specs), enabled=progress)
+    t0 = time.perf_counter()
+    if client is None:
+        bounds = [point_bounds(sc, bound_draws) for sc in points]
+        parts = []
+        for b in batches:
+            parts.append(run_batch(b))
+            bar.update(len(b))
+    else:
+        from distributed import as_completed
+
+        bound_futs = client.map(point_bounds, list(points), draws=bound_draws, pure=False)
+        futs = client.map(run_batch, batches, pure=False)
+        index = {f.key: i for i, f in enumerate(futs)}
+        parts = [None] * len(batches)
+        for fut in as_completed(futs):
+            i = index[fut.key]
+            parts[i] = fut.result()
+            bar.update(len(batches[i]))
+        bounds = client.gather(bound_futs)
+    seconds = time.perf_counter() - t0
+    table = concat_columns(parts)
+    table["crb"] = _crb_column(table, bounds)
+    return MonteCarloResult(table, list(points), bounds, names, runs, seed, skipped, sweep,
+                            seconds, workers)
+
+
+def _crb_column(table: Columns, bounds: Sequence[dict[str, float]]) -> np.ndarray:
+    return np.array([bounds[p].get(n, math.nan) for p, n in
+                     zip(table["point"], table["parameter"], strict=True)], float)
+
+
+def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str] | None = None,
+                    seed: int = 0, workers: Sequence[int] = (1, 2)) -> dict[int, float]:
+    """Wall time of the same trials on local clusters of each size in ``workers`` (cluster
+    start-up and worker imports excluded); checks that the results are identical."""
+    times: dict[int, float] = {}
+    reference = None
+    for w in workers:
+        with dask_client(workers=w) as client:
+            names, _ = available_methods(methods)
+            client.run(_warm_up, names)
+            res = run_montecarlo(points, runs, names, seed, client, progress=True)
+        times[w] = res.seconds
+        if reference is None:
+            reference = res.table
+        elif not tables_equal(reference, res.table):
+            raise AssertionError(f"results on {w} workers differ from {workers[0]}")
+    return times
+
+
+TIMING_COLUMNS = ("time_s",)
+
+
+def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS) -> bool:
+    """Every column but the timings identical (floats bit for bit, NaN equal to NaN)."""
+    if set(a) != set(b):
+        return False
+    for k in a:
+        if k in ignore:
+            continue
+        x, y = a[k], b[k]
+        if x.shape != y.shape:
+            return False
+        same = (np.array_equal(x, y, equal_nan=True) if x.dtype.kind == "f"
+                else np.array_equal(x, y))
+        if not same:
+            return False
+    return True
+
+
+# -- summary ----------------------------------------------------------------------------------
+
+@dataclass
+class Summary:
+    """``rows``: per (point, method, parameter): n, failed, rms, bias, std, sigma_rms (RMS of
+    the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
+    time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
+    mean of n chi-square(18) draws), consistent."""
+
+    rows: list[dict[str, Any]]
+    nees: list[dict[str, Any]]
+
+    def get(self, point: int, method: str, parameter: str) -> dict[str, Any]:
+        for r in self.rows:
+            if (r["point"], r["method"], r["parameter"]) == (point, method, parameter):
+                return r
+        raise KeyError((point, method, parameter))
+
+    def get_nees(self, point: int, method: str) -> dict[str, Any]:
+        for r in self.nees:
+            if (r["point"], r["method"]) == (point, method):
+                return r
+        raise KeyError((point, method))
+
+
+def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) -> Summary:
+    """Statistics of a trial table (see ``Summary``). Errors that are NaN (a failed trial or an
+    unobservable parameter) are left out and counted in ``failed``."""
+    rows, nees_rows = [], []
+    points = np.unique(table["point"])
+    methods = list(dict.fromkeys(table["method"].tolist()))
+    params = list(dict.fromkeys(table["parameter"].tolist()))
+    for p in points:
+        for m in methods:
+            sel = (table["point"] == p) & (table["method"] == m)
+            if not np.any(sel):
+                continue
+            par = table["parameter"][sel]
+            for name in params:
+                k = par == name
+                err = table["error"][sel][k]
+                sig = table["sigma"][sel][k]
+                z = table["normalised"][sel][k]
+                ok = np.isfinite(err)
+                e = err[ok]
+                n = int(ok.sum())
+                rms = float(np.sqrt(np.mean(e**2))) if n else math.nan
+                crb = (bounds[int(p)].get(name, math.nan) if bounds is not None
+                       else math.nan)
+                zf = z[np.isfinite(z)]
+                sf = sig[np.isfinite(sig)]
+                rows.append({
+                    "point": int(p), "method": m, "parameter": name, "unit": UNITS.get(name, ""),
+                    "n": n, "failed": int((~ok).sum()), "rms": rms,
+                    "bias": float(np.mean(e)) if n else math.nan,
+                    "std": float(np.std(e, ddof=1)) if n > 1 else math.nan,
+                    "sigma_rms": float(np.sqrt(np.mean(sf**2))) if len(sf) else math.nan,
+                    "z_rms": float(np.sqrt(np.mean(zf**2))) if len(zf) else math.nan,
+                    "crb": crb, "rms_over_crb": rms / crb if crb > 0 else math.nan,
+                    "efficiency": (crb / rms) ** 2 if crb > 0 and rms > 0 else math.nan,
+                    "time_s": float(np.mean(table["time_s"][sel][k]))})
+            first = par == params[0]
+            v = table["nees"][sel][first]
+            v = v[np.isfinite(v)]
+            n = len(v)
+            lo, hi = ((float(chi2.ppf(0.025, NEES_DOF * n) / n),
+                       float(chi2.ppf(0.975, NEES_DOF * n) / n)) if n else (math.nan, math.nan))
+            mean = float(np.mean(v)) if n else math.nan
+            nees_rows.append({"point": int(p), "method": m, "n": n, "mean": mean, "lo": lo,
+                              "hi": hi, "consistent": bool(lo <= mean <= hi) if n else False})
+    return Summary(rows, nees_rows)
+
+
+def _e(x: float, digits: int = 2) -> str:
+    return f"{x:.{digits}e}" if math.isfinite(x) else "-"
+
+
+def describe_point(sc: Scenario, sweep: str | None) -> str:
+    if sweep is None:
+        return (f"plan {sc.plan_name}, angular-position error {sc.angle_error_arcsec:g}\", noise "
+                f"{sc.accel_noise_g:g} g / {sc.gyro_noise_dph:g} deg/h")
+    return f"{sweep} = {getattr(sc, sweep):g} (plan {sc.plan_name})"
+
+
+def _not_ok(table: Columns, point: int, method: str) -> str:
+    """How many trials of (point, method) did not end "ok", and the first reason."""
+    sel = (table["point"] == point) & (table["method"] == method) & (table["status"] != "ok")
+    trials = np.unique(table["trial"][sel])
+    return f"{len(trials)}" + (f" ({table['status'][sel][0]})" if len(trials) else "")
+
+
+def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = None) -> str:
+    """Markdown: per sweep point, rows = parameters, per method RMS error and RMS / CRB; then
+    the mean NEES with its 95% interval and the time per trial."""
+    s = result.summary()
+    names = list(parameters or PARAMETER_NAMES)
+    out = [f"# Monte Carlo: {result.runs} runs per point, seed {result.seed}, "
+           f"{len(result.points)} point(s), methods {', '.join(result.methods)}"]
+    if result.skipped:
+        out.append(format_skipped(result.skipped))
+    for p, sc in enumerate(result.points):
+        out += ["", f"## point {p}: {describe_point(sc, result.sweep)}", "",
+                "RMS error (and RMS / CRB); the CRB is the one-sigma Cramer-Rao bound", "",
+                "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
+                "|---|---|---|" + "---|" * len(result.methods)]
+        for n in names:
+            cells = []
+            for m in result.methods:
+                r = s.get(p, m, n)
+                c = _e(r["rms"])
+                if math.isfinite(r["rms_over_crb"]):
+                    c += f" ({r['rms_over_crb']:.2f})"
+                cells.append(c)
+            out.append(f"| `{n}` | {UNITS[n]} | {_e(result.bounds[p].get(n, math.nan))} | "
+                       + " | ".join(cells) + " |")
+        out += ["", "| method | mean NEES (18 sensor parameters) | 95% interval | time per trial "
+                "| trials not ok |", "|---|---|---|---|---|"]
+        for m in result.methods:
+            r = s.get_nees(p, m)
+            t = s.get(p, m, names[0])["time_s"]
+            out.append(f"| {m} | {r['mean']:.3g} | [{r['lo']:.3g}, {r['hi']:.3g}] | "
+                       f"{t * 1e3:.1f} ms | {_not_ok(result.table, p, m)} |")
+    return "\n".join(out) + "\n"
+
+
+def write_summary(result: MonteCarloResult, out: str | Path) -> tuple[Path, Path]:
+    """``OUT.summary.md`` and ``OUT.summary.csv`` beside the Parquet file ``out``."""
+    import csv
+
+    base = Path(out)
+    md, cs = base.with_suffix(".summary.md"), base.with_suffix(".summary.csv")
+    atomic_write_text(md, format_summary(result))
+    s = result.summary()
+    with atomic_open(cs, "w") as f:
+        w = csv.DictWriter(f, fieldnames=list(s.rows[0]))
+        w.writeheader()
+        w.writerows(s.rows)
+    return md, cs
+
+
+def cli_montecarlo(args: argparse.Namespace) -> int:
+    """``sysid montecarlo --runs N [--sweep NAME=V1,...] [--methods ...] [--scheduler ADDR]
+    [--workers W] [--seed S] [--plan P] [--out FILE.parquet]``; ``--workers 0``: serial."""
+    name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
+    points = sweep_points(Scenario(plan=args.plan), name, values)
+    load_plan(args.plan)  # a bad plan name fails here, with its message
+    names, skipped = available_methods(args.methods)
+    if skipped:
+        print(format_skipped(skipped), file=sys.stderr)
+    kw = {"methods": names, "seed": args.seed, "sweep": name}
+    if args.scheduler is None and args.workers == 0:
+        result = run_montecarlo(points, args.runs, **kw)
+    else:
+        with dask_client(args.scheduler, args.workers) as client:
+            result = run_montecarlo(points, args.runs, client=client, **kw)
+    result.skipped = skipped
+    result.write(args.out)
+    md, cs = write_summary(result, args.out)
+    print(format_summary(result))
+    where = "serially" if not result.workers else f"on {result.workers} Dask worker(s)"
+    print(f"{len(points) * args.runs} trials in {result.seconds:.1f} s {where}; wrote "
+          f"{args.out}, {md}, {cs}")
+    return 0
