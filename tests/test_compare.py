@@ -1,0 +1,125 @@
+"""``sysid compare``: every method on one session, with and without a truth, files, rerun
+observers, skipped methods."""
+
+from __future__ import annotations
+
+import csv
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.cli import main as cli_main
+from sysid.compare import available_methods, run_compare
+from sysid.estimators import METHODS
+from sysid.session import truth_path, write_session
+from sysid.simulate import paper2018_simulator
+
+BATCH = ["norm-exact", "norm-linear", "traditional"]
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("compare") / "s.csv"
+    sim = paper2018_simulator(np.random.default_rng(11))
+    e = sim.turntable.errors
+    truth = Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0))
+    write_session(path, sim.meta, sim.chunks(), truth=truth.to_document())
+    return path
+
+
+def test_every_method_side_by_side(session: Path, tmp_path: Path):
+    res = run_compare(session, BATCH, out_dir=tmp_path, echo=False)
+    assert [r.method for r in res.runs] == BATCH
+    assert all(r.error is None and r.seconds > 0 and r.read_seconds > 0 for r in res.runs)
+    assert res.duration_s == pytest.approx(res.runs[0].samples / 100.0)
+    truth = Calibration.load(truth_path(session)).values()
+    rows = res.rows()
+    assert len(rows) == len(BATCH) * len(PARAMETER_NAMES)
+    for r in rows:
+        assert r["truth"] == truth[r["parameter"]]
+        assert r["error"] == pytest.approx(r["value"] - r["truth"], abs=0.0)
+    exact = [r for r in rows if r["method"] == "norm-exact" and r["parameter"] in SENSOR_PARAMETERS]
+    assert max(abs(r["normalised"]) for r in exact) < 5.0
+    for kind in ("markdown", "csv", "figure"):
+        assert res.files[kind].stat().st_size > 0
+    with res.files["csv"].open() as f:
+        back = list(csv.DictReader(f))
+    assert len(back) == len(rows) and float(back[0]["value"]) == rows[0]["value"]
+    assert res.files["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = res.files["markdown"].read_text()
+    assert "| `accel.dKx` |" in md and "norm-exact err/σ" in md
+    text = res.format()
+    assert all(len(line) <= 120 for line in text.splitlines()[:35])
+    assert "error = estimate - truth" in text and "unification: angle-free" in text
+
+
+def test_without_truth_shows_estimates_and_sigmas(session: Path, tmp_path: Path):
+    copy = tmp_path / "bare.csv"
+    copy.write_bytes(session.read_bytes())
+    (tmp_path / "bare.json").write_bytes(session.with_suffix(".json").read_bytes())
+    res = run_compare(copy, ["norm-exact"], echo=False)
+    assert res.truth is None and res.files["markdown"].parent == tmp_path
+    assert "estimate ± one-sigma" in res.format()
+    assert all(np.isnan(r["error"]) for r in res.rows())
+
+
+def test_skipped_and_refused_methods(monkeypatch):
+    monkeypatch.setitem(METHODS, "nope", "sysid.estimators.no_such_module:Nope")
+    names, skipped = available_methods(None)
+    assert "nope" not in names and "norm-exact" in names
+    assert skipped["nope"].startswith("ModuleNotFoundError: No module named "
+                                      "'sysid.estimators.no_such_module'")
+    with pytest.raises(ValueError, match="method 'nope' is not available: No module named"):
+        available_methods(["norm-exact", "nope"])
+
+
+def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path, monkeypatch):
+    calls: list[tuple] = []
+
+    class Observer:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def on_chunk(self, est, chunk) -> None:
+            calls.append(("chunk", self.name))
+
+        def on_segment(self, est, seg) -> None:
+            calls.append(("segment", self.name))
+
+        def finish(self, est, cal) -> None:
+            calls.append(("finish", self.name, cal.method))
+
+    class RunLogger:
+        def __init__(self, path, meta, truth) -> None:
+            calls.append(("open", str(path), truth is not None))
+
+        def observer(self, name: str) -> Observer:
+            return Observer(name)
+
+        def close(self) -> None:
+            calls.append(("close",))
+
+    monkeypatch.setitem(sys.modules, "sysid.viz", types.SimpleNamespace(RunLogger=RunLogger))
+    rrd = tmp_path / "log.rrd"
+    res = run_compare(session, ["norm-exact", "traditional"], rrd=rrd, out_dir=tmp_path,
+                      echo=False)
+    assert calls[0] == ("open", str(rrd), True) and calls[-1] == ("close",)
+    finishes = [c for c in calls if c[0] == "finish"]
+    assert finishes == [("finish", "norm-exact", "norm-exact"),
+                        ("finish", "traditional", "traditional")]
+    n_segments = sum(1 for c in calls if c == ("segment", "norm-exact"))
+    assert n_segments == 30  # the 30 steps of the paper2018 plan (moves are not segments)
+    assert ("chunk", "traditional") in calls
+    assert res.files["rrd"] == rrd
+
+
+def test_cli_compare(session: Path, tmp_path: Path, capsys):
+    assert cli_main(["compare", str(session), "--methods", "norm-exact", "traditional",
+                     "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "norm-exact" in out and "traditional" in out and "x real time" in out
+    assert (tmp_path / "s.compare.png").stat().st_size > 0
