@@ -1,0 +1,329 @@
+"""Rerun logs: a real paper2018 run written, read back with ``rerun.chunk.RrdReader`` and
+checked against the estimator's own numbers; the summary and ``sysid review``."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
+
+from sysid import viz
+from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.cli import main
+from sysid.estimators import make_estimator
+from sysid.estimators.batch import calibrate_segments
+from sysid.frames import exp_so3
+from sysid.pipeline import run_estimator
+from sysid.plans import icosahedron_vertices
+from sysid.simulate import paper2018_simulator
+from sysid.stream import STATIC, concat_chunks
+from sysid.turntable import Turntable, ideal_up_k
+from sysid.viz import RunLogger, format_summary, param_path, summarize_rrd
+
+NAME = "norm-exact"
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Temporal data per entity: column name -> values (list columns as a 2-D array), rows
+    sorted by ``t``; static chunks under the entity name + ' static'."""
+    out: dict[str, dict[str, list]] = {}
+    for ch in RrdReader(path).stream().to_chunks():
+        key = ch.entity_path + (" static" if ch.is_static else "")
+        rb = ch.to_record_batch()
+        cols = out.setdefault(key, {})
+        for name in rb.schema.names:
+            col = rb.column(name)
+            if name in ("t", "segment"):
+                vals = col.cast("int64").to_pylist()
+            else:
+                vals = col.to_pylist()
+            cols.setdefault(name, []).extend(vals)
+    table: dict[str, dict[str, np.ndarray]] = {}
+    for key, cols in out.items():
+        order = np.argsort(cols["t"], kind="stable") if "t" in cols else None
+        table[key] = {}
+        for name, vals in cols.items():
+            if name == "t":
+                arr = np.array(vals, float) / 1e9
+            elif name == "segment":
+                arr = np.array(vals, np.int64)
+            else:
+                arr = np.array(vals, dtype=object)
+                if name == "Scalars:scalars":
+                    arr = np.array([np.asarray(v, float) for v in vals])
+                elif name == "Transform3D:quaternion":  # one quaternion per row
+                    arr = np.array([np.asarray(v[0], float) for v in vals])
+            table[key][name] = arr[order] if order is not None else arr
+    return table
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    sim = paper2018_simulator(np.random.default_rng(1))
+    chunks = list(sim.chunks())
+    e = sim.turntable.errors
+    truth = Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0))
+    path = tmp_path_factory.mktemp("viz") / "run.rrd"
+    logger = RunLogger(path, meta=sim.meta, truth=truth)
+    obs = logger.observer(NAME)
+    est = make_estimator(NAME, sim.meta)
+    result = run_estimator(est, chunks, on_segment=obs.on_segment, on_chunk=obs.on_chunk)
+    obs.finish(est, result.calibration)
+    logger.close()
+    return {"sim": sim, "stream": concat_chunks(chunks), "truth": truth, "path": path,
+            "result": result, "cal": result.calibration, "log": read_rrd(path)}
+
+
+def test_entity_tree_and_blueprint(run):
+    log = run["log"]
+    expected = {param_path(NAME, n) for n in PARAMETER_NAMES}
+    expected |= {f"/estimators/{NAME}/error_sigma/{n.replace('.', '/')}" for n in PARAMETER_NAMES}
+    expected |= {f"/estimators/{NAME}/residuals/accel", f"/estimators/{NAME}/residuals/gyro",
+                 "/rig/outer", "/rig/outer/middle", "/rig/outer/middle/inner",
+                 "/stream/segments", "/stream/angles_deg", "/stream/rejected_samples"}
+    assert expected <= set(log)
+    static = {f"/sphere/{NAME}/specific_force", f"/sphere/{NAME}/rate", "/sphere/icosahedron",
+              "/sphere/plan/up", "/sphere/plan/axis", f"/estimators/{NAME}/final",
+              f"/estimators/{NAME}/diagnostics", "/rig/outer/middle/inner/imu"}
+    assert {s + " static" for s in static} <= set(log)
+    reader = RrdReader(run["path"])
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1
+    assert not [p for p in run["path"].parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_final_logged_estimate_is_the_estimators(run):
+    cal, log = run["cal"], run["log"]
+    v, s, t = cal.values(), cal.sigmas(), run["truth"].values()
+    last_end = run["result"].segments[-1].t_end_s
+    for n in PARAMETER_NAMES:
+        rows = log[param_path(NAME, n)]
+        final = rows["Scalars:scalars"][-1]
+        assert rows["t"][-1] == pytest.approx(last_end, abs=1e-9)
+        assert final[0] == v[n]  # float64 written and read back bit for bit
+        assert final[1] == pytest.approx(v[n] - 3 * s[n], rel=1e-12, abs=1e-18)
+        assert final[2] == pytest.approx(v[n] + 3 * s[n], rel=1e-12, abs=1e-18)
+        assert final[3] == t[n]
+        err = log[f"/estimators/{NAME}/error_sigma/{n.replace('.', '/')}"]["Scalars:scalars"]
+        assert err[-1, 0] == pytest.approx((v[n] - t[n]) / s[n], rel=1e-9)
+
+
+def prefix_estimates(run) -> list[dict[str, float]]:
+    """The batch solution on the segments completed by each segment end."""
+    segs, meta = run["result"].segments, run["sim"].meta
+    return [calibrate_segments(segs[:k + 1], meta, NAME, partial=True, body=False).values()
+            for k in range(len(segs))]
+
+
+def test_estimates_at_every_segment_end_from_the_first_observable_one(run):
+    """Each row is the estimate on the segments completed by its time; NaN (unobservable)
+    estimates are not logged, so the series start where the estimator first answers (the
+    batch solver needs 9 static and 9 rate positions) and run to the last segment end."""
+    segs, log = run["result"].segments, run["log"]
+    ends = np.array([s.t_end_s for s in segs])
+    ref = prefix_estimates(run)
+    finite = [k for k, v in enumerate(ref) if math.isfinite(v["accel.dKx"])]
+    assert finite == list(range(finite[0], len(segs))) and 9 + 9 <= finite[0] + 1 < len(segs)
+    for n in SENSOR_PARAMETERS:
+        rows = log[param_path(NAME, n)]
+        np.testing.assert_allclose(rows["t"], ends[finite], atol=1e-9)
+        np.testing.assert_array_equal(rows["segment"], [segs[k].segment for k in finite])
+        logged = rows["Scalars:scalars"][:-1, 0]  # the last row is the final estimate
+        np.testing.assert_array_equal(logged, [ref[k][n] for k in finite[:-1]])
+
+
+def test_time_axis_covers_the_session(run):
+    segs, log, stream = run["result"].segments, run["log"], run["stream"]
+    ends = np.array([s.t_end_s for s in segs])
+    stream_rows = log["/stream/segments"]
+    np.testing.assert_allclose(stream_rows["t"], ends, atol=1e-9)
+    np.testing.assert_array_equal(stream_rows["segment"], [s.segment for s in segs])
+    # the rig follows the whole stream, moves included, at 10 Hz
+    rig = log["/rig/outer"]["t"]
+    assert rig[0] == pytest.approx(stream.t_s[0]) and rig[-1] == pytest.approx(stream.t_s[-1])
+    assert np.diff(rig).max() <= 0.1 + 1e-6 and len(rig) < len(stream) / 9
+
+
+def test_rig_transforms_follow_the_gimbal_chain(run):
+    """outer Rz(gamma) . middle Rx(alpha) . inner Ry(beta) is the ideal C_n_k of METHOD.md."""
+    log, stream = run["log"], run["stream"]
+    t = log["/rig/outer"]["t"]
+    q = [log[p]["Transform3D:quaternion"] for p in
+         ("/rig/outer", "/rig/outer/middle", "/rig/outer/middle/inner")]
+    for i in np.linspace(0, len(t) - 1, 25).astype(int):
+        j = int(np.argmin(np.abs(stream.t_s - t[i])))
+        C = np.linalg.multi_dot([Rotation.from_quat(qq[i]).as_matrix() for qq in q])
+        ref = Turntable().C_n_k(*np.deg2rad([stream.outer_deg[j], stream.middle_deg[j],
+                                             stream.inner_deg[j]]))
+        np.testing.assert_allclose(C, ref, atol=1e-6)  # rerun keeps quaternions in float32
+
+
+def test_residuals_are_the_fit_residuals(run):
+    """Segment residuals over sigma under the final calibration: their squares sum to the fit's
+    chi-square, one per static (accel) and rate (gyro) segment."""
+    log, cal, segs = run["log"], run["cal"], run["result"].segments
+    for sensor, key, mode in (("accel", "accel_fit", 0), ("gyro", "gyro_fit", 1)):
+        r = log[f"/estimators/{NAME}/residuals/{sensor}"]["Scalars:scalars"][:, 0]
+        assert len(r) == sum(s.mode == mode for s in segs)
+        assert np.sum(r**2) == pytest.approx(cal.diagnostics[key]["chi2"], rel=1e-9)
+
+
+def test_directions_on_the_unit_sphere(run):
+    """Compensated specific-force directions in b are the commanded 'up' in k turned by the
+    true mounting C_b_k, to the turntable's angular-position errors (1 arcmin)."""
+    log, segs, truth = run["log"], run["result"].segments, run["sim"].truth
+    d = log[f"/sphere/{NAME}/specific_force static"]["Points3D:positions"]
+    d = np.array([np.asarray(v, float) for v in d[0]])
+    st = [s for s in segs if s.mode == STATIC]
+    up_k = ideal_up_k(*np.deg2rad([[s.middle_deg for s in st], [s.inner_deg for s in st],
+                                   [s.outer_deg for s in st]]))
+    up_b = up_k @ exp_so3(-truth.theta4).T
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    assert np.degrees(np.arccos(np.clip(np.sum(d * up_b, axis=1), -1, 1))).max() < 2.5 / 60
+    ico = log["/sphere/icosahedron static"]["Points3D:positions"][0]
+    np.testing.assert_allclose(np.array(ico, float), icosahedron_vertices(), atol=1e-6)
+
+
+def test_summary_lists_entities_time_range_and_final_estimates(run):
+    s = summarize_rrd(run["path"])
+    cal, stream = run["cal"], run["stream"]
+    assert param_path(NAME, "gyro.bz") in s["entities"] and "/rig/outer" in s["entities"]
+    lo, hi = s["timelines"]["t"]
+    assert lo == pytest.approx(stream.t_s[0]) and hi == pytest.approx(stream.t_s[-1])
+    assert s["timelines"]["segment"] == (0, run["result"].segments[-1].segment)
+    final = s["estimators"][NAME]
+    assert list(final) == list(PARAMETER_NAMES)
+    for n in ("accel.dKx", "gyro.bz", "body.m12", "body.theta4_x"):
+        assert final[n]["value"] == cal.values()[n]
+        assert final[n]["sigma"] == pytest.approx(cal.sigmas()[n], rel=1e-9)
+        assert final[n]["truth"] == run["truth"].values()[n]
+    text = format_summary(s)
+    assert f"final estimates: {NAME}" in text and param_path(NAME, "accel.dKx") in text
+    assert "accel.dKx" in text and "t: 0.01 .. 839.9 s" in text
+
+
+def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(viz.sys, "platform", "linux")
+    assert main(["review", str(run["path"])]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
+    assert f"final estimates: {NAME}" in out and "/rig/outer/middle/inner" in out
+
+
+def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
+    monkeypatch.setenv("DISPLAY", ":99")
+    calls = []
+
+    class Done:
+        returncode = 0
+
+    monkeypatch.setattr(viz.subprocess, "run", lambda cmd, check: calls.append(cmd) or Done())
+    assert viz.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
+    assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
+    assert viz.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
+    assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
+
+
+def test_review_missing_or_unreadable_file(tmp_path, capsys):
+    missing = tmp_path / "none.rrd"
+    assert main(["review", str(missing)]) == 2
+    assert capsys.readouterr().err == f"sysid review: error: {missing}: no such file\n"
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        summarize_rrd(missing)
+    bad = tmp_path / "bad.rrd"
+    bad.write_bytes(b"not a log at all" * 4)
+    assert main(["review", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"sysid review: error: {bad}: not a readable rerun log (")
+    assert err.count("\n") == 1
+
+
+def test_estimators_side_by_side_with_reported_rejections(tmp_path):
+    """Two observers on one logger; an estimator's reported innovations, gate and rejected
+    segments become series and events; the rig is logged once."""
+    sim = paper2018_simulator(np.random.default_rng(2))
+    chunks = list(sim.chunks())
+    path = tmp_path / "two.rrd"
+    logger = RunLogger(path, meta=sim.meta)
+    with pytest.raises(ValueError, match="observer name must be"):
+        logger.observer("a/b")
+    results = {}
+    for method in ("norm-exact", "norm-linear"):
+        obs = logger.observer(method)
+        est = make_estimator(method, sim.meta)
+        results[method] = run_estimator(est, chunks, on_segment=obs.on_segment,
+                                        on_chunk=obs.on_chunk)
+        cal = results[method].calibration
+        if method == "norm-linear":
+            cal.diagnostics["innovations"] = [
+                {"segment": 3, "sensor": "accel", "value": 4.5, "gate": 3.0, "status": "gated"},
+                {"segment": 4, "sensor": "accel", "value": 1.0, "gate": 3.0}]
+            cal.diagnostics["robust"] = {"downweighted_segments": [20]}
+        obs.finish(est, cal)
+    with pytest.raises(ValueError, match="already exists"):
+        logger.observer("norm-exact")
+    logger.close()
+    log = read_rrd(path)
+    segs = results["norm-linear"].segments
+    for method, res in results.items():
+        final = log[param_path(method, "gyro.dKy")]["Scalars:scalars"][-1, 0]
+        assert final == res.calibration.values()["gyro.dKy"]
+        assert len(log[param_path(method, "gyro.dKy")]["Scalars:scalars"][0]) == 3  # no truth
+    assert "/estimators/norm-exact/error_sigma/accel/dKx" not in log
+    inn = log["/estimators/norm-linear/innovations/accel"]
+    np.testing.assert_array_equal(inn["Scalars:scalars"], [[4.5, 3.0], [1.0, 3.0]])
+    np.testing.assert_allclose(inn["t"], [segs[3].t_end_s, segs[4].t_end_s])
+    events = log["/estimators/norm-linear/events"]
+    text = list(events["TextLog:text"])
+    assert "segment 3 accel: gated (value 4.5, gate 3)" in text
+    assert "segment 20: robust.downweighted_segments" in text
+    assert events["t"][text.index("segment 20: robust.downweighted_segments")] == \
+        pytest.approx(segs[20].t_end_s)
+    assert "/estimators/norm-exact/events" not in log
+    assert len(log["/rig/outer"]["t"]) == len(set(log["/rig/outer"]["t"]))
+
+
+def test_close_is_atomic(run, tmp_path, monkeypatch):
+    """A failure while writing leaves the previous file untouched and no temporary behind."""
+    path = tmp_path / "keep.rrd"
+    path.write_bytes(b"previous")
+    logger = RunLogger(path, meta=run["sim"].meta)
+    logger.observer("x")
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(viz.Observer, "send", boom)
+    with pytest.raises(RuntimeError, match="disk full"):
+        logger.close()
+    assert path.read_bytes() == b"previous" and os.listdir(tmp_path) == ["keep.rrd"]
+
+
+def test_spacing_thins_intermediate_estimates_on_long_streams(run):
+    """Up to 1/spacing segments every segment end is estimated, then every spacing*n-th, so a
+    re-solving estimator costs O(n) over a long stream; spacing 0 estimates every segment."""
+
+    class Fixed:
+        calls = 0
+
+        def estimate(self, body=True):
+            Fixed.calls += 1
+            return run["cal"]
+
+    seg = run["result"].segments[0]
+    for spacing, calls in ((0.05, 75), (0.0, 200)):  # 0.05: 20 at first, then gaps int(0.05 n)
+        Fixed.calls = 0
+        obs = RunLogger(run["path"].parent / "thin.rrd", meta=run["sim"].meta,
+                        spacing=spacing).observer(NAME)
+        for _ in range(200):
+            obs.on_segment(Fixed(), seg)
+        assert Fixed.calls == calls
+    with pytest.raises(ValueError, match="spacing must be in"):
+        RunLogger("x.rrd", meta=run["sim"].meta, spacing=1.0)
