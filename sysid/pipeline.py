@@ -9,11 +9,13 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from .calibration import Calibration
 from .estimators import make_estimator
 from .estimators.triad import CalibrationError
 from .segments import SegmentStats
-from .stream import Chunk, SessionMeta
+from .stream import MOVE, Chunk, SessionMeta
 
 SegmentCallback = Callable[[Any, SegmentStats], None]
 ChunkCallback = Callable[[Any, Chunk], None]
@@ -30,18 +32,26 @@ class RunResult:
 
 def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback | None = None,
                   on_chunk: ChunkCallback | None = None, final: bool = True) -> RunResult:
-    """Feed ``chunks`` to ``est``, finish the stream, and return its estimate.
+    """Feed ``chunks`` to ``est``, finish the stream, and return its estimate. With
+    ``on_segment`` the chunks are cut at segment changes, so the callback sees the estimator
+    just after that segment completed (the estimate does not depend on the chunking).
 
     With ``final=True`` an estimate that leaves something unobservable is refused with
     ``CalibrationError`` (the reason is the estimator's own)."""
     t0 = time.perf_counter()
+    prev_key = None
     for chunk in chunks:
-        done = est.update(chunk)
-        if on_chunk is not None:
-            on_chunk(est, chunk)
-        if on_segment is not None:
-            for seg in done:
-                on_segment(est, seg)
+        if on_segment is None:
+            pieces = [chunk]
+        else:
+            pieces, prev_key = _segment_pieces(chunk, prev_key)
+        for piece in pieces:
+            done = est.update(piece)
+            if on_chunk is not None:
+                on_chunk(est, piece)
+            if on_segment is not None:
+                for seg in done:
+                    on_segment(est, seg)
     for seg in est.finish():
         if on_segment is not None:
             on_segment(est, seg)
@@ -52,6 +62,19 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
         raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()))
     cal.diagnostics.setdefault("timing", {})["estimate_s"] = seconds
     return RunResult(cal, est, seconds, est.samples_seen, list(est.segments))
+
+
+def _segment_pieces(chunk: Chunk, prev_key: int | None) -> tuple[list[Chunk], int | None]:
+    """Cut ``chunk`` just after the first sample of each new segment (a move counts as one),
+    so the estimator completes at most one segment per piece and ``on_segment`` sees the
+    estimate of that moment whatever the chunk size. Returns the pieces and the last key."""
+    if not len(chunk):
+        return [], prev_key
+    key = np.where(chunk.mode == MOVE, -1, chunk.segment)
+    first = key[0] if prev_key is None else prev_key
+    cuts = np.flatnonzero(np.diff(key, prepend=first)) + 1
+    bounds = [0, *cuts[cuts < len(chunk)].tolist(), len(chunk)]
+    return [chunk[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)], int(key[-1])
 
 
 def calibrate_stream(method: str, meta: SessionMeta, chunks: Iterable[Chunk],
