@@ -337,3 +337,103 @@ def cli_compare(args: argparse.Namespace) -> int:
     """``sysid compare SESSION [--methods ...] [--rrd LOG] [--out-dir DIR]``."""
     result = run_compare(args.session, args.methods, args.rrd, args.out_dir)
     return 0 if any(r.error is None for r in result.runs) else 1
+
+
+# -- the paper's printed results and the issue-3 targets ---------------------------------------
+
+#: Table 3 of Dong et al. 2018: (our flat name, the paper's label, real value, norm-observation
+#: result, previous-method result), as printed (the strings keep the printed precision).
+PAPER_TABLE3: tuple[tuple[str, str, str, str, str], ...] = (
+    ("gyro.dKx", "ΔK_x^g", "0.002", "0.00200", "0.00195"),
+    ("gyro.dKy", "ΔK_y^g", "-0.0015", "-0.001494", "-0.001463"),
+    ("gyro.dKz", "ΔK_z^g", "-0.0015", "-0.001492", "-0.001484"),
+    ("gyro.bx", "b_x^g (deg/h)", "-0.34", "-0.3363", "-0.2912"),
+    ("gyro.by", "b_y^g (deg/h)", "0.17", "0.1664", "0.2527"),
+    ("gyro.bz", "b_z^g (deg/h)", "-0.02", "-0.0509", "0.0770"),
+    ("body.m12", "m_12^g (rad)", "0.0001", "0.000094", "-0.001320"),
+    ("body.m13", "m_13^g (rad)", "0.0001", "0.000082", "-0.000414"),
+    ("body.m21", "m_21^g (rad)", "0.0002", "0.000211", "0.001626"),
+    ("body.m23", "m_23^g (rad)", "0.0001", "0.000003", "-0.003502"),
+    ("body.m31", "m_31^g (rad)", "-0.0006", "-0.000585", "-0.000017"),
+    ("body.m32", "m_32^g (rad)", "0.0005", "0.000597", "0.004044"),
+    ("accel.dKx", "ΔK_x^a", "0.002", "0.00194", "0.00192"),
+    ("accel.dKy", "ΔK_y^a", "0.008", "0.00802", "0.00805"),
+    ("accel.dKz", "ΔK_z^a", "0.006", "0.00601", "0.00600"),
+    ("accel.bx", "b_x^a (g)", "0.0008", "0.000795", "0.000797"),
+    ("accel.by", "b_y^a (g)", "-0.001", "-0.00101", "-0.00093"),
+    ("accel.bz", "b_z^a (g)", "-0.0032", "-0.003182", "-0.003275"),
+    ("accel.yx", "Δθ_yx (rad)", "0.0001", "0.000099", "0.001538"),
+    ("accel.zx", "Δθ_zx (rad)", "0.0001", "0.000062", "0.000670"),
+    ("accel.zy", "Δθ_zy (rad)", "0.0001", "0.000161", "0.003689"),
+)
+#: Table 4: the angular-position errors (arcsec) and, per parameter and method, the printed
+#: calibration error (true minus estimate, one run).
+PAPER_TABLE4_ANGLES_ARCSEC = (1.0, 60.0, 600.0, 3600.0, 36000.0)
+PAPER_TABLE4: dict[str, dict[str, tuple[float, ...]]] = {
+    "accel.dKx": {"norm observation": (5.72e-5, 5.72e-5, 5.72e-5, 5.72e-5, 5.53e-5),
+                  "previous method": (2.86e-5, 8.27e-5, 5.736e-4, 3.4293e-3, 0.0478571)},
+    "gyro.by": {"norm observation": (3.5948e-3, 3.5805e-3, 3.4497e-3, 3.7272e-3, -4.2393e-3),
+                "previous method": (-0.0392233, -0.0827004, -0.0932480, -3.5974274, -1.8023093)},
+}
+GYRO_MATRIX = ("body.m12", "body.m13", "body.m21", "body.m23", "body.m31", "body.m32")
+
+
+def paper_error(printed: str, real: str) -> float:
+    """|printed - real| of a Table 3 entry; where that is zero at the printed precision, half a
+    unit in the last printed place (the most the rounding can hide)."""
+    err = abs(float(printed) - float(real))
+    if err > 0:
+        return err
+    decimals = len(printed.split(".")[1]) if "." in printed else 0
+    return 0.5 * 10.0 ** -decimals
+
+
+@dataclass
+class Check:
+    """A target measured on a Monte Carlo summary: PASS/FAIL with what was measured."""
+
+    name: str
+    passed: bool
+    detail: str
+
+    def line(self) -> str:
+        return f"{'PASS' if self.passed else 'FAIL'} {self.name}: {self.detail}"
+
+
+def check_crb(summary, point: int, label: str, method: str = "norm-exact",
+              factor: float = 1.15) -> Check:
+    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters."""
+    ratios = {n: summary.get(point, method, n)["rms_over_crb"] for n in SENSOR_PARAMETERS}
+    worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
+    bad = [n for n, r in ratios.items() if not r <= factor]
+    detail = (f"{method} RMS/CRB <= {factor} for the 18 sensor parameters at {label}: worst "
+              f"{worst} {ratios[worst]:.3f}" + (f"; above: {', '.join(bad)}" if bad else ""))
+    return Check(f"RMS within {factor}x CRB ({label})", not bad, detail)
+
+
+def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: str,
+                      method: str = "norm-exact", limit: float = 2e-5) -> Check:
+    """Body-frame gyro misalignments m12..m32: RMS below ``limit`` rad, with the angle-free
+    unification on every trial."""
+    rms = {n: summary.get(point, method, n)["rms"] for n in GYRO_MATRIX}
+    sel = (table["point"] == point) & (table["method"] == method)
+    variants = sorted(set(table["variant"][sel].tolist()))
+    worst = max(rms, key=lambda n: rms[n] if math.isfinite(rms[n]) else math.inf)
+    ok = all(r < limit for r in rms.values()) and variants == ["angle-free"]
+    return Check(f"gyro matrix m12..m32 RMS < {limit:g} rad ({label})", ok,
+                 f"{method} worst {worst} {rms[worst]:.3g} rad, unification "
+                 f"{', '.join(variants) or '-'} (the paper's procedure: about 1.5e-4)")
+
+
+def check_table3(summary, point: int, label: str, method: str = "norm-exact") -> Check:
+    """``method``'s RMS error below the paper's Table 3 (norm observation) error for every row."""
+    worse = []
+    for name, _, real, norm, _ in PAPER_TABLE3:
+        rms, paper = summary.get(point, method, name)["rms"], paper_error(norm, real)
+        if not rms < paper:
+            worse.append(f"{name} {rms:.2g} vs {paper:.2g}")
+    detail = (f"{method} RMS below the paper's Table 3 error on {len(PAPER_TABLE3) - len(worse)}"
+              f"/{len(PAPER_TABLE3)} rows at {label}")
+    if worse:
+        detail += "; not below: " + ", ".join(worse)
+    return Check(f"below the paper's Table 3 errors ({label})", not worse, detail)

@@ -230,11 +230,13 @@ def concat_columns(parts: Sequence[Columns]) -> Columns:
 def point_bounds(scenario: Scenario, draws: int = 8) -> dict[str, float]:
     """One-sigma CRB of the 18 sensor parameters at ``scenario``: the root of the mean CRB
     variance over ``draws`` geometry draws (the angular-position errors move the positions,
-    which changes the information; negligible below a degree)."""
+    which changes the information). Up to 10' one draw is used: the positions move by less
+    than 3e-3 rad and the bound by far less than the Monte Carlo can resolve."""
     from .bounds import simulator_bounds
 
     sim = scenario.simulator(np.random.default_rng(0))
-    var = [simulator_bounds(sim, seed=k) for k in range(draws)]
+    n = draws if scenario.angle_error_arcsec > 600.0 else 1
+    var = [simulator_bounds(sim, seed=k) for k in range(n)]
     return {n: float(np.sqrt(np.mean([b[n] ** 2 for b in var]))) for n in SENSOR_PARAMETERS}
 
 
@@ -288,6 +290,38 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
                       dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
             Client(cluster) as client:
         yield client
+
+
+@contextmanager
+def client_for(scheduler: str | None, workers: int | None) -> Iterator[Any]:
+    """``None`` (serial) when there is no scheduler and ``workers == 0``, else ``dask_client``."""
+    if scheduler is None and workers == 0:
+        yield None
+        return
+    with dask_client(scheduler, workers) as client:
+        yield client
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, runs: int, quick_runs: int) -> None:
+    """The options every Monte Carlo example shares: size, seed, methods, where to run, where to
+    write."""
+    parser.add_argument("--runs", type=int, default=None,
+                        help=f"trials per point (default {runs}; {quick_runs} with --quick)")
+    parser.add_argument("--quick", action="store_true", help="a small, fast version")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", nargs="+", default=None,
+                        help="default: every method that imports")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="local Dask workers (default 2; 0: serial in this process)")
+    parser.add_argument("--scheduler", default=None, help="address of a Dask scheduler")
+    parser.add_argument("--out-dir", default="out", help="where tables and figures go")
+    parser.set_defaults(default_runs=(runs, quick_runs))
+
+
+def runs_of(args: argparse.Namespace) -> int:
+    """--runs, else the script's default for the chosen size."""
+    runs, quick = args.default_runs
+    return args.runs if args.runs is not None else (quick if args.quick else runs)
 
 
 def _warm_up(methods: Sequence[str]) -> int:
@@ -593,12 +627,8 @@ def cli_montecarlo(args: argparse.Namespace) -> int:
     names, skipped = available_methods(args.methods)
     if skipped:
         print(format_skipped(skipped), file=sys.stderr)
-    kw = {"methods": names, "seed": args.seed, "sweep": name}
-    if args.scheduler is None and args.workers == 0:
-        result = run_montecarlo(points, args.runs, **kw)
-    else:
-        with dask_client(args.scheduler, args.workers) as client:
-            result = run_montecarlo(points, args.runs, client=client, **kw)
+    with client_for(args.scheduler, args.workers) as client:
+        result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
     result.skipped = skipped
     result.write(args.out)
     md, cs = write_summary(result, args.out)
