@@ -25,15 +25,18 @@ such as ``accel/dKx``, ``gyro/bz``, ``body/theta4_x``; values in document units)
 
 Timelines: ``t`` (duration, the stream time in s; for estimates the segment end time) and
 ``segment`` (the plan-step id). An estimate is logged at each segment end from
-``est.estimate(body=False)``; the final row is the ``Calibration`` passed to ``finish``.
+``est.estimate(body=False)`` (on long streams at every 5% of the segments seen: see
+``RunLogger``'s ``spacing``); the final row is the ``Calibration`` passed to ``finish``.
 NaN values (not observable yet) are not logged.
 
-Estimator diagnostics the logger reads (all optional; absent keys are simply not logged):
-``diagnostics["innovations"]``, a list of records ``{"segment": int, "sensor": "accel" |
-"gyro", "value": float (dimensionless, e.g. innovation / sigma; "normalised" or "nis" are
-read too), "gate": float, "status": "accepted" | "gated" | "downweighted", "weight": float}``;
-and any key, up to three levels deep, whose name contains ``gated``, ``downweight``,
-``reject`` or ``outlier`` and whose value lists segment ids; any string under ``warning``.
+Estimator diagnostics the logger reads (all optional; what is absent is not logged): lists of
+per-segment records ``{"segment": int, "sensor": "accel" | "gyro", a value (``value``,
+``normalised``, ``residual_sigma`` or ``nis``), "gate": float, "weight": float, "status"}``
+under ``innovations`` or under any key, up to three levels deep, naming a rejection
+(``gated``, ``downweight``, ``reject``, ``outlier``: the EKF's ``gated.segments``, the
+graph's ``downweighted``), or plain lists of segment ids under such keys. The gate, when a
+record has none, is read from ``gate``, ``threshold_nis`` or ``huber_k`` beside the list or
+anywhere in the diagnostics. Any string under ``warning`` becomes an event too.
 """
 
 from __future__ import annotations
@@ -74,6 +77,8 @@ SIGMA_BAND = 3.0
 GROUPS = ("accel", "gyro", "body")
 _UNITS = dict(PARAMETERS)
 _FLAG_WORDS = ("gated", "downweight", "reject", "outlier")
+_VALUE_KEYS = ("value", "normalised", "residual_sigma", "nis")
+_GATE_KEYS = ("gate", "threshold_nis", "huber_k")
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
             (140, 86, 75), (227, 119, 194), (127, 127, 127))
 _TRUTH_COLOUR = (230, 230, 230)
@@ -295,32 +300,23 @@ class Observer:
 
     def _read_diagnostics(self, diag: dict[str, Any]) -> None:
         times = {s.segment: s.t_end_s for s in self.segments}
-        t_last, seg_last = self.segments[-1].t_end_s, self.segments[-1].segment
-        for rec in diag.get("innovations") or []:
-            if not isinstance(rec, dict) or rec.get("segment") not in times:
-                continue
-            value = _record_value(rec)
+        for rec in diagnostic_records(diag):
             seg_id = rec["segment"]
-            sensor = str(rec.get("sensor", "all"))
-            if value is not None:
-                self._innovations.setdefault(sensor, []).append(
-                    {"t": times[seg_id], "segment": seg_id, "value": value,
-                     "gate": float(rec.get("gate", math.nan))})
-            status = rec.get("status")
-            if status and status != "accepted":
-                detail = ", ".join(f"{k} {rec[k]:.3g}" for k in ("gate", "weight")
-                                   if isinstance(rec.get(k), int | float))
-                if value is not None:
-                    detail = f"value {value:.3g}" + (f", {detail}" if detail else "")
+            if seg_id not in times:
+                continue
+            if rec["value"] is not None:
+                self._innovations.setdefault(rec["sensor"], []).append(
+                    {"t": times[seg_id], **rec})
+            if rec["status"] != "accepted":
+                detail = ", ".join(f"{label} {rec[k]:.3g}" for k, label in (
+                    ("value", rec["quantity"]), ("gate", "gate"), ("weight", "weight"))
+                    if rec[k] is not None)
                 self._events.append((times[seg_id], seg_id, "WARN", f"segment {seg_id} "
-                                     f"{sensor}: {status}" + (f" ({detail})" if detail else "")))
-        for key, ids in _flagged(diag):
-            for seg_id in ids:
-                if seg_id in times:
-                    self._events.append((times[seg_id], seg_id, "WARN",
-                                         f"segment {seg_id}: {key}"))
+                                     f"{rec['sensor']}: {rec['status']}"
+                                     + (f" ({detail})" if detail else "")))
+        last = self.segments[-1]
         for key, text in _warnings(diag):
-            self._events.append((t_last, seg_last, "WARN", f"{key}: {text}"))
+            self._events.append((last.t_end_s, last.segment, "WARN", f"{key}: {text}"))
 
     # -- sending -----------------------------------------------------------------------------
     def send(self, rec: rr.RecordingStream, truth: dict[str, float] | None) -> None:
@@ -335,13 +331,14 @@ class Observer:
             rec.log(path, rr.SeriesPoints(colors=[self.colour], names=[self.name],
                                           marker_sizes=[3.0]), static=True)
         for sensor, rows in self._innovations.items():
+            rows = sorted(rows, key=lambda r: r["t"])
             path = f"{base}/innovations/{sensor}"
-            gate = np.array([r["gate"] for r in rows])
+            gate = np.array([math.nan if r["gate"] is None else r["gate"] for r in rows])
             cols = [np.array([r["value"] for r in rows])] + ([gate] if np.isfinite(gate).any()
                                                              else [])
             _send_scalars(rec, path, np.array([r["t"] for r in rows]),
                           np.array([r["segment"] for r in rows], np.int64), np.column_stack(cols))
-            names = [f"{self.name} {sensor}", "gate"][:len(cols)]
+            names = [f"{self.name} {rows[0]['quantity']}", f"{self.name} gate"][:len(cols)]
             rec.log(path, rr.SeriesPoints(colors=[self.colour, (200, 60, 60)][:len(cols)],
                                           names=names, marker_sizes=[3.0] * len(cols)),
                     static=True)
@@ -356,9 +353,8 @@ class Observer:
                     rr.Points3D(d, colors=_segment_colours(ids, n_seg), radii=0.02,
                                 labels=[str(i) for i in ids], show_labels=False), static=True)
         if self.final is not None:
-            truth_cal = self._logger.truth
-            rec.log(f"{base}/final", rr.TextDocument(format_table(self.final, truth_cal)),
-                    static=True)
+            rec.log(f"{base}/final",
+                    rr.TextDocument(format_table(self.final, self._logger.truth)), static=True)
             diag = self.final.to_document().get("diagnostics", {})
             rec.log(f"{base}/diagnostics", rr.TextDocument(
                 "```json\n" + json.dumps(diag, indent=2) + "\n```",
@@ -393,27 +389,54 @@ class Observer:
                                                   names=[f"{self.name} {flat}"]), static=True)
 
 
-def _record_value(rec: dict[str, Any]) -> float | None:
-    for key in ("value", "normalised", "nis"):
-        if isinstance(rec.get(key), int | float):
-            return float(rec[key])
-    if isinstance(rec.get("innovation"), int | float) and rec.get("sigma"):
-        return float(rec["innovation"]) / float(rec["sigma"])
-    return None
+def _number(x: Any) -> float | None:
+    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else None
 
 
-def _flagged(diag: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, list[int]]]:
-    """(key path, segment ids) for keys naming rejections whose value lists segment ids."""
-    out: list[tuple[str, list[int]]] = []
-    if not isinstance(diag, dict) or depth > 2:
-        return out
-    for key, val in diag.items():
-        path = f"{prefix}{key}"
-        if any(w in str(key).lower() for w in _FLAG_WORDS) and isinstance(val, list | tuple) \
-                and val and all(isinstance(v, int) and not isinstance(v, bool) for v in val):
-            out.append((path, [int(v) for v in val]))
-        elif isinstance(val, dict):
-            out += _flagged(val, path + ".", depth + 1)
+def _find_gate(d: Any, depth: int = 0) -> float | None:
+    """The first gate-like number in a diagnostics tree (this level first)."""
+    if not isinstance(d, dict) or depth > 2:
+        return None
+    for k in _GATE_KEYS:
+        if _number(d.get(k)) is not None:
+            return _number(d[k])
+    return next((g for v in d.values() if (g := _find_gate(v, depth + 1)) is not None), None)
+
+
+def diagnostic_records(diag: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per-segment records an estimator reports in its diagnostics (see the module notes),
+    normalised to ``{"segment", "sensor", "status", "quantity", "value", "gate", "weight"}``
+    (value, gate, weight None when not reported)."""
+    fallback_gate = _find_gate(diag)
+    out: list[dict[str, Any]] = []
+
+    def walk(d: dict[str, Any], status: str | None, depth: int) -> None:
+        for key, val in d.items():
+            flag = key if any(w in str(key).lower() for w in _FLAG_WORDS) else status
+            if isinstance(val, dict) and depth < 2:
+                walk(val, flag, depth + 1)
+            if not isinstance(val, list) or not (flag or key == "innovations"):
+                continue
+            gate = _find_gate({k: d[k] for k in _GATE_KEYS if k in d})
+            for item in val:
+                if isinstance(item, int) and not isinstance(item, bool):
+                    item = {"segment": item}
+                if not isinstance(item, dict) or _number(item.get("segment")) is None:
+                    continue
+                quantity = next((k for k in _VALUE_KEYS if _number(item.get(k)) is not None),
+                                "value")
+                value = _number(item.get(quantity))
+                g = _number(item.get("gate"))
+                if g is None and value is not None:  # a gate means nothing without a value
+                    g = gate if gate is not None else fallback_gate
+                out.append({"segment": int(item["segment"]),
+                            "sensor": str(item.get("sensor", "all")),
+                            "status": str(item.get("status") or flag or "accepted"),
+                            "quantity": quantity, "value": value, "gate": g,
+                            "weight": _number(item.get("weight"))})
+
+    if isinstance(diag, dict):
+        walk(diag, None, 0)
     return out
 
 

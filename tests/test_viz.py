@@ -57,8 +57,8 @@ def read_rrd(path: Path) -> dict[str, dict[str, np.ndarray]]:
                 arr = np.array(vals, dtype=object)
                 if name == "Scalars:scalars":
                     arr = np.array([np.asarray(v, float) for v in vals])
-                elif name == "Transform3D:quaternion":  # one quaternion per row
-                    arr = np.array([np.asarray(v[0], float) for v in vals])
+                elif name in ("Transform3D:quaternion", "TextLog:text"):  # one per row
+                    arr = np.array([v[0] for v in vals])
             table[key][name] = arr[order] if order is not None else arr
     return table
 
@@ -246,48 +246,58 @@ def test_review_missing_or_unreadable_file(tmp_path, capsys):
 
 
 def test_estimators_side_by_side_with_reported_rejections(tmp_path):
-    """Two observers on one logger; an estimator's reported innovations, gate and rejected
-    segments become series and events; the rig is logged once."""
+    """Two observers on one logger, no truth. Rejections reported in the formats of the EKF
+    (``gated.segments`` with ``threshold_nis``) and the robust graph (``downweighted`` with
+    ``graph.huber_k``), accepted innovations and a plain id list become series and events at
+    the segments' end times; the rig is logged once."""
     sim = paper2018_simulator(np.random.default_rng(2))
     chunks = list(sim.chunks())
     path = tmp_path / "two.rrd"
     logger = RunLogger(path, meta=sim.meta)
     with pytest.raises(ValueError, match="observer name must be"):
         logger.observer("a/b")
+    reports = {
+        "norm-exact": {"downweighted": [{"segment": 3, "sensor": "accel", "weight": 0.5,
+                                         "residual_sigma": 2.7}], "graph": {"huber_k": 1.345}},
+        "norm-linear": {
+            "gated": {"count": 1, "threshold_nis": 15.1, "segments": [
+                {"index": 20, "segment": 20, "sensor": "gyro", "samples": 3600, "nis": 40.0}]},
+            "innovations": [{"segment": 4, "sensor": "accel", "value": 1.0, "gate": 3.0}],
+            "robust": {"rejected_segments": [5]}}}
     results = {}
     for method in ("norm-exact", "norm-linear"):
         obs = logger.observer(method)
         est = make_estimator(method, sim.meta)
         results[method] = run_estimator(est, chunks, on_segment=obs.on_segment,
                                         on_chunk=obs.on_chunk)
-        cal = results[method].calibration
-        if method == "norm-linear":
-            cal.diagnostics["innovations"] = [
-                {"segment": 3, "sensor": "accel", "value": 4.5, "gate": 3.0, "status": "gated"},
-                {"segment": 4, "sensor": "accel", "value": 1.0, "gate": 3.0}]
-            cal.diagnostics["robust"] = {"downweighted_segments": [20]}
-        obs.finish(est, cal)
+        results[method].calibration.diagnostics.update(reports[method])
+        obs.finish(est, results[method].calibration)
     with pytest.raises(ValueError, match="already exists"):
         logger.observer("norm-exact")
     logger.close()
     log = read_rrd(path)
-    segs = results["norm-linear"].segments
     for method, res in results.items():
-        final = log[param_path(method, "gyro.dKy")]["Scalars:scalars"][-1, 0]
-        assert final == res.calibration.values()["gyro.dKy"]
-        assert len(log[param_path(method, "gyro.dKy")]["Scalars:scalars"][0]) == 3  # no truth
-    assert "/estimators/norm-exact/error_sigma/accel/dKx" not in log
-    inn = log["/estimators/norm-linear/innovations/accel"]
-    np.testing.assert_array_equal(inn["Scalars:scalars"], [[4.5, 3.0], [1.0, 3.0]])
-    np.testing.assert_allclose(inn["t"], [segs[3].t_end_s, segs[4].t_end_s])
-    events = log["/estimators/norm-linear/events"]
-    text = list(events["TextLog:text"])
-    assert "segment 3 accel: gated (value 4.5, gate 3)" in text
-    assert "segment 20: robust.downweighted_segments" in text
-    assert events["t"][text.index("segment 20: robust.downweighted_segments")] == \
-        pytest.approx(segs[20].t_end_s)
-    assert "/estimators/norm-exact/events" not in log
-    assert len(log["/rig/outer"]["t"]) == len(set(log["/rig/outer"]["t"]))
+        rows = log[param_path(method, "gyro.dKy")]["Scalars:scalars"]
+        assert rows[-1, 0] == res.calibration.values()["gyro.dKy"]
+        assert rows.shape[1] == 3  # estimate and band, no truth
+    assert not [p for p in log if "error_sigma" in p]
+    t_end = {s.segment: s.t_end_s for s in results["norm-linear"].segments}
+    for path, values, segments in (
+            ("norm-exact/innovations/accel", [[2.7, 1.345]], [3]),
+            ("norm-linear/innovations/accel", [[1.0, 3.0]], [4]),
+            ("norm-linear/innovations/gyro", [[40.0, 15.1]], [20])):
+        rows = log[f"/estimators/{path}"]
+        np.testing.assert_array_equal(rows["Scalars:scalars"], values)
+        np.testing.assert_allclose(rows["t"], [t_end[k] for k in segments])
+    for name, text, segments in (
+            ("norm-exact", ["segment 3 accel: downweighted (residual_sigma 2.7, gate 1.34, "
+                            "weight 0.5)"], [3]),
+            ("norm-linear", ["segment 5 all: rejected_segments",
+                             "segment 20 gyro: gated (nis 40, gate 15.1)"], [5, 20])):
+        events = log[f"/estimators/{name}/events"]
+        assert list(events["TextLog:text"]) == text
+        np.testing.assert_allclose(events["t"], [t_end[k] for k in segments])
+    assert len(log["/rig/outer"]["t"]) == len(set(log["/rig/outer"]["t"])) > 8000
 
 
 def test_close_is_atomic(run, tmp_path, monkeypatch):
