@@ -49,6 +49,7 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import groupby
 from pathlib import Path
@@ -452,6 +453,23 @@ def _warnings(diag: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, st
     return out
 
 
+def _write_rrd(path: Path, app_id: str, name: str, blueprint: rrb.Blueprint,
+               send: Callable[[rr.RecordingStream], None]) -> None:
+    """A recording made by ``send(rec)``, with its default blueprint, written atomically."""
+    rec = rr.RecordingStream(app_id)
+    stream = rec.binary_stream()
+    try:
+        rec.send_recording_name(name)
+        rec.send_blueprint(blueprint, make_active=True, make_default=True)
+        send(rec)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    data = stream.read(flush=False) or b""
+    with atomic_open(path, "wb") as f:
+        f.write(data)
+
+
 class RunLogger:
     """One rerun recording of a calibration run: estimators side by side, the rig, the plan.
 
@@ -492,24 +510,17 @@ class RunLogger:
         atomically (the file appears complete, or not at all). A second call does nothing."""
         if self._closed:
             return
-        rec = rr.RecordingStream(self.app_id)
-        stream = rec.binary_stream()
-        try:
-            rec.send_recording_name(self.meta.description or self.path.stem)
-            rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
-            self._send_stream(rec)
-            self._send_rig(rec)
-            self._send_sphere(rec)
-            truth = self.truth.values() if self.truth is not None else None
-            for obs in self.observers.values():
-                obs.send(rec, truth)
-            rec.flush()
-        finally:
-            rec.disconnect()
-        data = stream.read(flush=False) or b""
-        with atomic_open(self.path, "wb") as f:
-            f.write(data)
+        _write_rrd(self.path, self.app_id, self.meta.description or self.path.stem,
+                   self.blueprint(), self._send)
         self._closed = True
+
+    def _send(self, rec: rr.RecordingStream) -> None:
+        self._send_stream(rec)
+        self._send_rig(rec)
+        self._send_sphere(rec)
+        truth = self.truth.values() if self.truth is not None else None
+        for obs in self.observers.values():
+            obs.send(rec, truth)
 
     # -- shared entities -------------------------------------------------------------------
     def _segments(self) -> list[SegmentStats]:
@@ -629,6 +640,41 @@ class RunLogger:
             row_shares=[2, 2, 1])
         return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(*tabs), side, column_shares=[3, 2]),
                              rrb.TimePanel(timeline="t"), collapse_panels=False)
+
+
+def log_static_intervals(path: str | os.PathLike[str], t_s: Array, flags: np.ndarray,
+                         intervals: list[tuple[float, float]], app_id: str = "sysid") -> None:
+    """A rerun log of the static-interval detection on an unlabelled IMU log (``sysid
+    calibrate-log --rrd``): ``/log/static``, the per-sample flag (1 static, 0 moving) against
+    ``t`` as a step function (its transitions only, so the log stays small whatever the
+    length), and ``/log/intervals``, one event per interval with its start, end and length.
+
+    t_s: sample times, s, shape (n,); flags: (n,) bool; intervals: (t_start_s, t_end_s)."""
+    t = np.asarray(t_s, float)
+    f = np.asarray(flags, bool).astype(float)
+    if t.shape != f.shape or not len(t):
+        raise ValueError(f"t_s and flags must be non-empty and of one length, got shapes "
+                         f"{t.shape} and {f.shape}")
+    change = np.flatnonzero(np.diff(f)) + 1
+    keep = np.unique(np.concatenate([[0], change - 1, change, [len(t) - 1]]))
+
+    def send(rec: rr.RecordingStream) -> None:
+        _send_scalars(rec, "/log/static", t[keep], None, f[keep])
+        rec.log("/log/static", rr.SeriesLines(names=["static"], colors=[(44, 160, 44)]),
+                static=True)
+        if intervals:
+            start = np.array([a for a, _ in intervals], float)
+            text = [f"static interval {k}: {a:.6g} .. {b:.6g} s ({b - a:.4g} s)"
+                    for k, (a, b) in enumerate(intervals)]
+            rec.send_columns("/log/intervals", indexes=_time_indexes(start),
+                             columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)))
+
+    bp = rrb.Blueprint(rrb.Vertical(rrb.TimeSeriesView(name="static flag", origin="/log/static"),
+                                    rrb.TextLogView(name="static intervals",
+                                                    origin="/log/intervals"),
+                                    row_shares=[3, 1]),
+                       rrb.TimePanel(timeline="t"))
+    _write_rrd(Path(path), app_id, f"static intervals of {Path(path).stem}", bp, send)
 
 
 # -- reading a log back --------------------------------------------------------------------

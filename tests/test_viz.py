@@ -337,3 +337,24 @@ def test_spacing_thins_intermediate_estimates_on_long_streams(run):
         assert Fixed.calls == calls
     with pytest.raises(ValueError, match="spacing must be in"):
         RunLogger("x.rrd", meta=run["sim"].meta, spacing=1.0)
+
+
+def test_static_interval_log_is_a_compact_step_function(tmp_path):
+    t = np.arange(1, 20001) / 100.0
+    flags = (t < 30) | ((t > 50) & (t < 60.005)) | (t > 150)
+    intervals = [(0.01, 29.99), (50.01, 60.0), (150.01, 200.0)]
+    path = tmp_path / "log.rrd"
+    viz.log_static_intervals(path, t, flags, intervals)
+    log = read_rrd(path)
+    rows = log["/log/static"]
+    assert len(rows["t"]) == 2 + 2 * 4  # the ends and both sides of 4 transitions
+    i = np.rint(rows["t"] * 100).astype(int) - 1
+    np.testing.assert_array_equal(rows["Scalars:scalars"][:, 0], flags[i].astype(float))
+    assert rows["t"][0] == pytest.approx(t[0]) and rows["t"][-1] == pytest.approx(t[-1])
+    assert list(log["/log/intervals"]["TextLog:text"]) == [
+        "static interval 0: 0.01 .. 29.99 s (29.98 s)",
+        "static interval 1: 50.01 .. 60 s (9.99 s)",
+        "static interval 2: 150.01 .. 200 s (49.99 s)"]
+    assert len(RrdReader(path).blueprints()) == 1
+    with pytest.raises(ValueError, match="one length"):
+        viz.log_static_intervals(path, t, flags[:-1], intervals)
