@@ -1,0 +1,294 @@
+"""Unlabelled logs (sysid.logs): the importer and its errors, static detection, the raw-count
+model forms, and calibration of the shipped Xsens recording and of simulated unlabelled logs
+against their truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sysid import logs
+from sysid.calibration import Calibration
+from sysid.cli import main
+from sysid.estimators.triad import CalibrationError
+from sysid.stream import RATE, SessionError
+
+XSENS = Path("/work/shared/data/xsens-mti")
+FACTORY_ACCEL = np.array([415.0, 413.0, 415.0])  # counts per m/s^2
+FACTORY_GYRO = np.array([4778.0, 4758.0, 4766.0])  # counts per rad/s
+
+
+# ---------------------------------------------------------------------------------- importer
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("text", [
+    "0.01 1 2 3\n0.02 4 5 6\n0.03 7 8 9\n",
+    "t,ax,ay,az\n0.01,1,2,3\n0.02,4,5,6\n0.03,7,8,9\n",
+    "# comment\n\n0.01;1;2;3\r\n0.02;4;5;6\r\n\n0.03;7;8;9",
+    "time\tx\ty\tz\n  0.01\t1\t 2 \t3\n0.02\t4\t5\t6\n% note\n0.03\t7\t8\t9\n",
+    "0.01, 1, 2, 3\n0.02, 4, 5, 6\n0.03, 7, 8, 9\n",
+])
+def test_read_log_any_delimiter_header_comments(tmp_path: Path, text: str) -> None:
+    log = logs.read_log(_write(tmp_path / "a.txt", text))
+    np.testing.assert_array_equal(log.t_s, [0.01, 0.02, 0.03])
+    np.testing.assert_array_equal(log.values, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+
+
+def test_write_log_reads_back_exactly(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.009, 0.011, 500))
+    v = rng.standard_normal((500, 3)) * 1e4
+    for delim, header in ((" ", None), (",", "t,x,y,z"), (";", None), ("\t", "t x y z")):
+        path = tmp_path / f"log{ord(delim)}.txt"
+        logs.write_log(path, t, v, delimiter=delim, header=header)
+        back = logs.read_log(path)
+        np.testing.assert_array_equal(back.t_s, t)
+        np.testing.assert_array_equal(back.values, v)
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("", r"a\.txt: empty log: no samples"),
+    ("t x y z\n\n", r"a\.txt: empty log: no samples"),
+    ("0.01 1 2 3\n0.02 4 5\n", r"a\.txt:2: found 3 fields, expected 4 \(t x y z\)"),
+    ("0.01,1,2,3\n0.02,4,,6\n", r"a\.txt:2: found 3 fields, expected 4"),
+    ("0.01 1 2 3\n0.02 4 5 6 7\n", r"a\.txt:2: found 5 fields, expected 4"),
+    ("t x y z\n0.01 1 2 3\n0.02 4 five 6\n", r"a\.txt:3: column 'y': not a number: 'five'"),
+    ("0.01 1 2 3\n0.02 4 5 nan\n", r"a\.txt:2: column 'z': value nan is not finite"),
+    ("0.01 1 2 3\n0.02 inf 5 6\n", r"a\.txt:2: column 'x': value inf is not finite"),
+    ("0.01 1 2 3\n\n0.01 4 5 6\n",
+     r"a\.txt:3: time not strictly increasing: 0\.01 after 0\.01 on line 1"),
+    ("0.02 1 2 3\n0.01 4 5 6\n", r"a\.txt:2: time not strictly increasing: 0\.01 after 0\.02"),
+])
+def test_read_log_bad_input_one_line_error(tmp_path: Path, text: str, match: str) -> None:
+    with pytest.raises(SessionError, match=match) as e:
+        logs.read_log(_write(tmp_path / "a.txt", text))
+    assert "\n" not in str(e.value)
+
+
+def test_read_log_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(SessionError, match=r"nope\.txt: log file not found"):
+        logs.read_log(tmp_path / "nope.txt")
+
+
+def test_read_log_error_deep_in_a_large_file_names_its_line(tmp_path: Path) -> None:
+    lines = [f"{0.01 * (k + 1):.2f} 1 2 3" for k in range(20000)]
+    lines[15432] = "154.33 1 2 x3"
+    path = _write(tmp_path / "a.txt", "\n".join(lines) + "\n")
+    with pytest.raises(SessionError, match=r"a\.txt:15433: column 'z': not a number: 'x3'"):
+        logs.read_log(path)
+
+
+def test_read_logs_time_stamps_must_match(tmp_path: Path) -> None:
+    a = _write(tmp_path / "acc.txt", "0.01 1 2 3\n0.02 4 5 6\n0.03 7 8 9\n")
+    g = _write(tmp_path / "gyr.txt", "0.01 1 2 3\n0.025 4 5 6\n0.03 7 8 9\n")
+    with pytest.raises(SessionError, match=r"gyr\.txt:2: time 0\.025 does not match .*acc\.txt:2 "
+                       r"\(0\.02\): the accel and gyro time stamps must match"):
+        logs.read_logs(a, g)
+    short = _write(tmp_path / "short.txt", "t x y z\n0.01 1 2 3\n0.02 4 5 6\n")
+    with pytest.raises(SessionError, match=r"short\.txt: 2 samples, .*acc\.txt has 3: the accel "
+                       "and gyro time stamps must match"):
+        logs.read_logs(a, short)
+
+
+def test_cli_bad_input_exit_2_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    a = _write(tmp_path / "acc.txt", "0.01 1 2 3\n0.02 4 5\n")
+    assert main(["calibrate-log", "--accel", str(a), "--counts"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("acc.txt:2: found 3 fields, expected 4 (t x y z)")
+    assert "\n" not in err
+
+
+# ---------------------------------------------------------------------------------- model forms
+
+
+def _random_matrix(rng: np.random.Generator, scale: float) -> np.ndarray:
+    rot = Rotation.from_rotvec(rng.normal(0, 0.03, 3)).as_matrix()
+    return logs.model_matrix(scale * rng.uniform(0.95, 1.05, 3), rng.normal(0, 0.02, 3), rot)
+
+
+def test_model_forms_round_trip() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        M = _random_matrix(rng, 415.0)
+        D, L, C = logs.lower_form(M)
+        np.testing.assert_allclose(logs.model_matrix(D, L, C), M, rtol=1e-13, atol=1e-12)
+        K, U, R = logs.upper_form(M)
+        np.testing.assert_allclose(logs.from_upper_form(K, U, R), M, rtol=1e-12)
+        # lower -> upper -> lower
+        D2, L2, C2 = logs.lower_form(logs.from_upper_form(K, U, R))
+        np.testing.assert_allclose(np.r_[D2, L2], np.r_[D, L], rtol=1e-11, atol=1e-14)
+        np.testing.assert_allclose(C2, C, atol=1e-13)
+    # An IMU-TK-style matrix (u = (I + U) K (c - b), R = I) comes back as itself.
+    K0, U0 = np.array([1 / 415.0, 1 / 413.0, 1 / 415.0]), np.array([-0.01, 0.02, -0.01])
+    K, U, R = logs.upper_form(logs.from_upper_form(K0, U0))
+    np.testing.assert_allclose(K, K0, rtol=1e-13)
+    np.testing.assert_allclose(U, U0, atol=1e-15)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-15)
+
+
+def test_counts_triad_apply_compensate_and_si_triad() -> None:
+    rng = np.random.default_rng(8)
+    M = _random_matrix(rng, 4770.0)
+    tri = logs.CountsTriad.from_matrix(M, [32768.0, 32500.0, 32600.0])
+    u = rng.standard_normal((50, 3))
+    c = tri.apply(u)
+    np.testing.assert_allclose(c, u @ M.T + tri.bias, rtol=1e-14)
+    np.testing.assert_allclose(tri.compensate(c), u, atol=1e-10)
+    si = tri.triad()  # N = D^-1 c = (I + L) C u + D^-1 b_c
+    np.testing.assert_allclose(c / tri.scale, (u @ tri.rotation.T) @ si.T.T + si.bias,
+                               rtol=1e-12)
+    assert np.all(si.scale_factor_error == 0)
+
+
+def test_compose_increments_matches_sequential_product() -> None:
+    rng = np.random.default_rng(9)
+    lengths = [1, 31, 32, 33, 200, 7]
+    offsets, table = logs.motion_blocks(lengths)
+    flat = np.zeros(((table.max() + 1) * logs.BLOCK, 3))
+    expected = []
+    for off, n in zip(offsets, lengths, strict=True):
+        v = rng.normal(0, 0.05, (n, 3))
+        flat[off:off + n] = v
+        R = Rotation.identity()
+        for vk in v:
+            R = R * Rotation.from_rotvec(vk)
+        expected.append(R.as_matrix())
+    np.testing.assert_allclose(logs.compose_increments(flat, table), expected, atol=1e-13)
+
+
+# ---------------------------------------------------------------------------------- Xsens
+
+
+@pytest.fixture(scope="module")
+def xsens(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
+    out = tmp_path_factory.mktemp("xsens") / "xsens.json"
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(["calibrate-log", "--accel", str(XSENS / "xsens_acc.txt"), "--gyro",
+                     str(XSENS / "xsens_gyro.txt"), "--counts", "--out", str(out)])
+    assert code == 0
+    return json.loads(out.read_text()), buf.getvalue()
+
+
+def test_xsens_scale_factors_near_factory(xsens: tuple[dict, str]) -> None:
+    doc, text = xsens
+    acc = np.array(doc["accel"]["scale_counts_per_mps2"])
+    gyr = np.array(doc["gyro"]["scale_counts_per_radps"])
+    # Gravity is the default WGS-84 normal gravity at 45 deg (the recording is from Padova,
+    # 45.4 N); an error in it scales the accelerometer scale factors by the same ratio.
+    assert doc["gravity_mps2"] == pytest.approx(9.80620, abs=1e-5)
+    np.testing.assert_array_less(np.abs(acc / FACTORY_ACCEL - 1), 0.005)
+    np.testing.assert_array_less(np.abs(gyr / FACTORY_GYRO - 1), 0.005)
+    fit = doc["diagnostics"]["accel_fit"]
+    assert fit["norm_residual_rms_mg"] < 0.3
+    assert doc["diagnostics"]["gyro_fit"]["direction_residual_rms_deg"] < 0.3
+    n = len(doc["diagnostics"]["static_intervals"])
+    assert 36 <= n <= 40 and fit["positions"] == n
+    assert f"{n} static intervals (#0 is the initial rest)" in text
+    assert "norm residual RMS" in text and " mg" in text
+
+
+def test_xsens_document_keys_and_model(xsens: tuple[dict, str]) -> None:
+    doc, _ = xsens
+    for sensor, per in (("accel", "mps2"), ("gyro", "radps")):
+        d = doc[sensor]
+        assert len(d[f"scale_counts_per_{per}"]) == 3 and len(d["bias_counts"]) == 3
+        assert set(d["misalignment_rad"]) == {"yx", "zx", "zy"}
+        assert d["scale_factor_error"] == [0.0, 0.0, 0.0]
+        assert all(s > 0 for s in doc["sigma"][sensor][f"scale_counts_per_{per}"])
+        # the full matrix is D (I + L) C, the same numbers in another form
+        M = logs.model_matrix(d[f"scale_counts_per_{per}"],
+                              [d["misalignment_rad"][k] for k in ("yx", "zx", "zy")],
+                              d.get("C_d_b"))
+        np.testing.assert_allclose(d[f"matrix_counts_per_{per}"], M, rtol=1e-12)
+    assert "c = D (I + L) C u + b_c" in doc["model"]
+    biases = np.array(doc["accel"]["bias_counts"])
+    assert np.all(np.abs(biases - 32768) < 4000)  # 16-bit counts, zero near 32768
+    cal = Calibration.from_document(doc)
+    np.testing.assert_allclose(cal.accel.misalignment,
+                               [doc["accel"]["misalignment_rad"][k] for k in ("yx", "zx", "zy")])
+
+
+# ---------------------------------------------------------------------------------- simulated
+
+
+@pytest.fixture(scope="module")
+def simulated() -> logs.SimulatedLog:
+    return logs.simulated_log(np.random.default_rng(1), quantise=False)
+
+
+def _assert_within(result: logs.LogCalibration, sim: logs.SimulatedLog, counts: bool,
+                   k: float = 3.0) -> None:
+    true_acc, true_gyr = sim.truth(counts)
+    for res, truth, n in ((result.accel, true_acc, 9), (result.gyro, true_gyr, 12)):
+        err = (res.model.vector() - truth.vector())[:n] / res.sigma[:n]
+        assert np.all(np.abs(err) < k), err
+
+
+def test_simulated_unlabelled_log_within_3_sigma(simulated: logs.SimulatedLog,
+                                                 tmp_path: Path) -> None:
+    sim = simulated
+    acc_path, gyr_path = tmp_path / "acc.csv", tmp_path / "gyro.txt"
+    logs.write_log(acc_path, sim.t_s, sim.acc, delimiter=",", header="t,ax,ay,az")
+    logs.write_log(gyr_path, sim.t_s, sim.gyro)
+    acc, gyr = logs.read_logs(acc_path, gyr_path)
+    result = logs.calibrate_log(acc.t_s, acc.values, gyr.values, counts=True,
+                                gravity_mps2=sim.sim.g, latitude_deg=45.0,
+                                gyro_scale_hint=float(sim.gyro_scale[0]))
+    # the initial rest and the 16 static positions; the constant-rate runs are not static
+    assert len(result.intervals) == 17
+    assert not np.any(result.flags & (sim.mode == RATE))
+    _assert_within(result, sim, counts=True)
+    assert result.accel.stats["norm_residual_rms_mg"] < 0.02
+    assert result.accel.chi2 < 3 * result.accel.dof
+    assert result.gyro.chi2 < 2 * result.gyro.dof
+
+
+def test_simulated_log_in_si_units(simulated: logs.SimulatedLog) -> None:
+    sim = simulated
+    result = logs.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, sim.gyro / sim.gyro_scale,
+                                gravity_mps2=sim.sim.g, latitude_deg=45.0)
+    _assert_within(result, sim, counts=False)
+    # an SI log gives the toolkit's usual triads: N = T u + b with dK away from zero
+    truth = sim.sim.truth.accel
+    err = result.calibration.accel.to_vector() - truth.to_vector()
+    sig = np.sqrt(np.diag(result.calibration.covariance["accel"]))
+    assert np.all(np.abs(err / sig) < 3)
+
+
+def test_static_detection_and_calibration_survive_spikes(simulated: logs.SimulatedLog) -> None:
+    sim = simulated
+    flags, clean = logs.detect_static(sim.t_s, sim.acc, sim.gyro,
+                                      gyro_scale=float(sim.gyro_scale[0]))
+    rng = np.random.default_rng(5)
+    acc, gyro = sim.acc.copy(), sim.gyro.copy()
+    for iv in clean:  # one or two spikes of 1000 sigma in the middle of every interval
+        mid = (iv.start + iv.stop) // 2
+        for k in rng.choice(np.arange(mid - iv.n // 4, mid + iv.n // 4), 2, replace=False):
+            acc[k, rng.integers(3)] += rng.choice([-1, 1]) * 3400.0
+            gyro[k, rng.integers(3)] += rng.choice([-1, 1]) * 700.0
+    _, spiky = logs.detect_static(sim.t_s, acc, gyro, gyro_scale=float(sim.gyro_scale[0]))
+    assert [(iv.start, iv.stop) for iv in spiky] == [(iv.start, iv.stop) for iv in clean]
+    result = logs.calibrate_log(sim.t_s, acc, gyro, counts=True, gravity_mps2=sim.sim.g,
+                                gyro_scale_hint=float(sim.gyro_scale[0]))
+    _assert_within(result, sim, counts=True)
+
+
+def test_log_must_start_at_rest(simulated: logs.SimulatedLog) -> None:
+    sim = simulated
+    late = sim.t_s > 31.0  # drop the initial rest: the log starts with a move
+    with pytest.raises(CalibrationError, match="does not start at rest"):
+        logs.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late],
+                           gyro_scale=float(sim.gyro_scale[0]))
