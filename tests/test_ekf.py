@@ -1,0 +1,318 @@
+"""The EKF on the streaming API: agreement with norm-exact, NEES consistency over a seeded Monte
+Carlo, checkpoint/resume, chunk-size independence, gating, filterpy reference vs fast path."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.estimators import make_estimator, restore_estimator
+from sysid.estimators.batch import calibrate_segments
+from sysid.estimators.ekf import BLOCKS, EkfEstimator
+from sysid.estimators.triad import CalibrationError
+from sysid.plans import Plan, load_plan
+from sysid.segments import segment_stats
+from sysid.simulate import paper2018_simulator
+from sysid.stream import STATIC, Chunk, SessionMeta, rechunk
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def values(cal: Calibration, names=PARAMETER_NAMES) -> np.ndarray:
+    v = cal.values()
+    return np.array([v[n] for n in names])
+
+
+def sigmas(cal: Calibration, names=PARAMETER_NAMES) -> np.ndarray:
+    s = cal.sigmas()
+    return np.array([s[n] for n in names])
+
+
+def run(est: EkfEstimator, whole: Chunk, size: int = 1000, finish: bool = True) -> EkfEstimator:
+    for c in rechunk([whole], size):
+        est.update(c)
+    if finish:
+        est.finish()
+    return est
+
+
+def short_plan(**rate) -> Plan:
+    """icosahedron12 with 1 s dwells and 90 deg/s rate runs (4 s per revolution)."""
+    base = load_plan("icosahedron12")
+    steps = tuple(dataclasses.replace(s, dwell_s=1.0) if s.mode == "static"
+                  else dataclasses.replace(s, rate_dps=rate.get("rate_dps", 90.0))
+                  for s in base.steps)
+    return Plan("short", steps)
+
+
+def simulate_short(seed: int, plan: Plan | None = None):
+    sim = paper2018_simulator(np.random.default_rng(seed), plan=plan or short_plan(),
+                              slew_rate_dps=360.0, slew_accel_dps2=720.0, settle_s=0.1)
+    return sim.meta, sim.run()
+
+
+@pytest.fixture(scope="module")
+def paper() -> tuple[SessionMeta, Chunk, list]:
+    sim = paper2018_simulator(np.random.default_rng(11))
+    whole = sim.run()
+    return sim.meta, whole, segment_stats(rechunk([whole], 10_000), sim.meta.sample_rate_hz)
+
+
+@pytest.fixture(scope="module")
+def paper_ekf(paper) -> EkfEstimator:
+    meta, whole, _ = paper
+    return run(EkfEstimator(meta), whole)
+
+
+@pytest.fixture(scope="module")
+def short() -> tuple[SessionMeta, Chunk]:
+    return simulate_short(5)
+
+
+def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
+    meta, _, segs = paper
+    ref = calibrate_segments(segs, meta, "norm-exact")
+    cal = paper_ekf.estimate()
+    z = (values(cal, SENSOR_PARAMETERS) - values(ref, SENSOR_PARAMETERS)) / sigmas(
+        ref, SENSOR_PARAMETERS)
+    assert np.all(np.abs(z) < 0.5), dict(zip(SENSOR_PARAMETERS, z.round(3), strict=True))
+    ratio = sigmas(cal, SENSOR_PARAMETERS) / sigmas(ref, SENSOR_PARAMETERS)
+    assert np.all(np.abs(ratio - 1) < 0.10), dict(zip(SENSOR_PARAMETERS, ratio, strict=True))
+    assert cal.method == "ekf" and "unobservable" not in cal.diagnostics
+    assert np.all(np.isfinite(values(cal)))  # body frame filled by the batch unification
+    assert cal.diagnostics["unification"]["source"] == "batch unification on the EKF triads"
+    assert cal.diagnostics["unification"]["variant"] == ref.diagnostics["unification"]["variant"]
+    assert cal.diagnostics["gated"]["count"] == 0
+    assert cal.diagnostics["filter"]["updates"] == {"accel": 16, "gyro": 14}
+    # the fit statistic at the filter's K is batch's (algebraic and orthogonal residuals agree
+    # to first order)
+    for sensor in ("accel", "gyro"):
+        assert cal.diagnostics[f"{sensor}_fit"]["dof"] == ref.diagnostics[f"{sensor}_fit"]["dof"]
+        assert cal.diagnostics[f"{sensor}_fit"]["chi2"] == pytest.approx(
+            ref.diagnostics[f"{sensor}_fit"]["chi2"], rel=0.01)
+
+
+def test_filterpy_reference_path_is_identical_to_the_fast_path(paper, paper_ekf):
+    meta, whole, _ = paper
+    ref = run(EkfEstimator(meta, fast=False), whole)
+    for a, b in zip(paper_ekf.state_vector(), ref.state_vector(), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(values(paper_ekf.estimate()), values(ref.estimate()), rtol=1e-12)
+    assert "filterpy" in ref.estimate(body=False).diagnostics["filter"]["path"]
+
+
+def test_monte_carlo_nees_inside_the_chi2_bounds():
+    runs, nees = 50, []
+    for seed in range(runs):
+        sim = paper2018_simulator(np.random.default_rng(seed))
+        truth = np.concatenate([sim.truth.accel.to_vector(), sim.truth.gyro.to_vector()])
+        est = EkfEstimator(sim.meta)
+        row = []
+        for seg in segment_stats(sim.chunks(), sim.meta.sample_rate_hz):
+            est.update_segment(seg)
+            p, cov = est.parameters()
+            e = p - truth
+            row.append(e @ np.linalg.solve(cov, e))
+        nees.append(row)
+    mean = np.mean(nees, axis=0)
+    lo, hi = chi2.ppf([0.025, 0.975], 18 * runs) / runs
+    assert lo < mean[-1] < hi, (lo, mean[-1], hi)
+    assert np.all(mean < hi), mean.round(2)
+
+
+def test_update_segment_equals_feeding_the_samples(paper, paper_ekf):
+    meta, _, segs = paper
+    est = EkfEstimator(meta)
+    for seg in segs:
+        est.update_segment(seg)
+    np.testing.assert_allclose(est.state_vector()[0], paper_ekf.state_vector()[0], rtol=1e-12)
+    with pytest.raises(ValueError, match="a segment of the sample stream is open"):
+        e2 = EkfEstimator(meta)
+        e2.update(paper[1][:500])
+        e2.update_segment(segs[0])
+
+
+def test_checkpoint_mid_segment_resumes_to_the_identical_result(paper, paper_ekf):
+    meta, whole, _ = paper
+    dwell10 = np.flatnonzero((whole.segment == 9) & (whole.mode == STATIC))
+    cut = int(dwell10[len(dwell10) // 2])  # half-way through the 10th dwell
+    est = EkfEstimator(meta)
+    run(est, whole[:cut], size=997, finish=False)
+    state = json.loads(json.dumps(est.get_state()))
+    assert state["method"] == "ekf" and state["meta"]["latitude_deg"] == meta.latitude_deg
+    resumed = restore_estimator(state)
+    assert isinstance(resumed, EkfEstimator)
+    np.testing.assert_array_equal(values(resumed.estimate(body=False)),
+                                  values(est.estimate(body=False)))
+    for e in (est, resumed):
+        run(e, whole[cut:], size=997)
+    a, b = est.estimate(), resumed.estimate()
+    np.testing.assert_array_equal(values(a), values(b))
+    np.testing.assert_array_equal(sigmas(a), sigmas(b))
+    np.testing.assert_array_equal(values(a, SENSOR_PARAMETERS),
+                                  values(paper_ekf.estimate(), SENSOR_PARAMETERS))
+
+
+def test_chunk_sizes_1_7_and_1000_give_the_same_result(short):
+    meta, whole = short
+    cals = {n: run(EkfEstimator(meta), whole, size=n).estimate() for n in (1, 7, 1000)}
+    assert "unobservable" not in cals[1000].diagnostics
+    for n in (1, 7):
+        np.testing.assert_allclose(values(cals[n]), values(cals[1000]), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(sigmas(cals[n]), sigmas(cals[1000]), rtol=1e-9)
+
+
+def _with_outlier(whole: Chunk, meta: SessionMeta, segment: int, bias_g: float) -> Chunk:
+    """A copy of the stream with a bias step of bias_g on the x accelerometer over the whole
+    dwell ``segment`` (integer pulses, fraction carried)."""
+    out = Chunk(**{f: np.array(getattr(whole, f)) for f in Chunk.__dataclass_fields__})
+    idx = np.flatnonzero((whole.segment == segment) & (whole.mode == STATIC))
+    per_sample = bias_g * meta.scale.accel_pps_per_g[0] / meta.sample_rate_hz
+    out.acc[idx, 0] += np.diff(np.floor(np.arange(len(idx) + 1) * per_sample))
+    return out
+
+
+def test_outlier_dwell_is_gated_and_both_paths_agree(paper):
+    meta, whole, segs = paper
+    bad = _with_outlier(whole, meta, segment=10, bias_g=1e-3)
+    fast, ref = EkfEstimator(meta), EkfEstimator(meta, fast=False)
+    # stream to shortly before the outlier, then record the per-sample provisional states
+    start = int(np.flatnonzero(whole.segment == 10)[0]) - 300
+    stop = int(np.flatnonzero(whole.segment == 11)[0]) + 200
+    traces = []
+    for est in (fast, ref):
+        run(est, bad[:start], finish=False)
+        est.trace = True
+        rows = []
+        for c in rechunk([bad[start:stop]], 250):
+            est.update(c)
+            rows.append(est.last_trace)
+        traces.append(np.vstack(rows))
+        np.testing.assert_array_equal(est.last_trace[-1], est.state_vector()[0])
+        est.trace = False
+        run(est, bad[stop:])
+    a, b = traces
+    assert a.shape == (stop - start, 18)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    diff = np.linalg.norm(np.nan_to_num(a - b), axis=1) / np.linalg.norm(np.nan_to_num(b), axis=1)
+    assert diff.max() < 1e-12
+    cal, cal_ref = fast.estimate(), ref.estimate()
+    gated = cal.diagnostics["gated"]
+    n10 = next(s.n for s in segs if s.segment == 10)
+    assert gated["count"] == 1 and gated["samples"] == n10
+    (g,) = gated["segments"]
+    assert g["segment"] == 10 and g["sensor"] == "accel" and g["nis"] > gated["threshold_nis"]
+    assert gated["threshold_nis"] == pytest.approx(chi2.ppf(0.9999, 1))
+    assert cal_ref.diagnostics["gated"] == gated
+    np.testing.assert_allclose(values(cal), values(cal_ref), rtol=1e-12)
+    # what is left agrees with norm-exact on the clean segments without the outlier
+    clean = calibrate_segments([s for s in segs if s.segment != 10], meta)
+    z = (values(cal, SENSOR_PARAMETERS) - values(clean, SENSOR_PARAMETERS)) / sigmas(
+        clean, SENSOR_PARAMETERS)
+    assert np.all(np.abs(z) < 0.5)
+
+
+def test_partial_and_provisional_estimates(paper):
+    meta, whole, segs = paper
+    after5 = int(np.flatnonzero(whole.segment == 5)[0])
+    est = run(EkfEstimator(meta), whole[:after5], finish=False)
+    cal = est.estimate()
+    why = cal.diagnostics["unobservable"]
+    assert why["accel"] == "5 dwells applied so far; the norm observation needs at least 9"
+    assert why["gyro"].startswith("no rate run yet")
+    assert "body" in why and np.all(np.isnan(values(cal)))
+    assert np.all(np.isnan(est.state_vector()[0][BLOCKS["gyro"]]))
+    # mid-dwell 10: the open segment is applied provisionally, never committed
+    mid = int(np.flatnonzero(whole.segment == 9)[500])
+    run(est, whole[after5:mid], finish=False)
+    committed = EkfEstimator(meta)
+    for seg in segs[:9]:
+        committed.update_segment(seg)
+    cal = est.estimate(body=False)
+    assert cal.diagnostics["provisional"]["applied"] and \
+        cal.diagnostics["provisional"]["segment"] == 9
+    assert cal.diagnostics["filter"]["updates"]["accel"] == 10
+    assert np.all(np.isfinite(values(cal, SENSOR_PARAMETERS[:9])))
+    x_prov, x_comm = est.state_vector()[0], committed.state_vector()[0]
+    assert not np.allclose(x_prov[:9], x_comm[:9], rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(est._state.x, committed._state.x)  # nothing committed
+
+
+def test_refuses_rate_runs_at_different_rates():
+    plan = short_plan()
+    steps = list(plan.steps)
+    k = next(i for i, s in enumerate(steps) if s.mode == "rate")
+    steps[k + 1] = dataclasses.replace(steps[k + 1], rate_dps=45.0)
+    meta, whole = simulate_short(1, Plan("mixed", tuple(steps)))
+    with pytest.raises(CalibrationError, match="every gyro norm run must turn at the same rate"):
+        run(EkfEstimator(meta), whole)
+
+
+def test_data_noise_waits_for_an_estimate(short):
+    meta, whole = short
+    # 1 s dwells are single 100-sample blocks: the dwells give no noise estimate at all
+    est = run(EkfEstimator(meta, noise="data"), whole)
+    cal = est.estimate()
+    assert cal.diagnostics["unobservable"]["noise"].startswith("segments too short")
+    assert cal.diagnostics["filter"]["pending_segments"] == len(est.segments)
+    # 20-sample blocks: from the first dwell on
+    est = run(EkfEstimator(meta, noise="data", block_samples=20), whole)
+    cal = est.estimate()
+    assert cal.diagnostics["noise"]["source"] == "data"
+    assert "unobservable" not in cal.diagnostics
+    assert cal.diagnostics["filter"]["pending_segments"] == 0
+
+
+def test_process_noise_same_in_both_paths_and_inflates_sigma(short):
+    meta, whole = short
+    a = run(EkfEstimator(meta, process_noise=1e-14), whole)
+    b = run(EkfEstimator(meta, process_noise=1e-14, fast=False), whole)
+    for u, v in zip(a.state_vector(), b.state_vector(), strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=0)
+    plain = run(EkfEstimator(meta), whole)
+    assert np.all(np.diag(a.state_vector()[1]) > np.diag(plain.state_vector()[1]))
+
+
+def test_constructor_checks(short):
+    meta, _ = short
+    with pytest.raises(ValueError, match="noise source must be one of"):
+        EkfEstimator(meta, noise="loud")
+    with pytest.raises(ValueError, match="gate_probability must be in"):
+        EkfEstimator(meta, gate_probability=0.0)
+    quiet = dataclasses.replace(meta, extra={})
+    with pytest.raises(CalibrationError, match="states no noise densities"):
+        EkfEstimator(quiet, noise="stated")
+    est = make_estimator("ekf", meta, noise="stated")
+    assert isinstance(est, EkfEstimator) and est.noise == "stated"
+
+
+def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys):
+    from sysid.cli import main
+    from sysid.session import write_session
+
+    meta, whole = short
+    path = tmp_path / "s.csv"
+    write_session(path, meta, rechunk([whole], 4096))
+    assert main(["calibrate", str(path), "--method", "ekf"]) == 0
+    doc = Calibration.load(tmp_path / "s.ekf.json")
+    assert doc.method == "ekf"
+    assert "accel.dKx" in capsys.readouterr().out
+
+
+def test_benchmark_quick_runs(capsys, monkeypatch):
+    spec = importlib.util.spec_from_file_location("benchmark", EXAMPLES / "benchmark.py")
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "benchmark", mod)  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    assert mod.main(["--quick"]) == 0
+    out = capsys.readouterr().out
+    for text in ("filterpy per-sample path", "fast path", "norm-exact", "peak memory"):
+        assert text in out
