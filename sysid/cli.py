@@ -209,6 +209,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         warn = cal.diagnostics.get(key, {}).get("warning")
         if warn:
             print(f"warning: {key.replace('_fit', '')}: {warn}")
+    for flag in cal.diagnostics.get("plausibility", []):
+        print(f"warning: {flag}")
+    if result.faults:
+        print(result.faults.format())
     variant = cal.diagnostics.get("unification", {}).get("variant")
     if variant:
         print(f"frame unification: {variant}")

@@ -14,6 +14,7 @@ import numpy as np
 from .calibration import Calibration
 from .estimators import make_estimator
 from .estimators.triad import CalibrationError
+from .faults import FaultReport, StreamGuard, check_calibration, check_segments, enforce
 from .segments import SegmentStats
 from .stream import MOVE, Chunk, SessionMeta
 
@@ -28,17 +29,26 @@ class RunResult:
     seconds: float
     samples: int
     segments: list[SegmentStats] = field(default_factory=list)
+    faults: FaultReport | None = None
 
 
 def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback | None = None,
-                  on_chunk: ChunkCallback | None = None, final: bool = True) -> RunResult:
+                  on_chunk: ChunkCallback | None = None, final: bool = True,
+                  guard: StreamGuard | bool = True) -> RunResult:
     """Feed ``chunks`` to ``est``, finish the stream, and return its estimate. With
     ``on_segment`` the chunks are cut at segment changes, so the callback sees the estimator
     just after that segment completed (the estimate does not depend on the chunking).
 
     With ``final=True`` an estimate that leaves something unobservable is refused with
-    ``CalibrationError`` (the reason is the estimator's own)."""
+    ``CalibrationError`` (the reason is the estimator's own), and so is an implausible one
+    (``faults.check_segments``, ``faults.check_calibration``; flags go to
+    ``diagnostics["plausibility"]``). ``guard``: the ``faults.StreamGuard`` between the chunks
+    and the estimator (True: one with default settings; False: none); its report is
+    ``RunResult.faults`` and ``diagnostics["faults"]``."""
     t0 = time.perf_counter()
+    g = StreamGuard(est.meta) if guard is True else (guard or None)
+    if g is not None:
+        chunks = g.filter(chunks)
     prev_key = None
     for chunk in chunks:
         if on_segment is None:
@@ -47,21 +57,41 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
             pieces, prev_key = _segment_pieces(chunk, prev_key)
         for piece in pieces:
             done = est.update(piece)
+            if g is not None:
+                for seg in done:
+                    seg.rejected_samples = g.rejected_samples(seg.segment)
             if on_chunk is not None:
                 on_chunk(est, piece)
             if on_segment is not None:
                 for seg in done:
                     on_segment(est, seg)
     for seg in est.finish():
+        if g is not None:
+            seg.rejected_samples = g.rejected_samples(seg.segment)
         if on_segment is not None:
             on_segment(est, seg)
-    cal = est.estimate()
+    note = g.report().refusal_note() if g is not None else ""
+    try:
+        if final:
+            enforce(check_segments(est.segments, est.meta))
+        cal = est.estimate()
+    except CalibrationError as exc:
+        raise CalibrationError(f"{exc}{note}") from None
     seconds = time.perf_counter() - t0
     why = cal.diagnostics.get("unobservable")
     if final and why:
-        raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()))
+        raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()) + note)
+    if final:
+        rates = [abs(s.rate_dps) for s in est.segments if s.rate_dps]
+        flags = enforce(check_calibration(cal, est.meta, max_rate_dps=max(rates, default=None)),
+                        note)
+        if flags:
+            cal.diagnostics["plausibility"] = [str(p) for p in flags]
+    if g is not None:
+        cal.diagnostics["faults"] = g.report().to_dict(max_faults=20)
     cal.diagnostics.setdefault("timing", {})["estimate_s"] = seconds
-    return RunResult(cal, est, seconds, est.samples_seen, list(est.segments))
+    return RunResult(cal, est, seconds, est.samples_seen, list(est.segments),
+                     g.report() if g is not None else None)
 
 
 def _segment_pieces(chunk: Chunk, prev_key: int | None) -> tuple[list[Chunk], int | None]:

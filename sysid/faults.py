@@ -1,0 +1,790 @@
+"""Faults in the stream and implausible results: a guard between the source and the estimator,
+and plausibility checks of the segments and of the final calibration.
+
+Data flows one way: source -> chunks -> ``StreamGuard`` -> segment statistics -> estimator.
+The guard passes ``move`` samples on at once and holds one segment at a time (memory: the
+longest segment, never the stream), because its per-segment decisions need the whole segment.
+Each fault is detected, reported (``FaultReport``: counts, and where: input sample index,
+time, segment, axis) and handled:
+
+- ``gap``: a time step above 1.5 sample intervals. The sample after a gap is kept: its pulses
+  are increments over the longer interval (a counter read late), and the segment statistics
+  use the real interval. A sample whose pulses do not fit its interval (increments lost with
+  the rows) is then an outlier of the spike test below. A segment with more time in gaps
+  than in samples is refused.
+- ``duplicate``: a time at or before the last accepted one (a re-sent chunk, a clock stepping
+  back): the sample is dropped.
+- ``nonfinite``: a NaN or infinite time (dropped) or pulse (rejected, as below).
+- ``counter_wrap``: where the log carries free-running counters instead of increments
+  (sidecar key ``pulse_counter_bits``), counters become increments modulo 2^bits
+  (``counters_to_increments``); each wrap is reported, none is an error.
+- ``saturated``: a pulse at or beyond the stated range (sidecar ``accel_range_g``,
+  ``gyro_range_dps``), or an outlier repeated at the segment's extreme value (a flat top).
+- ``spike``: a per-sample pulse, normalised to one sample interval, further than
+  ``spike_sigma`` robust sigmas (1.4826 MAD, floored at 1 count, the quantisation step) from
+  the running median of ``spike_window`` samples.
+- ``unsettled``: a transient at the start of a segment: the cumulative deviation of the head
+  from the rest of the segment (a mean for dwells, mean and first harmonic of the outer angle
+  for rate runs) beyond ``settle_sigma`` of its noise. A dwell's unsettled head is trimmed; a
+  rate run cannot lose its head without losing whole revolutions, so it is refused.
+- ``refused``: a segment cut short (a rate run that is not a whole number of revolutions by
+  its commanded outer angle, or not the plan's count; a dwell under ``min_dwell_fraction`` of
+  the plan's, when the sidecar has the plan), a mode that contradicts the plan, a segment id
+  seen again after others, too many rejected samples, or an unsettled head over half a dwell.
+
+Rejected pulses (saturated, spike, non-finite) leave the segment statistics: each is replaced
+by the mean rate of the segment's accepted samples over its own interval (rounded with the
+fraction carried when the data are integer counts), so the segment mean is that of the
+accepted samples while the time base stays whole. Trimmed heads and refused segments are
+relabelled ``move``, which no estimator uses.
+
+``check_segments`` and ``check_calibration`` return ``Problem``s (refuse or flag, with the
+parameters concerned); ``enforce`` raises ``CalibrationError`` for the refusals.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import ArrayLike
+
+from .estimators.triad import CalibrationError
+from .frames import Array
+from .segments import NoiseEstimate, SegmentStats
+from .stream import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionError, SessionMeta, concat_chunks
+from .units import DEG, DEG_PER_S
+
+#: Sidecar keys read by the guard.
+COUNTER_BITS_KEY = "pulse_counter_bits"
+ACCEL_RANGE_KEY = "accel_range_g"
+GYRO_RANGE_KEY = "gyro_range_dps"
+
+FAULT_KINDS = ("gap", "duplicate", "nonfinite", "counter_wrap", "saturated", "spike",
+               "unsettled", "refused")
+AXES = ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
+GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
+QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
+_MAD_SIGMA = 1.4826  # sigma of a normal distribution per median absolute deviation
+_SPAN = 25  # samples per span sum in the white-noise estimate of the settling test
+
+
+# ---------------------------------------------------------------------------------- report
+
+
+@dataclass
+class Fault:
+    """One detected fault. sample: index of its first sample in the input stream (0-based);
+    t_s: that sample's time (NaN if it had none); segment: its segment id (-1 in a move);
+    axis: one of ``AXES`` or None; count: samples concerned; detail: what was seen."""
+
+    kind: str
+    sample: int
+    t_s: float
+    segment: int
+    axis: str | None = None
+    count: int = 1
+    detail: str = ""
+
+    def __str__(self) -> str:
+        where = f"sample {self.sample}" + (f"+{self.count - 1}" if self.count > 1 else "")
+        t = "t ?" if math.isnan(self.t_s) else f"t {self.t_s:.6g} s"
+        seg = "move" if self.segment < 0 else f"segment {self.segment}"
+        axis = f", {self.axis}" if self.axis else ""
+        return f"{self.kind}: {where} ({t}, {seg}{axis}): {self.detail}"
+
+
+@dataclass
+class FaultReport:
+    """What the guard found. events/samples: per kind, the number of faults and of samples
+    concerned (exact); faults: the first ``max_records`` faults of each kind; refused: segment
+    id -> reason; trimmed: segment id -> samples trimmed from its head; rejected: segment id ->
+    samples whose pulses were replaced; notes: remarks that are not faults."""
+
+    events: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
+    samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
+    faults: list[Fault] = field(default_factory=list)
+    refused: dict[int, str] = field(default_factory=dict)
+    trimmed: dict[int, int] = field(default_factory=dict)
+    rejected: dict[int, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    max_records: int = 100
+
+    def add(self, fault: Fault) -> None:
+        self.events[fault.kind] += 1
+        self.samples[fault.kind] += fault.count
+        if self.events[fault.kind] <= self.max_records:
+            self.faults.append(fault)
+
+    def __bool__(self) -> bool:
+        """True when anything was found."""
+        return any(self.events.values())
+
+    def of_kind(self, kind: str) -> list[Fault]:
+        return [f for f in self.faults if f.kind == kind]
+
+    def summary(self) -> str:
+        """One line: the counts per kind."""
+        parts = [f"{self.events[k]} {k}" + (f" ({self.samples[k]} samples)"
+                                             if self.samples[k] != self.events[k] else "")
+                 for k in FAULT_KINDS if self.events[k]]
+        return "stream guard: " + (", ".join(parts) if parts else "no faults")
+
+    def format(self, max_lines: int = 20) -> str:
+        """The summary, then one line per recorded fault (at most ``max_lines``)."""
+        lines = [self.summary(), *(f"  {n}" for n in self.notes)]
+        lines += [f"  {f}" for f in self.faults[:max_lines]]
+        hidden = sum(self.events.values()) - min(len(self.faults), max_lines)
+        if hidden > 0:
+            lines.append(f"  ... and {hidden} more")
+        return "\n".join(lines)
+
+    def refusal_note(self) -> str:
+        """Why segments were refused, for the message of a calibration that then fails."""
+        if not self.refused:
+            return ""
+        ids = sorted(self.refused)
+        shown = "; ".join(f"{i}: {self.refused[i]}" for i in ids[:3])
+        more = f"; and {len(ids) - 3} more" if len(ids) > 3 else ""
+        return f" (the stream guard refused segment(s) {shown}{more})"
+
+    def to_dict(self, max_faults: int | None = None) -> dict[str, Any]:
+        """JSON-safe; ``max_faults`` keeps only the first records (the counts stay exact)."""
+        d = asdict(self)
+        if max_faults is not None:
+            d["faults"] = d["faults"][:max_faults]
+        for k in ("refused", "trimmed", "rejected"):
+            d[k] = {str(i): v for i, v in d[k].items()}
+        for f in d["faults"]:
+            f["t_s"] = None if math.isnan(f["t_s"]) else f["t_s"]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FaultReport:
+        d = dict(d)
+        d["faults"] = [Fault(**{**f, "t_s": math.nan if f["t_s"] is None else f["t_s"]})
+                       for f in d["faults"]]
+        for k in ("refused", "trimmed", "rejected"):
+            d[k] = {int(i): v for i, v in d[k].items()}
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------------- counters
+
+
+def counters_to_increments(counts: ArrayLike, bits: int,
+                           previous: ArrayLike | None = None) -> tuple[Array, np.ndarray]:
+    """Pulse increments from free-running counters of ``bits`` bits (signed or unsigned).
+
+    counts: counter readings, shape (n, m), integers; previous: the readings just before the
+    first row, shape (m,); without it the first row's increments are NaN. An increment is
+    the difference modulo 2^bits in [-2^(bits-1), 2^(bits-1)), exact as long as no counter
+    moves by half its range between two readings. Returns (increments (n, m) float, wraps
+    (n, m) bool: where the modular difference differs from the plain one).
+    """
+    if not (isinstance(bits, int | np.integer) and 2 <= bits <= 53):
+        raise ValueError(f"counter bits must be an integer in [2, 53], got {bits!r}")
+    c = np.asarray(counts, float)
+    if c.ndim != 2:
+        raise ValueError(f"counts must have shape (n, m), got {c.shape}")
+    first = (np.full((1, c.shape[1]), np.nan) if previous is None
+             else np.asarray(previous, float).reshape(1, -1))
+    allc = np.vstack([first, c])
+    known = np.isfinite(allc)
+    if np.any(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53))):
+        i, j = np.argwhere(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53)))[0]
+        raise SessionError(f"counters: reading {allc[i, j]!r} (row {i - 1}, column {j}) is "
+                           "not an integer count")
+    raw = np.diff(allc, axis=0)
+    mod, half = 2.0**bits, 2.0 ** (bits - 1)
+    inc = np.mod(raw + half, mod) - half  # exact: every operand is an integer below 2^54
+    wraps = np.isfinite(raw) & (inc != raw)
+    return inc, wraps
+
+
+class CounterDecoder:
+    """``counters_to_increments`` over a stream: keeps the last reading between chunks."""
+
+    def __init__(self, bits: int, previous: ArrayLike | None = None) -> None:
+        counters_to_increments(np.zeros((0, 1)), bits)  # validates bits
+        self.bits = int(bits)
+        self.previous = None if previous is None else np.asarray(previous, float)
+
+    def decode(self, counts: ArrayLike) -> tuple[Array, np.ndarray]:
+        """Increments and wraps of the next rows (see ``counters_to_increments``)."""
+        c = np.asarray(counts, float)
+        if len(c) == 0:
+            return c.copy(), np.zeros(c.shape, bool)
+        inc, wraps = counters_to_increments(c, self.bits, self.previous)
+        self.previous = c[-1].copy()
+        return inc, wraps
+
+
+# ---------------------------------------------------------------------------------- guard
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, length) of each run of True in a 1-D mask."""
+    m = np.concatenate(([False], mask, [False]))
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def _plan_steps(plan: Any) -> list[dict[str, Any]] | None:
+    """The plan's steps as dicts, when the sidecar carries the plan (a table, or a name in
+    plans/); None when it does not, or the plan cannot be read."""
+    if isinstance(plan, str):
+        from .plans import PlanError, load_plan
+
+        try:
+            return [vars(s) for s in load_plan(plan).steps]
+        except (PlanError, OSError, ValueError):
+            return None
+    if isinstance(plan, dict) and isinstance(plan.get("steps"), list):
+        steps = plan["steps"]
+        return steps if all(isinstance(s, dict) for s in steps) else None
+    return None
+
+
+def _number(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) \
+        and math.isfinite(v) else None
+
+
+class StreamGuard:
+    """Detects, reports and handles the faults of a stream (module docstring).
+
+    meta: the session's sidecar (sample rate, scales, plan, ranges, counter bits);
+    spike_sigma, spike_window: the spike test; settle_sigma: the settling test;
+    max_rejected_fraction: above this share of rejected samples a segment is refused;
+    min_dwell_fraction: a dwell shorter than this share of the plan's is refused;
+    counter_bits, accel_range_g, gyro_range_dps: override the sidecar's keys.
+
+    ``filter(chunks)`` yields the guarded stream; ``report()`` says what was found so far.
+    ``get_state()`` / ``from_state()`` checkpoint it (JSON-safe) with the segment it holds.
+    """
+
+    def __init__(self, meta: SessionMeta, *, spike_sigma: float = 7.0, spike_window: int = 21,
+                 settle_sigma: float = 6.0, max_rejected_fraction: float = 0.1,
+                 min_dwell_fraction: float = 0.5, counter_bits: int | None = None,
+                 accel_range_g: float | None = None, gyro_range_dps: float | None = None,
+                 max_records: int = 100) -> None:
+        if spike_window < 3 or spike_window % 2 == 0:
+            raise ValueError(f"spike_window must be odd and >= 3, got {spike_window}")
+        self.meta = meta
+        self.dt = 1.0 / meta.sample_rate_hz
+        self.options = {"spike_sigma": float(spike_sigma), "spike_window": int(spike_window),
+                        "settle_sigma": float(settle_sigma),
+                        "max_rejected_fraction": float(max_rejected_fraction),
+                        "min_dwell_fraction": float(min_dwell_fraction),
+                        "max_records": int(max_records)}
+        bits = counter_bits if counter_bits is not None else meta.extra.get(COUNTER_BITS_KEY)
+        self.decoder = None if bits is None else CounterDecoder(bits)
+        a_range = accel_range_g if accel_range_g is not None else _number(
+            meta.extra.get(ACCEL_RANGE_KEY))
+        g_range = gyro_range_dps if gyro_range_dps is not None else _number(
+            meta.extra.get(GYRO_RANGE_KEY))
+        self.ranges = (a_range, g_range)
+        # saturation limits in pulses per nominal sample interval, per axis (inf: none stated)
+        lim = np.full(6, np.inf)
+        if a_range is not None:
+            lim[:3] = np.asarray(meta.scale.accel_pps_per_g) * a_range * self.dt
+        if g_range is not None:
+            lim[3:] = np.asarray(meta.scale.gyro_pulses_per_arcsec) * g_range * 3600 * self.dt
+        self._limit = lim
+        stated = meta.stated_noise
+        self._white_var = (np.zeros(6) if stated is None else np.concatenate(
+            [(v := NoiseEstimate.from_densities(*stated, meta)).acc_var, v.gyro_var]))
+        self._steps = _plan_steps(meta.plan)
+        self._report = FaultReport(max_records=int(max_records))
+        self._seen = 0  # input samples so far
+        self._last_t: float | None = None  # time of the last accepted sample
+        self._closed: set[int] = set()
+        self._buf: list[tuple[Chunk, np.ndarray]] = []
+        self._buf_id: int | None = None
+        self._buf_prev_t: float | None = None
+        self._prev_t: float | None = None  # time of the last sample passed on or held
+
+    # -- public ---------------------------------------------------------------------------
+    def filter(self, chunks: Iterable[Chunk]) -> Iterator[Chunk]:
+        """The guarded stream: the same samples less the dropped ones, with rejected pulses
+        replaced and refused or trimmed samples relabelled ``move``."""
+        for chunk in chunks:
+            yield from self.push(chunk)
+        yield from self.close()
+
+    def push(self, chunk: Chunk) -> list[Chunk]:
+        """Guard one chunk; returns what can be passed on now (segments wait to be whole)."""
+        index = self._seen + np.arange(len(chunk))
+        self._seen += len(chunk)
+        chunk, index = self._check_times(chunk, index)
+        if len(chunk) and self.decoder is not None:
+            chunk = self._decode(chunk, index)
+        return self._route(chunk, index)
+
+    def close(self) -> list[Chunk]:
+        """End of stream: the held segment, guarded."""
+        return self._close_segment()
+
+    def report(self) -> FaultReport:
+        return self._report
+
+    def rejected_samples(self, segment: int) -> int:
+        """Samples of ``segment`` whose pulses were replaced (trimmed ones not included)."""
+        return self._report.rejected.get(segment, 0)
+
+    def get_state(self) -> dict[str, Any]:
+        buf = concat_chunks([c for c, _ in self._buf]) if self._buf else None
+        return {
+            "options": self.options, "counter_bits": None if self.decoder is None
+            else self.decoder.bits, "ranges": list(self.ranges),
+            "counter_previous": None if self.decoder is None or self.decoder.previous is None
+            else self.decoder.previous.tolist(),
+            "report": self._report.to_dict(), "seen": self._seen, "last_t": self._last_t,
+            "closed": sorted(self._closed), "buffer_id": self._buf_id,
+            "buffer_prev_t": self._buf_prev_t, "prev_t": self._prev_t,
+            "buffer": None if buf is None else {k: np.asarray(v).tolist()
+                                                for k, v in buf.to_columns().items()},
+            "buffer_index": np.concatenate([i for _, i in self._buf]).tolist()
+            if self._buf else [],
+        }
+
+    @classmethod
+    def from_state(cls, meta: SessionMeta, state: dict[str, Any]) -> StreamGuard:
+        o = state["options"]
+        g = cls(meta, spike_sigma=o["spike_sigma"], spike_window=o["spike_window"],
+                settle_sigma=o["settle_sigma"], max_rejected_fraction=o["max_rejected_fraction"],
+                min_dwell_fraction=o["min_dwell_fraction"], counter_bits=state["counter_bits"],
+                accel_range_g=state["ranges"][0], gyro_range_dps=state["ranges"][1],
+                max_records=o["max_records"])
+        if g.decoder is not None and state["counter_previous"] is not None:
+            g.decoder.previous = np.asarray(state["counter_previous"], float)
+        g._report = FaultReport.from_dict(state["report"])
+        g._seen, g._last_t = int(state["seen"]), state["last_t"]
+        g._closed = set(state["closed"])
+        g._buf_id, g._buf_prev_t = state["buffer_id"], state["buffer_prev_t"]
+        g._prev_t = state["prev_t"]
+        if state["buffer"] is not None:
+            cols = {k: np.asarray(v) for k, v in state["buffer"].items()}
+            g._buf = [(Chunk.from_columns(cols), np.asarray(state["buffer_index"], np.int64))]
+        return g
+
+    # -- time base ------------------------------------------------------------------------
+    def _check_times(self, chunk: Chunk, index: np.ndarray) -> tuple[Chunk, np.ndarray]:
+        """Drop samples with non-finite times or times not after the last accepted one;
+        report the gaps of the rest."""
+        t = np.asarray(chunk.t_s, float)
+        if len(t) == 0:
+            return chunk, index
+        last = -math.inf if self._last_t is None else self._last_t
+        finite = np.isfinite(t)
+        # a sample is kept if its time exceeds every earlier time (running max of the input)
+        before = np.maximum.accumulate(np.concatenate(([last], np.where(finite, t, -np.inf))))
+        keep = finite & (t > before[:-1])
+        if not keep.all():
+            seg = np.where(chunk.mode == MOVE, -1, chunk.segment)
+            for a, n in _runs(~finite):
+                self._report.add(Fault("nonfinite", int(index[a]), math.nan, int(seg[a]),
+                                       None, n, "time is not finite: sample dropped"))
+            for a, n in _runs(finite & ~keep):
+                self._report.add(Fault(
+                    "duplicate", int(index[a]), float(t[a]), int(seg[a]), None, n,
+                    f"time not after {before[a]:.6g} s (repeated or decreasing): "
+                    f"{n} sample(s) dropped"))
+            chunk, index, t = chunk[keep], index[keep], t[keep]
+            if len(t) == 0:
+                return chunk, index
+        if self._last_t is not None:
+            steps = np.diff(t, prepend=self._last_t)
+        else:
+            steps = np.concatenate(([self.dt], np.diff(t)))
+        for i in np.flatnonzero(steps > GAP_FACTOR * self.dt):
+            missing = int(round(steps[i] / self.dt)) - 1
+            seg = -1 if chunk.mode[i] == MOVE else int(chunk.segment[i])
+            self._report.add(Fault("gap", int(index[i]), float(t[i]), seg, None, missing,
+                                   f"{steps[i]:.6g} s since the previous sample: about "
+                                   f"{missing} sample(s) missing"))
+        self._last_t = float(t[-1])
+        return chunk, index
+
+    def _decode(self, chunk: Chunk, index: np.ndarray) -> Chunk:
+        first = self.decoder.previous is None
+        inc, wraps = self.decoder.decode(np.hstack([chunk.acc, chunk.gyro]))
+        seg = np.where(chunk.mode == MOVE, -1, chunk.segment)
+        for i, j in np.argwhere(wraps):
+            self._report.add(Fault("counter_wrap", int(index[i]), float(chunk.t_s[i]),
+                                   int(seg[i]), AXES[j], 1,
+                                   f"{self.decoder.bits}-bit counter wrapped"))
+        out = Chunk(**{**vars(chunk), "acc": inc[:, :3], "gyro": inc[:, 3:]})
+        if first:  # the first reading is only the reference of the increments
+            self._report.notes.append(f"counters: sample {int(index[0])} is the reference "
+                                      "reading (no increment) and was dropped")
+            out = out[1:]
+        return out
+
+    # -- routing --------------------------------------------------------------------------
+    def _route(self, chunk: Chunk, index: np.ndarray) -> list[Chunk]:
+        """Moves pass at once; segment samples are held until their segment is complete."""
+        out: list[Chunk] = []
+        if len(chunk) == 0:
+            return out
+        if self.decoder is not None and len(index) != len(chunk):
+            index = index[1:]  # the counter reference sample was dropped
+        key = np.where(chunk.mode == MOVE, -1, chunk.segment)
+        starts = np.flatnonzero(np.diff(key, prepend=key[0] - 1))
+        ends = np.append(starts[1:], len(chunk))
+        for a, b in zip(starts, ends, strict=True):
+            k = int(key[a])
+            if self._buf and self._buf_id != k:
+                out.extend(self._close_segment())
+            part = chunk[a:b]
+            if k < 0:
+                out.append(part)
+                self._prev_t = float(part.t_s[-1])
+                continue
+            if not self._buf:
+                self._buf_id = k
+                self._buf_prev_t = self._prev_t
+            self._buf.append((part, index[a:b]))
+            self._prev_t = float(part.t_s[-1])
+        return out
+
+    # -- one segment ----------------------------------------------------------------------
+    def _close_segment(self) -> list[Chunk]:
+        if not self._buf:
+            return []
+        c = concat_chunks([p for p, _ in self._buf])
+        index = np.concatenate([i for _, i in self._buf])
+        seg_id, prev_t = int(self._buf_id), self._buf_prev_t
+        self._buf, self._buf_id = [], None
+        self._prev_t = float(c.t_s[-1])
+        reason, c = self._guard_segment(seg_id, c, index, prev_t)
+        if reason is not None:
+            self._report.refused[seg_id] = reason
+            self._report.add(Fault("refused", int(index[0]), float(c.t_s[0]), seg_id, None,
+                                   len(c), reason))
+            c = _as_move(c)
+        self._closed.add(seg_id)
+        return [c]
+
+    def _guard_segment(self, seg_id: int, c: Chunk, index: np.ndarray,
+                       prev_t: float | None) -> tuple[str | None, Chunk]:
+        """(reason to refuse or None, the segment with rejected pulses replaced and an
+        unsettled head relabelled move)."""
+        n = len(c)
+        mode = int(c.mode[0])
+        name = MODE_NAMES[mode]
+        if seg_id in self._closed:
+            return f"segment id {seg_id} seen again after other samples", c
+        dt = np.diff(c.t_s, prepend=c.t_s[0] - self.dt if prev_t is None else prev_t)
+        w = dt / self.dt  # sample lengths in nominal intervals
+        span = float(dt.sum())
+        if span > 2 * n * self.dt:
+            return (f"{span - n * self.dt:.6g} s of its {span:.6g} s are gaps "
+                    f"({n} samples)"), c
+        pulses = np.hstack([c.acc, c.gyro])
+        bad = self._reject(seg_id, c, index, pulses, w)
+        rows = bad.any(axis=1)
+        if rows.any():
+            frac = rows.sum() / n
+            if frac > self.options["max_rejected_fraction"]:
+                kinds = sorted({f.kind for f in self._report.faults if f.segment == seg_id})
+                return (f"{rows.sum()} of {n} samples rejected ({', '.join(kinds) or 'faults'}"
+                        f"; above {self.options['max_rejected_fraction']:.0%})"), c
+            pulses = _impute(pulses, bad, w)
+            c = Chunk(**{**vars(c), "acc": pulses[:, :3], "gyro": pulses[:, 3:]})
+            self._report.rejected[seg_id] = int(rows.sum())
+        head = self._unsettled_head(c, pulses, w)
+        if head:
+            t_head = float(dt[:head].sum())
+            if mode == RATE:
+                self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id,
+                                       None, head, f"transient over the first {t_head:.3g} s"))
+                return (f"rate run not settled: transient over its first {t_head:.3g} s (the "
+                        "head cannot be trimmed without breaking whole revolutions)"), c
+            if head > n // 2:
+                return f"dwell not settled: transient over more than half ({t_head:.3g} s)", c
+            self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id, None,
+                                   head, f"transient over the first {t_head:.3g} s: trimmed"))
+            self._report.trimmed[seg_id] = head
+            c = concat_chunks([_as_move(c[:head]), c[head:]])
+            dt, w = dt[head:], w[head:]
+        why = self._check_length(seg_id, mode, name, c[c.mode != MOVE], dt)
+        return why, c
+
+    def _reject(self, seg_id: int, c: Chunk, index: np.ndarray, pulses: Array,
+                w: Array) -> np.ndarray:
+        """(n, 6) mask of rejected pulses (non-finite, saturated, spikes), reported."""
+        finite = np.isfinite(pulses)
+        p = pulses / w[:, None]  # per nominal interval
+        nonfinite = ~finite
+        if nonfinite.any():
+            p = np.where(finite, p, np.nan)
+            med = np.nanmedian(p, axis=0)
+            p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
+        else:
+            med = np.median(p, axis=0)
+        med = np.where(np.isfinite(med), med, 0.0)
+        dev = p - med
+        sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(dev), axis=0), 1.0)
+        thr = self.options["spike_sigma"] * sigma
+        stated = finite & (np.abs(p) >= self._limit - 1.0)
+        cand = (np.abs(dev) > thr) & finite & ~stated
+        spike = np.zeros_like(cand)
+        flat = np.zeros_like(cand)
+        rows = np.flatnonzero(cand.any(axis=1))
+        if rows.size:
+            h = self.options["spike_window"] // 2
+            win = sliding_window_view(np.pad(p, ((h, h), (0, 0)), mode="edge"),
+                                      2 * h + 1, axis=0)
+            local = np.median(win[rows], axis=-1)
+            spike[rows] = cand[rows] & (np.abs(p[rows] - local) > thr)
+            for j in np.flatnonzero(cand.any(axis=0)):  # a flat top: clipped at one value
+                col, cj = pulses[:, j], cand[:, j]
+                for v in (col[cj].max(), col[cj].min()):
+                    hit = cj & (col == v)
+                    if hit.sum() >= 2 and v in (np.nanmax(col), np.nanmin(col)):
+                        flat[:, j] |= hit
+            spike &= ~flat
+        def peak(j: int, a: int, m: int) -> float:
+            d = dev[a:a + m, j]
+            return float(d[np.argmax(np.abs(d))])
+
+        details = (
+            ("nonfinite", nonfinite, lambda j, a, m: "pulse not finite"),
+            ("saturated", stated, lambda j, a, m: "at or beyond the stated range "
+                                                  f"({self._limit[j]:.6g} counts/sample)"),
+            ("saturated", flat, lambda j, a, m: f"clipped at {pulses[a, j]:.6g} counts "
+                                                "(repeated extreme value)"),
+            ("spike", spike, lambda j, a, m: f"{peak(j, a, m):+.6g} counts from the median "
+                                             f"(threshold {thr[j]:.3g})"))
+        for kind, mask, what in details:
+            for j in np.flatnonzero(mask.any(axis=0)):
+                for a, m in _runs(mask[:, j]):
+                    self._report.add(Fault(kind, int(index[a]), float(c.t_s[a]), seg_id,
+                                           AXES[j], m, what(j, a, m)))
+        return nonfinite | stated | flat | spike
+
+    def _unsettled_head(self, c: Chunk, pulses: Array, w: Array) -> int:
+        """Samples to trim from the head: 0 when the segment starts settled (``settle_z``).
+        Above ``settle_sigma`` the head is trimmed where |D_h| peaks and the test repeated on
+        the rest (up to three times), so that a long transient goes in full."""
+        n = len(pulses)
+        if int(c.mode[0]) == RATE:
+            phi = np.deg2rad(c.outer_deg) - 0.5 * np.deg2rad(c.outer_rate_dps) * w * self.dt
+            X = np.column_stack([np.ones(n), np.cos(phi), np.sin(phi)]) * w[:, None]
+        else:
+            X = w[:, None]
+        start = 0
+        for _ in range(3):
+            if n - start < 8 * _SPAN:
+                break
+            z = settle_z(X[start:], pulses[start:], w[start:], self._white_var)
+            if z.max() <= self.options["settle_sigma"]:
+                break
+            start += int(np.argmax(z)) + 1
+            if int(c.mode[0]) == RATE:
+                break  # refused anyway: the length of the head does not matter
+        return start
+
+    def _check_length(self, seg_id: int, mode: int, name: str, c: Chunk,
+                      dt: Array) -> str | None:
+        """A segment cut short, or at odds with the plan: the reason, or None."""
+        step = (self._steps[seg_id] if self._steps is not None and 0 <= seg_id < len(self._steps)
+                else None)
+        if step is not None and step.get("mode") in MODE_NAMES and step["mode"] != name:
+            return f"labelled {name}, but step {seg_id} of the plan is {step['mode']}"
+        duration = float(dt.sum())
+        if mode == RATE:
+            rate = float(np.median(c.outer_rate_dps))
+            outer = np.unwrap(np.deg2rad(c.outer_deg)) / DEG
+            travel = abs(outer[-1] - outer[0]) + abs(rate) * self.dt
+            revs = travel / 360.0
+            whole = round(revs)
+            if whole < 1 or abs(travel - 360.0 * whole) > 0.5 * abs(rate) * self.dt:
+                return (f"rate run cut short: its commanded outer angle covers {revs:.4g} "
+                        "revolutions, not a whole number")
+            planned = _number(step.get("revolutions")) if step is not None else None
+            if planned is not None and whole != planned:
+                return f"rate run of {whole} revolution(s), the plan's step has {planned:g}"
+        elif mode == STATIC and step is not None:
+            planned = _number(step.get("dwell_s"))
+            if planned is not None and duration < self.options["min_dwell_fraction"] * planned:
+                return f"dwell cut short: {duration:.4g} s of the plan's {planned:.4g} s"
+        return None
+
+
+def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
+    """The settling statistic of a segment's head, shape (m // 2,).
+
+    X: regressors of the pulses over each sample, (m, k) (a dwell: ``w``; a rate run: ``w``
+    times 1, cos, sin of the outer angle); pulses: (m, 6); w: sample lengths in nominal
+    intervals, (m,); white_var: a floor for the white per-sample variance, counts^2, (6,).
+
+    D_h, the cumulative sum over the first h samples of the residuals from the fit of the
+    whole segment, is a bridge from 0 to 0 when the segment is settled. Its variance is
+    propagated through the fit from the white noise (estimated from span sums of the second
+    half's residuals, floored at ``white_var``) and from the quantisation (three carried
+    fractions, 1/12 count^2 each). Returns max over axes of |D_h| / sigma(D_h), sigma floored
+    at its value for h = m / 8.
+    """
+    m = len(pulses)
+    Gi = np.linalg.inv(X.T @ X)
+    r = pulses - X @ (Gi @ (X.T @ pulses))
+    half = m // 2
+    k = (m - half) // _SPAN
+    sums = r[m - k * _SPAN:].reshape(k, _SPAN, -1).sum(axis=1)
+    white = np.maximum((np.mean(sums**2, axis=0) - QUANT_VAR) / _SPAN, white_var)
+    S = np.cumsum(X[:half], axis=0)  # regressor sums of the first h samples
+    SG = S @ Gi
+    leak = np.cumsum(w[:half]) - np.einsum("hk,hk->h", SG, S)
+    u, v = SG @ X[0], SG @ X[-1]
+    quant = ((1.0 - u) ** 2 + 1.0 + v**2) / 12.0
+    sig = np.sqrt(quant[:, None] + np.maximum(leak, 0.0)[:, None] * white)
+    # Floored at its value a quarter into the head: a short blip with a small |D_h| moves
+    # the mean little, and the floor spares the test the many small scales (false alarms).
+    sig = np.maximum(sig, sig[half // 4])
+    return (np.abs(np.cumsum(r[:half], axis=0)) / sig).max(axis=1)
+
+
+def _as_move(c: Chunk) -> Chunk:
+    """The same samples, labelled ``move`` (no estimator uses them)."""
+    return Chunk(**{**vars(c), "mode": np.full(len(c), MOVE, np.int8),
+                    "segment": np.full(len(c), -1, np.int64)})
+
+
+def _impute(pulses: Array, bad: np.ndarray, w: Array) -> Array:
+    """Replace the rejected pulses by the accepted samples' mean rate over each sample's
+    interval; integer data stay integers, with the rounding fraction carried."""
+    out = pulses.copy()
+    ok = ~bad
+    integer = bool(np.all(pulses[ok] == np.round(pulses[ok])))
+    for j in np.flatnonzero(bad.any(axis=0)):
+        good = ok[:, j]
+        rate = pulses[good, j].sum() / w[good].sum() if good.any() else 0.0
+        vals = rate * w[bad[:, j]]
+        if integer:
+            cum = np.round(np.cumsum(vals))
+            vals = np.diff(cum, prepend=0.0)
+        out[bad[:, j], j] = vals
+    return out
+
+
+# ---------------------------------------------------------------------------------- plausibility
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A reason to refuse (``severity='refuse'``) or to flag (``'flag'``) a calibration, with
+    the flat parameter names (``calibration.PARAMETER_NAMES``) it concerns."""
+
+    severity: str
+    parameters: tuple[str, ...]
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{', '.join(self.parameters)}: {self.reason}"
+
+
+def _axis_parameters(sensor: str, axis: int) -> tuple[str, ...]:
+    """The triad parameters of one output axis (its row of T, and its bias)."""
+    a = "xyz"[axis]
+    rows = {0: (), 1: ("yx",), 2: ("zx", "zy")}[axis]
+    return (f"{sensor}.dK{a}", *(f"{sensor}.{k}" for k in rows), f"{sensor}.b{a}")
+
+
+def check_segments(segments: list[SegmentStats], meta: SessionMeta,
+                   min_spread: float = 0.01) -> list[Problem]:
+    """Dead or stuck channels, before a fit: an accelerometer axis whose mean output hardly
+    changes over the static dwells, or a gyro axis over the rate runs (spread below
+    ``min_spread`` of g, or of the largest commanded rate). A well spread plan moves every
+    axis by about its full input (1 g, the table's rate)."""
+    out: list[Problem] = []
+    static = [s for s in segments if s.mode == STATIC and s.duration_s > 0]
+    rate = [s for s in segments if s.mode == RATE and s.duration_s > 0]
+    checks = []
+    if len(static) >= 2:
+        checks.append(("accel", static, np.array([s.acc_mean_mps2(meta) for s in static]),
+                       meta.gravity_mps2, "g", 1.0 / meta.gravity_mps2, "static dwells"))
+    if len(rate) >= 2:
+        w = max(abs(s.rate_dps) for s in rate) * DEG_PER_S
+        checks.append(("gyro", rate, np.array([s.gyro_mean_radps(meta) for s in rate]),
+                       w, "deg/s", 1.0 / DEG_PER_S, "rate runs"))
+    for sensor, segs, means, scale, unit, k, what in checks:
+        spread = means.max(axis=0) - means.min(axis=0)
+        for i in np.flatnonzero(spread < min_spread * scale):
+            zero = bool(np.all(means[:, i] == 0.0))
+            seen = ("reads zero" if zero else
+                    f"hardly changes (spread {spread[i] * k:.3g} {unit}, expected about "
+                    f"{scale * k:.3g})")
+            out.append(Problem("refuse", _axis_parameters(sensor, i),
+                               f"{sensor} {'xyz'[i]} {seen} over the {len(segs)} {what}: a "
+                               "dead or stuck channel, or a plan that never turns this axis"))
+    return out
+
+
+def check_calibration(cal: Any, meta: SessionMeta, max_scale_error: float = 0.2,
+                      max_misalignment_rad: float = 0.1, accel_range_g: float | None = None,
+                      gyro_range_dps: float | None = None,
+                      max_rate_dps: float | None = None) -> list[Problem]:
+    """Plausibility of a final calibration (a ``Calibration``).
+
+    Refused: a sensor parameter that is not finite; a scale-factor error beyond
+    ``max_scale_error`` (a wrong pulse scale in the sidecar shows here: 10x gives -0.9);
+    a misalignment beyond ``max_misalignment_rad``; a bias beyond the sensor's range
+    (sidecar ``accel_range_g`` / ``gyro_range_dps``; without one, 1 g, and the largest
+    commanded rate ``max_rate_dps``, which the fit could not tell from a bias).
+    """
+    from .calibration import SENSOR_PARAMETERS
+
+    v = cal.values()
+    out: list[Problem] = []
+    bad = [p for p in SENSOR_PARAMETERS if not math.isfinite(v[p])]
+    if bad:
+        out.append(Problem("refuse", tuple(bad), "not finite"))
+    a_range = accel_range_g if accel_range_g is not None else (
+        _number(meta.extra.get(ACCEL_RANGE_KEY)) or 1.0)
+    g_range = gyro_range_dps if gyro_range_dps is not None else (
+        _number(meta.extra.get(GYRO_RANGE_KEY)) or max_rate_dps)
+    for sensor, key in (("accel", "accel_scale_pps_per_g"),
+                        ("gyro", "gyro_scale_pulses_per_arcsec")):
+        names = [f"{sensor}.dK{a}" for a in "xyz"]
+        off = [n for n in names if abs(v[n]) > max_scale_error]
+        if off:
+            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
+            out.append(Problem("refuse", tuple(off), f"scale-factor error {vals} beyond "
+                               f"+-{max_scale_error:g}: is the sidecar's {key} right?"))
+        names = [f"{sensor}.{k}" for k in ("yx", "zx", "zy")]
+        off = [n for n in names if abs(v[n]) > max_misalignment_rad]
+        if off:
+            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
+            out.append(Problem("refuse", tuple(off), f"misalignment {vals} rad beyond "
+                               f"+-{max_misalignment_rad:g} rad"))
+    checks = [("accel", a_range, 1.0, "g")]
+    if g_range is not None:
+        checks.append(("gyro", g_range * 3600.0, 1.0 / 3600.0, "deg/s"))  # deg/h in values
+    for sensor, limit, k, unit in checks:
+        names = [f"{sensor}.b{a}" for a in "xyz"]
+        off = [n for n in names if abs(v[n]) > limit]
+        if off:
+            vals = ", ".join(f"{v[n] * k:+.3g}" for n in off)
+            out.append(Problem("refuse", tuple(off), f"bias {vals} {unit} beyond the sensor's "
+                               f"range {limit * k:g} {unit}"))
+    return out
+
+
+def enforce(problems: list[Problem], note: str = "") -> list[Problem]:
+    """Raise ``CalibrationError`` naming every refusal (and ``note``); return the flags."""
+    refuse = [p for p in problems if p.severity == "refuse"]
+    if refuse:
+        raise CalibrationError("implausible: " + "; ".join(map(str, refuse)) + note)
+    return [p for p in problems if p.severity != "refuse"]
+
+
+__all__ = ["ACCEL_RANGE_KEY", "AXES", "COUNTER_BITS_KEY", "FAULT_KINDS", "GYRO_RANGE_KEY",
+           "CounterDecoder", "Fault", "FaultReport", "Problem", "StreamGuard", "check_calibration",
+           "check_segments", "counters_to_increments", "enforce"]
