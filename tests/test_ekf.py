@@ -157,8 +157,8 @@ def test_checkpoint_mid_segment_resumes_to_the_identical_result(paper, paper_ekf
     a, b = est.estimate(), resumed.estimate()
     np.testing.assert_array_equal(values(a), values(b))
     np.testing.assert_array_equal(sigmas(a), sigmas(b))
-    np.testing.assert_array_equal(values(a, SENSOR_PARAMETERS),
-                                  values(paper_ekf.estimate(), SENSOR_PARAMETERS))
+    np.testing.assert_allclose(values(a, SENSOR_PARAMETERS),  # other chunking, same result
+                               values(paper_ekf.estimate(), SENSOR_PARAMETERS), rtol=1e-12)
 
 
 def test_chunk_sizes_1_7_and_1000_give_the_same_result(short):
@@ -243,7 +243,10 @@ def test_partial_and_provisional_estimates(paper):
     assert np.all(np.isfinite(values(cal, SENSOR_PARAMETERS[:9])))
     x_prov, x_comm = est.state_vector()[0], committed.state_vector()[0]
     assert not np.allclose(x_prov[:9], x_comm[:9], rtol=1e-12, atol=0)
-    np.testing.assert_array_equal(est._state.x, committed._state.x)  # nothing committed
+    # never committed: once dwell 10 completes, the state is that of the ten segments
+    run(est, whole[mid:int(np.flatnonzero(whole.segment == 10)[0])], finish=False)
+    committed.update_segment(segs[9])
+    np.testing.assert_allclose(est.state_vector()[0], committed.state_vector()[0], rtol=1e-12)
 
 
 def test_refuses_rate_runs_at_different_rates():

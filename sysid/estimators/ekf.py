@@ -60,6 +60,12 @@ Two paths, the same equations (scalar update, Joseph-form covariance)
     ``fast=True`` (default): plain numpy on the sensor's 9-state block; the per-sample
     provisional states of a chunk are one vectorised update of m alternative measurements.
 
+Results
+    ``estimate()`` (the Calibration, NaN where not yet informed), ``state_vector()`` (K and its
+    covariance), ``parameters()`` (the two triad vectors and their covariance, unmasked; the map
+    from K is the sigma-point transform of ``_k_to_triad``, not the Jacobian: see there), and
+    ``update_segment(seg)`` to feed segment statistics instead of samples.
+
 Body frame
     The filter does not carry the unification angles: ``estimate(body=True)`` runs the batch
     unification (``batch._unify``, variant chosen as ``batch._choose_unification`` does for
@@ -296,6 +302,8 @@ class EkfEstimator(SegmentStreamMixin):
             noise_for([], meta, "stated")  # refuses now if the sidecar states no densities
         if not 0.0 < gate_probability <= 1.0:
             raise ValueError(f"gate_probability must be in (0, 1], got {gate_probability}")
+        if gate_after < 0:
+            raise ValueError(f"gate_after must be >= 0, got {gate_after}")
         q = np.broadcast_to(np.asarray(process_noise, float), (18,)).copy()
         if not np.all(np.isfinite(q)) or np.any(q < 0):
             raise ValueError("process_noise must be finite and >= 0")
@@ -323,6 +331,7 @@ class EkfEstimator(SegmentStreamMixin):
         """Consume a chunk; return the segments it completed (each applied as it completed).
         With ``trace=True`` ``last_trace`` holds the provisional K-state after every sample."""
         if not self.trace:
+            self.last_trace = None
             return super().update(chunk)
         n = len(chunk)
         trace = np.empty((n, 18))
