@@ -286,9 +286,9 @@ def test_checkpoint_and_resume_mid_stream_gives_the_same_result(session, method)
     resumed = stream(restore_estimator(state), chunks[half:])
     a, b = stream(whole, chunks).estimate(), resumed.estimate()
     dz = z_diff(b, a, PARAMETER_NAMES)
-    assert max(abs(v) for v in dz.values()) < 1e-3, dz
+    assert max(abs(v) for v in dz.values()) < 1e-6, dz
     assert sigma_ratio(b, a, PARAMETER_NAMES) == pytest.approx(
-        {n: 1.0 for n in PARAMETER_NAMES}, rel=1e-4)
+        {n: 1.0 for n in PARAMETER_NAMES}, rel=1e-6)
 
 
 @pytest.mark.parametrize("method", ["graph", "graph-incremental"])
