@@ -44,14 +44,18 @@ Accelerometer
     measurement model of ``sysid.measurement``), noise from the within-interval scatter.
 
 Gyro (no rate table)
-    ``x = M w_b + b``, M full (``= T_g C_d_b``, eq 24). The rate compensated with (M, b) is
-    integrated over each motion between consecutive static poses (per-sample rotation vectors
-    composed as quaternions); the rotation must carry pose i's calibrated gravity direction into
-    pose i+1's. The static gyro means (the initial rest weighs most) fix the bias. The Earth
-    rate is modelled at ``latitude`` (each pose's attitude is chained through the motions and
+    ``x = M w_b + b + G f_b``: M full (``= T_g C_d_b``, eq 24), G the g-sensitivity (on by
+    default: a MEMS gyro's bias moves with attitude, by up to 0.16 (deg/s)/g on the Xsens
+    recording, which alone turns 0.13 deg of direction residual into 0.5 deg). The rate
+    compensated with (M, b, G; f from the calibrated accelerometer) is integrated over each
+    motion between consecutive static poses (per-sample rotation vectors composed as
+    quaternions); the rotation must carry pose i's calibrated gravity direction into pose
+    i+1's. The static gyro means (the initial rest weighs most) fix b and G. The Earth rate is
+    modelled at ``latitude`` (each pose's attitude is chained through the motions and
     re-levelled on its gravity direction; the initial heading is a nuisance parameter). Least
     squares by ``scipy.optimize.least_squares``; for raw counts the nominal scale comes from a
-    one-dimensional search first. The covariance includes the accelerometer calibration's.
+    one-dimensional search first. The covariance includes the accelerometer calibration's;
+    both are scaled by chi2/dof when the residuals reject the noise model.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -73,6 +78,7 @@ from scipy.spatial.transform import Rotation
 from .atomic import atomic_open, atomic_write_text
 from .calibration import M_INDEX, M_KEYS, Calibration
 from .earth import earth_rate_n, normal_gravity_mps2
+from .estimators.batch import chi2_check
 from .estimators.lsq import implicit_covariance, numeric_jacobian
 from .estimators.triad import CalibrationError, TriadFit, fit_norm_exact
 from .frames import Array, lower_times_rotation, rot_z
@@ -84,6 +90,7 @@ from .units import DEG
 LOG_COLUMNS = ("t", "x", "y", "z")
 _SEPARATORS = b",;\t\r\v\f"
 _SPACE, _NEWLINE = 32, 10
+_MAX_FIELD = 64  # characters; no number is longer
 _E_Z = np.array([0.0, 0.0, 1.0])
 
 MODEL_COUNTS = ("c = D (I + L) C u + b_c: u in b (m/s^2 or rad/s); C = C_d_b (gyro), identity "
@@ -144,6 +151,13 @@ def read_log(path: str | Path) -> ImuLog:
         k = data_lines[bad.argmax()]
         raise SessionError(f"{p}:{k + 1}: found {fields[k]} fields, expected "
                            f"{len(LOG_COLUMNS)} ({' '.join(LOG_COLUMNS)})")
+    sep = np.flatnonzero(is_sep)
+    width = np.append(sep, len(buf))[np.searchsorted(sep, starts)] - starts
+    long = (width > _MAX_FIELD) & data[tok_line]
+    if long.any():  # a corrupt file: keep the token array small
+        i = int(long.argmax())
+        raise SessionError(f"{p}:{tok_line[i] + 1}: not a number: a field of {width[i]} "
+                           "characters")
     buf[~data[line_of] & ~is_nl] = _SPACE  # blank the header and comments: split() sees data only
     tokens = np.array(buf.tobytes().split())
     try:
@@ -240,10 +254,12 @@ class StaticConfig:
     """Settings of the static-interval detector (times in s).
 
     rest_s: the initial rest period that sets the noise reference; window_s: moving window;
-    threshold: allowed ratio of the windowed (median) variance to its value at rest;
-    rate_k: the gyro's moving mean must stay within rate_k per-sample rest sigmas of the rest
-    mean, or within ``rate_tolerance_radps`` when the gyro's scale is known (SI logs, or a
-    ``gyro_scale`` hint for counts), whichever is larger; spike_s: half-width of the
+    threshold: allowed ratio of the moving variance (rest-noise units, mean over the axes) to
+    its median over the rest period;
+    rate_k, rate_fraction: the gyro's moving mean must stay within rate_k per-sample rest
+    sigmas of the rest mean, or within rate_fraction of the log's peak rate (its 99.9th
+    percentile: scale-free, and wide enough for the Earth-rate and g-sensitivity differences
+    between poses of a gyro quieter than those), whichever is larger; spike_s: half-width of the
     despiking median (shorter bursts count as spikes);
     margin_s: trimmed from both ends of an interval; min_duration_s: shortest interval kept.
     """
@@ -252,7 +268,7 @@ class StaticConfig:
     window_s: float = 1.0
     threshold: float = 4.0
     rate_k: float = 3.0
-    rate_tolerance_radps: float = 0.2 * DEG
+    rate_fraction: float = 0.01
     spike_s: float = 0.1
     margin_s: float = 0.3
     min_duration_s: float = 2.0
@@ -298,11 +314,10 @@ def despike(x: Array, half: int, rest: np.ndarray, k: float = 6.0) -> tuple[Arra
 
 
 def detect_static(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
-                  config: StaticConfig = StaticConfig(), gyro_scale: float | None = None
+                  config: StaticConfig = StaticConfig()
                   ) -> tuple[np.ndarray, list[StaticInterval]]:
     """Static intervals of a log: per-sample flags (n,) and the intervals, the first being the
-    initial rest. acc, gyro: (n, 3) in any unit; gyro_scale: gyro units per rad/s if known
-    (enables ``rate_tolerance_radps``)."""
+    initial rest. acc, gyro: (n, 3) in any unit (SI or counts)."""
     t = np.asarray(t_s, float)
     fs = 1.0 / float(np.median(np.diff(t)))
     w = max(int(round(config.window_s * fs)), 5)
@@ -318,10 +333,10 @@ def detect_static(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         z = (uniform_filter1d((x - mean) ** 2, w, axis=0, mode="nearest") / sigma**2).mean(1)
         still &= z <= config.threshold * np.median(z[rest])
         if k == 1:  # the gyro's moving mean stays near the rest's: no constant-rate turn
-            tol = config.rate_k * sigma
-            if gyro_scale is not None:
-                tol = np.maximum(tol, config.rate_tolerance_radps * gyro_scale)
-            still &= np.all(np.abs(mean - np.median(x[rest], axis=0)) <= tol, axis=1)
+            dev = np.abs(mean - np.median(x[rest], axis=0))
+            tol = np.maximum(config.rate_k * sigma,
+                             config.rate_fraction * np.percentile(dev.max(axis=1), 99.9))
+            still &= np.all(dev <= tol, axis=1)
     edges = np.diff(np.concatenate(([0], still.astype(np.int8), [0])))
     margin = int(round(config.margin_s * fs))
     dt = sample_intervals(t)
@@ -446,7 +461,8 @@ class CountsTriad:
 @dataclass
 class SensorResult:
     """A calibrated triad: the raw-count (or SI) model, the covariance of ``model.vector()``
-    (12x12, SI / counts), the fit statistics, and per-position residuals."""
+    (12x12, SI / counts), the fit statistics, and the residuals (accelerometer: the norm
+    residual of each position, mg; gyro: the up-direction miss after each motion, deg)."""
 
     model: CountsTriad
     covariance: Array
@@ -458,6 +474,16 @@ class SensorResult:
     @property
     def sigma(self) -> Array:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+
+def _noise_check(chi2: float, dof: int) -> tuple[float, dict[str, Any]]:
+    """``batch.chi2_check`` of a fit, and the factor its covariance is scaled by: chi2/dof when
+    the residuals are too large for the noise model (the within-interval scatter misses
+    low-frequency noise, or the model misses an error), else 1."""
+    check = chi2_check(SimpleNamespace(chi2=chi2, dof=dof))
+    factor = chi2 / dof if check["consistent"] is False and chi2 > dof else 1.0
+    check["covariance_scaled_by"] = factor
+    return factor, check
 
 
 #: Samples further than this many robust sigmas from their interval's median are left out of
@@ -510,6 +536,8 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
         c0, s0 = np.zeros(3), 1.0
     x = (mean - c0) / s0
     fit = fit_norm_exact(x, np.full(len(x), gravity_mps2), var / s0**2)
+    factor, check = _noise_check(fit.chi2, fit.dof)
+    fit.covariance = fit.covariance * factor
     p = fit.model.to_vector()
     J = numeric_jacobian(lambda q: _accel_counts(q, c0, s0), p, 1e-7)
     cov = np.zeros((12, 12))
@@ -519,8 +547,7 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
     res = residual(p, x, gravity_mps2)
     stats = {"positions": len(x), "norm_residual_rms_mg": float(np.sqrt(np.mean(res**2)))
              / gravity_mps2 * 1e3, "norm_residual_max_mg": float(np.max(np.abs(res)))
-             / gravity_mps2 * 1e3, "chi2": fit.chi2, "dof": fit.dof,
-             "gravity_mps2": gravity_mps2}
+             / gravity_mps2 * 1e3, **check, "gravity_mps2": gravity_mps2}
     return SensorResult(model, cov, res / gravity_mps2 * 1e3, fit.chi2, fit.dof, stats), fit, \
         (c0, s0)
 
@@ -723,12 +750,12 @@ class _GyroFit:
         u = self.u if p_accel is None else up_directions(p_accel, prob.acc_x, prob.acc_var)[0]
         pred, Cs = _chain(prob, _rotations(prob, q) if R is None else R, u, heading)
         r_move = np.einsum("nij,nj->ni", self.W, u[1:] - pred).ravel()
-        f = self.prob_force(p_accel)
+        f = self.static_force(p_accel)
         model = np.einsum("nij,j->ni", Cs, prob.w_ie_n) @ M.T + b + f @ G.T
         r_static = ((prob.means - model) / prob.mean_sigma).ravel()
         return np.concatenate([r_move, r_static, [heading / self.HEADING_PRIOR_RAD]])
 
-    def prob_force(self, p_accel: Array | None) -> Array:
+    def static_force(self, p_accel: Array | None) -> Array:
         """Calibrated specific force of the static means, m/s^2, (k, 3)."""
         tri = TriadModel.from_vector(self.p_accel if p_accel is None else p_accel)
         return tri.compensate(self.prob.acc_x)
@@ -738,8 +765,8 @@ class _GyroFit:
         bounded refinement; the rotations are integrated once). rest_bias: set b from the rest
         mean for each heading instead (the start, before b is fitted)."""
         M, _, G, _ = _unpack(q)
-        R = _rotations(self.prob, q)
-        f0 = self.prob_force(None)[0]
+        R = None if rest_bias else _rotations(self.prob, q)
+        f0 = self.static_force(None)[0]
 
         def with_heading(h: float) -> Array:
             qq = q.copy()
@@ -751,8 +778,7 @@ class _GyroFit:
 
         def cost(h: float) -> float:
             qq = with_heading(h)
-            return float(np.sum(self.residual(qq, R=_rotations(self.prob, qq) if rest_bias
-                                              else R) ** 2))
+            return float(np.sum(self.residual(qq, R=R) ** 2))
 
         step = 2 * math.pi / 24
         grid = np.arange(-math.pi, math.pi, step)
@@ -835,8 +861,10 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
         qq[est] = x
         return fit.residual(qq, pa)
 
+    res = fit.residual(q)
+    factor, check = _noise_check(float(res[:-1] @ res[:-1]), len(res) - 1 - len(free))
     J = numeric_jacobian(res_est, q[est], 1e-7)
-    cov_q = np.linalg.inv(J.T @ J)
+    cov_q = np.linalg.inv(J.T @ J) * factor
     cov_q += implicit_covariance(res_est, q[est], p_a, accel_fit.covariance, x_step=1e-7)
 
     def counts_vector(x: Array) -> Array:
@@ -850,15 +878,13 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     Jv = numeric_jacobian(counts_vector, q[est], 1e-7)
     cov = Jv @ cov_q @ Jv.T
     model = CountsTriad(v[0:3], v[3:6], v[6:9], Rotation.from_rotvec(v[9:12]).as_matrix())
-    res = fit.residual(q)
     pred, _ = _chain(prob, _rotations(prob, q), fit.u, q[_HEADING])
     miss = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", pred, fit.u[1:]), -1.0, 1.0)))
     sig = np.sqrt(np.diag(cov))
     stats = {"motions": len(intervals) - 1, "nominal_scale": s0,
              "direction_residual_rms_deg": float(np.sqrt(np.mean(miss**2))),
              "direction_residual_max_deg": float(np.max(miss)),
-             "chi2": float(res[:-1] @ res[:-1]), "dof": len(res) - 1 - len(free),
-             "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
+             **check, "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
              "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
              "g_sensitivity": g_sensitivity}
     if g_sensitivity:  # in the log's unit (counts or rad/s) per m/s^2
@@ -940,6 +966,14 @@ class LogCalibration:
             if name == "gyro":
                 row("gyro C_d_b rotvec rad", Rotation.from_matrix(m.rotation).as_rotvec(),
                     s[9:12], ".3e")
+                G = res.stats.get("g_sensitivity_per_mps2")
+                if G is not None:  # per row: the output axis; (deg/s)/g
+                    k = self.calibration.gravity_mps2 / DEG / (m.scale if self.counts
+                                                                else np.ones(3))
+                    Gs = np.array(res.stats["g_sensitivity_sigma_per_mps2"])
+                    for i, a in enumerate("xyz"):
+                        row(f"gyro {a} g-sens (deg/s)/g", np.array(G[i]) * k[i], Gs[i] * k[i],
+                            ".3e")
         a = self.accel.stats
         lines.append(f"accel: {a['positions']} positions, norm residual RMS "
                      f"{a['norm_residual_rms_mg']:.3f} mg (max {a['norm_residual_max_mg']:.3f} mg),"
@@ -976,7 +1010,9 @@ def _calibration(accel: SensorResult, gyro: SensorResult | None, counts: bool,
 
     acc_tri, acc_cov, _ = triad(accel)
     if gyro is None:
-        gyr_tri = TriadModel()
+        gyr_tri = TriadModel.__new__(TriadModel)  # unobservable: NaN, as elsewhere
+        for name in ("scale_factor_error", "misalignment", "bias"):
+            object.__setattr__(gyr_tri, name, np.full(3, np.nan))
         cal = Calibration("calibrate-log", acc_tri, gyr_tri, gravity_mps2=gravity,
                           gyro_matrix=np.full((3, 3), np.nan), diagnostics=diagnostics)
         cal.diagnostics.setdefault("unobservable", {})["gyro"] = "no gyro log given"
@@ -1002,26 +1038,26 @@ def _calibration(accel: SensorResult, gyro: SensorResult | None, counts: bool,
 def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
                   counts: bool = False, gravity_mps2: float | None = None,
                   latitude_deg: float = 45.0, config: StaticConfig = StaticConfig(),
-                  gyro_scale_hint: float | None = None, g_sensitivity: bool = True
-                  ) -> LogCalibration:
+                  g_sensitivity: bool = True) -> LogCalibration:
     """Calibrate an unlabelled log: static intervals, accelerometer, then gyro.
 
     t_s (n,), acc and gyro (n, 3) in SI or counts; gravity_mps2 the norm (default: WGS-84
-    normal gravity at latitude_deg); gyro_scale_hint: counts per rad/s, only for the static
-    detector's absolute rate tolerance.
+    normal gravity at latitude_deg); g_sensitivity: fit the gyro's G (module docstring).
     """
     t0 = time.perf_counter()
     t = np.asarray(t_s, float)
     a = np.asarray(acc, float)
     g = None if gyro is None else np.asarray(gyro, float)
+    for name, x in (("acc", a), ("gyro", g)):
+        if x is not None and x.shape != (len(t), 3):
+            raise ValueError(f"{name} must have shape ({len(t)}, 3), got {x.shape}")
     if not -90.0 <= latitude_deg <= 90.0:
         raise ValueError(f"latitude {latitude_deg!r} deg is not in [-90, 90]")
     gravity = normal_gravity_mps2(latitude_deg * DEG) if gravity_mps2 is None \
         else float(gravity_mps2)
     if not 9.0 <= gravity <= 10.5:
         raise ValueError(f"gravity {gravity!r} m/s^2 is not in [9, 10.5]")
-    scale_hint = gyro_scale_hint if counts else 1.0
-    flags, intervals = detect_static(t, a, g, config, scale_hint)
+    flags, intervals = detect_static(t, a, g, config)
     accel, afit, norm = calibrate_accel(a, intervals, gravity, counts)
     gyr = None
     if g is not None:

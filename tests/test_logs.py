@@ -237,23 +237,45 @@ def _assert_within(result: logs.LogCalibration, sim: logs.SimulatedLog, counts: 
         assert np.all(np.abs(err) < k), err
 
 
-def test_simulated_unlabelled_log_within_3_sigma(simulated: logs.SimulatedLog,
-                                                 tmp_path: Path) -> None:
+def _doc_vector(doc: dict, sensor: str, per: str) -> tuple[np.ndarray, np.ndarray]:
+    """[D, L, b_c, rotvec C] and its sigmas from a raw-count calibration document."""
+    d, s = doc[sensor], doc["sigma"][sensor]
+    keys = ("yx", "zx", "zy")
+    rot = Rotation.from_matrix(d["C_d_b"]).as_rotvec() if "C_d_b" in d else np.zeros(3)
+    value = np.r_[d[f"scale_counts_per_{per}"], [d["misalignment_rad"][k] for k in keys],
+                  d["bias_counts"], rot]
+    sigma = np.r_[s[f"scale_counts_per_{per}"], [s["misalignment_rad"][k] for k in keys],
+                  s["bias_counts"], s.get("C_d_b_rotvec_rad", [np.inf] * 3)]
+    return value, sigma
+
+
+def test_simulated_unlabelled_log_within_3_sigma(simulated: logs.SimulatedLog, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture) -> None:
     sim = simulated
-    acc_path, gyr_path = tmp_path / "acc.csv", tmp_path / "gyro.txt"
+    acc_path, gyr_path, out = tmp_path / "acc.csv", tmp_path / "gyro.txt", tmp_path / "cal.json"
     logs.write_log(acc_path, sim.t_s, sim.acc, delimiter=",", header="t,ax,ay,az")
     logs.write_log(gyr_path, sim.t_s, sim.gyro)
-    acc, gyr = logs.read_logs(acc_path, gyr_path)
-    result = logs.calibrate_log(acc.t_s, acc.values, gyr.values, counts=True,
-                                gravity_mps2=sim.sim.g, latitude_deg=45.0,
-                                gyro_scale_hint=float(sim.gyro_scale[0]))
-    # the initial rest and the 16 static positions; the constant-rate runs are not static
-    assert len(result.intervals) == 17
-    assert not np.any(result.flags & (sim.mode == RATE))
-    _assert_within(result, sim, counts=True)
-    assert result.accel.stats["norm_residual_rms_mg"] < 0.02
-    assert result.accel.chi2 < 3 * result.accel.dof
-    assert result.gyro.chi2 < 2 * result.gyro.dof
+    rrd = tmp_path / "log.rrd"
+    assert main(["calibrate-log", "--accel", str(acc_path), "--gyro", str(gyr_path), "--counts",
+                 "--gravity", repr(sim.sim.g), "--latitude", "45", "--out", str(out),
+                 "--rrd", str(rrd)]) == 0
+    text = capsys.readouterr().out
+    assert "17 static intervals" in text
+    assert rrd.is_file() or "no rerun log of the static intervals yet" in text
+    doc = json.loads(out.read_text())
+    # the initial rest and the 16 static positions; no sample of a constant-rate run is static
+    spans = np.array(doc["diagnostics"]["static_intervals"])
+    assert len(spans) == 17
+    t_rate = sim.t_s[sim.mode == RATE]
+    assert not np.any((t_rate[:, None] > spans[:, 0]) & (t_rate[:, None] <= spans[:, 1]))
+    for sensor, per, truth, n in (("accel", "mps2", sim.truth()[0], 9),
+                                  ("gyro", "radps", sim.truth()[1], 12)):
+        value, sigma = _doc_vector(doc, sensor, per)
+        err = (value - truth.vector())[:n] / sigma[:n]
+        assert np.all(np.abs(err) < 3), (sensor, err)
+    fit, gfit = doc["diagnostics"]["accel_fit"], doc["diagnostics"]["gyro_fit"]
+    assert fit["norm_residual_rms_mg"] < 0.02
+    assert fit["consistent"] and gfit["consistent"]  # chi2 agrees with the noise model
 
 
 def test_simulated_log_in_si_units(simulated: logs.SimulatedLog) -> None:
@@ -270,8 +292,7 @@ def test_simulated_log_in_si_units(simulated: logs.SimulatedLog) -> None:
 
 def test_static_detection_and_calibration_survive_spikes(simulated: logs.SimulatedLog) -> None:
     sim = simulated
-    flags, clean = logs.detect_static(sim.t_s, sim.acc, sim.gyro,
-                                      gyro_scale=float(sim.gyro_scale[0]))
+    flags, clean = logs.detect_static(sim.t_s, sim.acc, sim.gyro)
     rng = np.random.default_rng(5)
     acc, gyro = sim.acc.copy(), sim.gyro.copy()
     for iv in clean:  # one or two spikes of 1000 sigma in the middle of every interval
@@ -279,10 +300,9 @@ def test_static_detection_and_calibration_survive_spikes(simulated: logs.Simulat
         for k in rng.choice(np.arange(mid - iv.n // 4, mid + iv.n // 4), 2, replace=False):
             acc[k, rng.integers(3)] += rng.choice([-1, 1]) * 3400.0
             gyro[k, rng.integers(3)] += rng.choice([-1, 1]) * 700.0
-    _, spiky = logs.detect_static(sim.t_s, acc, gyro, gyro_scale=float(sim.gyro_scale[0]))
+    _, spiky = logs.detect_static(sim.t_s, acc, gyro)
     assert [(iv.start, iv.stop) for iv in spiky] == [(iv.start, iv.stop) for iv in clean]
-    result = logs.calibrate_log(sim.t_s, acc, gyro, counts=True, gravity_mps2=sim.sim.g,
-                                gyro_scale_hint=float(sim.gyro_scale[0]))
+    result = logs.calibrate_log(sim.t_s, acc, gyro, counts=True, gravity_mps2=sim.sim.g)
     _assert_within(result, sim, counts=True)
 
 
@@ -290,5 +310,4 @@ def test_log_must_start_at_rest(simulated: logs.SimulatedLog) -> None:
     sim = simulated
     late = sim.t_s > 31.0  # drop the initial rest: the log starts with a move
     with pytest.raises(CalibrationError, match="does not start at rest"):
-        logs.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late],
-                           gyro_scale=float(sim.gyro_scale[0]))
+        logs.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late])
