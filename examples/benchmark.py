@@ -3,8 +3,10 @@
     python examples/benchmark.py             # the paper2018 session: 84k samples, 14 min at 100 Hz
     python examples/benchmark.py --quick     # a tiny smoke run (CI)
 
-Prints one table. Throughput is samples / (streaming time + final estimate), best of
-``--repeats`` runs, and the same as a multiple of real time at the session's sample rate:
+Prints one table. Throughput is samples per second of the streaming part (update every chunk,
+finish) and of the whole run (streaming + the final estimate, whose body-frame unification is
+the same batch code for every EKF path), best of ``--repeats`` runs by the whole run, each
+also as a multiple of real time at the session's sample rate:
 
 - the EKF's filterpy per-sample path: the reference path (filterpy ``ExtendedKalmanFilter``)
   with a provisional estimate at every sample (``trace=True``);
@@ -158,8 +160,8 @@ def throughput(b: Bench) -> list[Row]:
     for fast in (trace, ends):
         rows.append(Row("ratio", f"{fast.item.removeprefix('EKF ')} / filterpy path",
                         value=f"{ref.stream_s / fast.stream_s:.1f}x",
-                        note=f"streaming only; {ref.seconds / fast.seconds:.1f}x with the final "
-                             "estimate (the same batch unification in both)"))
+                        note=f"streaming; {ref.seconds / fast.seconds:.1f}x with the final "
+                             "estimate"))
     return rows
 
 
@@ -183,18 +185,20 @@ def memory(b: Bench) -> list[Row]:
         est.estimate()
         final_peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        peaks.append((stream_peak, final_peak))
+        peaks.append((stream_peak, final_peak, len(est.segments)))
         note = f"{len(est.segments)} segments kept; chunks of {b.chunk_size}"
         rows.append(Row("peak memory", f"EKF fast path streaming, stream {times}x", n,
                         value=f"{stream_peak / 2**20:.2f} MiB", note=note))
         rows.append(Row("peak memory", f"EKF final estimate (body frame), stream {times}x", n,
                         value=f"{final_peak / 2**20:.2f} MiB", note="batch unification"))
         del chunks
-    for i, what in enumerate(("streaming", "final estimate")):
-        rows.append(Row("peak memory", f"growth {b.grow}x / 1x, {what}",
-                        value=f"{peaks[1][i] / peaks[0][i]:.2f}x",
-                        note="flat = about 1x" if i == 0 else
-                        "grows with the segments (the unification's covariances)"))
+    (s1, f1, n1), (s10, f10, n10) = peaks
+    rows.append(Row("peak memory", f"growth {b.grow}x / 1x, streaming", value=f"{s10 / s1:.2f}x",
+                    note=f"the kept segment list: {(s10 - s1) / (n10 - n1) / 1024:.1f} KiB per "
+                         "segment; nothing per sample"))
+    rows.append(Row("peak memory", f"growth {b.grow}x / 1x, final estimate",
+                    value=f"{f10 / f1:.2f}x", note="the unification's covariances over all "
+                                                    "segments"))
     return rows
 
 
@@ -208,17 +212,19 @@ def _fmt(x: float | int | None, spec: str) -> str:
 
 
 def format_table(rows: list[Row], sample_rate_hz: float) -> str:
-    head = ("section", "what", "samples", "stream s", "estimate s", "samples/s", "x real time",
-            "value", "note")
+    """One table: throughput on the streaming part alone and with the final estimate."""
+    head = ("section", "what", "samples", "stream s", "estimate s", "stream samples/s",
+            "x real time", "all samples/s", "x real time", "value", "note")
     lines = []
     for r in rows:
-        rate = r.samples / r.seconds if r.samples and r.seconds else None
-        real = rate / sample_rate_hz if rate else None
-        lines.append((r.section, r.item, _fmt(r.samples, ","), _fmt(r.stream_s, ".3f"),
-                      _fmt(r.estimate_s, ".3f"), _fmt(rate, ",.0f"), _fmt(real, ",.0f"),
-                      r.value or "-", r.note))
+        cells = [r.section, r.item, _fmt(r.samples, ","), _fmt(r.stream_s, ".3f"),
+                 _fmt(r.estimate_s, ".3f")]
+        for secs in (r.stream_s, r.seconds):
+            rate = r.samples / secs if r.samples and secs else None
+            cells += [_fmt(rate, ",.0f"), _fmt(rate / sample_rate_hz if rate else None, ",.0f")]
+        lines.append((*cells, r.value or "-", r.note))
     widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(head)]
-    right = {2, 3, 4, 5, 6, 7}
+    right = set(range(2, 10))
 
     def fmt(cells: tuple[str, ...]) -> str:
         return "  ".join(c.rjust(w) if i in right else c.ljust(w)
