@@ -364,7 +364,14 @@ class Observer:
     def _send_track(self, rec: rr.RecordingStream, t: Array, seg: np.ndarray, V: Array,
                     S: Array, truth: dict[str, float] | None) -> None:
         lo, hi = V - SIGMA_BAND * S, V + SIGMA_BAND * S
-        band = tuple(self.colour) + (110,)
+        band = (*self.colour, 110)
+        names = [self.name, f"{self.name} -3 sigma", f"{self.name} +3 sigma", "truth"]
+        colours = [self.colour, band, band, _TRUTH_COLOUR]
+        # one style per series count, built once: converting styles costs more than the data
+        styles = {k: (rr.SeriesLines(colors=colours[:k], names=names[:k],
+                                     widths=[2.0, 1.0, 1.0, 1.0][:k]),
+                      rr.SeriesPoints(colors=colours[:k], names=names[:k],
+                                      marker_sizes=[2.5, 1.0, 1.0, 1.0][:k])) for k in (3, 4)}
         for j, flat in enumerate(PARAMETER_NAMES):
             ok = np.isfinite(V[:, j])
             if not ok.any():
@@ -374,20 +381,15 @@ class Observer:
                                                        if math.isfinite(tv) else [])
             path = param_path(self.name, flat)
             _send_scalars(rec, path, t[ok], seg[ok], np.column_stack(cols))
-            names = [self.name, f"{self.name} -3 sigma", f"{self.name} +3 sigma", "truth"]
-            colours = [self.colour, band, band, _TRUTH_COLOUR]
-            k = len(cols)
-            rec.log(path, rr.SeriesLines(colors=colours[:k], names=names[:k],
-                                         widths=[2.0, 1.0, 1.0, 1.0][:k]), static=True)
-            rec.log(path, rr.SeriesPoints(colors=colours[:k], names=names[:k],
-                                          marker_sizes=[2.5, 1.0, 1.0, 1.0][:k]), static=True)
+            for style in styles[len(cols)]:
+                rec.log(path, style, static=True)
             if math.isfinite(tv):
                 good = ok & (S[:, j] > 0)
                 if good.any():
                     epath = _error_path(self.name, flat)
                     _send_scalars(rec, epath, t[good], seg[good], (V[good, j] - tv) / S[good, j])
-                    rec.log(epath, rr.SeriesLines(colors=[self.colour],
-                                                  names=[f"{self.name} {flat}"]), static=True)
+                    rec.log(epath, rr.SeriesLines(colors=[self.colour], names=[
+                        f"{self.name} {flat}"]), static=True)
 
 
 def _number(x: Any) -> float | None:
