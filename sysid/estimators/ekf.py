@@ -57,8 +57,12 @@ Gating
 Two paths, the same equations (scalar update, Joseph-form covariance)
     ``fast=False``: the reference, filterpy's ``ExtendedKalmanFilter`` on all 18 states
     (x kept 1-D, R passed at every update, ``predict()`` only with Q set: LIBRARY-NOTES).
-    ``fast=True`` (default): plain numpy on the sensor's 9-state block; the per-sample
-    provisional states of a chunk are one vectorised update of m alternative measurements.
+    ``fast=True`` (default): plain numpy. A segment's update repeats filterpy's operations in
+    their order, so the committed states of the two paths are identical (the covariance form's
+    precision is only eps times the prior-to-posterior variance ratio, ~1e10 for the gyro:
+    another summation order changes sigmas at 1e-7); the per-sample provisional states of a
+    chunk are one vectorised update of m alternative measurements on the 9-state block
+    (agreeing with filterpy's per-sample updates to ~1e-13 relative).
 
 Results
     ``estimate()`` (the Calibration, NaN where not yet informed), ``state_vector()`` (K and its
