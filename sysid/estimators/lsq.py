@@ -30,7 +30,7 @@ def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float 
     return np.column_stack(cols)
 
 
-def gauss_newton(res: Residual, q0: Array, x: Array, max_iter: int = 30,
+def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 30,
                  tol: float = 1e-13) -> Array:
     """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian."""
     q = np.asarray(q0, float).copy()
@@ -63,3 +63,31 @@ def propagate(f: Callable[[Array], Array], x: Array, cov_x: Array,
     step = np.sqrt(np.clip(np.diag(cov), 0, None)) * 1e-2 + 1e-15 if x_step is None else x_step
     J = numeric_jacobian(lambda xf: f(xf.reshape(x.shape)), x.reshape(-1), step)
     return J @ cov @ J.T
+
+
+def implicit_covariance_blocks(res: Callable[[Array, Array, Array], Array], q: Array,
+                               shared: Array, cov_shared: Array, blocks: Array,
+                               var_blocks: Array) -> Array:
+    """``implicit_covariance`` for residuals made of independent blocks: ``res(q, shared,
+    blocks)`` returns shape (n, r), row i depending only on ``blocks[i]`` (shape (n, m), with
+    per-element variances ``var_blocks``) and on ``shared`` (covariance ``cov_shared``).
+    Perturbing column j of every block at once gives all their derivatives in one evaluation,
+    so the cost is linear in n (a dense ``implicit_covariance`` would be quadratic)."""
+    n, m = blocks.shape
+    Jq = numeric_jacobian(lambda qq: res(qq, shared, blocks), q)
+    Js = numeric_jacobian(lambda ss: res(q, ss, blocks), shared,
+                          np.sqrt(np.clip(np.diag(cov_shared), 0, None)) * 1e-2 + 1e-15)
+    step = np.sqrt(var_blocks) * 1e-2 + 1e-15
+    Jb = []
+    for j in range(m):
+        e = np.zeros_like(blocks)
+        e[:, j] = step[:, j]
+        diff = res(q, shared, blocks + e) - res(q, shared, blocks - e)
+        Jb.append(diff / (2 * step[:, j:j + 1]))
+    Jb = np.stack(Jb, axis=2)  # (n, r, m)
+    H_inv = np.linalg.inv(Jq.T @ Jq)
+    A_s = -H_inv @ Jq.T @ Js
+    cov = A_s @ cov_shared @ A_s.T
+    Jq_b = Jq.reshape(n, -1, Jq.shape[1])  # (n, r, k)
+    A_b = -np.einsum("kl,nrl,nrm->nkm", H_inv, Jq_b, Jb)  # (n, k, m)
+    return cov + np.einsum("nkm,nm,nlm->kl", A_b, var_blocks, A_b)

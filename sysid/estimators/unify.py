@@ -30,7 +30,13 @@ from ..frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, wahba
 from ..models import TriadModel, mounting_dcm, skew_part
 from ..segments import SegmentArrays
 from ..stream import RATE, STATIC
-from .lsq import gauss_newton, implicit_covariance, numeric_jacobian, propagate
+from .lsq import (
+    gauss_newton,
+    implicit_covariance,
+    implicit_covariance_blocks,
+    numeric_jacobian,
+    propagate,
+)
 from .triad import CalibrationError, TriadFit
 
 VARIANTS = ("table2-linear", "table2-exact", "angle-free")
@@ -236,17 +242,17 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     rm = seg.mode == RATE
     n = int(rm.sum())
     rate2 = seg.rate[rm] ** 2
-    x, cov_x = _inputs(accel, gyro, np.concatenate([seg.acc[rm].reshape(-1),
-                                                   seg.gyro[rm].reshape(-1)]),
-                       np.concatenate([seg.acc_var[rm].reshape(-1), seg.gyro_var[rm].reshape(-1)]))
+    shared = np.concatenate([accel.model.to_vector(), gyro.model.to_vector()])
+    cov_shared = block_diag(accel.covariance, gyro.covariance)
+    blocks = np.hstack([seg.acc[rm], seg.gyro[rm]])  # per run: mean N_a, mean N_g
+    var_blocks = np.hstack([seg.acc_var[rm], seg.gyro_var[rm]])
 
-    def compensated(xx: Array) -> tuple[Array, Array]:
-        acc, gyr, m = _split(xx)
-        a = acc.compensate(m[: 3 * n].reshape(n, 3))
-        w = gyr.compensate(m[3 * n:].reshape(n, 3))
+    def compensated(sh: Array, bl: Array) -> tuple[Array, Array]:
+        a = TriadModel.from_vector(sh[:9]).compensate(bl[:, :3])
+        w = TriadModel.from_vector(sh[9:]).compensate(bl[:, 3:])
         return a, w / np.linalg.norm(w, axis=1)[:, None]
 
-    a0, u_d0 = compensated(x)
+    a0, u_d0 = compensated(shared, blocks)
     C0 = wahba(u_d0, a0 / np.linalg.norm(a0, axis=1)[:, None])  # C_d_b, no lever arm
     Ta = np.linalg.inv(accel.model.T)
     var_a = np.einsum("ij,nj,ij->ni", Ta, seg.acc_var[rm], Ta)
@@ -259,14 +265,14 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
         r_b = q[3:6] if estimate_lever_arm else np.zeros(3)
         return gravity * u - rate2[:, None] * (r_b - (u @ r_b)[:, None] * u)
 
-    def res(q: Array, xx: Array) -> Array:
-        a, u_d = compensated(xx)
-        return ((a - predict(q, u_d)) * sw).reshape(-1)
+    def res_blocks(q: Array, sh: Array, bl: Array) -> Array:
+        a, u_d = compensated(sh, bl)
+        return (a - predict(q, u_d)) * sw
 
-    q = gauss_newton(res, np.zeros(k), x)
-    cov_q = implicit_covariance(res, q, x, cov_x, _steps(x, cov_x))
+    q = gauss_newton(lambda qq, _: res_blocks(qq, shared, blocks).reshape(-1), np.zeros(k), None)
+    cov_q = implicit_covariance_blocks(res_blocks, q, shared, cov_shared, blocks, var_blocks)
     C_d_b = exp_so3(q[:3]) @ C0
-    r = res(q, x)
+    r = res_blocks(q, shared, blocks).reshape(-1)
     diag = {"rate_runs": n, "chi2": float(r @ r), "dof": int(3 * n - k)}
     try:
         theta4, tilt, cov_tt = solve_attitude(seg, accel, gravity, angle_sigma_rad)
