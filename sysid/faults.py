@@ -197,7 +197,7 @@ def counters_to_increments(counts: ArrayLike, bits: int,
     known = np.isfinite(allc)
     if np.any(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53))):
         i, j = np.argwhere(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53)))[0]
-        raise SessionError(f"counters: reading {allc[i, j]!r} (row {i - 1}, column {j}) is "
+        raise SessionError(f"counters: reading {float(allc[i, j])!r} (row {i - 1}, column {j}) is "
                            "not an integer count")
     raw = np.diff(allc, axis=0)
     mod, half = 2.0**bits, 2.0 ** (bits - 1)
@@ -480,6 +480,10 @@ class StreamGuard:
         name = MODE_NAMES[mode]
         if seg_id in self._closed:
             return f"segment id {seg_id} seen again after other samples", c
+        step = (self._steps[seg_id] if self._steps is not None and 0 <= seg_id < len(self._steps)
+                else None)
+        if step is not None and step.get("mode") in MODE_NAMES and step["mode"] != name:
+            return f"labelled {name}, but step {seg_id} of the plan is {step['mode']}", c
         dt = np.diff(c.t_s, prepend=c.t_s[0] - self.dt if prev_t is None else prev_t)
         w = dt / self.dt  # sample lengths in nominal intervals
         span = float(dt.sum())
@@ -498,23 +502,24 @@ class StreamGuard:
             pulses = _impute(pulses, bad, w)
             c = Chunk(**{**vars(c), "acc": pulses[:, :3], "gyro": pulses[:, 3:]})
             self._report.rejected[seg_id] = int(rows.sum())
-        head = self._unsettled_head(c, pulses, w)
-        if head:
+        head, settled = self._unsettled_head(c, pulses, w)
+        if head or not settled:
             t_head = float(dt[:head].sum())
             if mode == RATE:
                 self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id,
-                                       None, head, f"transient over the first {t_head:.3g} s"))
+                                       None, max(head, 1), f"transient over the first "
+                                       f"{t_head:.3g} s"))
                 return (f"rate run not settled: transient over its first {t_head:.3g} s (the "
                         "head cannot be trimmed without breaking whole revolutions)"), c
-            if head > n // 2:
-                return f"dwell not settled: transient over more than half ({t_head:.3g} s)", c
+            if head > n // 2 or not settled:
+                return ("dwell not settled: transient over more than half of it" if settled
+                        else f"dwell not settled: still drifting after {t_head:.3g} s trimmed"), c
             self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id, None,
                                    head, f"transient over the first {t_head:.3g} s: trimmed"))
             self._report.trimmed[seg_id] = head
             c = concat_chunks([_as_move(c[:head]), c[head:]])
             dt, w = dt[head:], w[head:]
-        why = self._check_length(seg_id, mode, name, c[c.mode != MOVE], dt)
-        return why, c
+        return self._check_length(step, mode, c[c.mode != MOVE], dt), c
 
     def _reject(self, seg_id: int, c: Chunk, index: np.ndarray, pulses: Array,
                 w: Array) -> np.ndarray:
@@ -569,35 +574,31 @@ class StreamGuard:
                                            AXES[j], m, what(j, a, m)))
         return nonfinite | stated | flat | spike
 
-    def _unsettled_head(self, c: Chunk, pulses: Array, w: Array) -> int:
-        """Samples to trim from the head: 0 when the segment starts settled (``settle_z``).
-        Above ``settle_sigma`` the head is trimmed where |D_h| peaks and the test repeated on
-        the rest (up to three times), so that a long transient goes in full."""
+    def _unsettled_head(self, c: Chunk, pulses: Array, w: Array) -> tuple[int, bool]:
+        """(samples to trim from the head, settled after the trim) by ``settle_z``. Above
+        ``settle_sigma`` the head is trimmed where |D_h| peaks and the test repeated on the
+        rest, so that a long transient goes in full; still unsettled after three trims (or a
+        rate run after one), the segment has not settled."""
         n = len(pulses)
         if int(c.mode[0]) == RATE:
             phi = np.deg2rad(c.outer_deg) - 0.5 * np.deg2rad(c.outer_rate_dps) * w * self.dt
             X = np.column_stack([np.ones(n), np.cos(phi), np.sin(phi)]) * w[:, None]
         else:
             X = w[:, None]
-        start = 0
-        for _ in range(3):
+        start, tries = 0, 1 if int(c.mode[0]) == RATE else 4
+        for _ in range(tries):
             if n - start < 8 * _SPAN:
-                break
+                return start, True
             z = settle_z(X[start:], pulses[start:], w[start:], self._white_var)
             if z.max() <= self.options["settle_sigma"]:
-                break
+                return start, True
             start += int(np.argmax(z)) + 1
-            if int(c.mode[0]) == RATE:
-                break  # refused anyway: the length of the head does not matter
-        return start
+        return start, False
 
-    def _check_length(self, seg_id: int, mode: int, name: str, c: Chunk,
+    def _check_length(self, step: dict[str, Any] | None, mode: int, c: Chunk,
                       dt: Array) -> str | None:
-        """A segment cut short, or at odds with the plan: the reason, or None."""
-        step = (self._steps[seg_id] if self._steps is not None and 0 <= seg_id < len(self._steps)
-                else None)
-        if step is not None and step.get("mode") in MODE_NAMES and step["mode"] != name:
-            return f"labelled {name}, but step {seg_id} of the plan is {step['mode']}"
+        """A segment cut short (by its outer angle, or by the plan's ``step``): the reason,
+        or None."""
         duration = float(dt.sum())
         if mode == RATE:
             rate = float(np.median(c.outer_rate_dps))
@@ -627,18 +628,21 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
 
     D_h, the cumulative sum over the first h samples of the residuals from the fit of the
     whole segment, is a bridge from 0 to 0 when the segment is settled. Its variance is
-    propagated through the fit from the white noise (estimated from span sums of the second
-    half's residuals, floored at ``white_var``) and from the quantisation (three carried
+    propagated through the fit from the white noise (estimated from differences of span sums
+    of the second half's residuals, floored at ``white_var``) and from the quantisation (three carried
     fractions, 1/12 count^2 each). Returns max over axes of |D_h| / sigma(D_h), sigma floored
     at its value for h = m / 8.
     """
     m = len(pulses)
-    Gi = np.linalg.inv(X.T @ X)
+    Gi = np.linalg.pinv(X.T @ X)  # pinv: a rate run whose outer angle never moves
     r = pulses - X @ (Gi @ (X.T @ pulses))
     half = m // 2
     k = (m - half) // _SPAN
     sums = r[m - k * _SPAN:].reshape(k, _SPAN, -1).sum(axis=1)
-    white = np.maximum((np.mean(sums**2, axis=0) - QUANT_VAR) / _SPAN, white_var)
+    # differences of adjacent span sums ignore a slow drift; their quantisation error is
+    # f2 - 2 f1 + f0 (variance 6/12), their white part 2 _SPAN s^2
+    d2 = np.mean(np.diff(sums, axis=0) ** 2, axis=0)
+    white = np.maximum((d2 - 0.5) / (2 * _SPAN), white_var)
     S = np.cumsum(X[:half], axis=0)  # regressor sums of the first h samples
     SG = S @ Gi
     leak = np.cumsum(w[:half]) - np.einsum("hk,hk->h", SG, S)
@@ -700,30 +704,41 @@ def _axis_parameters(sensor: str, axis: int) -> tuple[str, ...]:
 def check_segments(segments: list[SegmentStats], meta: SessionMeta,
                    min_spread: float = 0.01) -> list[Problem]:
     """Dead or stuck channels, before a fit: an accelerometer axis whose mean output hardly
-    changes over the static dwells, or a gyro axis over the rate runs (spread below
-    ``min_spread`` of g, or of the largest commanded rate). A well spread plan moves every
-    axis by about its full input (1 g, the table's rate)."""
+    changes over the static dwells (spread below ``min_spread`` g), or a gyro axis over the
+    rate runs (below ``min_spread`` of the table's rate), although the commanded attitudes
+    turn that axis through at least half its full input. (When they do not, the plan is at
+    fault, and the estimator's observability check says which parameters it leaves out.)"""
+    from .turntable import ideal_outer_axis_k, ideal_up_k
+
+    def angles(segs: list[SegmentStats]) -> tuple[Array, Array, Array]:
+        return tuple(np.deg2rad([getattr(s, k) for s in segs])
+                     for k in ("middle_deg", "inner_deg", "outer_deg"))
+
     out: list[Problem] = []
     static = [s for s in segments if s.mode == STATIC and s.duration_s > 0]
     rate = [s for s in segments if s.mode == RATE and s.duration_s > 0]
     checks = []
     if len(static) >= 2:
+        a, b, g = angles(static)
         checks.append(("accel", static, np.array([s.acc_mean_mps2(meta) for s in static]),
-                       meta.gravity_mps2, "g", 1.0 / meta.gravity_mps2, "static dwells"))
+                       meta.gravity_mps2 * ideal_up_k(a, b, g), meta.gravity_mps2,
+                       1.0 / meta.gravity_mps2, "g", "static dwells"))
     if len(rate) >= 2:
-        w = max(abs(s.rate_dps) for s in rate) * DEG_PER_S
+        a, b, _ = angles(rate)
+        w = np.deg2rad([abs(s.rate_dps) for s in rate])
         checks.append(("gyro", rate, np.array([s.gyro_mean_radps(meta) for s in rate]),
-                       w, "deg/s", 1.0 / DEG_PER_S, "rate runs"))
-    for sensor, segs, means, scale, unit, k, what in checks:
+                       w[:, None] * ideal_outer_axis_k(a, b), float(w.max()),
+                       1.0 / DEG_PER_S, "deg/s", "rate runs"))
+    for sensor, segs, means, commanded, full, k, unit, what in checks:
         spread = means.max(axis=0) - means.min(axis=0)
-        for i in np.flatnonzero(spread < min_spread * scale):
-            zero = bool(np.all(means[:, i] == 0.0))
-            seen = ("reads zero" if zero else
-                    f"hardly changes (spread {spread[i] * k:.3g} {unit}, expected about "
-                    f"{scale * k:.3g})")
+        expected = commanded.max(axis=0) - commanded.min(axis=0)
+        for i in np.flatnonzero((spread < min_spread * full) & (expected > 0.5 * full)):
+            seen = ("reads zero" if np.all(means[:, i] == 0.0) else
+                    f"hardly changes (spread {spread[i] * k:.3g} {unit})")
             out.append(Problem("refuse", _axis_parameters(sensor, i),
-                               f"{sensor} {'xyz'[i]} {seen} over the {len(segs)} {what}: a "
-                               "dead or stuck channel, or a plan that never turns this axis"))
+                               f"{sensor} {'xyz'[i]} {seen} over the {len(segs)} {what}, "
+                               f"which turn it through {expected[i] * k:.3g} {unit}: a dead "
+                               "or stuck channel"))
     return out
 
 

@@ -1,0 +1,526 @@
+"""Faults injected into a simulated paper2018 stream: each is detected and reported (count and
+where), and the estimate stays within 3 sigma of the clean run's, or the segment or the run is
+refused with the reason. Degenerate plans and data are refused with the parameters concerned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sysid.calibration import PARAMETER_NAMES, Calibration
+from sysid.estimators import make_estimator
+from sysid.estimators.triad import CalibrationError
+from sysid.faults import (
+    ACCEL_RANGE_KEY,
+    COUNTER_BITS_KEY,
+    CounterDecoder,
+    FaultReport,
+    StreamGuard,
+    check_calibration,
+    check_segments,
+    counters_to_increments,
+    enforce,
+)
+from sysid.models import PulseScale
+from sysid.pipeline import calibrate_stream, run_estimator
+from sysid.plans import Plan, Step, load_plan
+from sysid.segments import segment_stats
+from sysid.simulate import paper2018_simulator
+from sysid.stream import MOVE, Chunk, SessionError, concat_chunks, rechunk
+
+SEED = 3
+CHUNK = 4096
+METHODS = ("norm-exact", "ekf", "graph", "graph-incremental")
+
+
+@pytest.fixture(scope="module")
+def clean():
+    """(meta, whole stream as one Chunk, {method: clean RunResult})."""
+    sim = paper2018_simulator(np.random.default_rng(SEED))
+    whole = sim.run()
+    runs = {m: calibrate_stream(m, sim.meta, rechunk([whole], CHUNK)) for m in METHODS}
+    return sim.meta, whole, runs
+
+
+def _rows(c: Chunk, segment: int) -> np.ndarray:
+    return np.flatnonzero((c.segment == segment) & (c.mode != MOVE))
+
+
+def _copy(c: Chunk) -> Chunk:
+    return Chunk(**{k: np.array(v, copy=True) for k, v in vars(c).items()})
+
+
+def _run(meta, stream: Chunk | list[Chunk], method: str = "norm-exact", **kw):
+    chunks = rechunk([stream], CHUNK) if isinstance(stream, Chunk) else stream
+    return run_estimator(make_estimator(method, meta), chunks, **kw)
+
+
+def _z(result, clean_result) -> dict[str, float]:
+    """(estimate - clean estimate) / clean sigma, for every parameter with a sigma."""
+    v, v0, s0 = (result.calibration.values(), clean_result.calibration.values(),
+                 clean_result.calibration.sigmas())
+    return {n: (v[n] - v0[n]) / s0[n] for n in PARAMETER_NAMES
+            if math.isfinite(s0[n]) and s0[n] > 0}
+
+
+def assert_within_3_sigma(result, clean_result) -> None:
+    z = _z(result, clean_result)
+    worst = max(z, key=lambda n: abs(z[n]))
+    assert abs(z[worst]) < 3.0, (worst, z[worst])
+
+
+def assert_off(meta, stream, clean_result) -> None:
+    """Without the guard the same fault moves the estimate by more than 3 sigma (so the test
+    above it shows the guard at work), or the solver gives up."""
+    try:
+        res = _run(meta, stream, guard=False, final=False)
+    except CalibrationError:
+        return
+    z = _z(res, clean_result)
+    assert max(abs(x) for x in z.values()) > 3.0
+
+
+def _quantised(extra: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Whole-count increments of a fractional series, the fraction carried (a real counter)."""
+    cum = np.floor(rng.uniform(size=extra.shape[1]) + np.cumsum(extra, axis=0))
+    return np.diff(cum, axis=0, prepend=np.zeros((1, extra.shape[1])))
+
+
+# ---------------------------------------------------------------------------------- clean
+
+
+def test_clean_stream_passes_untouched(clean):
+    meta, whole, runs = clean
+    guard = StreamGuard(meta)
+    out = concat_chunks(list(guard.filter(rechunk([whole], 997))))
+    assert not guard.report(), guard.report().format()
+    for name in vars(whole):
+        np.testing.assert_array_equal(getattr(out, name), getattr(whole, name))
+    assert runs["norm-exact"].faults is not None and not runs["norm-exact"].faults
+    unguarded = _run(meta, whole, guard=False)
+    assert unguarded.calibration.values() == runs["norm-exact"].calibration.values()
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+@pytest.mark.parametrize("config", [{"quantise": False}, {"lever_arm_k_m": (0.1, -0.05, 0.03)},
+                                    {"sample_rate_hz": 400.0}])
+def test_no_false_alarms_on_other_clean_sessions(seed, config):
+    sim = paper2018_simulator(np.random.default_rng(seed), **config)
+    guard = StreamGuard(sim.meta)
+    for _ in guard.filter(sim.chunks(8192)):
+        pass
+    assert not guard.report(), guard.report().format()
+
+
+# ---------------------------------------------------------------------------------- faults
+
+
+@pytest.mark.parametrize("segment", [2, 20])  # a dwell and a rate run
+def test_gap_with_the_increments_carried_is_kept_and_reported(clean, segment):
+    meta, whole, runs = clean
+    rows = _rows(whole, segment)
+    i = rows[len(rows) // 2]
+    c = _copy(whole)
+    c.acc[i + 3] += c.acc[i:i + 3].sum(axis=0)  # a counter read late: pulses over 4 intervals
+    c.gyro[i + 3] += c.gyro[i:i + 3].sum(axis=0)
+    keep = np.ones(len(c), bool)
+    keep[i:i + 3] = False
+    res = _run(meta, c[keep])
+    gaps = res.faults.of_kind("gap")
+    assert len(gaps) == 1 and not res.faults.refused
+    g = gaps[0]
+    assert (g.sample, g.t_s, g.segment, g.count) == (i, whole.t_s[i + 3], segment, 3)
+    assert res.faults.events["spike"] == 0
+    seg = next(s for s in res.segments if s.segment == segment)
+    assert seg.n == len(rows) - 3 and seg.duration_s == pytest.approx(len(rows) / 100.0)
+    z = _z(res, runs["norm-exact"])
+    assert max(abs(x) for x in z.values()) < 0.05  # the same sums over the same time
+
+
+def test_gap_with_the_increments_lost_is_caught_by_the_spike_test(clean):
+    meta, whole, runs = clean
+    rows = _rows(whole, 5)
+    i = rows[400]
+    keep = np.ones(len(whole), bool)
+    keep[i:i + 2] = False  # rows lost with their pulses: the next one covers 3 intervals
+    c = whole[keep]
+    res = _run(meta, c)
+    assert [(g.sample, g.count) for g in res.faults.of_kind("gap")] == [(i, 2)]
+    spikes = res.faults.of_kind("spike")
+    assert {f.sample for f in spikes} == {i} and {f.segment for f in spikes} == {5}
+    assert res.faults.rejected == {5: 1}
+    assert res.segments[5].rejected_samples == 1
+    assert_within_3_sigma(res, runs["norm-exact"])
+    assert_off(meta, c, runs["norm-exact"])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_duplicated_and_decreasing_chunks_are_dropped(clean, method):
+    meta, whole, runs = clean
+    chunks = list(rechunk([whole], 1000))
+    bad = chunks[:6] + [chunks[5]] + chunks[6:12] + [chunks[10][100:150]] + chunks[12:]
+    res = _run(meta, bad, method)
+    dup = res.faults.of_kind("duplicate")
+    assert [(f.sample, f.count) for f in dup] == [(6000, 1000), (13000, 50)]
+    assert dup[0].t_s == whole.t_s[5000] and dup[1].t_s == whole.t_s[10100]
+    assert res.calibration.values() == runs[method].calibration.values()
+
+
+def test_counter_wrap_around_is_decoded_exactly(clean):
+    meta, whole, runs = clean
+    bits = 16
+    inc = np.hstack([whole.acc, whole.gyro])
+    counts = np.mod(np.cumsum(inc, axis=0), 2**bits)  # unsigned 16-bit counters
+    expected = int(np.sum(np.diff(counts, axis=0) != inc[1:]))  # crossings of 0 / 2^16
+    assert expected > 500
+    c = Chunk(**{**vars(whole), "acc": counts[:, :3], "gyro": counts[:, 3:]})
+    cmeta = dataclasses.replace(meta, extra={**meta.extra, COUNTER_BITS_KEY: bits})
+    res = _run(cmeta, c)
+    assert res.faults.events["counter_wrap"] == expected
+    first = res.faults.of_kind("counter_wrap")[0]
+    j = ["acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z"].index(first.axis)
+    i = first.sample
+    assert counts[i, j] - counts[i - 1, j] != inc[i, j]
+    assert "reference reading" in res.faults.notes[0]
+    assert res.calibration.values() == runs["norm-exact"].calibration.values()
+
+
+def test_counters_to_increments():
+    inc = np.array([[5, -3], [100, 7], [-120, 0], [90, 1]], float)
+    signed = np.cumsum(inc, axis=0) + np.array([100, -100])
+    wrapped = np.mod(signed + 128, 256) - 128  # 8-bit signed counters
+    np.testing.assert_array_equal(wrapped[:, 0], [105, -51, 85, -81])
+    got, wraps = counters_to_increments(wrapped, 8, previous=[100, -100])
+    np.testing.assert_array_equal(got, inc)
+    np.testing.assert_array_equal(wraps, [[False, False], [True, False], [True, False],
+                                          [True, False]])
+    # an increment of half the range or more cannot be told from one the other way round
+    far, _ = counters_to_increments([[0.0], [200.0]], 8)
+    assert far[1, 0] == -56
+    first, _ = counters_to_increments(wrapped, 8)
+    assert np.isnan(first[0]).all()
+    dec = CounterDecoder(8, previous=[100, -100])
+    parts = [dec.decode(wrapped[:1])[0], dec.decode(wrapped[1:])[0]]
+    np.testing.assert_array_equal(np.vstack(parts), got)
+    with pytest.raises(SessionError, match=r"reading 1.5 \(row 0, column 0\) is not an integer"):
+        counters_to_increments([[1.5, 0.0]], 8)
+    with pytest.raises(ValueError, match="counter bits must be an integer in"):
+        counters_to_increments([[1.0]], 64)
+
+
+@pytest.mark.parametrize("stated", [True, False])
+def test_saturated_samples_are_dropped(clean, stated):
+    meta, whole, runs = clean
+    rows = _rows(whole, 5)
+    limit = 216.0  # 2 g at 10800 pulses/s/g and 100 Hz
+    c = _copy(whole)
+    shock = rows[300:330]
+    c.acc[shock, 0] = limit  # a shock clipped at the range for 0.3 s
+    c.acc[rows[700:703], 0] = -limit
+    m = dataclasses.replace(meta, extra={**meta.extra, ACCEL_RANGE_KEY: 2.0}) if stated else meta
+    res = _run(m, c)
+    sat = res.faults.of_kind("saturated")
+    assert [(f.sample, f.count, f.axis, f.segment) for f in sat] == [
+        (rows[300], 30, "acc_x", 5), (rows[700], 3, "acc_x", 5)]
+    assert ("stated range" if stated else "repeated extreme value") in sat[0].detail
+    assert res.faults.events["spike"] == 0 and res.faults.rejected == {5: 33}
+    assert_within_3_sigma(res, runs["norm-exact"])
+    assert_off(meta, c, runs["norm-exact"])
+
+
+def test_a_dwell_saturated_throughout_is_refused(clean):
+    meta, whole, runs = clean
+    rows = _rows(whole, 7)
+    c = _copy(whole)
+    limit = 150.0
+    c.acc[rows, 1] = np.minimum(c.acc[rows, 1], limit)
+    c.acc[rows, 1] = limit
+    m = dataclasses.replace(meta, extra={**meta.extra,
+                                         ACCEL_RANGE_KEY: limit / (10400.0 * 0.01)})
+    res = _run(m, c)
+    assert list(res.faults.refused) == [7]
+    assert res.faults.refused[7].startswith(f"{len(rows)} of {len(rows)} samples rejected "
+                                            "(saturated")
+    assert all(s.segment != 7 for s in res.segments)
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_spikes_are_dropped(clean, method):
+    meta, whole, runs = clean
+    rng = np.random.default_rng(7)
+    c = _copy(whole)
+    pulses = np.hstack([c.acc, c.gyro])
+    where = []
+    for seg in (1, 4, 9, 13, 17, 22, 26, 29):
+        rows = _rows(whole, seg)
+        for i in rng.choice(rows[20:-20], 2, replace=False):
+            j = int(rng.integers(6))
+            pulses[i, j] += rng.choice([-1, 1]) * rng.uniform(50, 3000)
+            where.append((int(i), j))
+    c = Chunk(**{**vars(c), "acc": pulses[:, :3], "gyro": pulses[:, 3:]})
+    res = _run(meta, c, method)
+    axes = ["acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z"]
+    found = sorted((f.sample, f.axis) for f in res.faults.of_kind("spike"))
+    assert found == sorted((i, axes[j]) for i, j in where)
+    assert res.faults.events["spike"] == 16 and not res.faults.refused
+    assert_within_3_sigma(res, runs[method])
+    if method == "norm-exact":
+        assert_off(meta, c, runs[method])
+
+
+def test_non_finite_pulses_are_rejected(clean):
+    meta, whole, runs = clean
+    rows = _rows(whole, 3)
+    c = _copy(whole)
+    c.acc[rows[10], 2] = np.nan
+    c.gyro[rows[20], 0] = np.inf
+    res = _run(meta, c)
+    bad = res.faults.of_kind("nonfinite")
+    assert [(f.sample, f.axis) for f in bad] == [(rows[10], "acc_z"), (rows[20], "gyro_x")]
+    assert res.faults.rejected == {3: 2}
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+def test_non_finite_times_are_dropped(clean):
+    meta, whole, runs = clean
+    c = _copy(whole)
+    c.t_s[100] = np.nan  # in the first move
+    res = _run(meta, c)
+    # the row is dropped: a gap of one sample before the next
+    assert [(f.kind, f.sample, f.segment) for f in res.faults.faults] == [
+        ("nonfinite", 100, -1), ("gap", 101, -1)]
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+def test_rate_run_cut_short_is_refused(clean):
+    meta, whole, runs = clean
+    rows = _rows(whole, 20)
+    keep = np.ones(len(whole), bool)
+    keep[rows[int(0.7 * len(rows)):]] = False  # the rig stopped after 0.7 revolutions
+    c = whole[keep]
+    res = _run(meta, c)
+    assert list(res.faults.refused) == [20]
+    assert res.faults.refused[20] == ("rate run cut short: its commanded outer angle covers "
+                                      "0.7 revolutions, not a whole number")
+    refusal = res.faults.of_kind("refused")[0]
+    assert (refusal.sample, refusal.segment, refusal.count) == (rows[0], 20, int(0.7 * len(rows)))
+    assert all(s.segment != 20 for s in res.segments)
+    # the norm hardly feels the missing 0.3 revolution (the horizontal Earth rate left in
+    # the mean is perpendicular to the axis), the rate-run directions do: refused anyway
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+def test_dwell_cut_short_is_refused_when_the_plan_is_known(clean):
+    meta, whole, runs = clean
+    rows = _rows(whole, 3)
+    keep = np.ones(len(whole), bool)
+    keep[rows[300:]] = False
+    c = whole[keep]
+    res = _run(meta, c)
+    assert res.faults.refused == {3: "dwell cut short: 3 s of the plan's 10 s"}
+    assert_within_3_sigma(res, runs["norm-exact"])
+    # without the plan a short dwell is just a short dwell: kept
+    res = _run(dataclasses.replace(meta, plan=None), c)
+    assert not res.faults.refused and res.segments[3].n == 300
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+def test_segment_seen_twice_and_mode_against_the_plan_are_refused(clean):
+    meta, whole, runs = clean
+    c = _copy(whole)
+    c.segment[_rows(whole, 9)] = 2  # a second "segment 2", after segments 3..8
+    rows = _rows(whole, 4)
+    c.mode[rows] = 1  # a dwell labelled as a rate run
+    res = _run(meta, c, final=False)
+    assert res.faults.refused[2] == "segment id 2 seen again after other samples"
+    assert res.faults.refused[4] == "labelled rate, but step 4 of the plan is static"
+
+
+def _settling(n: int, amplitude, tau_s: float, rng) -> np.ndarray:
+    t = (np.arange(n) + 0.5) / 100.0
+    return _quantised(np.outer(np.exp(-t / tau_s), amplitude), rng)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_unsettled_dwell_head_is_trimmed(clean, method):
+    meta, whole, runs = clean
+    rows = _rows(whole, 4)
+    c = _copy(whole)
+    c.acc[rows] += _settling(len(rows), [1.0, -0.6, 0.3], 0.4, np.random.default_rng(1))
+    res = _run(meta, c, method)
+    (f,) = res.faults.of_kind("unsettled")
+    assert (f.sample, f.segment) == (rows[0], 4) and not res.faults.refused
+    assert 100 <= res.faults.trimmed[4] <= 500  # the transient: 4 tau = 1.6 s
+    seg = next(s for s in res.segments if s.segment == 4)
+    assert seg.n == len(rows) - res.faults.trimmed[4]
+    assert_within_3_sigma(res, runs[method])
+    if method == "norm-exact":
+        assert_off(meta, c, runs[method])
+
+
+def test_dwell_never_settled_and_unsettled_rate_run_are_refused(clean):
+    meta, whole, runs = clean
+    rng = np.random.default_rng(2)
+    c = _copy(whole)
+    rows = _rows(whole, 6)
+    c.acc[rows] += _settling(len(rows), [0.5, 0.5, 0.5], 8.0, rng)
+    rows = _rows(whole, 21)
+    c.gyro[rows] += _settling(len(rows), [0.0, 3.0, 0.0], 1.0, rng)
+    res = _run(meta, c)
+    assert res.faults.refused[6].startswith("dwell not settled: transient over more than half")
+    assert res.faults.refused[21].startswith("rate run not settled: transient over its first")
+    assert sorted(res.faults.refused) == [6, 21]
+    assert_within_3_sigma(res, runs["norm-exact"])
+
+
+def test_report_formats_and_round_trips(clean):
+    meta, whole, _ = clean
+    c = _copy(whole)
+    c.acc[_rows(whole, 1)[50], 0] += 1000
+    guard = StreamGuard(meta, max_records=1)
+    for _ in guard.filter(rechunk([c], CHUNK)):
+        pass
+    rep = guard.report()
+    text = rep.format()
+    assert text.splitlines()[0] == "stream guard: 1 spike"
+    assert "spike: sample" in text and "segment 1, acc_x): +1000 counts from the median" in text
+    back = FaultReport.from_dict(rep.to_dict())
+    assert back == rep
+
+
+def test_guard_checkpoint_mid_segment_resumes_identically(clean):
+    import json
+
+    meta, whole, _ = clean
+    c = _copy(whole)
+    c.acc[_rows(whole, 2)[30], 1] -= 500
+    chunks = list(rechunk([c], 1500))
+    a = StreamGuard(meta)
+    full = [x for ch in chunks for x in a.push(ch)] + a.close()
+    b = StreamGuard(meta)
+    first = [x for ch in chunks[:3] for x in b.push(ch)]  # sample 4500: inside segment 2
+    assert b.get_state()["buffer_id"] == 2
+    b = StreamGuard.from_state(meta, json.loads(json.dumps(b.get_state())))
+    rest = [x for ch in chunks[3:] for x in b.push(ch)] + b.close()
+    x, y = concat_chunks(full), concat_chunks(first + rest)
+    for name in vars(x):
+        np.testing.assert_array_equal(getattr(x, name), getattr(y, name))
+    assert b.report() == a.report()
+
+
+# ---------------------------------------------------------------------------------- degenerate
+
+
+def _plan(statics: list[Step], rates: list[Step], name: str) -> Plan:
+    return Plan(name, tuple(statics + rates))
+
+
+def _simulate(plan: Plan, seed: int = 5, **config):
+    sim = paper2018_simulator(np.random.default_rng(seed), plan=plan, **config)
+    return sim.meta, list(sim.chunks(CHUNK))
+
+
+PAPER = load_plan("paper2018")
+
+
+def test_too_few_positions_is_refused():
+    meta, chunks = _simulate(_plan(PAPER.static_steps[:8], PAPER.rate_steps, "eight"))
+    with pytest.raises(CalibrationError, match="accelerometer: norm-exact: need at least 9 "
+                                               "usable positions, got 8"):
+        calibrate_stream("norm-exact", meta, chunks)
+
+
+def test_coplanar_positions_are_refused_with_the_parameters():
+    ring = [Step("static", alpha_deg=a, beta_deg=0.0) for a in range(0, 360, 30)]
+    meta, chunks = _simulate(_plan(ring, PAPER.rate_steps, "ring"))
+    with pytest.raises(CalibrationError, match=r"accelerometer: norm-exact: rank-deficient "
+                                               r"plan .*not observable: .*dKx") as e:
+        calibrate_stream("norm-exact", meta, chunks)
+    assert "one plane" in str(e.value)
+
+
+def test_no_rate_runs_is_refused():
+    meta, chunks = _simulate(_plan(PAPER.static_steps, [], "static-only"))
+    with pytest.raises(CalibrationError, match="gyro: the session has no rate runs"):
+        calibrate_stream("norm-exact", meta, chunks)
+
+
+@pytest.mark.parametrize("method", ["norm-exact", "ekf"])
+def test_gyro_that_reads_zero_is_refused(clean, method):
+    meta, whole, _ = clean
+    c = _copy(whole)
+    c.gyro[:, 1] = 0.0
+    with pytest.raises(CalibrationError, match=r"implausible: gyro.dKy, gyro.yx, gyro.by: "
+                                               r"gyro y reads zero over the 14 rate runs, which "
+                                               r"turn it through [\d.]+ deg/s: a dead or stuck"):
+        _run(meta, c, method)
+
+
+@pytest.mark.parametrize("sensor", ["accel", "gyro"])
+def test_scale_factor_off_by_10x_in_the_sidecar_is_refused(clean, sensor):
+    meta, whole, _ = clean
+    s = meta.scale
+    scale = (PulseScale(np.asarray(s.accel_pps_per_g) * 10, s.gyro_pulses_per_arcsec)
+             if sensor == "accel" else
+             PulseScale(s.accel_pps_per_g, np.asarray(s.gyro_pulses_per_arcsec) * 10))
+    key = "accel_scale_pps_per_g" if sensor == "accel" else "gyro_scale_pulses_per_arcsec"
+    with pytest.raises(CalibrationError, match=rf"implausible: {sensor}.dKx, {sensor}.dKy, "
+                                               rf"{sensor}.dKz: scale-factor error "
+                                               rf"(-0.[89]\d*(, )?){{3}} beyond \+-0.2: "
+                                               rf"is the sidecar's {key}"):
+        _run(dataclasses.replace(meta, scale=scale), whole)
+
+
+def test_check_calibration_limits(clean):
+    meta, _, runs = clean
+    cal = runs["norm-exact"].calibration
+    assert check_calibration(cal, meta, max_rate_dps=10.0) == []
+    doc = cal.to_document()
+    doc["accel"]["bias_g"][1] = 1.5
+    doc["gyro"]["bias_deg_per_h"][2] = -40000.0  # -11 deg/s
+    doc["gyro"]["misalignment_rad"]["zx"] = 0.3
+    bad = Calibration.from_document(doc)
+    object.__setattr__(bad.accel, "scale_factor_error", np.array([np.nan, 0.008, 0.006]))
+    problems = check_calibration(bad, meta, max_rate_dps=10.0)
+    text = [str(p) for p in problems]
+    assert text == ["accel.dKx: not finite",
+                    "gyro.zx: misalignment +0.3 rad beyond +-0.1 rad",
+                    "accel.by: bias +1.5 g beyond the sensor's range 1 g",
+                    "gyro.bz: bias -11.1 deg/s beyond the sensor's range 10 deg/s"]
+    with pytest.raises(CalibrationError, match="implausible: accel.dKx: not finite; gyro.zx"):
+        enforce(problems)
+    # a stated range replaces the defaults
+    wide = dataclasses.replace(meta, extra={**meta.extra, ACCEL_RANGE_KEY: 2.0,
+                                            "gyro_range_dps": 400.0})
+    assert [p.parameters for p in check_calibration(bad, wide)] == [("accel.dKx",),
+                                                                     ("gyro.zx",)]
+
+
+def test_stuck_accelerometer_axis_is_refused(clean):
+    meta, whole, _ = clean
+    segs = segment_stats(rechunk([whole], CHUNK), meta.sample_rate_hz)
+    for s in segs:
+        s.acc_sum = s.acc_sum.copy()
+        s.acc_sum[2] = 1234.0 * s.n / 1000  # constant output
+    (p,) = check_segments(segs, meta)
+    assert p.parameters == ("accel.dKz", "accel.zx", "accel.zy", "accel.bz")
+    assert p.reason.startswith("accel z hardly changes (spread")
+    assert p.reason.endswith("over the 16 static dwells, which turn it through 1.85 g: a dead "
+                             "or stuck channel")
+
+
+def test_refusal_message_names_the_refused_segments(clean):
+    meta, whole, _ = clean
+    keep = np.ones(len(whole), bool)
+    for seg in range(16, 22):  # six rate runs cut short: 8 remain, too few for the gyro
+        rows = _rows(whole, seg)
+        keep[rows[len(rows) // 2:]] = False
+    with pytest.raises(CalibrationError, match=r"gyro: norm-exact: need at least 9 usable "
+                                               r"positions, got 8 \(the stream guard refused "
+                                               r"segment\(s\) 16: rate run cut short"):
+        _run(meta, whole[keep])
