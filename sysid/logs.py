@@ -17,10 +17,14 @@ Static intervals
     test: the variance about the moving mean over ``window_s``, in units of the noise of the
     initial rest period (the first ``rest_s`` seconds), must stay below ``threshold`` times its
     value at rest, for the accelerometer and the gyro; and the gyro's moving mean must stay
-    near the rest mean (rejects constant-rate rotations, which pass a variance test).
-    ``margin_s`` is trimmed from both ends and intervals shorter than ``min_duration_s`` are
-    dropped. The first interval is the rest. Spikes inside an interval are also left out of
-    its mean (``interval_means``).
+    near the rest mean, within a few rest sigmas or 1 % of the log's peak rate (rejects
+    constant-rate rotations, which pass a variance test). ``margin_s`` is trimmed from both
+    ends and intervals shorter than ``min_duration_s`` are dropped. The first interval is the
+    rest. Spikes inside an interval are also left out of its mean (``interval_means``).
+    Limitation: outputs so coarsely quantised that the counter step dominates the noise (a
+    pulse counter read every few pulses) make the rest-relative variance test unreliable, as
+    their quantisation variance depends on each pose's fractional count rate; average such a
+    log to a lower rate first.
 
 Raw-count model (what a ``counts=True`` calibration document states)
     ``c = D (I + L) C u + b_c``: u the input (specific force in m/s^2 in the body frame b, or
@@ -307,6 +311,8 @@ def despike(x: Array, half: int, rest: np.ndarray, k: float = 6.0) -> tuple[Arra
     med = np.column_stack([median_filter(c, size=2 * half + 1, mode="nearest") for c in x.T])
     dev = np.abs(x - med)
     sigma = np.median(dev[rest], axis=0) / 0.6745
+    # a coarse counter (mostly one value at rest) has no median deviation: use the RMS
+    sigma = np.where(sigma > 0, sigma, np.sqrt(np.mean(dev[rest] ** 2, axis=0)))
     if np.any(sigma <= 0):
         raise CalibrationError("the initial rest period shows no noise on some axis (a constant "
                                "or clipped signal?)")
@@ -977,14 +983,20 @@ class LogCalibration:
         a = self.accel.stats
         lines.append(f"accel: {a['positions']} positions, norm residual RMS "
                      f"{a['norm_residual_rms_mg']:.3f} mg (max {a['norm_residual_max_mg']:.3f} mg),"
-                     f" chi2/dof {a['chi2']:.1f}/{a['dof']}, gravity {a['gravity_mps2']:.5f} m/s^2")
+                     f" chi2/dof {a['chi2']:.1f}/{a['dof']}{_scaled(a)}, gravity "
+                     f"{a['gravity_mps2']:.5f} m/s^2")
         if self.gyro is not None:
             gs = self.gyro.stats
             lines.append(f"gyro: {gs['motions']} motions, gravity-direction residual RMS "
                          f"{gs['direction_residual_rms_deg']:.3f} deg (max "
                          f"{gs['direction_residual_max_deg']:.3f} deg), chi2/dof "
-                         f"{gs['chi2']:.1f}/{gs['dof']}")
+                         f"{gs['chi2']:.1f}/{gs['dof']}{_scaled(gs)}")
         return "\n".join(lines)
+
+
+def _scaled(stats: dict[str, Any]) -> str:
+    f = stats["covariance_scaled_by"]
+    return f" (sigmas scaled by sqrt(chi2/dof) = {math.sqrt(f):.2f})" if f > 1 else ""
 
 
 def _calibration(accel: SensorResult, gyro: SensorResult | None, counts: bool,
