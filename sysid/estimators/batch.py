@@ -86,7 +86,9 @@ def _fit_triads(seg: SegmentArrays, meta: SessionMeta, method: str) -> tuple[Tri
     return fa, fg
 
 
-def _choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
+def choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
+    """The unification variant for ``method``: the requested one, or for ``auto`` the paper's
+    eqs 25-27 for norm-linear and the angle-free variant whenever the rate runs allow it."""
     if requested not in UNIFICATIONS:
         raise ValueError(f"unification must be one of {UNIFICATIONS}, got {requested!r}")
     if requested != "auto":
@@ -96,8 +98,10 @@ def _choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
     return "angle-free" if unify.angle_free_axes_ok(seg) else "table2-exact"
 
 
-def _unify(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
-           gyro: TriadFit) -> unify.Unification:
+def unify_segments(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
+                   gyro: TriadFit) -> unify.Unification:
+    """Run one unification variant with the session's gravity, latitude and stated turntable
+    angular-position scatter."""
     sigma = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
     return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, sigma)
 
@@ -150,7 +154,7 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         if not partial:
             raise
         unobservable["sensors"] = str(exc)
-        return _nan_calibration(method, meta, diag, unobservable)
+        return nan_calibration(method, meta, diag, unobservable)
     diag["accel_fit"], diag["gyro_fit"] = chi2_check(fa), chi2_check(fg)
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
                       diagnostics=diag)
@@ -159,19 +163,21 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
     if not body:
         return cal
     try:
-        variant = _choose_unification(seg, method, unification)
-        u = _unify(seg, meta, variant, fa, fg)
+        variant = choose_unification(seg, method, unification)
+        u = unify_segments(seg, meta, variant, fa, fg)
     except CalibrationError as exc:
         if not partial:
             raise
         unobservable["body"] = str(exc)
         diag["unobservable"] = unobservable
         return cal
-    _set_body(cal, u, fg)
+    set_body(cal, u, fg)
     return cal
 
 
-def _set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
+def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
+    """Fill the body-frame values of ``cal`` (M_g = T_g C_d_b, mounting angles, tilt) and their
+    sigmas from a unification and the gyro triad fit."""
     cal.theta4, cal.lambda4, cal.outer_tilt_rad = u.theta4, u.lambda4, u.tilt
     cal.gyro_matrix = fg.model.T @ u.C_d_b
     sig_m = gyro_matrix_sigma(fg.covariance, fg.model, u.C_d_b, u.cov_C_d_b)
@@ -202,7 +208,8 @@ def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
     return (np.sqrt(var_counts2) / k / np.sqrt(dt)).tolist()
 
 
-def _nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
+def nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
+    """A calibration with every value NaN and the reasons in ``diagnostics['unobservable']``."""
     nan = TriadModel.__new__(TriadModel)
     for name in ("scale_factor_error", "misalignment", "bias"):
         object.__setattr__(nan, name, np.full(3, np.nan))

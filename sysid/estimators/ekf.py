@@ -72,9 +72,9 @@ Results
 
 Body frame
     The filter does not carry the unification angles: ``estimate(body=True)`` runs the batch
-    unification (``batch._unify``, variant chosen as ``batch._choose_unification`` does for
+    unification (``batch.unify_segments``, variant chosen as ``batch.choose_unification`` does for
     ``norm-exact``) on the completed, ungated segments with the filter's triads and fills the
-    body values as ``batch._set_body`` does; ``diagnostics["unification"]["source"]`` says so.
+    body values as ``batch.set_body`` does; ``diagnostics["unification"]["source"]`` says so.
 """
 
 from __future__ import annotations
@@ -97,11 +97,11 @@ from .base import SegmentStreamMixin
 from .batch import (
     NOISE_SOURCES,
     UNIFICATIONS,
-    _choose_unification,
-    _set_body,
-    _unify,
     chi2_check,
+    choose_unification,
     noise_for,
+    set_body,
+    unify_segments,
 )
 from .lsq import propagate
 from .triad import MIN_POSITIONS, CalibrationError, TriadFit
@@ -622,12 +622,12 @@ class EkfEstimator(SegmentStreamMixin):
         fa, fg = (TriadFit(TriadModel.from_vector(p), c, np.zeros(0), 0.0, 0)
                   for p, c in (triads["accel"], triads["gyro"]))
         try:
-            variant = _choose_unification(seg, "norm-exact", self.unification)
-            u = _unify(seg, self.meta, variant, fa, fg)
+            variant = choose_unification(seg, "norm-exact", self.unification)
+            u = unify_segments(seg, self.meta, variant, fa, fg)
         except CalibrationError as exc:
             unobservable["body"] = str(exc)
             return
-        _set_body(cal, u, fg)
+        set_body(cal, u, fg)
         cal.diagnostics["unification"]["source"] = "batch unification on the EKF triads"
 
     def _diagnostics(self, noise: NoiseEstimate | None, prov: dict[str, Any] | None,

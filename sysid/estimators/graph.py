@@ -75,9 +75,9 @@ from ..segments import NoiseEstimate, SegmentArrays, SegmentStats
 from ..stream import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from . import unify
 from .base import SegmentStreamMixin
-from .batch import _nan_calibration, _set_body, chi2_check, noise_for
+from .batch import chi2_check, nan_calibration, noise_for, set_body
 from .lsq import numeric_jacobian
-from .triad import MIN_POSITIONS, CalibrationError, TriadFit, _check_information, exact_initial
+from .triad import MIN_POSITIONS, CalibrationError, TriadFit, check_information, exact_initial
 
 SENSORS = ("accel", "gyro")
 KEYS = {"accel": gtsam.symbol("a", 0), "gyro": gtsam.symbol("g", 0)}
@@ -290,7 +290,7 @@ def _observability(sensor: str, x: Array, r0: Array, var: Array, p: Array) -> st
         return f"{LABEL[sensor]}: need at least {MIN_POSITIONS} {what}, got {len(x)}"
     info = information(p, x, var)
     try:
-        _check_information(info / np.max(np.diag(info)), LABEL[sensor])
+        check_information(info / np.max(np.diag(info)), LABEL[sensor])
     except CalibrationError as exc:
         return str(exc)
     return None
@@ -488,7 +488,7 @@ def _joint_unification(un: _Unifier, result: gtsam.Values, marginals: gtsam.Marg
 
 def _calibration(method: str, meta: SessionMeta, fits: dict[str, TriadFit],
                  why: dict[str, str], diag: dict[str, Any]) -> Calibration:
-    cal = _nan_calibration(method, meta, diag, why)
+    cal = nan_calibration(method, meta, diag, why)
     for sensor, fit in fits.items():
         setattr(cal, sensor, fit.model)
         cal.set_triad_sigma(sensor, fit.covariance)
@@ -582,7 +582,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
         try:
             u = _joint_unification(un, result, marginals, fits) if un is not None else \
                 _two_stage_unification(seg, meta, fits)
-            _set_body(cal, u, fits["gyro"])
+            set_body(cal, u, fits["gyro"])
         except CalibrationError as exc:
             why["body"] = str(exc)
     elif body:
@@ -877,7 +877,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         if body and len(fits) == 2:
             try:
                 seg = SegmentArrays.from_stats(self._segments, self.meta, nm)
-                _set_body(cal, _two_stage_unification(seg, self.meta, fits), fits["gyro"])
+                set_body(cal, _two_stage_unification(seg, self.meta, fits), fits["gyro"])
             except CalibrationError as exc:
                 why["body"] = str(exc)
         elif body:
@@ -890,7 +890,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             what = "static segments" if sensor == "accel" else "rate runs"
             return f"{LABEL[sensor]}: need at least {MIN_POSITIONS} {what}, got {n}"
         try:
-            _check_information(info_si / np.max(np.diag(info_si)), LABEL[sensor])
+            check_information(info_si / np.max(np.diag(info_si)), LABEL[sensor])
         except CalibrationError as exc:
             return str(exc)
         return None

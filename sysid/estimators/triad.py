@@ -49,10 +49,12 @@ def _check_positions(x: Array, what: str) -> None:
         raise CalibrationError(f"{what}: need at least {MIN_POSITIONS} usable positions, "
                                f"got {x.shape[0]}")
     u = x / np.linalg.norm(x, axis=1)[:, None]
-    _check_information(information(np.zeros(9), u, np.ones_like(u)), what)
+    check_information(information(np.zeros(9), u, np.ones_like(u)), what)
 
 
-def _check_information(info: Array, what: str) -> None:
+def check_information(info: Array, what: str) -> None:
+    """Refuse a (scaled) information matrix that leaves some parameter combination
+    unobservable, naming the parameters that dominate the weakest direction."""
     ev, vec = np.linalg.eigh(info)
     if ev[0] <= ev[-1] * 1e-12:
         weak = vec[:, 0]
