@@ -12,11 +12,14 @@ also as a multiple of real time at the session's sample rate:
   with a provisional estimate at every sample (``trace=True``);
 - the EKF's fast path, with the same per-sample estimates vectorised over the chunk, and with an
   estimate at every chunk end only (``state_vector()``);
-- the batch solver (``norm-exact``) from chunks in memory and from a session file.
+- the batch solvers (``norm-exact`` from chunks in memory and from a session file,
+  ``norm-linear``, ``traditional``) and the factor graph (batch and iSAM2).
 
-Then the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
+Then: where the time of a file -> norm-exact calibration goes (read, statistics, solve); the
+iSAM2 per-segment update cost at the start and at the end of a 10x stream; the rerun logging
+overhead; the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
 (``Plan.repeated``). Each section is a function ``(Bench) -> list[Row]`` listed in
-``SECTIONS``; add others (factor graph timings, logging overhead) the same way.
+``SECTIONS``.
 """
 
 from __future__ import annotations
@@ -26,18 +29,20 @@ import dataclasses
 import tempfile
 import time
 import tracemalloc
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from sysid.estimators import make_estimator
+from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.ekf import EkfEstimator
 from sysid.plans import Plan, load_plan
+from sysid.segments import segment_stats
 from sysid.session import iter_session, read_meta, write_session
 from sysid.simulate import paper2018_simulator
-from sysid.stream import Chunk, SessionMeta
+from sysid.stream import Chunk, SessionMeta, concat_chunks
 
 
 @dataclass
@@ -151,6 +156,15 @@ def throughput(b: Bench) -> list[Row]:
          "CSV read included"),
         ("EKF fast path, from the session file",
          lambda: EkfEstimator(read_meta(b.session_file)), from_file, None, "CSV read included"),
+        ("batch norm-linear, chunks in memory",
+         lambda: make_estimator("norm-linear", meta), in_memory, None, "the paper as printed"),
+        ("batch traditional, chunks in memory",
+         lambda: make_estimator("traditional", meta), in_memory, None, "commanded attitudes"),
+        ("factor graph (batch LM), chunks in memory",
+         lambda: make_estimator("graph", meta), in_memory, None, "solved once at the end"),
+        ("factor graph incremental (iSAM2), chunks in memory",
+         lambda: make_estimator("graph-incremental", meta), in_memory, None,
+         "one iSAM2 update per segment"),
     ]
     rows = []
     for item, make, chunks, per_chunk, note in cases:
@@ -202,7 +216,95 @@ def memory(b: Bench) -> list[Row]:
     return rows
 
 
-SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, memory]
+def read_solve(b: Bench) -> list[Row]:
+    """norm-exact from the session file, imports excluded: where the time goes (reading the CSV,
+    the segment statistics, the solve) and the whole as a multiple of the session's duration."""
+    best = None
+    for _ in range(b.repeats):
+        t0 = time.perf_counter()
+        meta = read_meta(b.session_file)
+        chunks = list(iter_session(b.session_file, b.chunk_size))
+        t1 = time.perf_counter()
+        segs = segment_stats(chunks, meta.sample_rate_hz)
+        t2 = time.perf_counter()
+        calibrate_segments(segs, meta, "norm-exact")
+        t3 = time.perf_counter()
+        split = (t1 - t0, t2 - t1, t3 - t2)
+        if best is None or sum(split) < sum(best):
+            best = split
+    duration = b.samples / b.meta.sample_rate_hz
+    rows = [Row("file -> norm-exact", f"{what}", value=f"{sec * 1e3:.1f} ms",
+                note=f"{sec / sum(best):.0%} of the total")
+            for what, sec in zip(("read the CSV", "segment statistics", "solve"), best,
+                                 strict=True)]
+    rows.append(Row("file -> norm-exact", "session duration / calibration time",
+                    value=f"{duration / sum(best):,.0f}x", note="target >= 1000x"))
+    return rows
+
+
+def logging_overhead(b: Bench) -> list[Row]:
+    """norm-exact with and without a rerun log (an estimate at every segment end, batched
+    ``send_columns``, blueprint, atomic write), alternated, best of the repeats."""
+    from sysid.pipeline import run_estimator
+    from sysid.viz import RunLogger
+
+    def run(log: bool) -> float:
+        est = make_estimator("norm-exact", b.meta)
+        t0 = time.perf_counter()
+        if log:
+            logger = RunLogger(b.workdir / "bench.rrd", meta=b.meta)
+            obs = logger.observer("norm-exact")
+            res = run_estimator(est, b.chunks, on_segment=obs.on_segment, on_chunk=obs.on_chunk)
+            obs.finish(est, res.calibration)
+            logger.close()
+        else:
+            run_estimator(est, b.chunks)
+        return time.perf_counter() - t0
+
+    plain, logged = [], []
+    for _ in range(b.repeats):
+        plain.append(run(False))
+        logged.append(run(True))
+    return [Row("rerun logging", "norm-exact without / with a log",
+                value=f"{min(plain) * 1e3:.0f} / {min(logged) * 1e3:.0f} ms"),
+            Row("rerun logging", "overhead ratio (with / without)",
+                value=f"{min(logged) / min(plain):.2f}x", note="same estimator, same chunks")]
+
+
+def segment_chunks(chunks: list[Chunk]) -> Iterator[Chunk]:
+    """The stream re-cut so that each chunk starts where a segment starts (moves stay with the
+    segment before them): feeding chunk k completes segment k - 1."""
+    whole = concat_chunks(chunks)
+    starts = np.flatnonzero((whole.segment >= 0) & (np.diff(whole.segment, prepend=-2) != 0))
+    edges = [0, *starts[1:].tolist(), len(whole)]
+    for a, c in zip(edges[:-1], edges[1:], strict=True):
+        yield whole[a:c]
+
+
+def isam2_cost(b: Bench) -> list[Row]:
+    """The incremental graph's per-segment update time over the first and the last pass of a
+    stream ``b.grow`` times the plan (bounded cost: the ratio must stay below 2)."""
+    meta, chunks = simulate(b.plan.repeated(b.grow), 2, b.chunk_size,
+                            fast_moves=b.plan.name == "quick")
+    est = make_estimator("graph-incremental", meta)
+    times = []
+    for chunk in segment_chunks(chunks):
+        t0 = time.perf_counter()
+        done = est.update(chunk)
+        if done:
+            times.append(time.perf_counter() - t0)
+    per_pass = len(b.plan.steps)
+    start, end = np.mean(times[:per_pass]), np.mean(times[-per_pass:])
+    return [Row("iSAM2 update", f"per segment, first {per_pass} of {len(times)}",
+                value=f"{start * 1e3:.2f} ms"),
+            Row("iSAM2 update", f"per segment, last {per_pass} of {len(times)}",
+                value=f"{end * 1e3:.2f} ms"),
+            Row("iSAM2 update", "end / start", value=f"{end / start:.2f}x",
+                note="must stay below 2")]
+
+
+SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
+                                                logging_overhead, memory]
 
 
 # -- the table --------------------------------------------------------------------------------
