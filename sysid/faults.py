@@ -30,7 +30,9 @@ time, segment, axis) and handled:
 - ``refused``: a segment cut short (a rate run that is not a whole number of revolutions by
   its commanded outer angle, or not the plan's count; a dwell under ``min_dwell_fraction`` of
   the plan's, when the sidecar has the plan), a mode that contradicts the plan, a segment id
-  seen again after others, too many rejected samples, or an unsettled head over half a dwell.
+  seen again after others, commanded angles or rate not finite or not constant, too many
+  rejected samples, an unsettled head over half a dwell, or a mean input norm far from the
+  expected one (accelerometer in a dwell: 1 g; gyro in a rate run: the table's rate).
 
 Rejected pulses (saturated, spike, non-finite) leave the segment statistics: each is replaced
 by the mean rate of the segment's accepted samples over its own interval (rounded with the
@@ -54,6 +56,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import ArrayLike
 
 from .estimators.triad import CalibrationError
+from .estimators.unify import rate_norm
 from .frames import Array
 from .segments import NoiseEstimate, SegmentStats
 from .stream import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionError, SessionMeta, concat_chunks
@@ -143,14 +146,18 @@ class FaultReport:
             lines.append(f"  ... and {hidden} more")
         return "\n".join(lines)
 
-    def refusal_note(self) -> str:
-        """Why segments were refused, for the message of a calibration that then fails."""
-        if not self.refused:
+    def note(self) -> str:
+        """What was found, for the message of a calibration that then fails: "" when the
+        stream was clean, else " (summary; refused segment(s) id: reason; ...)"."""
+        if not self:
             return ""
-        ids = sorted(self.refused)
-        shown = "; ".join(f"{i}: {self.refused[i]}" for i in ids[:3])
-        more = f"; and {len(ids) - 3} more" if len(ids) > 3 else ""
-        return f" (the stream guard refused segment(s) {shown}{more})"
+        text = self.summary()
+        if self.refused:
+            ids = sorted(self.refused)
+            text += "; refused segment(s) " + "; ".join(f"{i}: {self.refused[i]}"
+                                                        for i in ids[:3])
+            text += f"; and {len(ids) - 3} more" if len(ids) > 3 else ""
+        return f" ({text})"
 
     def to_dict(self, max_faults: int | None = None) -> dict[str, Any]:
         """JSON-safe; ``max_faults`` keeps only the first records (the counts stay exact)."""
@@ -250,6 +257,21 @@ def _plan_steps(plan: Any) -> list[dict[str, Any]] | None:
     return None
 
 
+def _sidecar(meta: SessionMeta, key: str) -> float | None:
+    """The guard's optional sidecar ``key``, validated: None when absent."""
+    if key not in meta.extra:
+        return None
+    v = meta.extra[key]
+    if key == COUNTER_BITS_KEY:
+        if isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 53:
+            return float(v)
+        raise SessionError(f"sidecar: key {key!r}: must be an integer in [2, 53], found {v!r}")
+    x = _number(v)
+    if x is None or x <= 0:
+        raise SessionError(f"sidecar: key {key!r}: must be a number > 0, found {v!r}")
+    return x
+
+
 def _number(v: Any) -> float | None:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) \
         and math.isfinite(v) else None
@@ -261,6 +283,9 @@ class StreamGuard:
     meta: the session's sidecar (sample rate, scales, plan, ranges, counter bits);
     spike_sigma, spike_window: the spike test; settle_sigma: the settling test;
     max_rejected_fraction: above this share of rejected samples a segment is refused;
+    max_norm_error: a segment whose mean input norm (accelerometer in a dwell, gyro in a rate
+    run) is off the expected one (1 g; the table's rate plus the vertical Earth rate) by more
+    than this fraction is refused (a wrong pulse scale, a dead triad);
     min_dwell_fraction: a dwell shorter than this share of the plan's is refused;
     counter_bits, accel_range_g, gyro_range_dps: override the sidecar's keys.
 
@@ -270,6 +295,7 @@ class StreamGuard:
 
     def __init__(self, meta: SessionMeta, *, spike_sigma: float = 7.0, spike_window: int = 21,
                  settle_sigma: float = 6.0, max_rejected_fraction: float = 0.1,
+                 max_norm_error: float = 0.5,
                  min_dwell_fraction: float = 0.5, counter_bits: int | None = None,
                  accel_range_g: float | None = None, gyro_range_dps: float | None = None,
                  max_records: int = 100) -> None:
@@ -280,14 +306,13 @@ class StreamGuard:
         self.options = {"spike_sigma": float(spike_sigma), "spike_window": int(spike_window),
                         "settle_sigma": float(settle_sigma),
                         "max_rejected_fraction": float(max_rejected_fraction),
+                        "max_norm_error": float(max_norm_error),
                         "min_dwell_fraction": float(min_dwell_fraction),
                         "max_records": int(max_records)}
-        bits = counter_bits if counter_bits is not None else meta.extra.get(COUNTER_BITS_KEY)
-        self.decoder = None if bits is None else CounterDecoder(bits)
-        a_range = accel_range_g if accel_range_g is not None else _number(
-            meta.extra.get(ACCEL_RANGE_KEY))
-        g_range = gyro_range_dps if gyro_range_dps is not None else _number(
-            meta.extra.get(GYRO_RANGE_KEY))
+        bits = counter_bits if counter_bits is not None else _sidecar(meta, COUNTER_BITS_KEY)
+        self.decoder = None if bits is None else CounterDecoder(int(bits))
+        a_range = accel_range_g if accel_range_g is not None else _sidecar(meta, ACCEL_RANGE_KEY)
+        g_range = gyro_range_dps if gyro_range_dps is not None else _sidecar(meta, GYRO_RANGE_KEY)
         self.ranges = (a_range, g_range)
         # saturation limits in pulses per nominal sample interval, per axis (inf: none stated)
         lim = np.full(6, np.inf)
@@ -358,6 +383,7 @@ class StreamGuard:
         o = state["options"]
         g = cls(meta, spike_sigma=o["spike_sigma"], spike_window=o["spike_window"],
                 settle_sigma=o["settle_sigma"], max_rejected_fraction=o["max_rejected_fraction"],
+                max_norm_error=o["max_norm_error"],
                 min_dwell_fraction=o["min_dwell_fraction"], counter_bits=state["counter_bits"],
                 accel_range_g=state["ranges"][0], gyro_range_dps=state["ranges"][1],
                 max_records=o["max_records"])
@@ -380,6 +406,11 @@ class StreamGuard:
         t = np.asarray(chunk.t_s, float)
         if len(t) == 0:
             return chunk, index
+        unknown = (chunk.mode < 0) | (chunk.mode >= len(MODE_NAMES))
+        if unknown.any():
+            i = int(np.argmax(unknown))
+            raise SessionError(f"stream: sample {int(index[i])}: unknown mode code "
+                               f"{int(chunk.mode[i])} (expected 0 static, 1 rate, 2 move)")
         last = -math.inf if self._last_t is None else self._last_t
         finite = np.isfinite(t)
         # a sample is kept if its time exceeds every earlier time (running max of the input)
@@ -484,6 +515,9 @@ class StreamGuard:
                 else None)
         if step is not None and step.get("mode") in MODE_NAMES and step["mode"] != name:
             return f"labelled {name}, but step {seg_id} of the plan is {step['mode']}", c
+        odd = _commanded_problem(c, mode)
+        if odd:
+            return odd, c
         dt = np.diff(c.t_s, prepend=c.t_s[0] - self.dt if prev_t is None else prev_t)
         w = dt / self.dt  # sample lengths in nominal intervals
         span = float(dt.sum())
@@ -519,7 +553,27 @@ class StreamGuard:
             self._report.trimmed[seg_id] = head
             c = concat_chunks([_as_move(c[:head]), c[head:]])
             dt, w = dt[head:], w[head:]
-        return self._check_length(step, mode, c[c.mode != MOVE], dt), c
+        kept = c[c.mode != MOVE]
+        return self._check_norm(mode, kept, float(dt.sum())) or \
+            self._check_length(step, mode, kept, dt), c
+
+    def _check_norm(self, mode: int, c: Chunk, duration: float) -> str | None:
+        """A mean input norm far from the expected one: the reason, or None."""
+        meta = self.meta
+        if mode == STATIC:
+            got = float(np.linalg.norm(c.acc.sum(axis=0) / np.asarray(
+                meta.scale.accel_pps_per_g) / duration))  # g
+            want, unit, sensor, key = 1.0, "g", "accelerometer", "accel_scale_pps_per_g"
+        else:
+            got = float(np.linalg.norm(c.gyro.sum(axis=0) / np.asarray(
+                meta.scale.gyro_pulses_per_arcsec) / duration)) / 3600.0  # deg/s
+            rate = float(np.median(c.outer_rate_dps)) * DEG
+            want = float(rate_norm(np.array([rate]), meta.latitude_rad)[0]) / DEG
+            unit, sensor, key = "deg/s", "gyro", "gyro_scale_pulses_per_arcsec"
+        if abs(got / want - 1.0) <= self.options["max_norm_error"]:
+            return None
+        return (f"{sensor} reads a mean norm of {got:.4g} {unit}, expected {want:.4g} {unit}: "
+                f"a dead triad, or a wrong {key} in the sidecar?")
 
     def _reject(self, seg_id: int, c: Chunk, index: np.ndarray, pulses: Array,
                 w: Array) -> np.ndarray:
@@ -629,9 +683,9 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     D_h, the cumulative sum over the first h samples of the residuals from the fit of the
     whole segment, is a bridge from 0 to 0 when the segment is settled. Its variance is
     propagated through the fit from the white noise (estimated from differences of span sums
-    of the second half's residuals, floored at ``white_var``) and from the quantisation (three carried
-    fractions, 1/12 count^2 each). Returns max over axes of |D_h| / sigma(D_h), sigma floored
-    at its value for h = m / 8.
+    of the second half's residuals, floored at ``white_var``) and from the quantisation
+    (three carried fractions, 1/12 count^2 each). Returns max over axes of |D_h| / sigma(D_h),
+    sigma floored at its value for h = m / 8.
     """
     m = len(pulses)
     Gi = np.linalg.pinv(X.T @ X)  # pinv: a rate run whose outer angle never moves
@@ -653,6 +707,20 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     # the mean little, and the floor spares the test the many small scales (false alarms).
     sig = np.maximum(sig, sig[half // 4])
     return (np.abs(np.cumsum(r[:half], axis=0)) / sig).max(axis=1)
+
+
+def _commanded_problem(c: Chunk, mode: int, tol_deg: float = 0.01) -> str | None:
+    """What is wrong with a segment's commanded angles and rate, or None: every value must be
+    finite, and constant over the segment but for the outer angle of a rate run."""
+    fixed = ["middle_deg", "inner_deg", "outer_rate_dps"] + (["outer_deg"] if mode != RATE
+                                                             else [])
+    for name in ("outer_deg", *fixed):
+        v = getattr(c, name)
+        if not np.all(np.isfinite(v)):
+            return f"commanded {name} not finite"
+        if name in fixed and np.ptp(v) > tol_deg:
+            return f"commanded {name} changes within the segment (by {np.ptp(v):.6g})"
+    return None
 
 
 def _as_move(c: Chunk) -> Chunk:
@@ -762,9 +830,9 @@ def check_calibration(cal: Any, meta: SessionMeta, max_scale_error: float = 0.2,
     if bad:
         out.append(Problem("refuse", tuple(bad), "not finite"))
     a_range = accel_range_g if accel_range_g is not None else (
-        _number(meta.extra.get(ACCEL_RANGE_KEY)) or 1.0)
+        _sidecar(meta, ACCEL_RANGE_KEY) or 1.0)
     g_range = gyro_range_dps if gyro_range_dps is not None else (
-        _number(meta.extra.get(GYRO_RANGE_KEY)) or max_rate_dps)
+        _sidecar(meta, GYRO_RANGE_KEY) or max_rate_dps)
     for sensor, key in (("accel", "accel_scale_pps_per_g"),
                         ("gyro", "gyro_scale_pulses_per_arcsec")):
         names = [f"{sensor}.dK{a}" for a in "xyz"]

@@ -70,13 +70,18 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
             seg.rejected_samples = g.rejected_samples(seg.segment)
         if on_segment is not None:
             on_segment(est, seg)
-    note = g.report().refusal_note() if g is not None else ""
+    note = g.report().note() if g is not None else ""
+    if not est.segments:
+        raise CalibrationError(f"the stream holds no static dwell or rate run{note}")
     try:
         if final:
             enforce(check_segments(est.segments, est.meta))
         cal = est.estimate()
     except CalibrationError as exc:
         raise CalibrationError(f"{exc}{note}") from None
+    except np.linalg.LinAlgError as exc:  # a solver that breaks down on hostile data
+        raise CalibrationError(f"{getattr(est, 'name', 'estimator')}: the solver failed on "
+                               f"this data ({exc}){note}") from None
     seconds = time.perf_counter() - t0
     why = cal.diagnostics.get("unobservable")
     if final and why:

@@ -15,6 +15,7 @@ import csv
 import json
 import math
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -29,10 +30,13 @@ import pyarrow.csv as pacsv
 from .atomic import atomic_open, atomic_write_text
 from .models import PulseScale
 from .stream import (
+    ACCEL_NOISE_KEY,
     COLUMNS,
+    GYRO_NOISE_KEY,
     MODE_CODES,
     MODE_NAMES,
     SESSION_FORMAT,
+    TURNTABLE_ANGLE_SIGMA_KEY,
     Chunk,
     SessionError,
     SessionMeta,
@@ -69,6 +73,8 @@ _CONVERT_OPTIONS = pacsv.ConvertOptions(
 _REQUIRED_KEYS = ("latitude_deg", "gravity_mps2", "sample_rate_hz", "accel_scale_pps_per_g",
                   "gyro_scale_pulses_per_arcsec")
 _KNOWN_KEYS = ("format", *_REQUIRED_KEYS, "plan", "description")
+# Optional keys the estimators read as finite numbers >= 0 (they stay in ``extra``).
+_OPTIONAL_NUMBERS = (ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY)
 
 
 # ---------------------------------------------------------------------------------- paths
@@ -136,6 +142,9 @@ def meta_from_dict(d: Any, source: str = "<dict>") -> SessionMeta:
     rate = _number(d, "sample_rate_hz", source, 0.0, 1e5, "(0, 100000] Hz", low_open=True)
     accel = _positive_vec3(d, "accel_scale_pps_per_g", source, "pulses/s per g")
     gyro = _positive_vec3(d, "gyro_scale_pulses_per_arcsec", source, "pulses per arcsec")
+    for key in _OPTIONAL_NUMBERS:
+        if key in d:
+            _number(d, key, source, 0.0, sys.float_info.max, "[0, inf)")
     description = d.get("description", "")
     if not isinstance(description, str):
         raise SessionError(f"{source}: malformed key 'description': must be a string, found "
@@ -185,7 +194,7 @@ def _to_float(v: int | float) -> float:
     try:
         return float(v)
     except OverflowError:  # a JSON integer beyond float range: out of every range
-        return math.copysign(math.inf, v)
+        return math.inf if v > 0 else -math.inf  # copysign would convert v too
 
 
 def _number(d: dict[str, Any], key: str, source: str, low: float, high: float,
@@ -297,6 +306,9 @@ def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
             while True:
                 data = f.read(_BLOCK_BYTES)
                 buf = tail + data
+                if not data and buf:  # the writer ends every line: a cut-short file
+                    raise SessionError(f"{path}:{rows + 2}: no line break at the end of the "
+                                       "file (truncated?)")
                 cut = buf.rfind(b"\n") + 1 if data else len(buf)
                 block, tail = buf[:cut], buf[cut:]
                 if not block:  # end of file, or no line break yet: read on, within limits

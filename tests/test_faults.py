@@ -456,24 +456,46 @@ def test_gyro_that_reads_zero_is_refused(clean, method):
     c = _copy(whole)
     c.gyro[:, 1] = 0.0
     with pytest.raises(CalibrationError, match=r"implausible: gyro.dKy, gyro.yx, gyro.by: "
-                                               r"gyro y reads zero over the 14 rate runs, which "
+                                               r"gyro y reads zero over the \d+ rate runs, which "
                                                r"turn it through [\d.]+ deg/s: a dead or stuck"):
         _run(meta, c, method)
 
 
+def _scaled(meta, sensor: str, factor: float):
+    s = meta.scale
+    scale = (PulseScale(np.asarray(s.accel_pps_per_g) * factor, s.gyro_pulses_per_arcsec)
+             if sensor == "accel" else
+             PulseScale(s.accel_pps_per_g, np.asarray(s.gyro_pulses_per_arcsec) * factor))
+    return dataclasses.replace(meta, scale=scale)
+
+
 @pytest.mark.parametrize("sensor", ["accel", "gyro"])
 def test_scale_factor_off_by_10x_in_the_sidecar_is_refused(clean, sensor):
+    """Every dwell (rate run) then reads a tenth of the input's norm: the guard refuses each
+    segment, naming the sidecar key, and too few are left."""
     meta, whole, _ = clean
-    s = meta.scale
-    scale = (PulseScale(np.asarray(s.accel_pps_per_g) * 10, s.gyro_pulses_per_arcsec)
-             if sensor == "accel" else
-             PulseScale(s.accel_pps_per_g, np.asarray(s.gyro_pulses_per_arcsec) * 10))
+    if sensor == "accel":
+        want = (r"accelerometer: norm-exact: need at least 9 usable positions, got 0 \(stream "
+                r"guard: 16 refused .*; refused segment\(s\) 0: accelerometer reads a mean norm "
+                r"of 0.1\d* g, expected 1 g: a dead triad, or a wrong accel_scale_pps_per_g")
+    else:
+        want = (r"gyro: the session has no rate runs .* \(stream guard: 14 refused .*; refused "
+                r"segment\(s\) 16: gyro reads a mean norm of 0.99\d* deg/s, expected 10 deg/s: "
+                r"a dead triad, or a wrong gyro_scale_pulses_per_arcsec")
+    with pytest.raises(CalibrationError, match=want):
+        _run(_scaled(meta, sensor, 10.0), whole)
+
+
+@pytest.mark.parametrize("sensor", ["accel", "gyro"])
+def test_scale_factor_off_by_30_percent_is_implausible(clean, sensor):
+    """Within the guard's factor of two, the fit runs and the plausibility check refuses it."""
+    meta, whole, _ = clean
     key = "accel_scale_pps_per_g" if sensor == "accel" else "gyro_scale_pulses_per_arcsec"
     with pytest.raises(CalibrationError, match=rf"implausible: {sensor}.dKx, {sensor}.dKy, "
                                                rf"{sensor}.dKz: scale-factor error "
-                                               rf"(-0.[89]\d*(, )?){{3}} beyond \+-0.2: "
-                                               rf"is the sidecar's {key}"):
-        _run(dataclasses.replace(meta, scale=scale), whole)
+                                               rf"(-0.2[23]\d*(, )?){{3}} beyond \+-0.2: "
+                                               rf"is the sidecar's {key} right\?$"):
+        _run(_scaled(meta, sensor, 1.3), whole)
 
 
 def test_check_calibration_limits(clean):
@@ -521,6 +543,8 @@ def test_refusal_message_names_the_refused_segments(clean):
         rows = _rows(whole, seg)
         keep[rows[len(rows) // 2:]] = False
     with pytest.raises(CalibrationError, match=r"gyro: norm-exact: need at least 9 usable "
-                                               r"positions, got 8 \(the stream guard refused "
-                                               r"segment\(s\) 16: rate run cut short"):
+                                               r"positions, got 8 \(stream guard: 6 gap "
+                                               r"\(\d+ samples\), 6 refused \(\d+ samples\); "
+                                               r"refused segment\(s\) 16: rate run cut short: "
+                                               r".*; and 3 more\)$"):
         _run(meta, whole[keep])
