@@ -134,13 +134,28 @@ def plot(res: MonteCarloResult, s: Summary, path: Path, point: int = 0) -> None:
         ax.set_xticklabels([r[1].split(" ")[0] for r in rows], fontsize=8)
         ax.set_title(title, fontsize=10)
     axes[0].set_ylabel("error (paper: one run; ours: RMS)")
-    axes[-1].legend(fontsize=8, ncol=2)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(series), fontsize=8)
     fig.suptitle(f"Table 3: the paper's errors vs ours over {res.runs} runs "
                  f"(angular-position error {res.points[point].angle_error_arcsec:g}\")")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=100)
     plt.close(fig)
+
+
+def speedup_text(times: dict[int, list[float]]) -> str:
+    """The 1-vs-2-worker timings; the ratio of the fastest runs (the least disturbed by other
+    load on the machine) and of the totals."""
+    def fmt(w: int) -> str:
+        return ", ".join(f"{t:.1f}" for t in times[w])
+
+    best = min(times[1]) / min(times[2])
+    total = sum(times[1]) / sum(times[2])
+    return ("## Dask scaling (the same trials, identical results every run)\n\n"
+            f"1 worker: {fmt(1)} s; 2 workers: {fmt(2)} s (runs in the order 1, 2, 2, 1, ...; "
+            f"cluster start-up excluded)\n\nspeedup with 2 workers: {best:.2f}x (fastest runs), "
+            f"{total:.2f}x (totals); target >= 1.6x")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speedup", action="store_true",
                         help="also run the same trials on 1 and on 2 local workers and report "
                         "the ratio")
+    parser.add_argument("--speedup-repeats", type=int, default=2,
+                        help="timed runs per cluster size, in alternating order (default 2)")
     args = parser.parse_args(argv)
     runs = runs_of(args)
     out = Path(args.out_dir)
@@ -166,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     s = res.summary()
     label = f"{args.angle_error_arcsec:g}\" angular-position error, {runs} runs"
     checks = [check_crb(s, 0, label), check_gyro_matrix(s, 0, res.table, label),
-              check_table3(s, 0, label)]
+              check_table3(s, 0, label, res.table)]
     parts = [f"# Table 3: SIMU calibration simulation results (paper2018 scenario, "
              f"{args.angle_error_arcsec:g}\" angular-position error)",
              "## One run (trial 0 of the Monte Carlo, seed "
@@ -181,10 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     parts.append(f"{runs} trials x {len(methods)} methods in {res.seconds:.1f} s "
                  + (f"on {res.workers} Dask workers" if res.workers else "serially"))
     if args.speedup:
-        times = measure_speedup([point], runs, methods, args.seed, workers=(1, 2))
-        parts.append("## Dask scaling (the same trials, identical results)\n"
-                     f"1 worker: {times[1]:.1f} s; 2 workers: {times[2]:.1f} s; speedup "
-                     f"{times[1] / times[2]:.2f}x (target >= 1.6x; cluster start-up excluded)")
+        parts.append(speedup_text(measure_speedup([point], runs, methods, args.seed, (1, 2),
+                                                  args.speedup_repeats)))
     text = "\n\n".join(parts) + "\n"
     atomic_write_text(out / "table3.md", text)
     plot(res, s, out / "table3.png")

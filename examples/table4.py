@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     if 60.0 in args.angles_arcsec:
         p = args.angles_arcsec.index(60.0)
         checks += [check_gyro_matrix(s, p, res.table, f"1', {runs} runs"),
-                   check_table3(s, p, f"1', {runs} runs")]
+                   check_table3(s, p, f"1', {runs} runs", res.table)]
     parts = ["# Table 4: calibration error vs angular-position error (paper2018 scenario)",
              "## The paper's layout (dK_x^a and b_y^g)",
              "The paper prints one run's error (true - estimate); ours: trial 0 in the same sign "

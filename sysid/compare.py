@@ -425,13 +425,22 @@ def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: 
                  f"{', '.join(variants) or '-'} (the paper's procedure: about 1.5e-4)")
 
 
-def check_table3(summary, point: int, label: str, method: str = "norm-exact") -> Check:
-    """``method``'s RMS error below the paper's Table 3 (norm observation) error for every row."""
+def check_table3(summary, point: int, label: str, table: dict[str, np.ndarray],
+                 method: str = "norm-exact") -> Check:
+    """``method``'s RMS error below the paper's Table 3 (norm observation) error for every row.
+    A row that fails says how often one run's |error| was below the paper's, and whether the
+    paper's one-run error is below the CRB (then no unbiased estimator's RMS can reach it)."""
     worse = []
     for name, _, real, norm, _ in PAPER_TABLE3:
-        rms, paper = summary.get(point, method, name)["rms"], paper_error(norm, real)
+        row = summary.get(point, method, name)
+        rms, paper = row["rms"], paper_error(norm, real)
         if not rms < paper:
-            worse.append(f"{name} {rms:.2g} vs {paper:.2g}")
+            sel = (table["point"] == point) & (table["method"] == method) & (
+                table["parameter"] == name)
+            below = float(np.mean(np.abs(table["error"][sel]) < paper))
+            note = ", under the CRB" if row["crb"] > paper else ""
+            worse.append(f"{name} {rms:.2g} vs {paper:.2g} (one run below it in "
+                         f"{below:.0%} of runs{note})")
     detail = (f"{method} RMS below the paper's Table 3 error on {len(PAPER_TABLE3) - len(worse)}"
               f"/{len(PAPER_TABLE3)} rows at {label}")
     if worse:

@@ -440,21 +440,25 @@ def _crb_column(table: Columns, bounds: Sequence[dict[str, float]]) -> np.ndarra
 
 
 def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str] | None = None,
-                    seed: int = 0, workers: Sequence[int] = (1, 2)) -> dict[int, float]:
-    """Wall time of the same trials on local clusters of each size in ``workers`` (cluster
-    start-up and worker imports excluded); checks that the results are identical."""
-    times: dict[int, float] = {}
+                    seed: int = 0, workers: Sequence[int] = (1, 2),
+                    repeats: int = 1) -> dict[int, list[float]]:
+    """Wall times of the same trials on local clusters of each size in ``workers`` (cluster
+    start-up and worker imports excluded), ``repeats`` times in alternating order (1, 2, 2, 1,
+    ...) so that a change in the machine's other load hits both sizes alike; checks that every
+    run's results are identical."""
+    names, _ = available_methods(methods)
+    times: dict[int, list[float]] = {w: [] for w in workers}
     reference = None
-    for w in workers:
-        with dask_client(workers=w) as client:
-            names, _ = available_methods(methods)
-            client.run(_warm_up, names)
-            res = run_montecarlo(points, runs, names, seed, client, progress=True)
-        times[w] = res.seconds
-        if reference is None:
-            reference = res.table
-        elif not tables_equal(reference, res.table):
-            raise AssertionError(f"results on {w} workers differ from {workers[0]}")
+    for r in range(repeats):
+        for w in (workers if r % 2 == 0 else workers[::-1]):
+            with dask_client(workers=w) as client:
+                client.run(_warm_up, names)
+                res = run_montecarlo(points, runs, names, seed, client)
+            times[w].append(res.seconds)
+            if reference is None:
+                reference = res.table
+            elif not tables_equal(reference, res.table):
+                raise AssertionError(f"results on {w} workers differ from the first run's")
     return times
 
 

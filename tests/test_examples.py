@@ -4,6 +4,7 @@ returns 0 and writes its tables and figures."""
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -13,8 +14,8 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 #: script -> (tiny-size arguments, files it must write)
 CASES = {
-    "table3": (["--runs", "2"], ["table3.md", "table3.png", "table3.parquet",
-                                 "table3.summary.md"]),
+    "table3": (["--runs", "2", "--speedup", "--speedup-repeats", "1"],
+               ["table3.md", "table3.png", "table3.parquet", "table3.summary.md"]),
     "table4": (["--runs", "1"], ["table4.md", "table4.png", "table4.parquet"]),
     "plans": (["--runs", "1"], ["plans.md", "plans.png", "plans.parquet"]),
     "batch_vs_filter": (["--runs", "1"], ["batch_vs_filter.md", "batch_vs_filter.png",
@@ -28,6 +29,7 @@ BENCHMARKS = ("benchmark", "benchmark_graph")
 def load(name: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(f"examples_{name}", EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses in a script look their module up there
     spec.loader.exec_module(module)
     return module
 

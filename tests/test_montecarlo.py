@@ -191,3 +191,18 @@ def test_cli_serial(tmp_path: Path, capsys):
         assert p.stat().st_size > 0
     res = load_results(out)
     assert sorted(set(res.table["gyro_noise_dph"])) == [0.01, 0.02]
+
+
+def test_cli_on_an_existing_scheduler(tmp_path: Path, capsys):
+    from distributed import LocalCluster
+
+    out = tmp_path / "sched.parquet"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=":0") as cluster:
+        args = argparse.Namespace(runs=2, sweep=None, methods=["traditional"],
+                                  scheduler=cluster.scheduler_address, workers=None, seed=5,
+                                  plan="icosahedron12", out=str(out))
+        assert cli_montecarlo(args) == 0
+    assert "2 trials in" in capsys.readouterr().out
+    res = load_results(out)
+    assert res.workers == 1 and sorted(set(res.table["trial"])) == [0, 1]
