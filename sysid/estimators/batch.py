@@ -146,7 +146,12 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
                   "gyro_density_radps_sqrt_s": _density(nm.gyro_var, meta, "gyro")},
     }
     if method == "traditional":
-        return _traditional(seg, meta, diag)
+        try:
+            return _traditional(seg, meta, diag)
+        except CalibrationError as exc:
+            if not partial:
+                raise
+            return nan_calibration(method, meta, diag, {"sensors": str(exc)})
     unobservable: dict[str, str] = {}
     try:
         fa, fg = _fit_triads(seg, meta, method)

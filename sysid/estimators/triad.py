@@ -155,6 +155,9 @@ def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike,
     for i in range(3):
         cols = list(range(i + 1)) if lower else [0, 1, 2]
         A = np.column_stack([u[:, cols], np.ones(n)])
+        if np.linalg.matrix_rank(A) < A.shape[1]:
+            raise CalibrationError(f"traditional: the commanded attitudes of {n} positions do "
+                                   f"not determine the {'xyz'[i]} axis (rank-deficient plan)")
         sw = 1.0 / np.sqrt(var_x[:, i])
         coef, *_ = np.linalg.lstsq(A * sw[:, None], x[:, i] * sw, rcond=None)
         M[i, cols], b[i] = coef[:-1], coef[-1]
