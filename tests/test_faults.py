@@ -548,3 +548,104 @@ def test_refusal_message_names_the_refused_segments(clean):
                                                r"refused segment\(s\) 16: rate run cut short: "
                                                r".*; and 3 more\)$"):
         _run(meta, whole[keep])
+
+
+# ---------------------------------------------------------------------------------- atomic writes
+
+
+class _DiskFull:
+    """A file object that takes ``budget`` bytes (or characters), writes part of the next
+    write and then fails as a full disk does (or raises ``error``)."""
+
+    def __init__(self, f, budget: int, error: BaseException) -> None:
+        self._f, self._left, self._error = f, budget, error
+
+    def write(self, data):
+        if len(data) > self._left:
+            self._f.write(data[:self._left])
+            self._left = 0
+            raise self._error
+        self._left -= len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return self._f.__exit__(*exc)
+
+
+@pytest.fixture
+def disk_full(monkeypatch):
+    """Every file opened by ``sysid.atomic`` fails after ``budget`` bytes."""
+    import errno
+    import os
+
+    import sysid.atomic
+
+    def arm(budget: int = 64, error: BaseException | None = None) -> None:
+        real = os.fdopen
+        err = error or OSError(errno.ENOSPC, "No space left on device")
+        monkeypatch.setattr(sysid.atomic.os, "fdopen",
+                            lambda fd, *a, **k: _DiskFull(real(fd, *a, **k), budget, err))
+
+    return arm
+
+
+def _writers(clean, tmp_path):
+    """(name, target files, write()) for every writer of the package."""
+    from sysid.compare import CompareResult, MethodRun
+    from sysid.logs import write_log
+    from sysid.montecarlo import MonteCarloResult
+    from sysid.session import write_session
+    from sysid.viz import RunLogger
+
+    meta, whole, runs = clean
+    cal = runs["norm-exact"].calibration
+    session = tmp_path / "s.csv"
+    cmp = CompareResult(session, 840.0, None, [MethodRun("norm-exact", cal, 1.0, 0.1, 100)])
+    table = {"method": np.array(["norm-exact"], object), "value": np.array([1.0])}
+    mc = MonteCarloResult(table, [], [], ["norm-exact"], 1, 0)
+    return [
+        ("calibration", [tmp_path / "c.json"], lambda: cal.save(tmp_path / "c.json")),
+        ("session", [session, session.with_suffix(".json")],
+         lambda: write_session(session, meta, rechunk([whole[:5000]], 1000))),
+        ("compare csv", [tmp_path / "c.csv"], lambda: cmp.write_csv(tmp_path / "c.csv")),
+        ("compare figure", [tmp_path / "c.png"], lambda: cmp.plot(tmp_path / "c.png")),
+        ("monte carlo table", [tmp_path / "m.parquet"], lambda: mc.write(tmp_path / "m.parquet")),
+        ("rerun log", [tmp_path / "r.rrd"], lambda: RunLogger(tmp_path / "r.rrd", meta).close()),
+        ("imu log", [tmp_path / "a.txt"],
+         lambda: write_log(tmp_path / "a.txt", whole.t_s[:500], whole.acc[:500])),
+    ]
+
+
+def test_every_writer_is_atomic(clean, tmp_path, disk_full):
+    """A write that fails half way (a full disk) leaves no file and no temporary; one that
+    replaces a file leaves the old one whole."""
+    import os
+
+    writers = _writers(clean, tmp_path)
+    for _, _, write in writers:
+        write()  # a good first version
+    good = {p: p.read_bytes() for _, targets, _ in writers for p in targets if p.exists()}
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    disk_full(budget=64)
+    for name, targets, write in writers + _writers(clean, fresh):
+        with pytest.raises(OSError):  # pyarrow and matplotlib pass the OSError on
+            write()
+        for p in targets:
+            assert (p.read_bytes() == good[p]) if p in good else not p.exists(), (name, p)
+    assert sorted(os.listdir(fresh)) == []
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
+    cal = clean[2]["norm-exact"].calibration
+    disk_full(budget=1000, error=KeyboardInterrupt())
+    with pytest.raises(KeyboardInterrupt):
+        cal.save(tmp_path / "c.json")
+    assert list(tmp_path.iterdir()) == []
