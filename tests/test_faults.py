@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -649,3 +650,22 @@ def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
     with pytest.raises(KeyboardInterrupt):
         cal.save(tmp_path / "c.json")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
+    from sysid.cli import main
+    from sysid.session import write_session
+
+    meta, whole, runs = clean
+    c = _copy(whole)
+    i = _rows(whole, 3)[123]
+    c.gyro[i, 2] += 800
+    path = tmp_path / "s.csv"
+    write_session(path, meta, rechunk([c], 65536))
+    assert main(["calibrate", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "stream guard: 1 spike\n" in out
+    assert re.search(rf"\n  spike: sample {i} \(t {whole.t_s[i]:.6g} s, segment 3, gyro_z\): "
+                     r"\+80\d counts from the median", out)
+    doc = Calibration.load(path.with_suffix(".norm-exact.json")).diagnostics["faults"]
+    assert doc["events"]["spike"] == 1 and doc["rejected"] == {"3": 1}
