@@ -113,6 +113,19 @@ def _inputs(accel: TriadFit, gyro: TriadFit, means: Array, var: Array) -> tuple[
     return x, cov
 
 
+def _table2_inputs(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit,
+                   angle_sigma_rad: float) -> tuple[Array, Array, tuple, tuple]:
+    """Inputs of the Table 2 variants: x = [accel p, gyro p, 4 dwell means, 2 run means] and its
+    covariance, plus (run means, variances) and (dwell means, variances)."""
+    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
+                   angle_sigma_rad)
+    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs",
+                   angle_sigma_rad)
+    x, cov_x = _inputs(accel, gyro, np.concatenate([A.reshape(-1), G.reshape(-1)]),
+                       np.concatenate([vA.reshape(-1), vG.reshape(-1)]))
+    return x, cov_x, (G, vG), (A, vA)
+
+
 def _steps(x: Array, cov: Array) -> Array:
     return np.sqrt(np.clip(np.diag(cov), 0, None)) * 1e-2 + 1e-15 * (1 + np.abs(x))
 
@@ -120,10 +133,7 @@ def _steps(x: Array, cov: Array) -> Array:
 def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                   latitude_rad: float, angle_sigma_rad: float = 0.0) -> Unification:
     """Eqs 25-27 as printed (METHOD.md reading) on raw outputs, first-order DCMs (eq 22)."""
-    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
-                   angle_sigma_rad)
-    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs",
-                   angle_sigma_rad)
+    x, cov_x, _, _ = _table2_inputs(seg, accel, gyro, angle_sigma_rad)
     w = rate_norm(np.array([seg.rate[m].mean() for m in table2_runs(seg)]), latitude_rad)
 
     def solve(x: Array) -> Array:
@@ -138,8 +148,6 @@ def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: 
                         (Ng[1, 0] - bg[0]) / w[1]])  # eq 27, per unit revolution angle
         return np.concatenate([th, tilt, lam])
 
-    x, cov_x = _inputs(accel, gyro, np.concatenate([A.reshape(-1), G.reshape(-1)]),
-                       np.concatenate([vA.reshape(-1), vG.reshape(-1)]))
     out = solve(x)
     cov = propagate(solve, x, cov_x, _steps(x, cov_x))
     th, tilt, lam = out[:3], out[3:5], out[5:8]
@@ -163,14 +171,9 @@ def _attitude(theta4: Array, tilt: Array) -> Array:
 def table2_exact(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                  latitude_rad: float, angle_sigma_rad: float = 0.0) -> Unification:
     """Compensated outputs; theta4, tilt and C_d_k solved jointly and exactly."""
-    A, vA = _means(seg.acc, seg.acc_var, table2_dwells(seg), "four Table 2 dwells",
-                   angle_sigma_rad)
-    G, vG = _means(seg.gyro, seg.gyro_var, table2_runs(seg), "two Table 2 rate runs",
-                   angle_sigma_rad)
+    x, cov_x, (G, vG), (_, vA) = _table2_inputs(seg, accel, gyro, angle_sigma_rad)
     sign = np.array([np.sign(seg.rate[m].mean()) for m in table2_runs(seg)])
     u_k = sign[:, None] * np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
-    x, cov_x = _inputs(accel, gyro, np.concatenate([A.reshape(-1), G.reshape(-1)]),
-                       np.concatenate([vA.reshape(-1), vG.reshape(-1)]))
     _, w0 = _compensated_t2(x, gravity)
     C0 = wahba(w0, u_k)  # C_d_k
     s_f = np.sqrt(vA.reshape(-1)) / gravity
