@@ -267,14 +267,21 @@ def _sidecar(meta: SessionMeta, key: str) -> float | None:
             return float(v)
         raise SessionError(f"sidecar: key {key!r}: must be an integer in [2, 53], found {v!r}")
     x = _number(v)
-    if x is None or x <= 0:
-        raise SessionError(f"sidecar: key {key!r}: must be a number > 0, found {v!r}")
+    if x is None or not 0 < x <= 1e9:
+        raise SessionError(f"sidecar: key {key!r}: must be a number > 0 (and <= 1e9), "
+                           f"found {v!r}")
     return x
 
 
 def _number(v: Any) -> float | None:
-    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) \
-        and math.isfinite(v) else None
+    """A finite float from a JSON number, or None (booleans, huge integers, NaN, others)."""
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond the float range
+        return None
+    return x if math.isfinite(x) else None
 
 
 class StreamGuard:
