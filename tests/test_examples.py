@@ -22,8 +22,7 @@ CASES = {
                                           "batch_vs_filter.compare.md",
                                           "batch_vs_filter.parquet"]),
 }
-#: scripts written elsewhere, smoke-tested when present
-BENCHMARKS = ("benchmark", "benchmark_graph")
+BENCHMARKS = ("benchmark",)
 
 
 def load(name: str) -> ModuleType:
@@ -46,7 +45,7 @@ def test_example_runs_and_writes(name: str, tmp_path: Path, capsys):
         assert "PASS " in out or "FAIL " in out  # the issue-3 targets are checked and printed
 
 
-@pytest.mark.parametrize("name", [b for b in BENCHMARKS if (EXAMPLES / f"{b}.py").is_file()])
+@pytest.mark.parametrize("name", BENCHMARKS)
 def test_benchmark_runs(name: str, tmp_path: Path, capsys):
     source = (EXAMPLES / f"{name}.py").read_text()
     args = ["--quick"] + (["--out-dir", str(tmp_path)] if "--out-dir" in source else [])
