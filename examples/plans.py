@@ -7,7 +7,7 @@ positions) and the same total number of outer-axis revolutions at the same rate 
 as whole revolutions allow), so the noise density, the total averaging time and the rate are
 the same; only the geometry differs.
 
-    python examples/plans.py                  # 100 runs per plan on 2 local Dask workers
+    python examples/plans.py                  # 50 runs per plan on 2 local Dask workers
     python examples/plans.py --quick
 
 Writes ``plans.md``, ``plans.png``, ``plans.parquet`` and ``plans.summary.md/.csv``.
@@ -128,7 +128,7 @@ def plot(res: MonteCarloResult, s: Summary, method: str, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_run_arguments(parser, runs=100, quick_runs=3)
+    add_run_arguments(parser, runs=50, quick_runs=3)
     parser.add_argument("--plans", nargs="+", default=list(PLANS))
     parser.add_argument("--static-total-s", type=float, default=None,
                         help="total static dwell per plan (default 120 s; 60 with --quick)")

@@ -148,9 +148,13 @@ class CompareResult:
             out.append((run.method, speed, zs, run.variant or "-", run.notes))
         return out
 
-    def format(self) -> str:
-        """The comparison as a terminal table (rows: parameters; columns: methods)."""
+    def format(self, columns: int | None = None) -> str:
+        """The comparison as a terminal table (rows: parameters; columns: methods), split into
+        blocks of methods that fit ``columns`` characters (default: the terminal's width)."""
+        import shutil
+
         width = 18 if self.truth is not None else 24
+        columns = columns or shutil.get_terminal_size((120, 40)).columns
         methods = [r.method for r in self.runs]
         lines = [f"session {self.session}: {self.duration_s:.0f} s of data, "
                  f"{len(methods)} methods"]
@@ -158,10 +162,19 @@ class CompareResult:
             lines.append("cells: error = estimate - truth (document units), and (error / sigma)")
         else:
             lines.append("cells: estimate ± one-sigma (no truth file beside the session)")
-        lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f"{m:>{width}}" for m in methods))
-        for name, cells in self._by_parameter().items():
-            lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
-                f"{self._cell(cells[m]):>{width}}" for m in methods))
+        per_block = max(1, (columns - 24) // width)
+        n_blocks = math.ceil(len(methods) / per_block) if methods else 1
+        size = math.ceil(len(methods) / n_blocks) if methods else 0
+        table = self._by_parameter()
+        for b in range(n_blocks):
+            block = methods[b * size:(b + 1) * size]
+            if b:
+                lines.append("")
+            lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f"{m:>{width}}"
+                                                                  for m in block))
+            for name, cells in table.items():
+                lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
+                    f"{self._cell(cells[m]):>{width}}" for m in block))
         lines.append("")
         for method, speed, zs, variant, notes in self._method_lines():
             lines.append(f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "
