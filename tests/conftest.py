@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sysid.segments import segment_stats
-from sysid.simulate import NoiseSpec, Simulator, SimConfig, paper2018_simulator
+from sysid.simulate import NoiseSpec, SimConfig, Simulator, paper2018_simulator
 from sysid.turntable import Turntable, TurntableErrors
 
 

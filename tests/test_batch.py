@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-
 from conftest import ideal_simulator
 
 from sysid.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration

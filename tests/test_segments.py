@@ -2,11 +2,10 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import ideal_simulator
 
 from sysid.segments import NoiseEstimate, SegmentAccumulator, estimate_noise, segment_stats
-from sysid.simulate import Simulator, SimConfig, paper2018_config, paper2018_simulator
+from sysid.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
 from sysid.stream import concat_chunks, rechunk
 
 

@@ -1,9 +1,8 @@
 import numpy as np
-
 from conftest import ideal_simulator
 
 from sysid.segments import NoiseEstimate, segment_stats
-from sysid.simulate import Simulator, SimConfig, paper2018_config, paper2018_simulator
+from sysid.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
 from sysid.stream import MOVE, RATE, STATIC, concat_chunks
 from sysid.turntable import ideal_up_k
 from sysid.units import DEG
