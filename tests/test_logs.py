@@ -4,6 +4,9 @@ against their truth."""
 
 from __future__ import annotations
 
+import contextlib
+import gzip
+import io
 import json
 from pathlib import Path
 
@@ -17,7 +20,8 @@ from sysid.cli import main
 from sysid.estimators.triad import CalibrationError
 from sysid.stream import RATE, SessionError
 
-XSENS = Path("/work/shared/data/xsens-mti")
+#: the Xsens MTi recording shipped with the tests (gzipped; origin and licence in its README)
+XSENS = Path(__file__).parent / "data" / "xsens-mti"
 FACTORY_ACCEL = np.array([415.0, 413.0, 415.0])  # counts per m/s^2
 FACTORY_GYRO = np.array([4778.0, 4758.0, 4766.0])  # counts per rad/s
 
@@ -170,14 +174,14 @@ def test_compose_increments_matches_sequential_product() -> None:
 
 @pytest.fixture(scope="module")
 def xsens(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, str]:
-    out = tmp_path_factory.mktemp("xsens") / "xsens.json"
-    import contextlib
-    import io
-
+    tmp = tmp_path_factory.mktemp("xsens")
+    out = tmp / "xsens.json"
+    for name in ("xsens_acc.txt", "xsens_gyro.txt"):
+        (tmp / name).write_bytes(gzip.decompress((XSENS / f"{name}.gz").read_bytes()))
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        code = main(["calibrate-log", "--accel", str(XSENS / "xsens_acc.txt"), "--gyro",
-                     str(XSENS / "xsens_gyro.txt"), "--counts", "--out", str(out)])
+        code = main(["calibrate-log", "--accel", str(tmp / "xsens_acc.txt"), "--gyro",
+                     str(tmp / "xsens_gyro.txt"), "--counts", "--out", str(out)])
     assert code == 0
     return json.loads(out.read_text()), buf.getvalue()
 
