@@ -231,7 +231,7 @@ def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) ->
     accel = TriadModel.from_T(Ma, ba)
     # gyro: rate runs (outer axis plus the vertical Earth rate) and the dwells (Earth rate)
     w_ie = earth_rate_n(meta.latitude_rad)
-    C_n_k = _ideal_C_n_k(st.alpha, st.beta, st.gamma)
+    C_n_k = Turntable().C_n_k(st.gamma, st.alpha, st.beta)  # commanded, error-free
     w_static = np.einsum("nji,j->ni", C_n_k, w_ie)
     w_rate = (rt.rate + w_ie[2])[:, None] * ideal_outer_axis_k(rt.alpha, rt.beta)
     u = np.vstack([w_rate, w_static])
@@ -244,7 +244,7 @@ def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) ->
                       Mg, g, diagnostics={**diag, "unification": {
                           "variant": "none (fixture frame taken as body frame)"}})
     cal.set_triad_sigma("accel", _lower_cov(cov_a))
-    sig_g = _full_sigmas(cov_g)
+    sig_g = [np.sqrt(np.diag(c)) for c in cov_g]
     gyro_cov = np.diag(np.concatenate([[sig_g[0][0], sig_g[1][1], sig_g[2][2]],
                                        [sig_g[1][0], sig_g[2][0], sig_g[2][1]],
                                        [sig_g[i][3] for i in range(3)]]) ** 2)
@@ -252,10 +252,6 @@ def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) ->
     cal.sigma.update({f"body.{k}": float(sig_g[i][j]) for k, (i, j) in zip(M_KEYS, M_INDEX,
                                                                           strict=True)})
     return cal
-
-
-def _ideal_C_n_k(alpha: Array, beta: Array, gamma: Array) -> Array:
-    return Turntable().C_n_k(gamma, alpha, beta)
 
 
 def _lower_cov(covs: list[Array]) -> Array:
@@ -266,10 +262,6 @@ def _lower_cov(covs: list[Array]) -> Array:
     for rows, c in zip(idx, covs, strict=True):
         cov[np.ix_(rows, rows)] = c
     return cov
-
-
-def _full_sigmas(covs: list[Array]) -> list[Array]:
-    return [np.sqrt(np.diag(c)) for c in covs]
 
 
 class BatchEstimator(SegmentStreamMixin):
