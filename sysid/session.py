@@ -241,7 +241,7 @@ def iter_session(csv_path: PathLike, chunk_rows: int = 65536) -> Iterator[Chunk]
 
 def read_session(csv_path: PathLike) -> tuple[SessionMeta, Chunk]:
     """The sidecar and all samples of the session ``csv_path``, as one ``Chunk`` (units and
-    shapes in ``stream.Chunk``; zero samples for a header-only file)."""
+    shapes in ``stream.Chunk``; zero samples for a header-only file that ends its line)."""
     path = Path(csv_path)
     names = _read_header(path)
     meta = read_meta(path)
@@ -276,6 +276,8 @@ def _read_header(path: Path) -> list[str]:
         names = [n.strip() for n in next(csv.reader([text]))]
     except csv.Error as e:
         raise SessionError(f"{path}:1: malformed header: {e}") from None
+    if not line.endswith((b"\n", b"\r")):  # the writer ends every line, the header too
+        raise SessionError(f"{path}:1: no line break at the end of the file (truncated?)")
     missing = [c for c in COLUMNS if c not in names]
     if missing:
         raise SessionError(f"{path}:1: missing column(s) {', '.join(missing)}")

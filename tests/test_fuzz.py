@@ -246,6 +246,31 @@ def test_damaged_session_csv_gives_session_error_or_the_right_data(base, data):
     assert _rows_of(chunk) == expected
 
 
+# Hypothesis mixes constants mined from every loaded non-library module into its draws, so
+# which damaged files the test above tries depends on what the suite imported before it (the
+# examples, for one). The cases that once slipped through are pinned here for every order.
+@pytest.mark.parametrize("cut", ["header, no line break", "header + CR", "header + LF",
+                                 "last line cut", "last line without its break"])
+def test_edge_truncations_agree_with_the_reference(base, cut):
+    path, good, side = base
+    header = good.split(b"\n")[0]
+    bad = {"header, no line break": header, "header + CR": header + b"\r",
+           "header + LF": header + b"\n", "last line cut": good[:-7],
+           "last line without its break": good[:-1]}[cut]
+    path.write_bytes(bad)
+    sidecar_path(path).write_bytes(side)
+    expected = reference_read(bad)
+    try:
+        _, chunk = read_session(path)
+    except SessionError as exc:
+        _assert_session_error(exc, path)
+        assert expected is None, f"the reader refused a good file: {exc}"
+        assert "no line break at the end of the file" in str(exc)
+        return
+    assert expected is not None, "the reader accepted a file the format refuses"
+    assert _rows_of(chunk) == expected == []
+
+
 # ---------------------------------------------------------------------------------- sidecars
 
 KEYS = ("format", "latitude_deg", "gravity_mps2", "sample_rate_hz", "accel_scale_pps_per_g",
