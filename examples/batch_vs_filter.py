@@ -19,19 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from sysid.atomic import atomic_open, atomic_write_text
-from sysid.calibration import PARAMETERS, SENSOR_PARAMETERS, Calibration
-from sysid.compare import GYRO_MATRIX, CompareResult, available_methods, run_compare
-from sysid.montecarlo import (
+from sysid.analysis.compare import GYRO_MATRIX, CompareResult, available_methods, run_compare
+from sysid.analysis.montecarlo import (
     Columns,
     MonteCarloResult,
     Scenario,
-    add_run_arguments,
     client_for,
     run_montecarlo,
-    runs_of,
 )
-from sysid.session import write_session
+from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.io.session import write_session
 
 BATCH = "norm-exact"
 FILTERS = ("ekf", "graph", "graph-incremental")

@@ -38,11 +38,11 @@ import numpy as np
 from sysid.estimators import make_estimator
 from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.ekf import EkfEstimator
-from sysid.plans import Plan, load_plan
-from sysid.segments import segment_stats
-from sysid.session import iter_session, read_meta, write_session
-from sysid.simulate import paper2018_simulator
-from sysid.stream import Chunk, SessionMeta, concat_chunks
+from sysid.io.session import iter_session, read_meta, write_session
+from sysid.model.chunk import Chunk, SessionMeta, concat_chunks
+from sysid.model.plans import Plan, load_plan
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import paper2018_simulator
 
 
 @dataclass
@@ -245,8 +245,8 @@ def read_solve(b: Bench) -> list[Row]:
 def logging_overhead(b: Bench) -> list[Row]:
     """norm-exact with and without a rerun log (an estimate at every segment end, batched
     ``send_columns``, blueprint, atomic write), alternated, best of the repeats."""
-    from sysid.pipeline import run_estimator
-    from sysid.viz import RunLogger
+    from sysid.estimators.runner import run_estimator
+    from sysid.viz.logger import RunLogger
 
     def run(log: bool) -> float:
         est = make_estimator("norm-exact", b.meta)

@@ -23,21 +23,20 @@ from pathlib import Path
 
 import numpy as np
 
-from sysid.atomic import atomic_open, atomic_write_text
-from sysid.calibration import PARAMETERS, SENSOR_PARAMETERS
-from sysid.compare import GYRO_MATRIX, available_methods, format_skipped
-from sysid.montecarlo import (
+from sysid.analysis.compare import GYRO_MATRIX, available_methods, format_skipped
+from sysid.analysis.montecarlo import (
     MonteCarloResult,
     Scenario,
     Summary,
-    add_run_arguments,
     client_for,
     format_summary,
     run_montecarlo,
-    runs_of,
     write_summary,
 )
-from sysid.plans import Plan, load_plan
+from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS
+from sysid.model.plans import Plan, load_plan
 
 PLANS = ("icosahedron12", "cube-octa14", "dodecahedron20")
 PARAMS = (*SENSOR_PARAMETERS, *GYRO_MATRIX)

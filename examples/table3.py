@@ -19,9 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sysid.atomic import atomic_open, atomic_write_text
-from sysid.calibration import SENSOR_PARAMETERS
-from sysid.compare import (
+from sysid.analysis.compare import (
     PAPER_TABLE3,
     available_methods,
     check_crb,
@@ -30,17 +28,18 @@ from sysid.compare import (
     format_skipped,
     paper_error,
 )
-from sysid.montecarlo import (
+from sysid.analysis.montecarlo import (
     MonteCarloResult,
     Scenario,
     Summary,
-    add_run_arguments,
     client_for,
     measure_speedup,
     run_montecarlo,
-    runs_of,
     write_summary,
 )
+from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import SENSOR_PARAMETERS
 
 
 def _decimals(printed: str) -> int:

@@ -18,9 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sysid.atomic import atomic_open, atomic_write_text
-from sysid.calibration import PARAMETERS, SENSOR_PARAMETERS
-from sysid.compare import (
+from sysid.analysis.compare import (
     GYRO_MATRIX,
     PAPER_TABLE4,
     PAPER_TABLE4_ANGLES_ARCSEC,
@@ -31,17 +29,18 @@ from sysid.compare import (
     check_table3,
     format_skipped,
 )
-from sysid.montecarlo import (
+from sysid.analysis.montecarlo import (
     MonteCarloResult,
     Scenario,
     Summary,
-    add_run_arguments,
     client_for,
     run_montecarlo,
-    runs_of,
     sweep_points,
     write_summary,
 )
+from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS
 
 PARAMS = (*SENSOR_PARAMETERS, *GYRO_MATRIX)
 UNITS = dict(PARAMETERS)

@@ -2,7 +2,7 @@
 (Dong, Ren, Chen, Wang, Infrared and Laser Engineering 2018, 47(9):0917007), solved in batch,
 by an EKF and by a factor graph, from streaming turntable data.
 
-Conventions (every module follows them; METHOD.md in the project's shared notes restates them)
+Conventions (every module follows them; docs/method.md restates the method)
 -------------------------------------------------------------------------------------------------
 Frames
     n  East-North-Up; gravity along -z_n; Earth rate ``w_e [0, cos L, sin L]``.
@@ -36,14 +36,21 @@ Noise
     stated in a session's sidecar when present, else the within-segment scatter.
 """
 
-from .calibration import Calibration, format_table
-from .estimators import make_estimator, restore_estimator
-from .models import ImuModel, ImuPrior, PulseScale, TriadModel, TriadPrior
-from .plans import Plan, check_plan, load_plan
-from .simulate import NoiseSpec, SimConfig, Simulator, paper2018_simulator, paper2018_truth
-from .source import open_stream
-from .stream import Chunk, SessionError, SessionMeta
-from .turntable import Turntable, TurntableErrors
+from sysid.estimators import make_estimator, restore_estimator
+from sysid.io.calibration import Calibration, format_table
+from sysid.model.chunk import Chunk, SessionMeta
+from sysid.model.errors import SessionError
+from sysid.model.plans import Plan, check_plan, load_plan
+from sysid.model.sensors import ImuModel, ImuPrior, PulseScale, TriadModel, TriadPrior
+from sysid.model.turntable import Turntable, TurntableErrors
+from sysid.stream.simulate import (
+    NoiseSpec,
+    SimConfig,
+    Simulator,
+    paper2018_simulator,
+    paper2018_truth,
+)
+from sysid.stream.source import open_stream
 
 __version__ = "0.1.0"
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sysid.segments import segment_stats
-from sysid.simulate import NoiseSpec, SimConfig, Simulator, paper2018_simulator
-from sysid.turntable import Turntable, TurntableErrors
+from sysid.model.turntable import Turntable, TurntableErrors
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import NoiseSpec, SimConfig, Simulator, paper2018_simulator
 
 
 def ideal_simulator(plan: str = "paper2018", seed: int = 0, **config) -> Simulator:

@@ -2,14 +2,15 @@ import numpy as np
 import pytest
 from conftest import ideal_simulator
 
-from sysid.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.estimators.batch import BatchEstimator, calibrate_segments
-from sysid.estimators.triad import CalibrationError, fit_norm_exact
-from sysid.models import ImuModel
-from sysid.plans import Plan, load_plan
-from sysid.segments import segment_stats
-from sysid.simulate import NoiseSpec, paper2018_simulator
-from sysid.stream import STATIC
+from sysid.estimators.triad import fit_norm_exact
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.model.chunk import STATIC
+from sysid.model.errors import CalibrationError
+from sysid.model.plans import Plan, load_plan
+from sysid.model.sensors import ImuModel
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import NoiseSpec, paper2018_simulator
 
 TINY = NoiseSpec(1e-13, 1e-16)  # "noise-free" but a finite noise model for the weights
 

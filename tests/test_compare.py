@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
-from sysid.cli import main as cli_main
-from sysid.compare import available_methods, run_compare
+from sysid.analysis.compare import available_methods, run_compare
+from sysid.cli.main import main as cli_main
 from sysid.estimators import METHODS
-from sysid.session import truth_path, write_session
-from sysid.simulate import paper2018_simulator
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.io.session import truth_path, write_session
+from sysid.stream.simulate import paper2018_simulator
 
 BATCH = ["norm-exact", "norm-linear", "traditional"]
 
@@ -103,7 +103,7 @@ def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path, monkeyp
         def close(self) -> None:
             calls.append(("close",))
 
-    monkeypatch.setitem(sys.modules, "sysid.viz", types.SimpleNamespace(RunLogger=RunLogger))
+    monkeypatch.setitem(sys.modules, "sysid.viz.logger", types.SimpleNamespace(RunLogger=RunLogger))
     rrd = tmp_path / "log.rrd"
     res = run_compare(session, ["norm-exact", "traditional"], rrd=rrd, out_dir=tmp_path,
                       echo=False)

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.ekf import BLOCKS, EkfEstimator
-from sysid.estimators.triad import CalibrationError
-from sysid.plans import Plan, load_plan
-from sysid.segments import segment_stats
-from sysid.simulate import paper2018_simulator
-from sysid.stream import STATIC, Chunk, SessionMeta, rechunk
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.model.chunk import STATIC, Chunk, SessionMeta, rechunk
+from sysid.model.errors import CalibrationError
+from sysid.model.plans import Plan, load_plan
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import paper2018_simulator
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -298,8 +298,8 @@ def test_constructor_checks(short):
 
 
 def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys):
-    from sysid.cli import main
-    from sysid.session import write_session
+    from sysid.cli.main import main
+    from sysid.io.session import write_session
 
     meta, whole = short
     path = tmp_path / "s.csv"

@@ -12,10 +12,14 @@ import re
 import numpy as np
 import pytest
 
-from sysid.calibration import PARAMETER_NAMES, Calibration
 from sysid.estimators import make_estimator
-from sysid.estimators.triad import CalibrationError
-from sysid.faults import (
+from sysid.estimators.runner import calibrate_stream, run_estimator
+from sysid.io.calibration import PARAMETER_NAMES, Calibration
+from sysid.model.chunk import MOVE, Chunk, concat_chunks, rechunk
+from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.plans import Plan, Step, load_plan
+from sysid.model.sensors import PulseScale
+from sysid.stream.guard import (
     ACCEL_RANGE_KEY,
     COUNTER_BITS_KEY,
     CounterDecoder,
@@ -26,12 +30,8 @@ from sysid.faults import (
     counters_to_increments,
     enforce,
 )
-from sysid.models import PulseScale
-from sysid.pipeline import calibrate_stream, run_estimator
-from sysid.plans import Plan, Step, load_plan
-from sysid.segments import segment_stats
-from sysid.simulate import paper2018_simulator
-from sysid.stream import MOVE, Chunk, SessionError, concat_chunks, rechunk
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import paper2018_simulator
 
 SEED = 3
 CHUNK = 4096
@@ -581,16 +581,16 @@ class _DiskFull:
 
 @pytest.fixture
 def disk_full(monkeypatch):
-    """Every file opened by ``sysid.atomic`` fails after ``budget`` bytes."""
+    """Every file opened by ``sysid.io.atomic`` fails after ``budget`` bytes."""
     import errno
     import os
 
-    import sysid.atomic
+    import sysid.io.atomic
 
     def arm(budget: int = 64, error: BaseException | None = None) -> None:
         real = os.fdopen
         err = error or OSError(errno.ENOSPC, "No space left on device")
-        monkeypatch.setattr(sysid.atomic.os, "fdopen",
+        monkeypatch.setattr(sysid.io.atomic.os, "fdopen",
                             lambda fd, *a, **k: _DiskFull(real(fd, *a, **k), budget, err))
 
     return arm
@@ -598,11 +598,11 @@ def disk_full(monkeypatch):
 
 def _writers(clean, tmp_path):
     """(name, target files, write()) for every writer of the package."""
-    from sysid.compare import CompareResult, MethodRun
-    from sysid.logs import write_log
-    from sysid.montecarlo import MonteCarloResult
-    from sysid.session import write_session
-    from sysid.viz import RunLogger
+    from sysid.analysis.compare import CompareResult, MethodRun
+    from sysid.analysis.montecarlo import MonteCarloResult
+    from sysid.fieldlogs.logs import write_log
+    from sysid.io.session import write_session
+    from sysid.viz.logger import RunLogger
 
     meta, whole, runs = clean
     cal = runs["norm-exact"].calibration
@@ -653,8 +653,8 @@ def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
 
 
 def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
-    from sysid.cli import main
-    from sysid.session import write_session
+    from sysid.cli.main import main
+    from sysid.io.session import write_session
 
     meta, whole, runs = clean
     c = _copy(whole)

@@ -22,15 +22,15 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from sysid.cli import main
+from sysid.cli.main import main
 from sysid.estimators import make_estimator
-from sysid.estimators.triad import CalibrationError
-from sysid.faults import StreamGuard
-from sysid.pipeline import run_estimator
-from sysid.plans import Plan, Step, load_plan
-from sysid.session import read_meta, read_session, sidecar_path, write_session
-from sysid.simulate import paper2018_simulator
-from sysid.stream import COLUMNS, MODE_NAMES, Chunk, SessionError
+from sysid.estimators.runner import run_estimator
+from sysid.io.session import read_meta, read_session, sidecar_path, write_session
+from sysid.model.chunk import COLUMNS, MODE_NAMES, Chunk
+from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.plans import Plan, Step, load_plan
+from sysid.stream.guard import StreamGuard
+from sysid.stream.simulate import paper2018_simulator
 
 FUZZ = settings(derandomize=True, deadline=timedelta(seconds=5), database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,

@@ -12,17 +12,17 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.estimators import graph as G  # noqa: N812
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.batch import calibrate_segments, noise_for
 from sysid.estimators.lsq import numeric_jacobian
-from sysid.estimators.triad import CalibrationError
-from sysid.pipeline import run_estimator
-from sysid.plans import load_plan
-from sysid.segments import SegmentArrays, segment_stats
-from sysid.simulate import paper2018_simulator
-from sysid.stream import RATE, STATIC, Chunk, concat_chunks
+from sysid.estimators.runner import run_estimator
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
+from sysid.model.chunk import RATE, STATIC, Chunk, concat_chunks
+from sysid.model.errors import CalibrationError
+from sysid.model.plans import load_plan
+from sysid.stream.segments import SegmentArrays, segment_stats
+from sysid.stream.simulate import paper2018_simulator
 
 BODY = [n for n in PARAMETER_NAMES if n.startswith("body.")]
 

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sysid import logs
-from sysid.calibration import Calibration
-from sysid.cli import main
-from sysid.estimators.triad import CalibrationError
-from sysid.stream import RATE, SessionError
+from sysid.cli.main import main
+from sysid.fieldlogs import logs
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import RATE
+from sysid.model.errors import CalibrationError, SessionError
 
 #: the Xsens MTi recording shipped with the tests (gzipped; origin and licence in its README)
 XSENS = Path(__file__).parent / "data" / "xsens-mti"

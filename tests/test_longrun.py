@@ -25,15 +25,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sysid.atomic import atomic_write_text
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.graph import calibrate_graph
-from sysid.faults import StreamGuard
-from sysid.plans import load_plan
-from sysid.simulate import paper2018_simulator
-from sysid.stream import MOVE
+from sysid.io.atomic import atomic_write_text
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
+from sysid.model.chunk import MOVE
+from sysid.model.plans import load_plan
+from sysid.stream.guard import StreamGuard
+from sysid.stream.simulate import paper2018_simulator
 
 REPEAT = 100
 METHODS = ("ekf", "graph-incremental")

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sysid.frames import flip_lower_cholesky, lower_times_rotation, skew, wahba
-from sysid.models import ImuModel, TriadModel, TriadPrior, k_vector_rows, mounting_dcm
-from sysid.simulate import paper2018_truth
+from sysid.model.frames import flip_lower_cholesky, lower_times_rotation, skew, wahba
+from sysid.model.sensors import ImuModel, TriadModel, TriadPrior, k_vector_rows, mounting_dcm
+from sysid.stream.simulate import paper2018_truth
 
 PAPER_ACCEL = TriadModel([0.002, 0.008, 0.006], [1e-4, 1e-4, 1e-4], [0.0008, -0.001, -0.0032])
 
@@ -33,7 +33,7 @@ def test_k_vector_satisfies_the_ellipsoid_rows():
 
 
 def test_paper_recovery_is_biased_by_dropped_second_order_terms():
-    """METHOD.md: the paper's recovery formulas leave about -6e-6 in the accelerometer dK."""
+    """docs/method.md: the paper's recovery formulas leave about -6e-6 in the accelerometer dK."""
     err = TriadModel.from_k_vector_paper(PAPER_ACCEL.to_k_vector(1.0), 1.0).to_vector() \
         - PAPER_ACCEL.to_vector()
     np.testing.assert_allclose(err[:3], -5.9e-6, atol=0.1e-6)
@@ -73,7 +73,7 @@ def test_factorisations():
 def test_mounting_dcm_is_the_exact_form_of_eq13():
     th = np.array([12, 2, -5]) / 60 * np.pi / 180
     np.testing.assert_allclose(mounting_dcm(th), expm(-skew(th)), atol=1e-15)
-    # eq 13 to first order: element (1,3) is -dtheta_y4 (METHOD.md)
+    # eq 13 to first order: element (1,3) is -dtheta_y4 (docs/method.md)
     np.testing.assert_allclose(mounting_dcm(th)[0, 2], -th[1], atol=1e-5)
 
 

@@ -11,12 +11,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
-from sysid.montecarlo import (
+from sysid.analysis.montecarlo import (
     NEES_DOF,
     Scenario,
     TrialSpec,
-    cli_montecarlo,
     concat_columns,
     dask_client,
     load_results,
@@ -28,8 +26,10 @@ from sysid.montecarlo import (
     sweep_points,
     tables_equal,
 )
-from sysid.plans import load_plan
-from sysid.simulate import paper2018_truth
+from sysid.cli.montecarlo import cli_montecarlo
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.model.plans import load_plan
+from sysid.stream.simulate import paper2018_truth
 
 METHODS = ["norm-exact", "norm-linear", "traditional"]
 SEED = 7

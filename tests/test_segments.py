@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from conftest import ideal_simulator
 
-from sysid.segments import NoiseEstimate, SegmentAccumulator, estimate_noise, segment_stats
-from sysid.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
-from sysid.stream import concat_chunks, rechunk
+from sysid.model.chunk import concat_chunks, rechunk
+from sysid.stream.segments import NoiseEstimate, SegmentAccumulator, estimate_noise, segment_stats
+from sysid.stream.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
 
 
 def _stats(chunks, fs=100.0):

@@ -12,9 +12,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from sysid.atomic import atomic_open, atomic_write_text
-from sysid.models import PulseScale
-from sysid.session import (
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.session import (
     SessionWriter,
     iter_session,
     meta_from_dict,
@@ -25,7 +24,9 @@ from sysid.session import (
     truth_path,
     write_session,
 )
-from sysid.stream import COLUMNS, Chunk, SessionError, SessionMeta, concat_chunks
+from sysid.model.chunk import COLUMNS, Chunk, SessionMeta, concat_chunks
+from sysid.model.errors import SessionError
+from sysid.model.sensors import PulseScale
 
 FIELDS = tuple(Chunk.__dataclass_fields__)
 RATE_HZ = 100.0

@@ -1,11 +1,11 @@
 import numpy as np
 from conftest import ideal_simulator
 
-from sysid.segments import NoiseEstimate, segment_stats
-from sysid.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
-from sysid.stream import MOVE, RATE, STATIC, concat_chunks
-from sysid.turntable import ideal_up_k
-from sysid.units import DEG
+from sysid.model.chunk import MOVE, RATE, STATIC, concat_chunks
+from sysid.model.turntable import ideal_up_k
+from sysid.model.units import DEG
+from sysid.stream.segments import NoiseEstimate, segment_stats
+from sysid.stream.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
 
 
 def test_stream_equals_whole_and_is_seeded():

@@ -1,13 +1,13 @@
 import numpy as np
 import pytest
 
-from sysid.earth import normal_gravity_mps2
-from sysid.estimators.unify import rate_norm
-from sysid.measurement import predicted_norm
-from sysid.plans import PlanError, check_plan, icosahedron_vertices, load_plan
-from sysid.stream import RATE, STATIC
-from sysid.turntable import Turntable, TurntableErrors
-from sysid.units import ARCSEC, DEG
+from sysid.model.chunk import RATE, STATIC
+from sysid.model.earth import normal_gravity_mps2, rate_norm
+from sysid.model.errors import PlanError
+from sysid.model.observation import predicted_norm
+from sysid.model.plans import check_plan, icosahedron_vertices, load_plan
+from sysid.model.turntable import Turntable, TurntableErrors
+from sysid.model.units import ARCSEC, DEG
 
 
 def test_table1_positions_land_on_icosahedron_vertices():

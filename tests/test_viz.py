@@ -13,18 +13,19 @@ import pytest
 from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
-from sysid import viz
-from sysid.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
-from sysid.cli import main
+from sysid.cli import review
+from sysid.cli.main import main
 from sysid.estimators import make_estimator
 from sysid.estimators.batch import calibrate_segments
-from sysid.frames import exp_so3
-from sysid.pipeline import run_estimator
-from sysid.plans import icosahedron_vertices
-from sysid.simulate import paper2018_simulator
-from sysid.stream import STATIC, concat_chunks
-from sysid.turntable import Turntable, ideal_up_k
-from sysid.viz import RunLogger, format_summary, param_path, summarize_rrd
+from sysid.estimators.runner import run_estimator
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.model.chunk import STATIC, concat_chunks
+from sysid.model.frames import exp_so3
+from sysid.model.plans import icosahedron_vertices
+from sysid.model.turntable import Turntable, ideal_up_k
+from sysid.stream.simulate import paper2018_simulator
+from sysid.viz import logger as viz
+from sysid.viz.logger import RunLogger, format_summary, param_path, summarize_rrd
 
 NAME = "norm-exact"
 
@@ -150,7 +151,7 @@ def test_time_axis_covers_the_session(run):
 
 
 def test_rig_transforms_follow_the_gimbal_chain(run):
-    """outer Rz(gamma) . middle Rx(alpha) . inner Ry(beta) is the ideal C_n_k of METHOD.md."""
+    """outer Rz(gamma) . middle Rx(alpha) . inner Ry(beta) is the ideal C_n_k of docs/method.md."""
     log, stream = run["log"], run["stream"]
     t = log["/rig/outer"]["t"]
     q = [log[p]["Transform3D:quaternion"] for p in
@@ -210,7 +211,7 @@ def test_summary_lists_entities_time_range_and_final_estimates(run):
 def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(viz.sys, "platform", "linux")
+    monkeypatch.setattr(review.sys, "platform", "linux")
     assert main(["review", str(run["path"])]) == 0
     out = capsys.readouterr().out
     assert out.startswith("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
@@ -224,10 +225,10 @@ def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
     class Done:
         returncode = 0
 
-    monkeypatch.setattr(viz.subprocess, "run", lambda cmd, check: calls.append(cmd) or Done())
-    assert viz.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
+    monkeypatch.setattr(review.subprocess, "run", lambda cmd, check: calls.append(cmd) or Done())
+    assert review.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
     assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
-    assert viz.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
+    assert review.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
     assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from ..stream import SessionMeta
+from sysid.model.chunk import SessionMeta
 
 #: method name -> "module:class" (imported on first use: gtsam and filterpy load only if asked)
 METHODS: dict[str, str] = {

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from typing import Any, Protocol, runtime_checkable
 
-from ..calibration import Calibration
-from ..segments import SegmentAccumulator, SegmentStats
-from ..stream import Chunk, SessionMeta
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import Chunk, SessionMeta
+from sysid.stream.segments import SegmentAccumulator, SegmentStats
 
 
 @runtime_checkable

@@ -12,23 +12,18 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
-from ..calibration import M_INDEX, M_KEYS, Calibration
-from ..earth import earth_rate_n
-from ..frames import Array, exp_so3, log_so3, lower_times_rotation
-from ..models import TriadModel
-from ..segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
-from ..stream import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
-from ..turntable import Turntable, ideal_outer_axis_k, ideal_up_k
-from ..units import ARCSEC
-from . import unify
-from .base import SegmentStreamMixin
-from .triad import (
-    CalibrationError,
-    TriadFit,
-    fit_norm_exact,
-    fit_norm_linear,
-    fit_traditional,
-)
+from sysid.estimators import unify
+from sysid.estimators.base import SegmentStreamMixin
+from sysid.estimators.triad import TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
+from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
+from sysid.model.earth import earth_rate_n, rate_norm
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, exp_so3, log_so3, lower_times_rotation
+from sysid.model.sensors import TriadModel
+from sysid.model.turntable import Turntable, ideal_outer_axis_k, ideal_up_k
+from sysid.model.units import ARCSEC
+from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
 
 BATCH_METHODS = ("norm-exact", "norm-linear", "traditional")
 UNIFICATIONS = ("auto", *unify.VARIANTS)
@@ -66,7 +61,7 @@ def chi2_check(fit: TriadFit) -> dict[str, Any]:
 
 
 def _rate_r0(seg: SegmentArrays, meta: SessionMeta) -> Array:
-    return unify.rate_norm(seg.rate, meta.latitude_rad)
+    return rate_norm(seg.rate, meta.latitude_rad)
 
 
 def _fit_triads(seg: SegmentArrays, meta: SessionMeta, method: str) -> tuple[TriadFit, TriadFit]:
@@ -283,14 +278,14 @@ class BatchEstimator(SegmentStreamMixin):
                                   self.noise, partial=partial, body=body)
 
     def get_state(self) -> dict[str, Any]:
-        from ..session import meta_to_dict
+        from sysid.io.session import meta_to_dict
 
         return {"estimator": "batch", "method": self.method, "unification": self.unification,
                 "noise": self.noise, "meta": meta_to_dict(self.meta), **self._stream_state()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> BatchEstimator:
-        from ..session import meta_from_dict
+        from sysid.io.session import meta_from_dict
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["method"], state["unification"],
                   state["noise"], state["accumulator"]["block_samples"])

@@ -4,14 +4,14 @@ State
     The paper's K-vectors (eqs 7, 11; ``TriadModel.to_k_vector``): the accelerometer's in
     ``x[0:9]`` for outputs normalised by g (x = N_a / g), the gyro's in ``x[9:18]`` for outputs
     normalised by the rate norm of the rate runs (x = N_g / r0, r0 = |w_T + w_e sin L|,
-    ``unify.rate_norm``). Every gyro norm run must turn at that one |rate| (a K-vector belongs to
+    ``earth.rate_norm``). Every gyro norm run must turn at that one |rate| (a K-vector belongs to
     one r0); the first rate run fixes it, another rate is refused with ``CalibrationError``.
     The parameters are constant; optional random-walk process noise adds ``process_noise``
     (K-space variance, scalar or (18,)) before every segment update.
 
 Measurement
     In K the norm observation of a segment with normalised mean output x is exactly linear,
-    ``1 = k_vector_rows(x) @ K`` (eqs 7, 11 are exact, METHOD.md), so H is that row and the
+    ``1 = k_vector_rows(x) @ K`` (eqs 7, 11 are exact, docs/method.md), so H is that row and the
     filter's linearisation is exact. The noise of x (errors in variables) enters through
     ``R = measurement.k_row_variance(K, x, var_x)`` at the current K. The bias of ``|x|^2`` by
     the noise, ``tr(A' Sigma_x)``, is about sigma_x times R's own sigma for a segment mean:
@@ -56,7 +56,7 @@ Gating
 
 Two paths, the same equations (scalar update, Joseph-form covariance)
     ``fast=False``: the reference, filterpy's ``ExtendedKalmanFilter`` on all 18 states
-    (x kept 1-D, R passed at every update, ``predict()`` only with Q set: LIBRARY-NOTES).
+    (x kept 1-D, R passed at every update, ``predict()`` only with Q set: docs/library-notes.md).
     ``fast=True`` (default): plain numpy. A segment's update repeats filterpy's operations in
     their order, so the committed states of the two paths are identical (the covariance form's
     precision is only eps times the prior-to-posterior variance ratio, ~1e10 for the gyro:
@@ -87,14 +87,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.stats import chi2 as chi2_dist
 
-from ..calibration import Calibration
-from ..frames import Array
-from ..measurement import k_row_variance
-from ..models import TRIAD_PARAMS, ImuPrior, TriadModel, TriadPrior, k_vector_rows
-from ..segments import NoiseEstimate, SegmentArrays, SegmentStats
-from ..stream import MOVE, RATE, STATIC, Chunk, SessionMeta
-from .base import SegmentStreamMixin
-from .batch import (
+from sysid.estimators.base import SegmentStreamMixin
+from sysid.estimators.batch import (
     NOISE_SOURCES,
     UNIFICATIONS,
     chi2_check,
@@ -103,9 +97,16 @@ from .batch import (
     set_body,
     unify_segments,
 )
-from .lsq import propagate
-from .triad import MIN_POSITIONS, CalibrationError, TriadFit
-from .unify import rate_norm
+from sysid.estimators.lsq import propagate
+from sysid.estimators.triad import MIN_POSITIONS, TriadFit
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
+from sysid.model.earth import rate_norm
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array
+from sysid.model.observation import k_row_variance
+from sysid.model.sensors import TRIAD_PARAMS, ImuPrior, TriadModel, TriadPrior, k_vector_rows
+from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
 
 SENSORS = ("accel", "gyro")
 BLOCKS = {"accel": slice(0, 9), "gyro": slice(9, 18)}
@@ -189,7 +190,7 @@ class _NumpyPath:
 
 
 def _hx(x: Array, H: Array) -> Array:
-    return H @ x  # shape (1,): x stays 1-D (LIBRARY-NOTES)
+    return H @ x  # shape (1,): x stays 1-D (docs/library-notes.md)
 
 
 def _h_jacobian(x: Array, H: Array) -> Array:
@@ -652,7 +653,7 @@ class EkfEstimator(SegmentStreamMixin):
     # -- checkpoint ---------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         """Everything needed to resume, JSON-serialisable (``estimators.restore_estimator``)."""
-        from ..session import meta_to_dict
+        from sysid.io.session import meta_to_dict
 
         return {
             "estimator": "ekf", "method": "ekf", "meta": meta_to_dict(self.meta),
@@ -670,7 +671,7 @@ class EkfEstimator(SegmentStreamMixin):
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> EkfEstimator:
-        from ..session import meta_from_dict
+        from sysid.io.session import meta_from_dict
 
         opts = dict(state["options"])
         opts["prior"] = _prior_from_dict(opts["prior"])

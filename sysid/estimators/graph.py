@@ -17,7 +17,7 @@ Factors, all with analytic Jacobians (checked against central differences in the
 
 - one norm factor per completed segment (eqs 3, 4): the scalar residual ``h - r0`` of
   ``measurement.jacobians``, sigma from ``measurement.residual_variance`` at the initial
-  estimate; r0 = g for dwells, ``unify.rate_norm`` for rate runs. Optionally Huber-robust
+  estimate; r0 = g for dwells, ``earth.rate_norm`` for rate runs. Optionally Huber-robust
   (``ReweightScheme.Scalar``).
 - one angle-free factor per rate run: the residual of ``unify.angle_free``,
   ``a - g C_b_d u_d + w^2 (I - u u^T) r_b`` (keys a0, g0, u0), with the full first-order
@@ -67,17 +67,19 @@ import gtsam
 import numpy as np
 from scipy.linalg import block_diag
 
-from ..calibration import Calibration
-from ..frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
-from ..measurement import information, jacobians, residual_variance
-from ..models import MISALIGNMENT_INDEX, ImuPrior, TriadModel, TriadPrior
-from ..segments import NoiseEstimate, SegmentArrays, SegmentStats
-from ..stream import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
-from . import unify
-from .base import SegmentStreamMixin
-from .batch import chi2_check, nan_calibration, noise_for, set_body
-from .lsq import numeric_jacobian
-from .triad import MIN_POSITIONS, CalibrationError, TriadFit, check_information, exact_initial
+from sysid.estimators import unify
+from sysid.estimators.base import SegmentStreamMixin
+from sysid.estimators.batch import chi2_check, nan_calibration, noise_for, set_body
+from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information, exact_initial
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
+from sysid.model.earth import rate_norm
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
+from sysid.model.observation import information, jacobians, residual_variance
+from sysid.model.sensors import MISALIGNMENT_INDEX, ImuPrior, TriadModel, TriadPrior
+from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
 
 SENSORS = ("accel", "gyro")
 KEYS = {"accel": gtsam.symbol("a", 0), "gyro": gtsam.symbol("g", 0)}
@@ -276,7 +278,7 @@ def norm_observations(seg: SegmentArrays, sensor: str,
         m = seg.mode == STATIC
         return seg.acc[m], np.full(int(m.sum()), meta.gravity_mps2), seg.acc_var[m], seg.segment[m]
     m = seg.mode == RATE
-    return (seg.gyro[m], unify.rate_norm(seg.rate[m], meta.latitude_rad), seg.gyro_var[m],
+    return (seg.gyro[m], rate_norm(seg.rate[m], meta.latitude_rad), seg.gyro_var[m],
             seg.segment[m])
 
 
@@ -634,7 +636,7 @@ class GraphEstimator(SegmentStreamMixin):
                                self.prior, body, partial, self.name)
 
     def get_state(self) -> dict[str, Any]:
-        from ..session import meta_to_dict
+        from sysid.io.session import meta_to_dict
 
         return {"estimator": "graph", "method": self.name, "noise": self.noise,
                 "huber_k": self.huber_k, "joint": self.joint, "prior": _prior_state(self.prior),
@@ -642,7 +644,7 @@ class GraphEstimator(SegmentStreamMixin):
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> GraphEstimator:
-        from ..session import meta_from_dict
+        from sysid.io.session import meta_from_dict
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
                   huber_k=state["huber_k"], joint=state["joint"],
@@ -897,7 +899,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
 
     # -- state ----------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
-        from ..session import meta_to_dict
+        from sysid.io.session import meta_to_dict
 
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
@@ -913,7 +915,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> IncrementalGraphEstimator:
         """Rebuild the iSAM2 graph (summary priors and live factors) at the saved estimate."""
-        from ..session import meta_from_dict
+        from sysid.io.session import meta_from_dict
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
                   huber_k=state["huber_k"], prior=_prior_from_state(state["prior"]),

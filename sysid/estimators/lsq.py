@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..frames import Array
+from sysid.model.frames import Array
 
 Residual = Callable[[Array, Array], Array]
 

@@ -13,16 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..frames import Array
-from ..measurement import information, jacobians, residual_variance
-from ..models import TRIAD_PARAMS, TriadModel, k_vector_rows
-from .lsq import propagate
+from sysid.estimators.lsq import propagate
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array
+from sysid.model.observation import information, jacobians, residual_variance
+from sysid.model.sensors import TRIAD_PARAMS, TriadModel, k_vector_rows
 
 MIN_POSITIONS = 9
-
-
-class CalibrationError(ValueError):
-    """The data cannot give the asked-for calibration; the message says why."""
 
 
 @dataclass
@@ -98,7 +95,7 @@ def _normalised_residuals(p: Array, x: Array, r0: Array, var_x: Array) -> Array:
 
 
 def exact_initial(x: ArrayLike, r0: ArrayLike) -> TriadModel:
-    """The exact algebraic solution (METHOD.md): eqs 7/11 solved, then the exact recovery."""
+    """The exact algebraic solution (docs/method.md): eqs 7/11 solved, then the exact recovery."""
     x, r0 = np.asarray(x, float), np.asarray(r0, float)
     rn = float(np.median(r0))
     try:

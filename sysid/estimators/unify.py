@@ -25,19 +25,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import block_diag
 
-from ..earth import earth_rate_n
-from ..frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, wahba
-from ..models import TriadModel, mounting_dcm, skew_part
-from ..segments import SegmentArrays
-from ..stream import RATE, STATIC
-from .lsq import (
+from sysid.estimators.lsq import (
     gauss_newton,
     implicit_covariance,
     implicit_covariance_blocks,
     numeric_jacobian,
     propagate,
 )
-from .triad import CalibrationError, TriadFit
+from sysid.estimators.triad import TriadFit
+from sysid.model.chunk import RATE, STATIC
+from sysid.model.earth import rate_norm
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, wahba
+from sysid.model.sensors import TriadModel, mounting_dcm, skew_part
+from sysid.stream.segments import SegmentArrays
 
 VARIANTS = ("table2-linear", "table2-exact", "angle-free")
 _TOL = np.deg2rad(0.01)
@@ -81,11 +82,6 @@ def table2_runs(seg: SegmentArrays) -> list[np.ndarray]:
     """Masks of the unification rate runs at alpha = 0 and 90 deg, beta = 0."""
     base = (seg.mode == RATE) & _near(seg.beta, 0.0)
     return [base & _near(seg.alpha, 0.0), base & _near(seg.alpha, np.pi / 2)]
-
-
-def rate_norm(rate: Array, latitude_rad: float) -> Array:
-    """Norm of the mean rate over whole outer revolutions: |w_T + w_e sin L| (rad/s)."""
-    return np.abs(rate + earth_rate_n(latitude_rad)[2])
 
 
 def _means(x: Array, var: Array, masks: list[np.ndarray], what: str,
@@ -132,7 +128,7 @@ def _steps(x: Array, cov: Array) -> Array:
 
 def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                   latitude_rad: float, angle_sigma_rad: float = 0.0) -> Unification:
-    """Eqs 25-27 as printed (METHOD.md reading) on raw outputs, first-order DCMs (eq 22)."""
+    """Eqs 25-27 as printed (docs/method.md reading) on raw outputs, first-order DCMs (eq 22)."""
     x, cov_x, _, _ = _table2_inputs(seg, accel, gyro, angle_sigma_rad)
     w = rate_norm(np.array([seg.rate[m].mean() for m in table2_runs(seg)]), latitude_rad)
 

@@ -64,7 +64,6 @@ Gyro (no rate table)
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -79,17 +78,17 @@ from scipy.ndimage import median_filter, uniform_filter1d
 from scipy.optimize import least_squares, minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from .atomic import atomic_open, atomic_write_text
-from .calibration import M_INDEX, M_KEYS, Calibration
-from .earth import earth_rate_n, normal_gravity_mps2
-from .estimators.batch import chi2_check
-from .estimators.lsq import implicit_covariance, numeric_jacobian
-from .estimators.triad import CalibrationError, TriadFit, fit_norm_exact
-from .frames import Array, lower_times_rotation, rot_z
-from .measurement import residual
-from .models import MISALIGNMENT_INDEX, TriadModel
-from .stream import SessionError
-from .units import DEG
+from sysid.estimators.batch import chi2_check
+from sysid.estimators.lsq import implicit_covariance, numeric_jacobian
+from sysid.estimators.triad import TriadFit, fit_norm_exact
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.model.earth import earth_rate_n, normal_gravity_mps2
+from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.frames import Array, lower_times_rotation, rot_z
+from sysid.model.observation import residual
+from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
+from sysid.model.units import DEG
 
 LOG_COLUMNS = ("t", "x", "y", "z")
 _SEPARATORS = b",;\t\r\v\f"
@@ -1126,8 +1125,8 @@ def simulated_log(rng: np.random.Generator, rest_s: float = 30.0, **sim_override
     """An unlabelled log from the paper2018 simulator: an initial rest of ``rest_s``, then the
     paper's plan (statics, moves between them, constant-rate outer-axis runs), labels
     dropped; ``sim_overrides`` go to ``paper2018_simulator`` (e.g. ``quantise=False``)."""
-    from .plans import Plan, Step, load_plan
-    from .simulate import paper2018_simulator
+    from sysid.model.plans import Plan, Step, load_plan
+    from sysid.stream.simulate import paper2018_simulator
 
     plan = load_plan("paper2018")
     plan = Plan(plan.name + "+rest", (Step("static", 0.0, 0.0, 0.0, dwell_s=rest_s),
@@ -1141,39 +1140,9 @@ def simulated_log(rng: np.random.Generator, rest_s: float = 30.0, **sim_override
 # ---------------------------------------------------------------------------------- CLI
 
 
-def cli_calibrate_log(args: argparse.Namespace) -> int:
-    """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
-    ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
-    t0 = time.perf_counter()
-    acc, gyr = read_logs(args.accel, args.gyro)
-    result = calibrate_log(acc.t_s, acc.values, None if gyr is None else gyr.values,
-                           counts=args.counts, gravity_mps2=args.gravity,
-                           latitude_deg=args.latitude)
-    print(format_intervals(result.intervals))
-    print(result.summary())
-    out = Path(args.out) if args.out else acc.path.with_suffix(".cal.json")
-    result.save(out)
-    wrote = [str(out)]
-    if args.rrd:
-        from . import viz
-
-        log = getattr(viz, "log_static_intervals", None)
-        if log is None:
-            print(f"note: no rerun log of the static intervals yet (sysid.viz has no "
-                  f"log_static_intervals); {args.rrd} not written")
-        else:
-            log(args.rrd, result.t_s, result.flags,
-                [(iv.t_start_s, iv.t_end_s) for iv in result.intervals])
-            wrote.append(str(args.rrd))
-    print(f"{len(acc)} samples, {len(result.intervals)} static intervals; calibrated in "
-          f"{result.seconds:.2f} s ({time.perf_counter() - t0:.2f} s with reading); wrote "
-          + " and ".join(wrote))
-    return 0
-
-
 __all__ = ["MODEL_COUNTS", "CountsTriad", "ImuLog", "LogCalibration", "SensorResult",
            "SimulatedLog", "StaticConfig", "StaticInterval", "calibrate_accel", "calibrate_gyro",
-           "calibrate_log", "cli_calibrate_log", "compose_increments", "despike",
+           "calibrate_log", "compose_increments", "despike",
            "detect_static", "format_intervals", "from_upper_form", "interval_means",
            "lower_form", "model_matrix", "motion_blocks", "read_log", "read_logs",
            "sample_intervals", "simulated_log", "sphere_fit", "up_directions", "upper_form",

@@ -41,14 +41,10 @@ anywhere in the diagnostics. Any string under ``warning`` becomes an event too.
 
 from __future__ import annotations
 
-import argparse
 import colorsys
 import json
 import math
 import os
-import shutil
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import groupby
@@ -61,17 +57,17 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
-from .atomic import atomic_open
-from .calibration import PARAMETER_NAMES, PARAMETERS, Calibration, format_table
-from .estimators.batch import noise_for
-from .estimators.triad import CalibrationError
-from .estimators.unify import rate_norm
-from .frames import Array
-from .measurement import residual, residual_variance
-from .plans import Plan, icosahedron_vertices
-from .segments import SegmentArrays, SegmentStats
-from .stream import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
-from .turntable import ideal_outer_axis_k, ideal_up_k
+from sysid.estimators.batch import noise_for
+from sysid.io.atomic import atomic_open
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration, format_table
+from sysid.model.chunk import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
+from sysid.model.earth import rate_norm
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array
+from sysid.model.observation import residual, residual_variance
+from sysid.model.plans import Plan, icosahedron_vertices
+from sysid.model.turntable import ideal_outer_axis_k, ideal_up_k
+from sysid.stream.segments import SegmentArrays, SegmentStats
 
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
 SIGMA_BAND = 3.0
@@ -554,7 +550,7 @@ class RunLogger:
                 static=True)
 
     def _send_rig(self, rec: rr.RecordingStream) -> None:
-        """Gimbals as nested transforms (METHOD.md chain, ideal turntable): /rig/outer turns
+        """Gimbals as nested transforms (docs/method.md chain, ideal turntable): /rig/outer turns
         by Rz(gamma), /rig/outer/middle by Rx(alpha), /rig/outer/middle/inner by Ry(beta);
         the inner frame is k."""
         rec.log("/rig/n", rr.Arrows3D(vectors=np.eye(3) * 1.3, colors=[(200, 80, 80),
@@ -771,26 +767,3 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 def _num(x: float, width: int) -> str:
     return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"
-
-
-def _has_display() -> bool:
-    # macOS and Windows viewers need no X or Wayland server
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) \
-        or sys.platform in ("darwin", "win32")
-
-
-def cli_review(args: argparse.Namespace) -> int:
-    """``sysid review LOG.rrd [--summary]``: open the viewer when there is a display, else say
-    so and print the summary. A missing or unreadable file raises (the CLI exits 2)."""
-    summary = summarize_rrd(args.rrd)
-    if args.summary:
-        print(format_summary(summary))
-        return 0
-    if not _has_display():
-        print(f"no display (DISPLAY and WAYLAND_DISPLAY are unset): cannot open the viewer; "
-              f"summary of {args.rrd}:")
-        print(format_summary(summary))
-        return 0
-    exe = shutil.which("rerun")
-    cmd = [exe] if exe else [sys.executable, "-m", "rerun"]
-    return subprocess.run([*cmd, str(args.rrd)], check=False).returncode

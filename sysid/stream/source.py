@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .simulate import Simulator
-from .stream import Chunk, SessionMeta, rechunk
+from sysid.model.chunk import Chunk, SessionMeta, rechunk
+from sysid.stream.simulate import Simulator
 
 
 def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, np.ndarray]],
@@ -23,7 +23,7 @@ def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, n
     required). chunk_rows: the chunk size for files and the simulator.
     """
     if isinstance(source, str | Path):
-        from .session import iter_session, read_meta
+        from sysid.io.session import iter_session, read_meta
 
         return read_meta(source), iter_session(source, chunk_rows)
     if isinstance(source, Simulator):

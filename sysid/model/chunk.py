@@ -11,8 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from .frames import Array
-from .models import PulseScale
+from sysid.model.errors import SessionError
+from sysid.model.frames import Array
+from sysid.model.sensors import PulseScale
 
 STATIC, RATE, MOVE = 0, 1, 2
 MODE_NAMES = ("static", "rate", "move")
@@ -28,11 +29,6 @@ ACCEL_NOISE_KEY = "accel_noise_density_mps2_sqrt_s"
 GYRO_NOISE_KEY = "gyro_noise_density_radps_sqrt_s"
 #: Optional sidecar key: one-sigma scatter of the turntable's angular positions, rad.
 TURNTABLE_ANGLE_SIGMA_KEY = "turntable_angle_sigma_rad"
-
-
-class SessionError(ValueError):
-    """Bad session input (file, sidecar or stream). The message is one line and names the
-    file, the line or column, and what is wrong."""
 
 
 @dataclass

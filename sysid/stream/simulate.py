@@ -16,11 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .earth import earth_rate_n, normal_gravity_mps2
-from .frames import Array
-from .models import ImuModel, PulseScale, TriadModel
-from .plans import Plan, Step, load_plan
-from .stream import (
+from sysid.model.chunk import (
     ACCEL_NOISE_KEY,
     GYRO_NOISE_KEY,
     MOVE,
@@ -32,8 +28,12 @@ from .stream import (
     concat_chunks,
     rechunk,
 )
-from .turntable import Turntable, TurntableErrors, _stack_rot
-from .units import ARCMIN, DEG, DEG_PER_H
+from sysid.model.earth import earth_rate_n, normal_gravity_mps2
+from sysid.model.frames import Array
+from sysid.model.plans import Plan, Step, load_plan
+from sysid.model.sensors import ImuModel, PulseScale, TriadModel
+from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
+from sysid.model.units import ARCMIN, DEG, DEG_PER_H
 
 
 @dataclass(frozen=True)
@@ -277,7 +277,7 @@ class Simulator:
 def paper2018_truth() -> ImuModel:
     """Table 3's real values with dtheta4 = (12', 2', -5'). The gyro frame is chosen so that the
     body-frame matrix M_g has Table 3's diagonal 1 + dK and off-diagonals m12 ... m32."""
-    from .frames import log_so3, lower_times_rotation
+    from sysid.model.frames import log_so3, lower_times_rotation
 
     accel = TriadModel([0.002, 0.008, 0.006], [1e-4, 1e-4, 1e-4],
                        np.array([0.0008, -0.001, -0.0032]) * normal_gravity_mps2(45 * DEG))

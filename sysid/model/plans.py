@@ -1,4 +1,5 @@
-"""Test plans: TOML files in the repository's ``plans/`` folder, their geometry and the
+"""Test plans: TOML files (the repository's ``plans/`` folder, installed as the package data
+``sysid.plans``), their geometry and the
 information matrix of the norm observation (section 3, Tables 1 and 2).
 
 A step is a static dwell or a rate run of the outer axis over whole revolutions, at commanded
@@ -11,22 +12,20 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 
 import numpy as np
 
-from .frames import Array
-from .measurement import information
-from .turntable import ideal_outer_axis_k, ideal_up_k
-from .units import ARCSEC, DEG
+from sysid.model.errors import PlanError
+from sysid.model.frames import Array
+from sysid.model.observation import information
+from sysid.model.turntable import ideal_outer_axis_k, ideal_up_k
+from sysid.model.units import ARCSEC, DEG
 
-PLANS_DIR = Path(__file__).resolve().parent.parent / "plans"
 MODES = ("static", "rate")
 ROLES = ("norm", "attitude", "unify")
-
-
-class PlanError(ValueError):
-    """A plan file that cannot be used; the message names the file and the step."""
 
 
 @dataclass(frozen=True)
@@ -88,18 +87,29 @@ class Plan:
         return [s for s in self.steps if s.mode == "rate"]
 
 
+def _shipped() -> dict[str, Traversable]:
+    """The plans shipped as package data (``sysid.plans``), by name."""
+    files = resources.files("sysid.plans").iterdir()
+    return {f.name.removesuffix(".toml"): f for f in files if f.name.endswith(".toml")}
+
+
 def available_plans() -> list[str]:
-    return sorted(p.stem for p in PLANS_DIR.glob("*.toml"))
+    """Names of the shipped plans, sorted."""
+    return sorted(_shipped())
 
 
 def load_plan(name_or_path: str | Path) -> Plan:
-    """Load a plan by name (a file in ``plans/``) or by path to a TOML file."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = PLANS_DIR / f"{name_or_path}.toml"
-    if not path.is_file():
-        raise PlanError(f"plan {str(name_or_path)!r} not found (available: "
-                        f"{', '.join(available_plans())})")
+    """Load a plan by name (one shipped in the package, ``sysid plan list``) or by path to a
+    TOML file."""
+    path: Path | Traversable = Path(name_or_path)
+    if not Path(name_or_path).suffix:
+        shipped = _shipped()
+        if str(name_or_path) not in shipped:
+            raise PlanError(f"plan {str(name_or_path)!r} not found (available: "
+                            f"{', '.join(sorted(shipped))}; or give a path to a .toml file)")
+        path = shipped[str(name_or_path)]
+    elif not Path(name_or_path).is_file():
+        raise PlanError(f"plan file {str(name_or_path)!r} not found")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

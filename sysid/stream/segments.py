@@ -6,7 +6,7 @@ commanded angles, and, for the noise estimate, block sums of ``block_samples`` s
 regressed on ``[1, cos(outer), sin(outer)]`` (rate runs) or ``[1]`` (dwells), so the slow
 harmonics of a rate run (horizontal Earth rate, a tilted outer axis) do not pass for noise.
 
-Quantisation with a carried fraction (METHOD.md) makes a sum of increments exact to one count:
+Quantisation with a carried fraction (docs/method.md) makes a sum of increments exact to one count:
 its error is the difference of two end fractions, variance 1/6 count^2, whatever the length.
 A segment sum therefore has variance ``n s^2 + 1/6`` (n samples, s^2 the white per-sample
 variance in counts^2). Block sums share their end fractions, so their quantisation errors are
@@ -20,9 +20,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .frames import Array
-from .stream import MOVE, RATE, Chunk, SessionMeta
-from .units import ARCSEC
+from sysid.model.chunk import MOVE, RATE, Chunk, SessionMeta
+from sysid.model.frames import Array
+from sysid.model.units import ARCSEC
 
 QUANT_VAR = 1.0 / 6.0  # count^2, variance of a carried-fraction sum's error
 

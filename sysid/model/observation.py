@@ -8,7 +8,7 @@ and a mean output x (SI) whose true input has norm r0:
 
 With u = y / |y| and w = T^-T u:  dh/db = -w,  dh/dT_ij = -w_i y_j,  dh/dx = w.
 To first order in the noise the residual's variance is ``w^T Sigma_x w``, and
-``(h - r0) / |w|`` is the orthogonal distance to the ellipsoid (the ML residual, METHOD.md).
+``(h - r0) / |w|`` is the orthogonal distance to the ellipsoid (the ML residual, docs/method.md).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .frames import Array
-from .models import MISALIGNMENT_INDEX, TriadModel, k_vector_to_ellipsoid
+from sysid.model.frames import Array
+from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel, k_vector_to_ellipsoid
 
 
 def _solve_T(p: Array, x: Array) -> tuple[Array, Array, Array]:

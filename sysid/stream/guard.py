@@ -55,12 +55,12 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import ArrayLike
 
-from .estimators.triad import CalibrationError
-from .estimators.unify import rate_norm
-from .frames import Array
-from .segments import NoiseEstimate, SegmentStats
-from .stream import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionError, SessionMeta, concat_chunks
-from .units import DEG, DEG_PER_S
+from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
+from sysid.model.earth import rate_norm
+from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.frames import Array
+from sysid.model.units import DEG, DEG_PER_S
+from sysid.stream.segments import NoiseEstimate, SegmentStats
 
 #: Sidecar keys read by the guard.
 COUNTER_BITS_KEY = "pulse_counter_bits"
@@ -245,7 +245,8 @@ def _plan_steps(plan: Any) -> list[dict[str, Any]] | None:
     """The plan's steps as dicts, when the sidecar carries the plan (a table, or a name in
     plans/); None when it does not, or the plan cannot be read."""
     if isinstance(plan, str):
-        from .plans import PlanError, load_plan
+        from sysid.model.errors import PlanError
+        from sysid.model.plans import load_plan
 
         try:
             return [vars(s) for s in load_plan(plan).steps]
@@ -783,7 +784,7 @@ def check_segments(segments: list[SegmentStats], meta: SessionMeta,
     rate runs (below ``min_spread`` of the table's rate), although the commanded attitudes
     turn that axis through at least half its full input. (When they do not, the plan is at
     fault, and the estimator's observability check says which parameters it leaves out.)"""
-    from .turntable import ideal_outer_axis_k, ideal_up_k
+    from sysid.model.turntable import ideal_outer_axis_k, ideal_up_k
 
     def angles(segs: list[SegmentStats]) -> tuple[Array, Array, Array]:
         return tuple(np.deg2rad([getattr(s, k) for s in segs])
@@ -829,7 +830,7 @@ def check_calibration(cal: Any, meta: SessionMeta, max_scale_error: float = 0.2,
     (sidecar ``accel_range_g`` / ``gyro_range_dps``; without one, 1 g, and the largest
     commanded rate ``max_rate_dps``, which the fit could not tell from a bias).
     """
-    from .calibration import SENSOR_PARAMETERS
+    from sysid.io.calibration import SENSOR_PARAMETERS
 
     v = cal.values()
     out: list[Problem] = []

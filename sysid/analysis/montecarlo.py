@@ -22,7 +22,6 @@ come back as they complete (``distributed.as_completed``), with a counter on std
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -36,14 +35,14 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from .atomic import atomic_open, atomic_write_text
-from .calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
-from .compare import available_methods, format_skipped
-from .estimators import make_estimator
-from .pipeline import run_estimator
-from .plans import Plan, load_plan
-from .simulate import NoiseSpec, Simulator, paper2018_simulator
-from .units import ARCSEC, DEG
+from sysid.analysis.compare import available_methods, format_skipped
+from sysid.estimators import make_estimator
+from sysid.estimators.runner import run_estimator
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.model.plans import Plan, load_plan
+from sysid.model.units import ARCSEC, DEG
+from sysid.stream.simulate import NoiseSpec, Simulator, paper2018_simulator
 
 #: sweepable scenario settings (``--sweep NAME=V1,V2,...``)
 SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "revolutions")
@@ -82,7 +81,7 @@ class Scenario:
         return plan.scaled(dwell_s=self.dwell_s, revolutions=self.revolutions)
 
     def simulator(self, rng: np.random.Generator) -> Simulator:
-        from .earth import normal_gravity_mps2
+        from sysid.model.earth import normal_gravity_mps2
 
         noise = NoiseSpec.position_sigma(self.accel_noise_g, NOISE_DWELL_S, self.gyro_noise_dph,
                                          NOISE_RUN_S, normal_gravity_mps2(45 * DEG))
@@ -232,7 +231,7 @@ def point_bounds(scenario: Scenario, draws: int = 8) -> dict[str, float]:
     variance over ``draws`` geometry draws (the angular-position errors move the positions,
     which changes the information). Up to 10' one draw is used: the positions move by less
     than 3e-3 rad and the bound by far less than the Monte Carlo can resolve."""
-    from .bounds import simulator_bounds
+    from sysid.analysis.bounds import simulator_bounds
 
     sim = scenario.simulator(np.random.default_rng(0))
     n = draws if scenario.angle_error_arcsec > 600.0 else 1
@@ -302,31 +301,9 @@ def client_for(scheduler: str | None, workers: int | None) -> Iterator[Any]:
         yield client
 
 
-def add_run_arguments(parser: argparse.ArgumentParser, runs: int, quick_runs: int) -> None:
-    """The options every Monte Carlo example shares: size, seed, methods, where to run, where to
-    write."""
-    parser.add_argument("--runs", type=int, default=None,
-                        help=f"trials per point (default {runs}; {quick_runs} with --quick)")
-    parser.add_argument("--quick", action="store_true", help="a small, fast version")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--methods", nargs="+", default=None,
-                        help="default: every method that imports")
-    parser.add_argument("--workers", type=int, default=2,
-                        help="local Dask workers (default 2; 0: serial in this process)")
-    parser.add_argument("--scheduler", default=None, help="address of a Dask scheduler")
-    parser.add_argument("--out-dir", default="out", help="where tables and figures go")
-    parser.set_defaults(default_runs=(runs, quick_runs))
-
-
-def runs_of(args: argparse.Namespace) -> int:
-    """--runs, else the script's default for the chosen size."""
-    runs, quick = args.default_runs
-    return args.runs if args.runs is not None else (quick if args.quick else runs)
-
-
 def _warm_up(methods: Sequence[str]) -> int:
     """Import what a trial needs (run on every worker before timing)."""
-    from .estimators import estimator_class
+    from sysid.estimators import estimator_class
 
     for m in methods:
         estimator_class(m)
@@ -620,24 +597,3 @@ def write_summary(result: MonteCarloResult, out: str | Path) -> tuple[Path, Path
         w.writeheader()
         w.writerows(s.rows)
     return md, cs
-
-
-def cli_montecarlo(args: argparse.Namespace) -> int:
-    """``sysid montecarlo --runs N [--sweep NAME=V1,...] [--methods ...] [--scheduler ADDR]
-    [--workers W] [--seed S] [--plan P] [--out FILE.parquet]``; ``--workers 0``: serial."""
-    name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
-    points = sweep_points(Scenario(plan=args.plan), name, values)
-    load_plan(args.plan)  # a bad plan name fails here, with its message
-    names, skipped = available_methods(args.methods)
-    if skipped:
-        print(format_skipped(skipped), file=sys.stderr)
-    with client_for(args.scheduler, args.workers) as client:
-        result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
-    result.skipped = skipped
-    result.write(args.out)
-    md, cs = write_summary(result, args.out)
-    print(format_summary(result))
-    where = "serially" if not result.workers else f"on {result.workers} Dask worker(s)"
-    print(f"{len(points) * args.runs} trials in {result.seconds:.1f} s {where}; wrote "
-          f"{args.out}, {md}, {cs}")
-    return 0

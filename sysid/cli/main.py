@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .units import ARCSEC
+from sysid.model.units import ARCSEC
 
 EXIT_BAD_INPUT = 2
 
@@ -46,7 +46,7 @@ def _add_plan(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_calibrate(sub: argparse._SubParsersAction) -> None:
-    from .estimators import METHODS
+    from sysid.estimators import METHODS
 
     p = sub.add_parser("calibrate", help="calibrate a session and write the document")
     p.add_argument("session", help="NAME.csv (with NAME.json beside it)")
@@ -61,7 +61,7 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_delegated(sub: argparse._SubParsersAction) -> None:
-    from .estimators import METHODS
+    from sysid.estimators import METHODS
 
     p = sub.add_parser("compare", help="every method on one session, side by side")
     p.add_argument("session")
@@ -69,7 +69,7 @@ def _add_delegated(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rrd", default=None)
     p.add_argument("--out-dir", default=None, help="where the table and figure go "
                    "(default: beside the session)")
-    p.set_defaults(entry="sysid.compare:cli_compare")
+    p.set_defaults(entry="sysid.cli.compare:cli_compare")
 
     p = sub.add_parser("montecarlo", help="seeded Monte Carlo trials and sweeps on dask")
     p.add_argument("--runs", type=int, default=50)
@@ -82,12 +82,12 @@ def _add_delegated(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plan", default="paper2018")
     p.add_argument("--out", default="montecarlo.parquet")
-    p.set_defaults(entry="sysid.montecarlo:cli_montecarlo")
+    p.set_defaults(entry="sysid.cli.montecarlo:cli_montecarlo")
 
     p = sub.add_parser("review", help="open a rerun log, or summarise it without a display")
     p.add_argument("rrd")
     p.add_argument("--summary", action="store_true", help="print the summary, never open a viewer")
-    p.set_defaults(entry="sysid.viz:cli_review")
+    p.set_defaults(entry="sysid.cli.review:cli_review")
 
     p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log")
     p.add_argument("--accel", required=True, help="accelerometer log: time and x y z per line")
@@ -98,7 +98,7 @@ def _add_delegated(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--latitude", type=float, default=45.0, help="deg, for the default gravity")
     p.add_argument("--out", default=None)
     p.add_argument("--rrd", default=None)
-    p.set_defaults(entry="sysid.logs:cli_calibrate_log")
+    p.set_defaults(entry="sysid.cli.logs:cli_calibrate_log")
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -123,18 +123,18 @@ def _size(path: Path) -> str:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .calibration import Calibration
-    from .plans import load_plan
-    from .session import truth_path, write_session
-    from .simulate import NoiseSpec, paper2018_simulator
+    from sysid.io.calibration import Calibration
+    from sysid.io.session import truth_path, write_session
+    from sysid.model.plans import load_plan
+    from sysid.stream.simulate import NoiseSpec, paper2018_simulator
 
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
     plan = load_plan(args.plan or "paper2018")
     if args.repeat > 1:
         plan = plan.repeated(args.repeat)
-    from .earth import normal_gravity_mps2
-    from .units import DEG
+    from sysid.model.earth import normal_gravity_mps2
+    from sysid.model.units import DEG
 
     noise = NoiseSpec.position_sigma(args.accel_noise_g, 10.0, args.gyro_noise_dph, 36.0,
                                      normal_gravity_mps2(45 * DEG))
@@ -156,7 +156,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from .plans import available_plans, check_plan, load_plan
+    from sysid.model.plans import available_plans, check_plan, load_plan
 
     if args.plan_cmd == "list":
         for name in available_plans():
@@ -168,18 +168,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _load_truth(session: Path):
-    from .calibration import Calibration
-    from .session import truth_path
+    from sysid.io.calibration import Calibration
+    from sysid.io.session import truth_path
 
     tp = truth_path(session)
     return Calibration.load(tp) if tp.is_file() else None
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from .calibration import format_table
-    from .estimators import BATCH, make_estimator
-    from .pipeline import run_estimator
-    from .session import iter_session, read_meta
+    from sysid.estimators import BATCH, make_estimator
+    from sysid.estimators.runner import run_estimator
+    from sysid.io.calibration import format_table
+    from sysid.io.session import iter_session, read_meta
 
     session = Path(args.session)
     meta = read_meta(session)
@@ -189,7 +189,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     truth = _load_truth(session)
     logger = obs = None
     if args.rrd:
-        from .viz import RunLogger
+        from sysid.viz.logger import RunLogger
 
         logger = RunLogger(args.rrd, meta=meta, truth=truth)
         obs = logger.observer(args.method)
@@ -223,16 +223,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from sysid.cli.demo import run_demo
 
     return run_demo(Path(args.out_dir), args.seed)
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
-    from .calibration import CalibrationFormatError
-    from .estimators.triad import CalibrationError
-    from .plans import PlanError
-    from .stream import SessionError
+    from sysid.model.errors import CalibrationError, CalibrationFormatError, PlanError, SessionError
 
     return (SessionError, PlanError, CalibrationError, CalibrationFormatError, ValueError,
             FileNotFoundError, IsADirectoryError, PermissionError)
@@ -255,7 +252,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"sysid {args.command}: interrupted", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Three-axis turntable kinematics with its error sources (METHOD.md, 'Turntable chain').
+"""Three-axis turntable kinematics with its error sources (docs/method.md, 'Turntable chain').
 
 ``C_n_k = Rx(tilt_x0) Ry(tilt_y0) Rz(gamma) Ry(perp_mo) Rx(alpha + zero_mid + e_alpha)
 Rz(perp_mi) Ry(beta + zero_in + e_beta)``; gamma outer, alpha middle, beta inner, rad.
@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .frames import Array
-from .units import ARCMIN, ARCSEC
+from sysid.model.frames import Array
+from sysid.model.units import ARCMIN, ARCSEC
 
 
 def _stack_rot(axis: int, a: ArrayLike) -> Array:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .frames import Array
-from .units import EARTH_RATE_RADPS
+from sysid.model.frames import Array
+from sysid.model.units import EARTH_RATE_RADPS
 
 _GE = 9.7803253359  # WGS-84 normal gravity at the equator, m/s^2
 _K = 0.00193185265241  # Somigliana constant
@@ -22,3 +22,9 @@ def normal_gravity_mps2(latitude_rad: float, height_m: float = 0.0) -> float:
 def earth_rate_n(latitude_rad: float) -> Array:
     """Earth rotation rate in n (ENU), rad/s: ``w_e [0, cos L, sin L]``."""
     return EARTH_RATE_RADPS * np.array([0.0, np.cos(latitude_rad), np.sin(latitude_rad)])
+
+
+def rate_norm(rate: Array, latitude_rad: float) -> Array:
+    """Norm of the mean rate over whole outer revolutions: |w_T + w_e sin L| (rad/s), for the
+    commanded outer rate ``rate`` (rad/s, any shape)."""
+    return np.abs(rate + earth_rate_n(latitude_rad)[2])

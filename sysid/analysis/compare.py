@@ -10,7 +10,6 @@ their one-sigma error bars; with ``rrd``, one rerun log with one observer per me
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import time
@@ -20,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_open, atomic_write_text
-from .calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
-from .estimators import METHODS, estimator_class, make_estimator
-from .pipeline import run_estimator
-from .session import iter_session, read_meta, truth_path
-from .stream import Chunk
+from sysid.estimators import METHODS, estimator_class, make_estimator
+from sysid.estimators.runner import run_estimator
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.io.session import iter_session, read_meta, truth_path
+from sysid.model.chunk import Chunk
 
 UNITS = dict(PARAMETERS)
 #: exceptions a method may end in without stopping the comparison (the message is shown)
@@ -300,7 +299,7 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     truth = Calibration.load(tp) if tp.is_file() else None
     logger = None
     if rrd is not None:
-        from .viz import RunLogger
+        from sysid.viz.logger import RunLogger
 
         logger = RunLogger(rrd, meta=meta, truth=truth)
     runs = []
@@ -344,12 +343,6 @@ def _run_one(method: str, session: Path, meta, logger) -> MethodRun:
         obs.finish(est, res.calibration)
     return MethodRun(method, res.calibration, res.seconds - chunks.seconds, chunks.seconds,
                      res.samples)
-
-
-def cli_compare(args: argparse.Namespace) -> int:
-    """``sysid compare SESSION [--methods ...] [--rrd LOG] [--out-dir DIR]``."""
-    result = run_compare(args.session, args.methods, args.rrd, args.out_dir)
-    return 0 if any(r.error is None for r in result.runs) else 1
 
 
 # -- the paper's printed results and the issue-3 targets ---------------------------------------

@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
-from .calibration import Calibration
-from .estimators import make_estimator
-from .estimators.triad import CalibrationError
-from .faults import FaultReport, StreamGuard, check_calibration, check_segments, enforce
-from .segments import SegmentStats
-from .stream import MOVE, Chunk, SessionMeta
+from sysid.estimators import make_estimator
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import MOVE, Chunk, SessionMeta
+from sysid.model.errors import CalibrationError
+from sysid.stream.guard import FaultReport, StreamGuard, check_calibration, check_segments, enforce
+from sysid.stream.segments import SegmentStats
 
 SegmentCallback = Callable[[Any, SegmentStats], None]
 ChunkCallback = Callable[[Any, Chunk], None]

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .frames import Array, exp_so3, flip_lower_cholesky, skew
-from .units import ARCSEC, DEG_PER_H
+from sysid.model.frames import Array, exp_so3, flip_lower_cholesky, skew
+from sysid.model.units import ARCSEC, DEG_PER_H
 
 #: Names of the 9 triad parameters, in vector order.
 TRIAD_PARAMS = ("dKx", "dKy", "dKz", "yx", "zx", "zy", "bx", "by", "bz")
@@ -91,7 +91,7 @@ class TriadModel:
         """The paper's K1..K9 (eqs 7, 11) for outputs normalised by the norm r0, exactly.
 
         ``x^T A' x - 2 g'^T x = 1`` with ``x = N / r0``; K = [A'11, A'22, A'33, -A'12, -A'13,
-        -A'23, g'1, g'2, g'3]. (METHOD.md: the printed column order of N_s is wrong.)
+        -A'23, g'1, g'2, g'3]. (docs/method.md: the printed column order of N_s is wrong.)
         """
         Ti = np.linalg.inv(self.T)
         A = Ti.T @ Ti
@@ -102,7 +102,7 @@ class TriadModel:
 
     @classmethod
     def from_k_vector(cls, K: ArrayLike, r0: float) -> TriadModel:
-        """Exact recovery of the triad from K1..K9 (METHOD.md, 'the same 9-column fit is exact').
+        """Exact recovery of the triad from K1..K9 (docs/method.md, 'the same 9-column fit is exact').
 
         Raises ``numpy.linalg.LinAlgError`` if K does not describe an ellipsoid.
         """

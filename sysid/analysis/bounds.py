@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from .calibration import SENSOR_PARAMETERS
-from .frames import Array
-from .measurement import information
-from .models import ImuModel
-from .segments import NoiseEstimate, SegmentArrays, segment_stats
-from .simulate import NoiseSpec, SimConfig, Simulator
-from .stream import RATE, STATIC, SessionMeta
-from .units import DEG_PER_H
+from sysid.io.calibration import SENSOR_PARAMETERS
+from sysid.model.chunk import RATE, STATIC, SessionMeta
+from sysid.model.frames import Array
+from sysid.model.observation import information
+from sysid.model.sensors import ImuModel
+from sysid.model.units import DEG_PER_H
+from sysid.stream.segments import NoiseEstimate, SegmentArrays, segment_stats
+from sysid.stream.simulate import NoiseSpec, SimConfig, Simulator
 
 
 def triad_bounds(seg: SegmentArrays, truth: ImuModel) -> tuple[Array, Array]:

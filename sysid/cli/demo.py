@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration import Calibration
-from .session import write_session
-from .simulate import paper2018_simulator
+from sysid.io.calibration import Calibration
+from sysid.io.session import write_session
+from sysid.stream.simulate import paper2018_simulator
 
 
 def run_demo(out_dir: Path, seed: int = 0) -> int:
-    from .compare import run_compare
+    from sysid.analysis.compare import run_compare
 
     out_dir.mkdir(parents=True, exist_ok=True)
     session = out_dir / "paper2018.csv"

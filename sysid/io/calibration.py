@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .atomic import atomic_write_text
-from .frames import Array
-from .models import MISALIGNMENT_KEYS, ImuModel, PulseScale, TriadModel
-from .units import ARCSEC, DEG_PER_H
+from sysid.io.atomic import atomic_write_text
+from sysid.model.errors import CalibrationFormatError
+from sysid.model.frames import Array
+from sysid.model.sensors import MISALIGNMENT_KEYS, ImuModel, PulseScale, TriadModel
+from sysid.model.units import ARCSEC, DEG_PER_H
 
 CALIBRATION_FORMAT = "sysid-calibration/1"
 AXES = "xyz"
@@ -49,10 +50,6 @@ def _names() -> list[tuple[str, str]]:
 PARAMETERS: tuple[tuple[str, str], ...] = tuple(_names())
 PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
 SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
-
-
-class CalibrationFormatError(ValueError):
-    """A calibration document that cannot be read; the message names the file and key."""
 
 
 def _nan3() -> Array:
@@ -317,5 +314,5 @@ def _fmt(x: float, width: int) -> str:
     return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"
 
 
-__all__ = ["CALIBRATION_FORMAT", "Calibration", "CalibrationFormatError", "PARAMETERS",
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "PARAMETERS",
            "PARAMETER_NAMES", "SENSOR_PARAMETERS", "format_table"]

@@ -27,9 +27,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
-from .atomic import atomic_open, atomic_write_text
-from .models import PulseScale
-from .stream import (
+from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.model.chunk import (
     ACCEL_NOISE_KEY,
     COLUMNS,
     GYRO_NOISE_KEY,
@@ -38,10 +37,11 @@ from .stream import (
     SESSION_FORMAT,
     TURNTABLE_ANGLE_SIGMA_KEY,
     Chunk,
-    SessionError,
     SessionMeta,
     concat_chunks,
 )
+from sysid.model.errors import SessionError
+from sysid.model.sensors import PulseScale
 
 PathLike = str | os.PathLike[str]
 

@@ -1,0 +1,7 @@
+"""``python -m sysid``: the same as the ``sysid`` command."""
+
+import sys
+
+from sysid.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Above the estimators: the Cramer-Rao bound, method comparison, Monte Carlo."""

@@ -1,0 +1,61 @@
+"""``sysid montecarlo``: argparse and printing over the API."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from sysid.analysis.compare import available_methods, format_skipped
+from sysid.analysis.montecarlo import (
+    Scenario,
+    client_for,
+    format_summary,
+    parse_sweep,
+    run_montecarlo,
+    sweep_points,
+    write_summary,
+)
+from sysid.model.plans import load_plan
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, runs: int, quick_runs: int) -> None:
+    """The options every Monte Carlo example shares: size, seed, methods, where to run, where to
+    write."""
+    parser.add_argument("--runs", type=int, default=None,
+                        help=f"trials per point (default {runs}; {quick_runs} with --quick)")
+    parser.add_argument("--quick", action="store_true", help="a small, fast version")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--methods", nargs="+", default=None,
+                        help="default: every method that imports")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="local Dask workers (default 2; 0: serial in this process)")
+    parser.add_argument("--scheduler", default=None, help="address of a Dask scheduler")
+    parser.add_argument("--out-dir", default="out", help="where tables and figures go")
+    parser.set_defaults(default_runs=(runs, quick_runs))
+
+
+def runs_of(args: argparse.Namespace) -> int:
+    """--runs, else the script's default for the chosen size."""
+    runs, quick = args.default_runs
+    return args.runs if args.runs is not None else (quick if args.quick else runs)
+
+
+def cli_montecarlo(args: argparse.Namespace) -> int:
+    """``sysid montecarlo --runs N [--sweep NAME=V1,...] [--methods ...] [--scheduler ADDR]
+    [--workers W] [--seed S] [--plan P] [--out FILE.parquet]``; ``--workers 0``: serial."""
+    name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
+    points = sweep_points(Scenario(plan=args.plan), name, values)
+    load_plan(args.plan)  # a bad plan name fails here, with its message
+    names, skipped = available_methods(args.methods)
+    if skipped:
+        print(format_skipped(skipped), file=sys.stderr)
+    with client_for(args.scheduler, args.workers) as client:
+        result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
+    result.skipped = skipped
+    result.write(args.out)
+    md, cs = write_summary(result, args.out)
+    print(format_summary(result))
+    where = "serially" if not result.workers else f"on {result.workers} Dask worker(s)"
+    print(f"{len(points) * args.runs} trials in {result.seconds:.1f} s {where}; wrote "
+          f"{args.out}, {md}, {cs}")
+    return 0

@@ -1,0 +1,1 @@
+"""Files: session CSV + sidecar, the calibration document, atomic writes."""
