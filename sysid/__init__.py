@@ -36,26 +36,35 @@ Noise
     stated in a session's sidecar when present, else the within-segment scatter.
 """
 
-from sysid.estimators import make_estimator, restore_estimator
-from sysid.io.calibration import Calibration, format_table
-from sysid.model.chunk import Chunk, SessionMeta
-from sysid.model.errors import SessionError
-from sysid.model.plans import Plan, check_plan, load_plan
-from sysid.model.sensors import ImuModel, ImuPrior, PulseScale, TriadModel, TriadPrior
-from sysid.model.turntable import Turntable, TurntableErrors
-from sysid.stream.simulate import (
-    NoiseSpec,
-    SimConfig,
-    Simulator,
-    paper2018_simulator,
-    paper2018_truth,
-)
-from sysid.stream.source import open_stream
+from importlib import import_module
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = ["Calibration", "Chunk", "ImuModel", "ImuPrior", "NoiseSpec", "Plan", "PulseScale",
-           "SessionError", "SessionMeta", "SimConfig", "Simulator", "TriadModel", "TriadPrior",
-           "Turntable", "TurntableErrors", "check_plan", "format_table", "load_plan",
-           "make_estimator", "open_stream", "paper2018_simulator", "paper2018_truth",
-           "restore_estimator"]
+#: The public API, by module. Imported on first use (PEP 562), so that ``import sysid`` and
+#: ``sysid --help`` do not pay for numpy, scipy, gtsam or rerun until something needs them.
+_API = {
+    "sysid.io.calibration": ("Calibration", "format_table"),
+    "sysid.estimators": ("make_estimator", "restore_estimator"),
+    "sysid.model.sensors": ("ImuModel", "ImuPrior", "PulseScale", "TriadModel", "TriadPrior"),
+    "sysid.model.plans": ("Plan", "check_plan", "load_plan"),
+    "sysid.stream.simulate": ("NoiseSpec", "SimConfig", "Simulator", "paper2018_simulator",
+                              "paper2018_truth"),
+    "sysid.stream.source": ("open_stream",),
+    "sysid.model.chunk": ("Chunk", "SessionMeta"),
+    "sysid.model.errors": ("SessionError", "SysidError"),
+    "sysid.model.turntable": ("Turntable", "TurntableErrors"),
+}
+_HOME = {name: module for module, names in _API.items() for name in names}
+
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _HOME:
+        return getattr(import_module(_HOME[name]), name)
+    raise AttributeError(f"module 'sysid' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return [*globals(), *__all__]

@@ -2,6 +2,6 @@
 
 import sys
 
-from sysid.cli.main import main
+from sysid.cli.app import main
 
 sys.exit(main())

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sysid.analysis.compare import available_methods, run_compare
-from sysid.cli.main import main as cli_main
+from sysid.cli import main as cli_main
 from sysid.estimators import METHODS
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import truth_path, write_session

@@ -298,7 +298,7 @@ def test_constructor_checks(short):
 
 
 def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys):
-    from sysid.cli.main import main
+    from sysid.cli import main
     from sysid.io.session import write_session
 
     meta, whole = short

@@ -653,7 +653,7 @@ def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
 
 
 def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
-    from sysid.cli.main import main
+    from sysid.cli import main
     from sysid.io.session import write_session
 
     meta, whole, runs = clean

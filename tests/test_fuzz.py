@@ -22,7 +22,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from sysid.cli.main import main
+from sysid.cli import main
 from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_estimator
 from sysid.io.session import read_meta, read_session, sidecar_path, write_session

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from sysid.cli.main import main
+from sysid.cli import main
 from sysid.fieldlogs import logs
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE

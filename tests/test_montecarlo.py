@@ -26,7 +26,7 @@ from sysid.analysis.montecarlo import (
     sweep_points,
     tables_equal,
 )
-from sysid.cli.montecarlo import cli_montecarlo
+from sysid.cli.montecarlo import run as cli_montecarlo
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.model.plans import load_plan
 from sysid.stream.simulate import paper2018_truth

@@ -13,8 +13,7 @@ import pytest
 from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
-from sysid.cli import review
-from sysid.cli.main import main
+from sysid.cli import main, review
 from sysid.estimators import make_estimator
 from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.runner import run_estimator
@@ -226,9 +225,9 @@ def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
         returncode = 0
 
     monkeypatch.setattr(review.subprocess, "run", lambda cmd, check: calls.append(cmd) or Done())
-    assert review.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
+    assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
     assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
-    assert review.cli_review(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
+    assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
     assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
 
 

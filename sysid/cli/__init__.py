@@ -1,5 +1,5 @@
 """The ``sysid`` command line: argparse and printing over the public API."""
 
-from sysid.cli.main import main
+from sysid.cli.app import main
 
 __all__ = ["main"]

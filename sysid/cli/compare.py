@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import argparse
 
-from sysid.analysis.compare import run_compare
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from sysid.estimators import METHODS
+
+    p = sub.add_parser("compare", help="every method on one session, side by side")
+    p.add_argument("session")
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS))
+    p.add_argument("--rrd", default=None)
+    p.add_argument("--out-dir", default=None, help="where the table and figure go "
+                   "(default: beside the session)")
+    p.set_defaults(entry="sysid.cli.compare:run")
 
 
-def cli_compare(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``sysid compare SESSION [--methods ...] [--rrd LOG] [--out-dir DIR]``."""
+    from sysid.analysis.compare import run_compare
+
     result = run_compare(args.session, args.methods, args.rrd, args.out_dir)
     return 0 if any(r.error is None for r in result.runs) else 1

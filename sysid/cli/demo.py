@@ -3,18 +3,26 @@ and write a rerun log of the convergence."""
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 
-from sysid.io.calibration import Calibration
-from sysid.io.session import write_session
-from sysid.stream.simulate import paper2018_simulator
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="simulate the paper's session, calibrate it every way, "
+                       "print the comparison, write a rerun log")
+    p.add_argument("--out-dir", default="demo", help="where the files go (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(entry="sysid.cli.demo:run")
 
 
 def run_demo(out_dir: Path, seed: int = 0) -> int:
+    import numpy as np
+
     from sysid.analysis.compare import run_compare
+    from sysid.io.calibration import Calibration
+    from sysid.io.session import write_session
+    from sysid.stream.simulate import paper2018_simulator
 
     out_dir.mkdir(parents=True, exist_ok=True)
     session = out_dir / "paper2018.csv"
@@ -30,3 +38,7 @@ def run_demo(out_dir: Path, seed: int = 0) -> int:
     run_compare(session, methods=None, rrd=rrd, out_dir=out_dir)
     print(f"\nrerun log: {rrd}  (open it with `sysid review {rrd}` or `rerun {rrd}`)")
     return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    return run_demo(Path(args.out_dir), args.seed)

@@ -6,12 +6,25 @@ import argparse
 import time
 from pathlib import Path
 
-from sysid.fieldlogs.logs import calibrate_log, format_intervals, read_logs
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log")
+    p.add_argument("--accel", required=True, help="accelerometer log: time and x y z per line")
+    p.add_argument("--gyro", default=None, help="gyro log with the same time stamps")
+    p.add_argument("--counts", action="store_true", help="the logs hold raw counts")
+    p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
+                   "(default: WGS-84 normal gravity at --latitude)")
+    p.add_argument("--latitude", type=float, default=45.0, help="deg, for the default gravity")
+    p.add_argument("--out", default=None)
+    p.add_argument("--rrd", default=None)
+    p.set_defaults(entry="sysid.cli.logs:run")
 
 
-def cli_calibrate_log(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
+    from sysid.fieldlogs.logs import calibrate_log, format_intervals, read_logs
+
     t0 = time.perf_counter()
     acc, gyr = read_logs(args.accel, args.gyro)
     result = calibrate_log(acc.t_s, acc.values, None if gyr is None else gyr.values,

@@ -5,17 +5,22 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sysid.analysis.compare import available_methods, format_skipped
-from sysid.analysis.montecarlo import (
-    Scenario,
-    client_for,
-    format_summary,
-    parse_sweep,
-    run_montecarlo,
-    sweep_points,
-    write_summary,
-)
-from sysid.model.plans import load_plan
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from sysid.estimators import METHODS
+
+    p = sub.add_parser("montecarlo", help="seeded Monte Carlo trials and sweeps on dask")
+    p.add_argument("--runs", type=int, default=50)
+    p.add_argument("--sweep", default=None, help="NAME=V1,V2,... (angle_error_arcsec, "
+                   "accel_noise_g, gyro_noise_dph, dwell_s)")
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS))
+    p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler "
+                   "(default: a local cluster)")
+    p.add_argument("--workers", type=int, default=None, help="local cluster workers")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plan", default="paper2018")
+    p.add_argument("--out", default="montecarlo.parquet")
+    p.set_defaults(entry="sysid.cli.montecarlo:run")
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, runs: int, quick_runs: int) -> None:
@@ -40,9 +45,21 @@ def runs_of(args: argparse.Namespace) -> int:
     return args.runs if args.runs is not None else (quick if args.quick else runs)
 
 
-def cli_montecarlo(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``sysid montecarlo --runs N [--sweep NAME=V1,...] [--methods ...] [--scheduler ADDR]
     [--workers W] [--seed S] [--plan P] [--out FILE.parquet]``; ``--workers 0``: serial."""
+    from sysid.analysis.compare import available_methods, format_skipped
+    from sysid.analysis.montecarlo import (
+        Scenario,
+        client_for,
+        format_summary,
+        parse_sweep,
+        run_montecarlo,
+        sweep_points,
+        write_summary,
+    )
+    from sysid.model.plans import load_plan
+
     name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
     points = sweep_points(Scenario(plan=args.plan), name, values)
     load_plan(args.plan)  # a bad plan name fails here, with its message

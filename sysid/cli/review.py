@@ -8,7 +8,12 @@ import shutil
 import subprocess
 import sys
 
-from sysid.viz.logger import format_summary, summarize_rrd
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("review", help="open a rerun log, or summarise it without a display")
+    p.add_argument("rrd")
+    p.add_argument("--summary", action="store_true", help="print the summary, never open a viewer")
+    p.set_defaults(entry="sysid.cli.review:run")
 
 
 def _has_display() -> bool:
@@ -17,9 +22,11 @@ def _has_display() -> bool:
         or sys.platform in ("darwin", "win32")
 
 
-def cli_review(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
     """``sysid review LOG.rrd [--summary]``: open the viewer when there is a display, else say
     so and print the summary. A missing or unreadable file raises (the CLI exits 2)."""
+    from sysid.viz.logger import format_summary, summarize_rrd
+
     summary = summarize_rrd(args.rrd)
     if args.summary:
         print(format_summary(summary))

@@ -7,9 +7,10 @@ Each depends on models, measurement and data only; never on the CLI, the viewer 
 from __future__ import annotations
 
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from sysid.model.chunk import SessionMeta
+if TYPE_CHECKING:
+    from sysid.model.chunk import SessionMeta
 
 #: method name -> "module:class" (imported on first use: gtsam and filterpy load only if asked)
 METHODS: dict[str, str] = {

@@ -102,7 +102,8 @@ class TriadModel:
 
     @classmethod
     def from_k_vector(cls, K: ArrayLike, r0: float) -> TriadModel:
-        """Exact recovery of the triad from K1..K9 (docs/method.md, 'the same 9-column fit is exact').
+        """Exact recovery of the triad from K1..K9 (docs/method.md, 'the same 9-column fit is
+        exact').
 
         Raises ``numpy.linalg.LinAlgError`` if K does not describe an ellipsoid.
         """

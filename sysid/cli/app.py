@@ -1,0 +1,50 @@
+"""The ``sysid`` command line: one module per command in ``sysid.cli``, each with
+``add_parser(sub)`` and ``run(args)``. Command modules import the heavy libraries inside
+``run`` (or lazily at the top of a module ``run`` needs), so that ``sysid --help`` starts fast.
+Bad input and refusals end in a one-line message and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import import_module
+
+EXIT_BAD_INPUT = 2
+#: Command modules, in the order ``sysid --help`` lists them.
+COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "demo")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from sysid import __version__
+
+    parser = argparse.ArgumentParser(prog="sysid", description="Norm-observation calibration "
+                                     "of strapdown IMUs on a three-axis turntable.")
+    parser.add_argument("--version", action="version", version=f"sysid {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        import_module(f"sysid.cli.{name}").add_parser(sub)
+    return parser
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from sysid.model.errors import SysidError
+
+    return (SysidError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    try:
+        module, func = args.entry.split(":")
+        return int(getattr(import_module(module), func)(args))
+    except _known_errors() as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"sysid {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"sysid {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,26 @@
+"""``sysid plan list|show``: the shipped plans and a plan's geometry and information."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="list plans or show a plan's geometry and information")
+    ps = p.add_subparsers(dest="plan_cmd", required=True)
+    show = ps.add_parser("show", help="directions, distance to the icosahedron, information")
+    show.add_argument("plan")
+    ps.add_parser("list", help="the plans shipped in plans/")
+    p.set_defaults(entry="sysid.cli.plan:run")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sysid.model.plans import available_plans, check_plan, load_plan
+
+    if args.plan_cmd == "list":
+        for name in available_plans():
+            p = load_plan(name)
+            print(f"{name:16} {len(p.steps):3d} steps  {p.description}")
+        return 0
+    print(check_plan(load_plan(args.plan)).format())
+    return 0
