@@ -11,7 +11,8 @@ from importlib import import_module
 
 EXIT_BAD_INPUT = 2
 #: Command modules, in the order ``sysid --help`` lists them.
-COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "demo")
+COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "noise",
+            "export", "import_", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,99 @@
+"""``sysid export``: a calibration document in the form Kalibr, OpenVINS, IMU-TK or imucal
+reads (sysid.io.exports)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+#: Default output name per format, after the document's stem.
+SUFFIXES = {"kalibr": ".kalibr.yaml", "openvins": ".openvins.yaml", "imutk": "",
+            "imucal": ".imucal.json"}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from sysid.io.exports import FORMATS
+
+    p = sub.add_parser("export", help="write a calibration for Kalibr, OpenVINS, IMU-TK or "
+                       "imucal", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("calibration", help="sysid-calibration/1 document (CAL.json)")
+    p.add_argument("--format", required=True, choices=FORMATS, help="the target tool")
+    p.add_argument("--out", default=None, help="output file (imutk: the prefix of "
+                   "PREFIX_acc.calib and PREFIX_gyro.calib); default beside CAL.json")
+    p.add_argument("--raw", default="auto", choices=["auto", "si", "counts"],
+                   help="unit of the raw samples the exported model takes: auto = counts for "
+                   "imutk and imucal when the document has the raw-count model, else SI")
+    p.add_argument("--noise", default=None, metavar="FILE",
+                   help="sysid-noise/1 document (sysid noise) for the kalibr and openvins noise "
+                   "figures; default: the calibration's diagnostics.noise")
+    p.add_argument("--rate", type=float, default=None,
+                   help="update rate, Hz (default: the noise document's sample rate)")
+    p.add_argument("--topic", default="/imu0", help="ROS topic written into kalibr / openvins")
+    p.add_argument("--g-sensitivity", default="keep", choices=["keep", "drop"],
+                   help="keep the gyro g-sensitivity of the document (imutk has none)")
+    p.set_defaults(entry="sysid.cli.export:run")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+
+    from sysid.io.atomic import atomic_write_text
+    from sysid.io.exports import (
+        NOISE_FORMAT,
+        RawModel,
+        imucal_text,
+        noise_figures,
+        read_noise_document,
+        write_imucal,
+        write_imutk,
+        write_kalibr,
+        write_openvins,
+    )
+    from sysid.model.errors import CalibrationFormatError
+
+    src = Path(args.calibration)
+    try:
+        doc = json.loads(src.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CalibrationFormatError(f"{src}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationFormatError(f"{src}: not a JSON document: {exc}") from None
+    unit = args.raw
+    if unit == "auto" and args.format in ("kalibr", "openvins"):
+        unit = "si"
+    model = RawModel.from_document(doc, unit, str(src))
+    if args.g_sensitivity == "drop":
+        model = model.without_g_sensitivity()
+    stem = src.name.removesuffix(".json")
+    out = Path(args.out) if args.out else src.with_name(stem + SUFFIXES[args.format])
+    written = []
+    if args.format in ("kalibr", "openvins"):
+        if args.noise:
+            ndoc, nsrc = read_noise_document(args.noise), args.noise
+        else:
+            ndoc = doc.get("diagnostics", {}).get("noise")
+            nsrc = f"{src} diagnostics.noise"
+            if not isinstance(ndoc, dict) or ndoc.get("format") != NOISE_FORMAT:
+                raise CalibrationFormatError(f"{src}: no noise figures in the document: run "
+                                             "sysid noise LOG --cal CAL.json, or pass --noise "
+                                             "FILE")
+        noise = noise_figures(ndoc, nsrc)
+        if args.rate is not None:
+            noise = replace(noise, update_rate_hz=args.rate)
+        write = write_kalibr if args.format == "kalibr" else write_openvins
+        atomic_write_text(out, write(model, noise, args.topic))
+        written.append(out)
+    elif args.format == "imutk":
+        acc, gyr = write_imutk(model)
+        prefix = str(out)
+        for name, text in ((f"{prefix}_acc.calib", acc), (f"{prefix}_gyro.calib", gyr)):
+            atomic_write_text(name, text)
+            written.append(Path(name))
+    else:
+        atomic_write_text(out, imucal_text(write_imucal(model)))
+        written.append(out)
+    ua, ug = model.unit_names
+    print(f"{args.format}: raw {ua} (accel), {ug} (gyro); frame: sysid body frame b; wrote "
+          + ", ".join(str(w) for w in written))
+    return 0
