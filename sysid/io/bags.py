@@ -109,10 +109,11 @@ def read_bag(path: str | Path, topic: str | None = None, stamp: str = "header") 
 
 def write_bag(path: str | Path, t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike,
               topic: str = "/imu", ros: int = 2, storage: str = "sqlite3",
-              frame_id: str = "imu", receive_delay_s: float = 0.0) -> Path:
+              frame_id: str = "imu", receive_delay_s: ArrayLike = 0.0) -> Path:
     """Write samples as ``sensor_msgs/Imu`` messages: a ROS 1 ``.bag`` (``ros=1``) or a ROS 2
     bag folder (``ros=2``, ``storage`` sqlite3 or mcap). Header stamps are t_s; receive
-    stamps t_s + receive_delay_s. Orientation is marked unknown (covariance[0] = -1)."""
+    stamps t_s + receive_delay_s (scalar or per message; readers order messages by them).
+    Orientation is marked unknown (covariance[0] = -1)."""
     from rosbags.typesys.stores.ros2_humble import (
         builtin_interfaces__msg__Time as Time,
     )
@@ -133,7 +134,7 @@ def write_bag(path: str | Path, t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike,
     t = np.asarray(t_s, float)
     a, w = np.asarray(acc, float), np.asarray(gyro, float)
     ns = np.rint(t * 1e9).astype(np.int64)
-    rx = np.rint((t + receive_delay_s) * 1e9).astype(np.int64)
+    rx = np.rint((t + np.asarray(receive_delay_s, float)) * 1e9).astype(np.int64)
     ts = _typestore()
     msgtype = "sensor_msgs/msg/Imu"
     unknown = np.zeros(9)

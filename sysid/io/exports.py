@@ -164,10 +164,11 @@ class RawModel:
             doc["accel"]["bias_counts"] = self.a0.tolist()
             doc["gyro"]["scale_counts_per_radps"] = np.diag(L).tolist()
             doc["gyro"]["bias_counts"] = self.g0.tolist()
-        if np.any(self.S != 0.0):
-            key = "g_sensitivity_counts_per_mps2" if self.unit == "counts" \
-                else "g_sensitivity_radps_per_mps2"
-            doc["gyro"][key] = self.S.tolist()
+        if np.any(self.S != 0.0):  # per N = D^-1 raw, and for counts also per count
+            Dg = np.diag(L) if self.unit == "counts" else np.ones(3)
+            doc["gyro"]["g_sensitivity_radps_per_mps2"] = (self.S / Dg[:, None]).tolist()
+            if self.unit == "counts":
+                doc["gyro"]["g_sensitivity_counts_per_mps2"] = self.S.tolist()
         return doc
 
     def without_g_sensitivity(self) -> RawModel:

@@ -1,0 +1,134 @@
+"""Noise identification (sysid.analysis.noise, ``sysid noise``): known N, B, K recovered from
+simulated rests; a white-only rest leaves B and K unresolved; the shipped Xsens rest."""
+
+from __future__ import annotations
+
+import contextlib
+import gzip
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sysid.analysis.noise import C_B, allan_curve, fit_allan, identify_noise, simulate_noise
+from sysid.cli.app import main
+from sysid.io.exports import noise_figures
+from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY, SessionMeta
+from sysid.model.sensors import PulseScale
+
+XSENS = Path(__file__).parent / "data" / "xsens-mti"
+
+
+def _coefficients(N: float, tau_white_to_flicker_s: float, tau_flicker_to_walk_s: float
+                  ) -> tuple[float, float, float]:
+    """B and K that put the Allan curve's corners at the given tau."""
+    B = N / math.sqrt(tau_white_to_flicker_s * C_B)
+    return N, B, math.sqrt(3.0 * C_B * B**2 / tau_flicker_to_walk_s)
+
+
+@pytest.mark.parametrize(("rate_hz", "N", "corners", "seed"),
+                         [(50.0, 2e-3, (2.0, 100.0), 0),     # accelerometer-like, m/s^2
+                          (50.0, 3e-5, (1.0, 50.0), 10)])    # gyro-like, rad/s
+def test_recovers_known_N_B_K(rate_hz: float, N: float, corners: tuple[float, float],
+                              seed: int) -> None:
+    """40000 s rests, three independent axes; across 12 seeds the worst errors measured were
+    0.2 % (N), 1.9 % (B), 12 % (K): the issue's bounds 10 / 20 / 20 % hold."""
+    N, B, K = _coefficients(N, *corners)
+    rng = np.random.default_rng(seed)
+    n = int(40000 * rate_hz)
+    x = np.column_stack([simulate_noise(rng, n, rate_hz, N, B, K) for _ in range(3)])
+    rep = identify_noise(x, None, rate_hz)
+    for ax in rep.accel.axes:
+        assert abs(ax.N / N - 1) < 0.10
+        assert abs(ax.B / B - 1) < 0.20
+        assert abs(ax.K / K - 1) < 0.20
+        assert all(ax.resolved.values())
+        assert 0 < ax.sigma["N"] < 0.05 * N and 0 < ax.sigma["K"] < 0.5 * K
+        c = ax.curve
+        assert np.all(c.lo < c.adev) and np.all(c.adev < c.hi)
+    assert rep.notes == []
+
+
+def test_white_noise_only_leaves_B_and_K_unresolved() -> None:
+    rng = np.random.default_rng(4)
+    rate, N = 200.0, 1e-3
+    x = N * math.sqrt(rate) * rng.standard_normal(int(600 * rate))
+    ax = fit_allan(allan_curve(x, rate), len(x), rate)
+    assert abs(ax.N / N - 1) < 0.01
+    assert not ax.resolved["B"] and not ax.resolved["K"]
+    # the bounds: what 600 s can exclude, well below N at tau = 1 s, yet not zero
+    assert 0 < ax.upper("B") < 0.2 * N and 0 < ax.upper("K") < 0.2 * N
+
+
+def test_document_is_the_sidecar_and_kalibr_form() -> None:
+    rng = np.random.default_rng(2)
+    rate = 100.0
+    acc = rng.normal(0, 2e-3 * math.sqrt(rate), (20000, 3)) * [1.0, 1.5, 2.0]
+    gyr = rng.normal(0, 1e-4 * math.sqrt(rate), (20000, 3))
+    rep = identify_noise(acc, gyr, rate)
+    doc = json.loads(json.dumps(rep.document()))
+    want = math.sqrt(np.mean(np.square([2e-3, 3e-3, 4e-3])))
+    assert doc[ACCEL_NOISE_KEY] == pytest.approx(want, rel=0.03)
+    assert doc[GYRO_NOISE_KEY] == pytest.approx(1e-4, rel=0.03)
+    meta = SessionMeta(45.0, 9.8, rate, PulseScale(), extra=doc)
+    assert meta.stated_noise == (doc[ACCEL_NOISE_KEY], doc[GYRO_NOISE_KEY])
+    fig = noise_figures(doc)
+    assert fig.update_rate_hz == rate and fig.accel_random_walk > 0
+    assert len(doc["accel"]["adev"]) == 3 and len(doc["accel"]["tau_s"]) > 8
+    assert any("random walk K not resolved" in n for n in doc["notes"])
+    raw = identify_noise(acc, gyr, rate, ("counts", "counts"), si=False).document()
+    assert ACCEL_NOISE_KEY not in raw  # raw counts never pose as SI densities
+
+
+def test_bad_input() -> None:
+    from sysid.model.errors import CalibrationError
+
+    with pytest.raises(CalibrationError, match="at least 64 samples"):
+        allan_curve(np.zeros(10), 100.0)
+    with pytest.raises(CalibrationError, match="no noise"):
+        allan_curve(np.ones(1000), 100.0)
+    with pytest.raises(CalibrationError, match="sample rate"):
+        identify_noise(np.zeros((100, 3)), None, 0.0)
+
+
+@pytest.fixture(scope="module")
+def xsens_logs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("xsens_noise")
+    for name in ("xsens_acc.txt", "xsens_gyro.txt"):
+        (tmp / name).write_bytes(gzip.decompress((XSENS / f"{name}.gz").read_bytes()))
+    return tmp
+
+
+def _quiet(argv: list[str]) -> tuple[int, str]:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = main(argv)
+    return code, buf.getvalue()
+
+
+def test_xsens_rest(xsens_logs: Path) -> None:
+    """The Xsens MTi's 51 s initial rest, calibrated to SI by its own calibrate-log document.
+    Measured: accel N 7.7e-4 .. 8.1e-4 m/s^2/sqrt(Hz), gyro N 5.6e-4 .. 5.8e-4
+    rad/s/sqrt(Hz); 51 s cannot resolve K."""
+    acc, gyr, cal = (xsens_logs / n for n in ("xsens_acc.txt", "xsens_gyro.txt", "x.json"))
+    assert _quiet(["calibrate-log", "--accel", str(acc), "--gyro", str(gyr), "--counts",
+                   "--out", str(cal)])[0] == 0
+    code, text = _quiet(["noise", str(acc), "--gyro", str(gyr), "--counts", "--cal", str(cal)])
+    assert code == 0, text
+    doc = json.loads((xsens_logs / "xsens_acc.noise.json").read_text())
+    assert doc["samples"] == pytest.approx(5145, abs=100)
+    assert 7.0e-4 < doc[ACCEL_NOISE_KEY] < 8.8e-4
+    assert 5.0e-4 < doc[GYRO_NOISE_KEY] < 6.3e-4
+    assert not all(doc["gyro"]["K_resolved"])
+    assert (xsens_logs / "xsens_acc.allan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    stored = json.loads(cal.read_text())["diagnostics"]["noise"]
+    assert stored[GYRO_NOISE_KEY] == doc[GYRO_NOISE_KEY] and "adev" not in stored["gyro"]
+    assert _quiet(["export", str(cal), "--format", "kalibr"])[0] == 0
+    # raw counts without a calibration: figures in counts, no SI sidecar keys
+    assert _quiet(["noise", str(acc), "--counts", "--out", str(xsens_logs / "c.json"),
+                   "--png", str(xsens_logs / "c.png")])[0] == 0
+    assert ACCEL_NOISE_KEY not in json.loads((xsens_logs / "c.json").read_text())
+    assert main(["noise", str(acc), "--span", "900:950"]) == 2
