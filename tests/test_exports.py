@@ -213,7 +213,7 @@ def test_refusals(counts_model: RawModel, si_cal: Calibration) -> None:
 
 def test_cli_export_import(tmp_path, counts_model: RawModel, capsys) -> None:
     doc = counts_model.to_document("xsens-like")
-    doc["diagnostics"]["noise"] = {
+    doc["diagnostics"]["allan_noise"] = {
         "format": NOISE_FORMAT, "sample_rate_hz": 100.0,
         "accel_noise_density_mps2_sqrt_s": 8e-4, "accel_random_walk_mps3_sqrt_s": 3e-4,
         "gyro_noise_density_radps_sqrt_s": 5.7e-4, "gyro_random_walk_radps2_sqrt_s": 1e-4}
@@ -234,7 +234,7 @@ def test_cli_export_import(tmp_path, counts_model: RawModel, capsys) -> None:
                  "--out", str(tmp_path / "back2.json")]) == 0
     _same(RawModel.from_document(json.loads((tmp_path / "back2.json").read_text())),
           counts_model.without_g_sensitivity())
-    doc["diagnostics"].pop("noise")
+    doc["diagnostics"].pop("allan_noise")
     cal.write_text(json.dumps(doc))
     assert main(["export", str(cal), "--format", "kalibr"]) == 2
     assert "no noise figures" in capsys.readouterr().err

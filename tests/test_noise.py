@@ -124,7 +124,7 @@ def test_xsens_rest(xsens_logs: Path) -> None:
     assert 5.0e-4 < doc[GYRO_NOISE_KEY] < 6.3e-4
     assert not all(doc["gyro"]["K_resolved"])
     assert (xsens_logs / "xsens_acc.allan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    stored = json.loads(cal.read_text())["diagnostics"]["noise"]
+    stored = json.loads(cal.read_text())["diagnostics"]["allan_noise"]
     assert stored[GYRO_NOISE_KEY] == doc[GYRO_NOISE_KEY] and "adev" not in stored["gyro"]
     assert _quiet(["export", str(cal), "--format", "kalibr"])[0] == 0
     # raw counts without a calibration: figures in counts, no SI sidecar keys
@@ -132,3 +132,25 @@ def test_xsens_rest(xsens_logs: Path) -> None:
                    "--png", str(xsens_logs / "c.png")])[0] == 0
     assert ACCEL_NOISE_KEY not in json.loads((xsens_logs / "c.json").read_text())
     assert main(["noise", str(acc), "--span", "900:950"]) == 2
+
+
+def test_calibrate_takes_a_noise_file(tmp_path: Path, capsys) -> None:
+    """``sysid calibrate --noise FILE``: the file's densities become the stated noise; the old
+    choices still work; a file that is not a noise document is refused."""
+    session = tmp_path / "s.csv"
+    assert _quiet(["simulate", "--out", str(session)])[0] == 0
+    noise = tmp_path / "n.json"
+    noise.write_text(json.dumps({"format": "sysid-noise/1", "sample_rate_hz": 100.0,
+                                 ACCEL_NOISE_KEY: 1e-3, GYRO_NOISE_KEY: 2e-6}))
+    for arg, source, acc in ((str(noise), "stated", 1e-3), ("stated", "stated", None),
+                             ("data", "data", None)):
+        out = tmp_path / f"c_{source}.json"
+        code, text = _quiet(["calibrate", str(session), "--noise", arg, "--out", str(out)])
+        assert code == 0, text
+        got = json.loads(out.read_text())["diagnostics"]["noise"]
+        assert got["source"] == source
+        if acc is not None:
+            assert got["accel_density_mps2_sqrt_s"] == [acc] * 3
+            assert got["gyro_density_radps_sqrt_s"] == [2e-6] * 3
+    assert main(["calibrate", str(session), "--noise", str(session.with_suffix(".json"))]) == 2
+    assert "expected 'sysid-noise/1'" in capsys.readouterr().err

@@ -15,8 +15,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default="norm-exact", choices=list(METHODS))
     p.add_argument("--unification", default="auto",
                    choices=["auto", "table2-linear", "table2-exact", "angle-free"])
-    p.add_argument("--noise", default="auto", choices=["auto", "data", "stated"],
-                   help="noise model: stated in the sidecar, or estimated from the data")
+    p.add_argument("--noise", default="auto", metavar="auto|data|stated|FILE",
+                   help="noise model: stated (the sidecar's densities), data (estimated from "
+                   "the segments), auto (stated if the sidecar has them, else data), or a "
+                   "sysid-noise/1 FILE from sysid noise, whose densities replace the sidecar's "
+                   "(default: auto)")
     p.add_argument("--out", default=None, help="calibration document (default NAME.<method>.json)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the convergence")
     p.add_argument("--chunk-rows", type=int, default=65536)
@@ -39,9 +42,17 @@ def run(args: argparse.Namespace) -> int:
 
     session = Path(args.session)
     meta = read_meta(session)
-    opts = {"unification": args.unification, "noise": args.noise}
+    noise = args.noise
+    if noise not in ("auto", "data", "stated"):  # a noise document: its densities are stated
+        from sysid.io.exports import read_noise_document
+        from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+
+        ndoc = read_noise_document(noise)
+        meta.extra.update({k: ndoc[k] for k in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY)})
+        noise = "stated"
+    opts = {"unification": args.unification, "noise": noise}
     est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
-                                                {"noise": args.noise}))
+                                                {"noise": noise}))
     truth = _load_truth(session)
     logger = obs = None
     if args.rrd:

@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "imutk and imucal when the document has the raw-count model, else SI")
     p.add_argument("--noise", default=None, metavar="FILE",
                    help="sysid-noise/1 document (sysid noise) for the kalibr and openvins noise "
-                   "figures; default: the calibration's diagnostics.noise")
+                   "figures; default: the calibration's diagnostics.allan_noise")
     p.add_argument("--rate", type=float, default=None,
                    help="update rate, Hz (default: the noise document's sample rate)")
     p.add_argument("--topic", default="/imu0", help="ROS topic written into kalibr / openvins")
@@ -72,8 +72,8 @@ def run(args: argparse.Namespace) -> int:
         if args.noise:
             ndoc, nsrc = read_noise_document(args.noise), args.noise
         else:
-            ndoc = doc.get("diagnostics", {}).get("noise")
-            nsrc = f"{src} diagnostics.noise"
+            ndoc = doc.get("diagnostics", {}).get("allan_noise")
+            nsrc = f"{src} diagnostics.allan_noise"
             if not isinstance(ndoc, dict) or ndoc.get("format") != NOISE_FORMAT:
                 raise CalibrationFormatError(f"{src}: no noise figures in the document: run "
                                              "sysid noise LOG --cal CAL.json, or pass --noise "

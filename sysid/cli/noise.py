@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--counts", action="store_true", help="the text logs hold raw counts")
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
-                   "store the figures in its diagnostics.noise")
+                   "store the figures in its diagnostics.allan_noise")
     p.add_argument("--span", default="auto", help="samples to analyse: auto (the initial "
                    "rest the static detector finds), all, or T0:T1 in s")
     p.add_argument("--out", default=None, help="noise document (default LOG.noise.json)")
@@ -110,9 +110,9 @@ def run(args: argparse.Namespace) -> int:
     plot_allan(report, png)
     wrote = [str(out), str(png)]
     if caldoc is not None:
-        caldoc.setdefault("diagnostics", {})["noise"] = report.document(curves=False)
+        caldoc.setdefault("diagnostics", {})["allan_noise"] = report.document(curves=False)
         atomic_write_text(args.cal, json.dumps(caldoc, indent=2, allow_nan=False) + "\n")
-        wrote.append(f"{args.cal} (diagnostics.noise)")
+        wrote.append(f"{args.cal} (diagnostics.allan_noise)")
     print(report.summary())
     print("wrote " + ", ".join(wrote))
     return 0
