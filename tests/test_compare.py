@@ -16,7 +16,7 @@ from sysid.cli import main as cli_main
 from sysid.estimators import METHODS
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import truth_path, write_session
-from sysid.stream.simulate import paper2018_simulator
+from sysid.stream.simulate import paper2018_simulator, paper2018_truth
 
 BATCH = ["norm-exact", "norm-linear", "traditional"]
 
@@ -123,3 +123,20 @@ def test_cli_compare(session: Path, tmp_path: Path, capsys):
     out = capsys.readouterr().out
     assert "norm-exact" in out and "traditional" in out and "x real time" in out
     assert (tmp_path / "s.compare.png").stat().st_size > 0
+
+
+def test_terminal_cells_never_touch():
+    """A cell that fills its column (a negative error in exponent form) keeps a space before the
+    next one, in the comparison table and in the single-method table."""
+    from dataclasses import replace
+
+    from sysid.io.calibration import format_table
+
+    truth = Calibration.from_truth(paper2018_truth(), 9.8)
+    off = replace(truth.accel, bias=truth.accel.bias - [5.30271e-06 * 9.8, 0.0, 0.0])
+    cal = replace(truth, method="x", accel=off)
+    row = next(line for line in format_table(cal, truth).splitlines()
+               if line.startswith("accel.bx"))
+    v, t = cal.values()["accel.bx"], truth.values()["accel.bx"]
+    assert row.split()[2:] == [f"{v:.6g}", "-", f"{t:.6g}", f"{v - t:.6g}", "-"], row
+    assert f"{v - t:.6g}" == "-5.30271e-06"

@@ -206,3 +206,10 @@ def test_cli_on_an_existing_scheduler(tmp_path: Path, capsys):
     assert "2 trials in" in capsys.readouterr().out
     res = load_results(out)
     assert res.workers == 1 and sorted(set(res.table["trial"])) == [0, 1]
+
+
+def test_the_sweep_help_names_every_sweep():
+    from sysid.analysis import montecarlo
+    from sysid.cli import montecarlo as cli
+
+    assert cli.SWEEPS == montecarlo.SWEEPS

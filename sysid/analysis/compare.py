@@ -169,11 +169,12 @@ class CompareResult:
             block = methods[b * size:(b + 1) * size]
             if b:
                 lines.append("")
-            lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f"{m:>{width}}"
+            # every cell after a space: a cell that fills its width must not touch the next
+            lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f" {m:>{width - 1}}"
                                                                   for m in block))
             for name, cells in table.items():
                 lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
-                    f"{self._cell(cells[m]):>{width}}" for m in block))
+                    f" {self._cell(cells[m]):>{width - 1}}" for m in block))
         lines.append("")
         for method, speed, zs, variant, notes in self._method_lines():
             lines.append(f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "

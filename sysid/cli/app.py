@@ -8,19 +8,37 @@ from __future__ import annotations
 import argparse
 import sys
 from importlib import import_module
+from typing import Any
 
 EXIT_BAD_INPUT = 2
 #: Command modules, in the order ``sysid --help`` lists them.
 COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "demo")
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows each option's default, unless its help already speaks of it or there is none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) \
+                or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sysid import __version__
 
-    parser = argparse.ArgumentParser(prog="sysid", description="Norm-observation calibration "
+    parser = _Parser(prog="sysid", description="Norm-observation calibration "
                                      "of strapdown IMUs on a three-axis turntable.")
     parser.add_argument("--version", action="version", version=f"sysid {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
         import_module(f"sysid.cli.{name}").add_parser(sub)
     return parser

@@ -12,14 +12,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("calibrate", help="calibrate a session and write the document")
     p.add_argument("session", help="NAME.csv (with NAME.json beside it)")
-    p.add_argument("--method", default="norm-exact", choices=list(METHODS))
+    p.add_argument("--method", default="norm-exact", choices=list(METHODS), metavar="METHOD",
+                   help="estimator: " + ", ".join(METHODS))
     p.add_argument("--unification", default="auto",
-                   choices=["auto", "table2-linear", "table2-exact", "angle-free"])
+                   choices=["auto", "table2-linear", "table2-exact", "angle-free"],
+                   help="frame unification (batch methods): auto takes angle-free when the rate "
+                   "runs span three axes, else table2-exact")
     p.add_argument("--noise", default="auto", choices=["auto", "data", "stated"],
                    help="noise model: stated in the sidecar, or estimated from the data")
     p.add_argument("--out", default=None, help="calibration document (default NAME.<method>.json)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the convergence")
-    p.add_argument("--chunk-rows", type=int, default=65536)
+    p.add_argument("--chunk-rows", type=int, default=65536,
+                   help="rows read per chunk (bounds the memory, not the result)")
     p.set_defaults(entry="sysid.cli.calibrate:run")
 
 

@@ -9,9 +9,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.estimators import METHODS
 
     p = sub.add_parser("compare", help="every method on one session, side by side")
-    p.add_argument("session")
-    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS))
-    p.add_argument("--rrd", default=None)
+    p.add_argument("session", help="session NAME.csv (with NAME.json beside it)")
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
+                   help="methods to run: " + ", ".join(METHODS)
+                   + " (default: every method that imports)")
+    p.add_argument("--rrd", default=None, help="write a rerun log of every method's "
+                   "convergence to this file")
     p.add_argument("--out-dir", default=None, help="where the table and figure go "
                    "(default: beside the session)")
     p.set_defaults(entry="sysid.cli.compare:run")

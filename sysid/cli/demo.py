@@ -11,8 +11,8 @@ from pathlib import Path
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulate the paper's session, calibrate it every way, "
                        "print the comparison, write a rerun log")
-    p.add_argument("--out-dir", default="demo", help="where the files go (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", default="demo", help="where the files go")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
     p.set_defaults(entry="sysid.cli.demo:run")
 
 

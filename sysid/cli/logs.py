@@ -15,8 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
     p.add_argument("--latitude", type=float, default=45.0, help="deg, for the default gravity")
-    p.add_argument("--out", default=None)
-    p.add_argument("--rrd", default=None)
+    p.add_argument("--out", default=None, help="calibration document (default: beside the "
+                   "accelerometer log, NAME.cal.json)")
+    p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals")
     p.set_defaults(entry="sysid.cli.logs:run")
 
 

@@ -5,21 +5,31 @@ from __future__ import annotations
 import argparse
 import sys
 
+#: What ``--sweep`` can vary (``sysid.analysis.montecarlo.Scenario`` fields; a test checks the
+#: two lists agree, so that the help costs no import of numpy or dask).
+SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "revolutions")
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.estimators import METHODS
 
     p = sub.add_parser("montecarlo", help="seeded Monte Carlo trials and sweeps on dask")
-    p.add_argument("--runs", type=int, default=50)
-    p.add_argument("--sweep", default=None, help="NAME=V1,V2,... (angle_error_arcsec, "
-                   "accel_noise_g, gyro_noise_dph, dwell_s)")
-    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS))
+    p.add_argument("--runs", type=int, default=50, help="seeded trials per sweep point")
+    p.add_argument("--sweep", default=None, help="NAME=V1,V2,... with NAME one of "
+                   + ", ".join(SWEEPS))
+    p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
+                   help="methods to run: " + ", ".join(METHODS)
+                   + " (default: every method that imports)")
     p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler "
                    "(default: a local cluster)")
-    p.add_argument("--workers", type=int, default=None, help="local cluster workers")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--plan", default="paper2018")
-    p.add_argument("--out", default="montecarlo.parquet")
+    p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: 2; "
+                   "0: serial in this process)")
+    p.add_argument("--seed", type=int, default=0, help="trial i of sweep point p draws from "
+                   "numpy.random.default_rng([seed, p, i])")
+    p.add_argument("--plan", default="paper2018", help="plan name (sysid plan list) or a "
+                   "TOML path")
+    p.add_argument("--out", default="montecarlo.parquet", help="results table (Parquet); the "
+                   "summary goes beside it as .md and .csv")
     p.set_defaults(entry="sysid.cli.montecarlo:run")
 
 
@@ -29,7 +39,7 @@ def add_run_arguments(parser: argparse.ArgumentParser, runs: int, quick_runs: in
     parser.add_argument("--runs", type=int, default=None,
                         help=f"trials per point (default {runs}; {quick_runs} with --quick)")
     parser.add_argument("--quick", action="store_true", help="a small, fast version")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first trial")
     parser.add_argument("--methods", nargs="+", default=None,
                         help="default: every method that imports")
     parser.add_argument("--workers", type=int, default=2,

@@ -9,7 +9,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="list plans or show a plan's geometry and information")
     ps = p.add_subparsers(dest="plan_cmd", required=True)
     show = ps.add_parser("show", help="directions, distance to the icosahedron, information")
-    show.add_argument("plan")
+    show.add_argument("plan", help="plan name (sysid plan list) or a TOML path")
     ps.add_parser("list", help="the plans shipped in plans/")
     p.set_defaults(entry="sysid.cli.plan:run")
 

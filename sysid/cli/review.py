@@ -11,7 +11,7 @@ import sys
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("review", help="open a rerun log, or summarise it without a display")
-    p.add_argument("rrd")
+    p.add_argument("rrd", help="rerun log (.rrd) written by calibrate, compare or demo")
     p.add_argument("--summary", action="store_true", help="print the summary, never open a viewer")
     p.set_defaults(entry="sysid.cli.review:run")
 

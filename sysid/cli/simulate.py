@@ -15,9 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "(default: the preset's, paper2018)")
     p.add_argument("--preset", default="paper2018", choices=["paper2018"],
                    help="truth, turntable and sensor settings (section 4 of the paper)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--angle-error-arcsec", type=float, default=60.0,
-                   help="half-width of the uniform angular-position error (default 60)")
+                   help="half-width of the uniform angular-position error, arcsec")
     p.add_argument("--accel-noise-g", type=float, default=1e-5,
                    help="accelerometer noise as the sigma of a 10 s position mean, g")
     p.add_argument("--gyro-noise-dph", type=float, default=0.01,
@@ -26,8 +26,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lever-arm-m", type=float, nargs=3, default=(0.0, 0.0, 0.0),
                    metavar=("X", "Y", "Z"), help="IMU offset from the turntable centre in k, m")
     p.add_argument("--repeat", type=int, default=1, help="run the plan N times in a row")
-    p.add_argument("--sample-rate-hz", type=float, default=100.0)
-    p.add_argument("--out", default="paper2018.csv", help="output NAME.csv (default %(default)s)")
+    p.add_argument("--sample-rate-hz", type=float, default=100.0, help="IMU output rate, Hz")
+    p.add_argument("--out", default="paper2018.csv", help="output NAME.csv")
     p.set_defaults(entry="sysid.cli.simulate:run")
 
 

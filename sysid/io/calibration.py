@@ -311,7 +311,9 @@ def format_table(cal: Calibration, truth: Calibration | None = None,
 
 
 def _fmt(x: float, width: int) -> str:
-    return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"
+    """``x`` right-aligned in ``width`` characters, always after at least one space (a
+    negative number in exponent form fills a column)."""
+    return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
 __all__ = ["CALIBRATION_FORMAT", "Calibration", "PARAMETERS",
