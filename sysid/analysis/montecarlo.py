@@ -40,6 +40,7 @@ from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_estimator
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.model.errors import SysidError
 from sysid.model.plans import Plan, load_plan
 from sysid.model.units import ARCSEC, DEG
 from sysid.stream.simulate import NoiseSpec, Simulator, paper2018_simulator
@@ -273,7 +274,11 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     new ``LocalCluster`` of ``workers`` (default 2) processes with one thread each."""
     import logging
 
-    from distributed import Client, LocalCluster
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:  # the extra is not installed
+        raise SysidError("Monte Carlo on Dask needs the distributed extra: pip install "
+                         "'sysid[distributed]' (or run serially with --workers 0)") from None
 
     if scheduler:
         client = Client(scheduler)

@@ -1,0 +1,57 @@
+"""The built wheel, used from outside the source tree: it holds the plans and the package runs
+from it (an editable install or the checkout would hide a missing package-data entry)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out),
+                    str(ROOT)], check=True, capture_output=True)
+    (path,) = out.glob("sysid-*.whl")
+    return path
+
+
+def _from_wheel(wheel: Path, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    """Python with only the wheel on the path for sysid (a wheel is a zip: importable as is),
+    run from a folder outside the tree."""
+    env = {**os.environ, "PYTHONPATH": str(wheel)}
+    return subprocess.run([sys.executable, *args], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_the_wheel_ships_every_plan_and_no_tests(wheel):
+    names = zipfile.ZipFile(wheel).namelist()
+    shipped = sorted(n for n in names if n.startswith("sysid/plans/") and n.endswith(".toml"))
+    assert shipped == sorted(f"sysid/plans/{p.name}" for p in (ROOT / "plans").glob("*.toml"))
+    assert "sysid/py.typed" in names
+    assert not [n for n in names if n.startswith(("tests/", "examples/"))]
+
+
+def test_plans_load_from_the_wheel_outside_the_tree(wheel, tmp_path):
+    run = _from_wheel(wheel, tmp_path, "-c", "import sysid; print(sysid.__file__); "
+                      "p = sysid.load_plan('paper2018'); print(p.name, len(p.steps))")
+    assert run.returncode == 0, run.stderr
+    where, plan = run.stdout.splitlines()
+    assert where.startswith(str(wheel)), where
+    assert plan == "paper2018 30"
+
+
+def test_the_cli_lists_and_shows_plans_from_the_wheel(wheel, tmp_path):
+    listed = _from_wheel(wheel, tmp_path, "-m", "sysid", "plan", "list")
+    assert listed.returncode == 0, listed.stderr
+    names = [line.split()[0] for line in listed.stdout.splitlines()]
+    assert names == sorted(p.stem for p in (ROOT / "plans").glob("*.toml"))
+    shown = _from_wheel(wheel, tmp_path, "-m", "sysid", "plan", "show", "paper2018")
+    assert shown.returncode == 0 and shown.stdout.startswith("plan paper2018: 30 steps")
