@@ -9,6 +9,8 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
+from sysid.model.errors import SysidError
+
 if TYPE_CHECKING:
     from sysid.model.chunk import SessionMeta
 
@@ -24,7 +26,7 @@ METHODS: dict[str, str] = {
 BATCH = ("norm-exact", "norm-linear", "traditional")
 
 
-def estimator_class(method: str) -> type:
+def estimator_class(method: str) -> Any:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     module, cls = METHODS[method].split(":")
@@ -42,4 +44,6 @@ def make_estimator(method: str, meta: SessionMeta, **options: Any):
 def restore_estimator(state: dict[str, Any]):
     """Rebuild an estimator from ``get_state()`` output."""
     method = state.get("method")
+    if not isinstance(method, str):
+        raise SysidError(f"not an estimator state: 'method' is {method!r}")
     return estimator_class(method).from_state(state)

@@ -69,9 +69,10 @@ class Turntable:
               e_beta: ArrayLike = 0.0) -> Array:
         """Fixture frame k to the outer gimbal's rotating frame (everything below Rz(gamma))."""
         e = self.errors
-        return (_stack_rot(1, e.perp_mo) @ _stack_rot(0, np.asarray(alpha) + e.zero_mid + e_alpha)
-                @ _stack_rot(2, e.perp_mi)
-                @ _stack_rot(1, np.asarray(beta) + e.zero_in + e_beta))
+        middle = np.asarray(alpha, float) + e.zero_mid + np.asarray(e_alpha, float)
+        inner = np.asarray(beta, float) + e.zero_in + np.asarray(e_beta, float)
+        return (_stack_rot(1, e.perp_mo) @ _stack_rot(0, middle) @ _stack_rot(2, e.perp_mi)
+                @ _stack_rot(1, inner))
 
     def C_n_k(self, gamma: ArrayLike, alpha: ArrayLike, beta: ArrayLike,
               e_alpha: ArrayLike = 0.0, e_beta: ArrayLike = 0.0) -> Array:
