@@ -229,11 +229,10 @@ def _utf8(b: bytes) -> bool:
     return True
 
 
-@settings(FUZZ, max_examples=2000)
-@given(data=st.data())
-def test_damaged_session_csv_gives_session_error_or_the_right_data(base, data):
-    path, good, side = base
-    bad = data.draw(csv_edits(good))
+def _read_as_the_reference_does(base: Base, bad: bytes) -> SessionError | None:
+    """Write ``bad`` as the session and read it: the reader either refuses with a one-line
+    ``SessionError`` (returned) or gives exactly the rows of the reference parser."""
+    path, _, side = base
     path.write_bytes(bad)
     sidecar_path(path).write_bytes(side)
     expected = reference_read(bad)
@@ -241,9 +240,16 @@ def test_damaged_session_csv_gives_session_error_or_the_right_data(base, data):
         _, chunk = read_session(path)
     except SessionError as exc:
         _assert_session_error(exc, path)
-        return
+        return exc
     assert expected is not None, "the reader accepted a file the format refuses"
     assert _rows_of(chunk) == expected
+    return None
+
+
+@settings(FUZZ, max_examples=2000)
+@given(data=st.data())
+def test_damaged_session_csv_gives_session_error_or_the_right_data(base, data):
+    _read_as_the_reference_does(base, data.draw(csv_edits(base[1])))
 
 
 # Hypothesis mixes constants mined from every loaded non-library module into its draws, so
@@ -252,23 +258,16 @@ def test_damaged_session_csv_gives_session_error_or_the_right_data(base, data):
 @pytest.mark.parametrize("cut", ["header, no line break", "header + CR", "header + LF",
                                  "last line cut", "last line without its break"])
 def test_edge_truncations_agree_with_the_reference(base, cut):
-    path, good, side = base
+    good = base[1]
     header = good.split(b"\n")[0]
     bad = {"header, no line break": header, "header + CR": header + b"\r",
            "header + LF": header + b"\n", "last line cut": good[:-7],
            "last line without its break": good[:-1]}[cut]
-    path.write_bytes(bad)
-    sidecar_path(path).write_bytes(side)
-    expected = reference_read(bad)
-    try:
-        _, chunk = read_session(path)
-    except SessionError as exc:
-        _assert_session_error(exc, path)
-        assert expected is None, f"the reader refused a good file: {exc}"
-        assert "no line break at the end of the file" in str(exc)
-        return
-    assert expected is not None, "the reader accepted a file the format refuses"
-    assert _rows_of(chunk) == expected == []
+    refusal = _read_as_the_reference_does(base, bad)
+    if reference_read(bad) is None:
+        assert refusal is not None and "no line break at the end of the file" in str(refusal)
+    else:
+        assert refusal is None, f"the reader refused a good file: {refusal}"
 
 
 # ---------------------------------------------------------------------------------- sidecars
