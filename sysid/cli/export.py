@@ -15,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.io.exports import FORMATS
 
     p = sub.add_parser("export", help="write a calibration for Kalibr, OpenVINS, IMU-TK or "
-                       "imucal", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       "imucal")
     p.add_argument("calibration", help="sysid-calibration/1 document (CAL.json)")
     p.add_argument("--format", required=True, choices=FORMATS, help="the target tool")
     p.add_argument("--out", default=None, help="output file (imutk: the prefix of "

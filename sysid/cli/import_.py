@@ -8,8 +8,7 @@ from pathlib import Path
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="read an IMU-TK or imucal calibration into "
-                       "sysid-calibration/1",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       "sysid-calibration/1")
     p.add_argument("files", nargs="+", help="ACC.calib GYRO.calib (IMU-TK) or FILE.json "
                    "(imucal)")
     p.add_argument("--out", default=None, help="calibration document (default: beside the "
