@@ -8,8 +8,7 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("noise", help="noise identification (Allan deviation) from a rest",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = sub.add_parser("noise", help="noise identification (Allan deviation) from a rest")
     p.add_argument("log", nargs="?", default=None,
                    help="accelerometer text log, t x y z per line (or use --bag)")
     p.add_argument("--gyro", default=None, help="gyro text log with the same time stamps")
@@ -18,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--topic", default=None, help="the bag's Imu topic (default: its only one)")
     p.add_argument("--stamp", default="header", choices=["header", "receive"],
                    help="bag time: the messages' header stamps or the recorder's receive times")
-    p.add_argument("--counts", action="store_true", help="the text logs hold raw counts")
+    p.add_argument("--counts", action="store_true", help="the samples are raw counts (text logs or bag)")
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
                    "store the figures in its diagnostics.allan_noise")
