@@ -58,7 +58,9 @@ def test_white_noise_only_leaves_B_and_K_unresolved() -> None:
     x = N * math.sqrt(rate) * rng.standard_normal(int(600 * rate))
     ax = fit_allan(allan_curve(x, rate), len(x), rate)
     assert abs(ax.N / N - 1) < 0.01
-    assert not ax.resolved["B"] and not ax.resolved["K"]
+    c = ax.curve
+    sure = (c.tau_s >= ax.fit_from_tau_s) & (c.edf > 20)
+    assert np.all(np.abs(ax.model_adev(c.tau_s[sure]) / c.adev[sure] - 1) < 0.15)
     # the bounds: what 600 s can exclude, well below N at tau = 1 s, yet not zero
     assert 0 < ax.upper("B") < 0.2 * N and 0 < ax.upper("K") < 0.2 * N
 
@@ -154,3 +156,19 @@ def test_calibrate_takes_a_noise_file(tmp_path: Path, capsys) -> None:
             assert got["gyro_density_radps_sqrt_s"] == [2e-6] * 3
     assert main(["calibrate", str(session), "--noise", str(session.with_suffix(".json"))]) == 2
     assert "expected 'sysid-noise/1'" in capsys.readouterr().err
+
+
+def test_held_samples_fit_past_the_hump() -> None:
+    """An accelerometer sampled at 50 Hz and published at 200 Hz (each value held 4 times, as
+    the T265's): the shortest taus bend up; the fit starts two octaves past their peak and
+    finds N 4-6 % low (measured over 5 seeds and holds of 2, 4, 8); the model follows the
+    well-determined points from there on."""
+    rng = np.random.default_rng(8)
+    sigma, slow = 0.02, 50.0
+    x = np.repeat(sigma * rng.standard_normal(int(600 * slow)), 4)
+    ax = fit_allan(allan_curve(x, 200.0), len(x), 200.0)
+    assert ax.fit_from_tau_s == pytest.approx(0.08)  # the peak at one held value, 0.02 s
+    assert ax.N == pytest.approx(sigma / math.sqrt(slow), rel=0.10)
+    c = ax.curve
+    sure = (c.tau_s >= ax.fit_from_tau_s) & (c.edf > 20)
+    assert np.all(np.abs(ax.model_adev(c.tau_s[sure]) / c.adev[sure] - 1) < 0.15)

@@ -58,7 +58,7 @@ class AllanCurve:
 @dataclass
 class AxisNoise:
     """The fitted N, B, K of one axis (unit*sqrt(s), unit, unit/sqrt(s)), their one-sigmas,
-    whether each is resolved, and the curve they were fitted to."""
+    whether each is resolved, the curve they were fitted to and its first tau fitted (s)."""
 
     N: float
     B: float
@@ -66,6 +66,7 @@ class AxisNoise:
     sigma: dict[str, float]
     resolved: dict[str, bool]
     curve: AllanCurve
+    fit_from_tau_s: float = math.nan
 
     def upper(self, term: str) -> float:
         """The value if resolved, else its 2-sigma upper bound."""
@@ -118,19 +119,36 @@ def _basis(tau: Array) -> Array:
     return np.column_stack([1.0 / tau, np.full_like(tau, C_B), tau / 3.0])
 
 
+#: Octaves skipped past a hump at the shortest taus (the curve joins its -1/2 slope slowly).
+HUMP_OCTAVES = 2
+
+
+def fit_start(adev: Array) -> int:
+    """Index of the first tau fitted. White noise peaks at the first tau: fit from there. A
+    low-pass or sample-and-hold output (e.g. an accelerometer sampled slower than it is
+    published) correlates neighbouring samples and bends the curve up at the shortest taus,
+    where the three-term model does not apply: then start ``HUMP_OCTAVES`` past the largest
+    deviation among the shorter half of the taus."""
+    peak = int(np.argmax(adev[: max(len(adev) // 2, 1)]))
+    return 0 if peak == 0 else min(peak + HUMP_OCTAVES, len(adev) - 3)
+
+
 def fit_allan(curve: AllanCurve, n: int, rate_hz: float) -> AxisNoise:
-    """Fit N, B, K to one axis's curve (module docstring); n: the samples behind it."""
+    """Fit N, B, K to one axis's curve from ``fit_start`` on (module docstring); n: the
+    samples behind it."""
+    k0 = fit_start(curve.adev)
     X = _basis(curve.tau_s)
     avar = curve.adev**2
     ref = avar
+    alphas = np.zeros(len(avar), int)
     for _ in range(2):
         w = np.sqrt(curve.edf / 2.0) / ref
-        coef, _ = nnls(X * w[:, None], avar * w)
+        coef, _ = nnls(X[k0:] * w[k0:, None], avar[k0:] * w[k0:])
         ref = np.maximum(X @ coef, 1e-300)
-        dominant = np.argmax(X * coef[None, :], axis=1)
-        _set_edf(curve, n, rate_hz, np.array(_ALPHA)[dominant])
+        alphas = np.array(_ALPHA)[np.argmax(X * coef[None, :], axis=1)]
+        _set_edf(curve, n, rate_hz, alphas)
     w = np.sqrt(curve.edf / 2.0) / ref
-    Xw = X * w[:, None]
+    Xw = X[k0:] * w[k0:, None]
     cov = np.linalg.pinv(Xw.T @ Xw)
     sig2 = np.sqrt(np.clip(np.diag(cov), 0.0, None))  # one-sigma of N^2, B^2, K^2
     vals = np.sqrt(coef)
@@ -141,7 +159,8 @@ def fit_allan(curve: AllanCurve, n: int, rate_hz: float) -> AxisNoise:
         sigma[t] = float(sig2[k] / (2.0 * v)) if v > 0 else math.inf
         sigma[t + "2"] = float(sig2[k])
         resolved[t] = bool(coef[k] > 2.0 * sig2[k])
-    return AxisNoise(float(vals[0]), float(vals[1]), float(vals[2]), sigma, resolved, curve)
+    return AxisNoise(float(vals[0]), float(vals[1]), float(vals[2]), sigma, resolved, curve,
+                     float(curve.tau_s[k0]))
 
 
 @dataclass
@@ -196,6 +215,7 @@ class NoiseReport:
                 d[t] = [getattr(a, t) for a in s.axes]
                 d[f"{t}_sigma"] = [_finite(a.sigma[t]) for a in s.axes]
                 d[f"{t}_resolved"] = [a.resolved[t] for a in s.axes]
+            d["fit_from_tau_s"] = [a.fit_from_tau_s for a in s.axes]
             if curves:
                 d["tau_s"] = s.axes[0].curve.tau_s.tolist()
                 for key in ("adev", "lo", "hi"):
@@ -207,8 +227,9 @@ class NoiseReport:
 
     def summary(self) -> str:
         """Per axis N, B, K with one-sigma ('<' marks an unresolved figure: its bound)."""
-        lines = [f"{self.samples} samples at {self.rate_hz:.4g} Hz, {self.span_s[0]:.2f} .. "
-                 f"{self.span_s[1]:.2f} s",
+        span = f", {self.span_s[0]:.2f} .. {self.span_s[1]:.2f} s" \
+            if all(map(math.isfinite, self.span_s)) else ""
+        lines = [f"{self.samples} samples at {self.rate_hz:.4g} Hz{span}",
                  f"{'sensor':<7}{'axis':>5}{'N unit*sqrt(s)':>24}{'B unit':>24}"
                  f"{'K unit/sqrt(s)':>24}"]
         for name, s in (("accel", self.accel), ("gyro", self.gyro)):
@@ -222,7 +243,8 @@ class NoiseReport:
                     else:
                         cells.append(f"< {a.upper(t):.4g}")
                 lines.append(f"{name:<7}{ax:>5}" + "".join(f"{c:>24}" for c in cells))
-            lines.append(f"{'':<7}{'':>5}  unit: {s.unit}")
+            starts = ", ".join(f"{a.fit_from_tau_s:.3g}" for a in s.axes)
+            lines.append(f"{'':<7}{'':>5}  unit: {s.unit}; fitted from tau = {starts} s")
         return "\n".join(lines + [f"note: {n}" for n in self.notes])
 
 

@@ -17,7 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--topic", default=None, help="the bag's Imu topic (default: its only one)")
     p.add_argument("--stamp", default="header", choices=["header", "receive"],
                    help="bag time: the messages' header stamps or the recorder's receive times")
-    p.add_argument("--counts", action="store_true", help="the samples are raw counts (text logs or bag)")
+    p.add_argument("--counts", action="store_true",
+                   help="the samples are raw counts (text logs or bag)")
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
                    "store the figures in its diagnostics.allan_noise")
