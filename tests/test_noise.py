@@ -58,9 +58,7 @@ def test_white_noise_only_leaves_B_and_K_unresolved() -> None:
     x = N * math.sqrt(rate) * rng.standard_normal(int(600 * rate))
     ax = fit_allan(allan_curve(x, rate), len(x), rate)
     assert abs(ax.N / N - 1) < 0.01
-    c = ax.curve
-    sure = (c.tau_s >= ax.fit_from_tau_s) & (c.edf > 20)
-    assert np.all(np.abs(ax.model_adev(c.tau_s[sure]) / c.adev[sure] - 1) < 0.15)
+    assert not ax.resolved["B"] and not ax.resolved["K"]
     # the bounds: what 600 s can exclude, well below N at tau = 1 s, yet not zero
     assert 0 < ax.upper("B") < 0.2 * N and 0 < ax.upper("K") < 0.2 * N
 
