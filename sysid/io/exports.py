@@ -287,7 +287,7 @@ def write_kalibr(model: RawModel, noise: NoiseFigures, rostopic: str = "/imu0") 
     L, C = model.gyro_split()
     return (_header(model, "Kalibr (scale-misalignment)")
             + f"rostopic: {rostopic}\n"
-            + f"update_rate: {_g(noise.update_rate_hz)}  # Hz\n"
+            + f"update_rate: {noise.update_rate_hz:.10g}  # Hz\n"
             + f"accelerometer_noise_density: {_g(noise.accel_noise_density)}  # m/s^2/sqrt(Hz)\n"
             + f"accelerometer_random_walk: {_g(noise.accel_random_walk)}  # m/s^3/sqrt(Hz)\n"
             + f"gyroscope_noise_density: {_g(noise.gyro_noise_density)}  # rad/s/sqrt(Hz)\n"
@@ -325,7 +325,7 @@ def write_openvins(model: RawModel, noise: NoiseFigures, rostopic: str = "/imu0"
             + f"  gyroscope_noise_density: {_g(noise.gyro_noise_density)}\n"
             + f"  gyroscope_random_walk: {_g(noise.gyro_random_walk)}\n"
             + f"  rostopic: {rostopic}\n  time_offset: 0.0\n"
-            + f"  update_rate: {_g(noise.update_rate_hz)}\n  model: \"kalibr\"\n"
+            + f"  update_rate: {noise.update_rate_hz:.10g}\n  model: \"kalibr\"\n"
             + "  Tw:\n" + _yaml_matrix(L, "    ")
             + "  R_IMUtoGYRO:\n" + _yaml_matrix(C, "    ")
             + "  Ta:\n" + _yaml_matrix(model.A, "    ")
