@@ -231,7 +231,8 @@ def test_cli_export_import(tmp_path, counts_model: RawModel, capsys) -> None:
     _same(RawModel.from_document(json.loads((tmp_path / "back.json").read_text())),
           counts_model)
     a, b = (Calibration.load(p).values() for p in (cal, tmp_path / "back.json"))
-    assert max(abs(a[k] - b[k]) for k in a if np.isfinite(a[k])) < 1e-12
+    # relative: the gyro bias of a raw-count triad is ~6.9 rad/s = 1.4e6 deg/h
+    assert max(abs(a[k] - b[k]) / max(1.0, abs(a[k])) for k in a if np.isfinite(a[k])) < 1e-12
     assert main(["import", str(tmp_path / "imu_acc.calib"), str(tmp_path / "imu_gyro.calib"),
                  "--out", str(tmp_path / "back2.json")]) == 0
     _same(RawModel.from_document(json.loads((tmp_path / "back2.json").read_text())),
