@@ -35,7 +35,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
     from dataclasses import replace
 
     from sysid.io.atomic import atomic_write_text
@@ -44,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
         RawModel,
         imucal_text,
         noise_figures,
+        read_json,
         read_noise_document,
         write_imucal,
         write_imutk,
@@ -53,12 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from sysid.model.errors import CalibrationFormatError
 
     src = Path(args.calibration)
-    try:
-        doc = json.loads(src.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationFormatError(f"{src}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationFormatError(f"{src}: not a JSON document: {exc}") from None
+    doc = read_json(src, "calibration document")
     unit = args.raw
     if unit == "auto" and args.format in ("kalibr", "openvins"):
         unit = "si"

@@ -12,7 +12,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("files", nargs="+", help="ACC.calib GYRO.calib (IMU-TK) or FILE.json "
                    "(imucal)")
     p.add_argument("--out", default=None, help="calibration document (default: beside the "
-                   "first file, NAME.cal.json)")
+                   "first file, its name with .imported.json for its last suffix)")
     p.add_argument("--raw", default="counts", choices=["si", "counts"],
                    help="IMU-TK only: the unit of the raw samples it was calibrated on (its "
                    "files do not say); imucal states it (from_acc_unit, from_gyr_unit)")
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from sysid.io.atomic import atomic_write_text
-    from sysid.io.exports import read_imucal, read_imutk
+    from sysid.io.exports import read_imucal, read_imutk, read_json
     from sysid.model.errors import CalibrationFormatError
     from sysid.model.frames import log_so3
 
@@ -40,11 +40,7 @@ def run(args: argparse.Namespace) -> int:
                               args.gravity, (str(paths[0]), str(paths[1])))
         tool = "imutk"
     elif len(paths) == 1 and paths[0].suffix == ".json":
-        try:
-            doc = json.loads(paths[0].read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CalibrationFormatError(f"{paths[0]}: not a JSON document: {exc}") from None
-        model, C = read_imucal(doc, args.gravity, str(paths[0]))
+        model, C = read_imucal(read_json(paths[0], "imucal file"), args.gravity, str(paths[0]))
         tool = "imucal"
     else:
         raise CalibrationFormatError("import takes two IMU-TK files (ACC.calib GYRO.calib) or "
@@ -52,8 +48,7 @@ def run(args: argparse.Namespace) -> int:
     diag = {"imported_from": [str(p) for p in paths], "tool": tool,
             "C_b_tool": C.tolist(), "C_b_tool_rotvec_rad": log_so3(C).tolist()}
     doc = model.to_document(f"import:{tool}", diag)
-    stem = paths[0].name.split(".")[0]
-    out = Path(args.out) if args.out else paths[0].with_name(stem + ".cal.json")
+    out = Path(args.out) if args.out else paths[0].with_suffix(".imported.json")
     atomic_write_text(out, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     angle = float(np.degrees(np.linalg.norm(log_so3(C))))
     print(f"{tool}: raw {model.unit}; the tool's frame is {angle:.4f} deg from sysid's body "

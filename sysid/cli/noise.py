@@ -76,8 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     from sysid.analysis.noise import identify_noise, plot_allan
     from sysid.io.atomic import atomic_write_text
-    from sysid.io.exports import RawModel
-    from sysid.model.errors import CalibrationFormatError
+    from sysid.io.exports import RawModel, read_json
 
     t, acc, gyr, src = read_imu(args)
     sel = _span(args.span, t, acc, gyr)
@@ -85,14 +84,8 @@ def run(args: argparse.Namespace) -> int:
     units = ("m/s^2", "rad/s") if si else ("counts", "counts")
     caldoc = None
     if args.cal:
-        cp = Path(args.cal)
-        try:
-            caldoc = json.loads(cp.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise CalibrationFormatError(f"{cp}: no such file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CalibrationFormatError(f"{cp}: not a JSON document: {exc}") from None
-        model = RawModel.from_document(caldoc, "counts" if args.counts else "si", str(cp))
+        caldoc = read_json(args.cal, "calibration document")
+        model = RawModel.from_document(caldoc, "counts" if args.counts else "si", args.cal)
         f_b, w_b = model.compensate(acc, np.zeros_like(acc) + model.g0 if gyr is None else gyr)
         acc, gyr = f_b, None if gyr is None else w_b
     ts = t[sel]

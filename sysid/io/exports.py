@@ -215,15 +215,22 @@ ACCEL_RANDOM_WALK_KEY = "accel_random_walk_mps3_sqrt_s"
 GYRO_RANDOM_WALK_KEY = "gyro_random_walk_radps2_sqrt_s"
 
 
+def read_json(path: str | Path, what: str = "file") -> Any:
+    """A JSON file's content; ``CalibrationFormatError`` naming the file if it is missing or
+    not JSON."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CalibrationFormatError(f"{p}: no such {what}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CalibrationFormatError(f"{p}: not a JSON document: {exc}") from None
+
+
 def read_noise_document(path: str | Path) -> dict[str, Any]:
     """Load a ``sysid-noise/1`` document in SI units; ``CalibrationFormatError`` otherwise."""
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationFormatError(f"{p}: no such noise file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationFormatError(f"{p}: not a JSON document: {exc}") from None
+    doc = read_json(p, "noise file")
     if not isinstance(doc, dict) or doc.get("format") != NOISE_FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise CalibrationFormatError(f"{p}: format is {found!r}, expected {NOISE_FORMAT!r} "
@@ -464,5 +471,5 @@ def imucal_text(doc: dict[str, Any]) -> str:
 
 __all__ = ["ACCEL_RANDOM_WALK_KEY", "FORMATS", "GYRO_RANDOM_WALK_KEY", "IMUCAL_FORMAT_VERSION",
            "NOISE_FORMAT", "NoiseFigures", "RawModel", "UNITS", "imucal_text", "noise_figures",
-           "read_noise_document", "read_imucal", "read_imutk", "write_imucal", "write_imutk",
-           "write_kalibr", "write_openvins"]
+           "read_imucal", "read_imutk", "read_json", "read_noise_document", "write_imucal",
+           "write_imutk", "write_kalibr", "write_openvins"]
