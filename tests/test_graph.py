@@ -145,14 +145,6 @@ def _check(fn, args, steps, rtol=1e-6):
         np.testing.assert_allclose(Hs[i], num, rtol=0, atol=rtol * scale, err_msg=f"block {i}")
 
 
-def test_norm_factor_jacobian_matches_central_differences():
-    pa, pg = _triads(np.random.default_rng(0))
-    x = np.array([3.1, -5.2, 7.9])
-    _check(lambda p: G.norm_error(p, x, 9.8), [pa], [G.UNITS["accel"]])
-    w = np.array([0.1, -0.12, 0.08])
-    _check(lambda p: G.norm_error(p, w, 0.17), [pg], [G.UNITS["gyro"]])
-
-
 def test_angle_free_factor_jacobian_matches_central_differences():
     pa, pg = _triads(np.random.default_rng(0))
     C0 = G.exp_so3([0.01, -0.02, 0.005])

@@ -19,8 +19,8 @@ from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import earth_rate_n, rate_norm
 from sysid.model.errors import CalibrationError
-from sysid.model.frames import Array, exp_so3, log_so3, lower_times_rotation
-from sysid.model.sensors import TriadModel
+from sysid.model.frames import Array, log_so3, lower_times_rotation
+from sysid.model.sensors import TriadModel, gyro_matrix_jacobians
 from sysid.model.turntable import Turntable, ideal_outer_axis_k, ideal_up_k
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
@@ -103,22 +103,12 @@ def unify_segments(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: T
 
 def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Array) -> Array:
     """One-sigma of the off-diagonals of M_g = T_g C_d_b (m12 ... m32), treating the triad and
-    the rotation as independent."""
-    p0 = gyro.to_vector()
-
-    def offdiag(q: Array) -> Array:
-        M = TriadModel.from_vector(q[:9]).T @ exp_so3(q[9:]) @ C_d_b
-        return np.array([M[i, j] for i, j in M_INDEX])
-
-    cov = np.zeros((12, 12))
-    cov[:9, :9], cov[9:, 9:] = gyro_cov, cov_C
-    J = np.empty((6, 12))
-    q0 = np.concatenate([p0, np.zeros(3)])
-    for k in range(12):
-        e = np.zeros(12)
-        e[k] = 1e-7
-        J[:, k] = (offdiag(q0 + e) - offdiag(q0 - e)) / 2e-7
-    return np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0.0, None))
+    the rotation as independent (analytic Jacobians, ``sensors.gyro_matrix_jacobians``)."""
+    _, dp, dphi = gyro_matrix_jacobians(gyro, C_d_b)
+    rows, cols = zip(*M_INDEX, strict=True)
+    Jp, Jphi = dp[rows, cols], dphi[rows, cols]  # (6, 9), (6, 3)
+    var = np.einsum("ij,jk,ik->i", Jp, gyro_cov, Jp) + np.einsum("ij,jk,ik->i", Jphi, cov_C, Jphi)
+    return np.sqrt(np.clip(var, 0.0, None))
 
 
 def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,

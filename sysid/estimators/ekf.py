@@ -104,8 +104,8 @@ from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
-from sysid.model.observation import k_row_variance
-from sysid.model.sensors import TRIAD_PARAMS, ImuPrior, TriadModel, TriadPrior, k_vector_rows
+from sysid.model.observation import k_jacobians, k_row_variance
+from sysid.model.sensors import TRIAD_PARAMS, ImuPrior, TriadModel, TriadPrior
 from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
 
 SENSORS = ("accel", "gyro")
@@ -445,7 +445,7 @@ class EkfEstimator(SegmentStreamMixin):
             st = _State(*self._path.predict(st.x, st.P, q), st.r0)
         blk = BLOCKS[sensor]
         x = np.atleast_2d(N / scale)
-        H = k_vector_rows(x)
+        _, H, _ = k_jacobians(st.x[blk], x)
         R = k_row_variance(st.x[blk], x, np.atleast_2d(var / scale**2))
         return st, blk, H, R
 
@@ -610,7 +610,7 @@ class EkfEstimator(SegmentStreamMixin):
             return {"chi2": None, "dof": 0, "p_value": None, "consistent": None}
         N, var = (seg.acc, seg.acc_var) if sensor == "accel" else (seg.gyro, seg.gyro_var)
         x = N[mask] / scale
-        r = k_vector_rows(x) @ st.x[blk] - 1.0
+        r = k_jacobians(st.x[blk], x)[0]
         chi2 = float(np.sum(r * r / k_row_variance(st.x[blk], x, var[mask] / scale**2)))
         return chi2_check(TriadFit(TriadModel(), st.P[blk, blk], r, chi2,
                                    int(mask.sum()) - MIN_POSITIONS))

@@ -15,8 +15,8 @@ tolerance can then be one scalar):
 
 Factors, all with analytic Jacobians (checked against central differences in the tests):
 
-- one norm factor per completed segment (eqs 3, 4): the scalar residual ``h - r0`` of
-  ``measurement.jacobians``, sigma from ``measurement.residual_variance`` at the initial
+- one norm factor per completed segment (eqs 3, 4): the scalar residual ``h - r0`` and its
+  Jacobian, ``observation.norm_error``, sigma from ``observation.residual_variance`` at the initial
   estimate; r0 = g for dwells, ``earth.rate_norm`` for rate runs. Optionally Huber-robust
   (``ReweightScheme.Scalar``).
 - one angle-free factor per rate run: the residual of ``unify.angle_free``,
@@ -77,8 +77,14 @@ from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMe
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
-from sysid.model.observation import information, jacobians, residual_variance
-from sysid.model.sensors import MISALIGNMENT_INDEX, ImuPrior, TriadModel, TriadPrior
+from sysid.model.observation import (
+    compensation,
+    information,
+    norm_error,
+    residual,
+    residual_variance,
+)
+from sysid.model.sensors import ImuPrior, TriadModel, TriadPrior
 from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
 
 SENSORS = ("accel", "gyro")
@@ -109,40 +115,14 @@ def right_jacobian(phi: Array) -> Array:
     return np.eye(3) - (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * K @ K
 
 
-def compensation(p: Array, m: Array) -> tuple[Array, Array]:
-    """``y = T^-1 (m - b)`` of a triad p (9,) for an output m (3,) and ``dy/dp``, shape (3, 9).
-    ``dy/dm = T^-1 = -dy/db``."""
-    model = TriadModel.from_vector(p)
-    Ti = np.linalg.inv(model.T)
-    y = Ti @ (np.asarray(m, float) - model.bias)
-    D = np.empty((3, 9))
-    for i in range(3):
-        D[:, i] = -Ti[:, i] * y[i]
-    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
-        D[:, 3 + k] = -Ti[:, i] * y[j]
-    D[:, 6:] = -Ti
-    return y, D
-
-
-def norm_error(p: Array, x: Array, r0: float) -> tuple[Array, list[Array]]:
-    """Norm residual of one segment mean x (3,): ``h - r0`` (1,) and ``[dh/dp]`` (1, 9)."""
-    h, J, _ = jacobians(p, np.asarray(x, float)[None, :])
-    return h - r0, [J]
-
-
-def norm_errors(p: Array, x: Array, r0: Array) -> Array:
-    """Norm residuals ``h - r0`` of many segment means x (n, 3), shape (n,)."""
-    return jacobians(p, x)[0] - r0
-
-
 def angle_free_error(pa: Array, pg: Array, q: Array, acc: Array, gyro: Array, rate: float,
                      C0: Array, gravity: float) -> tuple[Array, list[Array]]:
     """Residual of one rate run in ``unify.angle_free`` (unwhitened), shape (3,), m/s^2:
     ``a - (g u - w^2 (r - (u.r) u))`` with ``a = T_a^-1 (acc - b_a)``, ``u_d`` the unit
     compensated mean rate, ``u = C_b_d u_d``, ``C_d_b = exp(phi) C0``, ``q = [phi, r_b]``.
     Jacobians wrt pa (3, 9), pg (3, 9) and q (3, 6)."""
-    a, Da = compensation(pa, acc)
-    v, Dv = compensation(pg, gyro)
+    a, Da, _ = compensation(pa, acc)
+    v, Dv, _ = compensation(pg, gyro)
     nv = float(np.linalg.norm(v))
     ud = v / nv
     Dud = (np.eye(3) - np.outer(ud, ud)) / nv @ Dv
@@ -162,7 +142,7 @@ def attitude_error(pa: Array, v: Array, acc: Array, alpha: float, gamma: float,
     ``T_a^-1 (acc - b_a) / g - C_b_k C_n_k^T e_z`` with ``C_b_k = exp(-[theta4 x])`` and
     ``C_n_k = Rx(tilt_x0) Ry(tilt_y0) Rz(gamma) Rx(alpha)``, ``v = [theta4, tilt]``.
     Jacobians wrt pa (3, 9) and v (3, 5)."""
-    f, D = compensation(pa, acc)
+    f, D, _ = compensation(pa, acc)
     th, (tx, ty) = v[:3], v[3:]
     B = rot_z(gamma) @ rot_x(alpha)
     s1 = rot_x(tx).T @ _EZ
@@ -571,7 +551,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     for sensor, (x, r0, sig, ids) in obs.items():
         unit = UNITS[sensor]
         p = result.atVector(KEYS[sensor]) * unit
-        res = norm_errors(p, x, r0) / sig
+        res = residual(p, x, r0) / sig
         fits[sensor] = TriadFit(TriadModel.from_vector(p),
                                 _scaled_cov(marginals.marginalCovariance(KEYS[sensor]), unit),
                                 res, float(res @ res), len(x) - MIN_POSITIONS, iters)

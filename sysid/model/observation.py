@@ -9,6 +9,12 @@ and a mean output x (SI) whose true input has norm r0:
 With u = y / |y| and w = T^-T u:  dh/db = -w,  dh/dT_ij = -w_i y_j,  dh/dx = w.
 To first order in the noise the residual's variance is ``w^T Sigma_x w``, and
 ``(h - r0) / |w|`` is the orthogonal distance to the ellipsoid (the ML residual, docs/method.md).
+
+Users: ``estimators.triad`` (Gauss-Newton of the batch fits, their covariance and residuals),
+``estimators.graph`` (the norm ``CustomFactor`` is ``norm_error``; the unification factors take
+``compensation``'s Jacobians), ``estimators.ekf`` (the same observation in the paper's K form,
+``k_jacobians`` / ``k_row_variance``), ``analysis.bounds``. Every Jacobian here is analytic and
+checked against central differences in ``tests/test_observation.py``.
 """
 
 from __future__ import annotations
@@ -17,21 +23,51 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.model.frames import Array
-from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel, k_vector_to_ellipsoid
+from sysid.model.sensors import (
+    MISALIGNMENT_INDEX,
+    TriadModel,
+    k_vector_rows,
+    k_vector_to_ellipsoid,
+)
 
 
-def _solve_T(p: Array, x: Array) -> tuple[Array, Array, Array]:
-    model = TriadModel.from_vector(p)
-    y = model.compensate(x)
+def compensation(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
+    """Compensated input ``y = T^-1 (x - b)`` of triad p (9,) for outputs x, and its analytic
+    Jacobians ``dy/dp`` and ``dy/dx = T^-1`` (``dy/db = -T^-1``).
+
+    x: shape (n, 3) -> y (n, 3), dy/dp (n, 3, 9), dy/dx (3, 3); or one output (3,) -> y (3,),
+    dy/dp (3, 9), dy/dx (3, 3). With ``dT/dT_ij = E_ij``: ``dy/dT_ij = -T^-1 E_ij y``.
+    """
+    x = np.asarray(x, float)
+    X = np.atleast_2d(x)
+    model = TriadModel.from_vector(np.asarray(p, float))
+    Ti = np.linalg.inv(model.T)
+    y = (X - model.bias) @ Ti.T
+    D = np.empty((X.shape[0], 3, 9))
+    for i in range(3):
+        D[:, :, i] = -Ti[None, :, i] * y[:, i, None]
+    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
+        D[:, :, 3 + k] = -Ti[None, :, i] * y[:, j, None]
+    D[:, :, 6:] = -Ti[None]
+    if x.ndim == 1:
+        return y[0], D[0], Ti
+    return y, D, Ti
+
+
+def jacobians(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
+    """h = |y|, dh/dp and dh/dx of the norm observation: shapes (n,), (n, 9) and (n, 3).
+
+    ``dh/dp = u^T dy/dp`` and ``dh/dx = u^T T^-1 = w`` with ``u = y / |y|``."""
+    y, D, Ti = compensation(p, np.atleast_2d(np.asarray(x, float)))
     h = np.linalg.norm(y, axis=1)
     u = y / h[:, None]
-    w = np.linalg.solve(model.T.T, u.T).T
-    return y, h, w
+    return h, np.einsum("ni,nij->nj", u, D), u @ Ti
 
 
 def predicted_norm(p: ArrayLike, x: ArrayLike) -> Array:
     """h = |T^-1 (x - b)| for mean outputs x, shape (n, 3) -> (n,)."""
-    return _solve_T(np.asarray(p, float), np.atleast_2d(np.asarray(x, float)))[1]
+    y = compensation(p, np.atleast_2d(np.asarray(x, float)))[0]
+    return np.linalg.norm(y, axis=1)
 
 
 def residual(p: ArrayLike, x: ArrayLike, r0: ArrayLike) -> Array:
@@ -39,16 +75,11 @@ def residual(p: ArrayLike, x: ArrayLike, r0: ArrayLike) -> Array:
     return predicted_norm(p, x) - np.asarray(r0, float)
 
 
-def jacobians(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
-    """h, dh/dp and dh/dx: shapes (n,), (n, 9) and (n, 3)."""
-    x = np.atleast_2d(np.asarray(x, float))
-    y, h, w = _solve_T(np.asarray(p, float), x)
-    J = np.empty((x.shape[0], 9))
-    J[:, 0:3] = -w * y
-    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
-        J[:, 3 + k] = -w[:, i] * y[:, j]
-    J[:, 6:9] = -w
-    return h, J, w
+def norm_error(p: ArrayLike, x: ArrayLike, r0: float) -> tuple[Array, list[Array]]:
+    """One segment mean x (3,): the residual ``h - r0`` (1,) and ``[dh/dp]`` (1, 9), the form
+    a GTSAM ``CustomFactor`` takes (``estimators.graph.norm_factor``)."""
+    h, J, _ = jacobians(p, np.asarray(x, float)[None, :])
+    return h - r0, [J]
 
 
 def residual_variance(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
@@ -56,11 +87,7 @@ def residual_variance(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
 
     sigma2_x: per-axis variances of x, shape (n, 3), or full covariances, shape (n, 3, 3).
     """
-    _, _, w = jacobians(p, x)
-    S = np.asarray(sigma2_x, float)
-    if S.ndim == 2:
-        return np.einsum("ni,ni,ni->n", w, S, w)
-    return np.einsum("ni,nij,nj->n", w, S, w)
+    return _quadratic(jacobians(p, x)[2], sigma2_x)
 
 
 def information(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
@@ -70,13 +97,27 @@ def information(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
     return (J / var[:, None]).T @ J
 
 
-def k_row_variance(K: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
-    """Variance of the algebraic residual ``rows(x) @ K - 1`` (eqs 7, 11) from the noise of the
-    normalised outputs x, shape (n,). Its gradient in x is ``2 (A' x - g')``."""
+def k_jacobians(K: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
+    """The norm observation in the paper's K form (eqs 7, 11), exactly linear in K:
+    residual ``rows(x) @ K - 1`` (n,), its Jacobian in K, ``rows(x)`` (n, 9) (the EKF's H), and
+    in the normalised outputs x, ``2 (A' x - g')`` (n, 3)."""
     Ap, g = k_vector_to_ellipsoid(K)
     x = np.atleast_2d(np.asarray(x, float))
-    grad = 2.0 * (x @ Ap - g)
+    H = k_vector_rows(x)
+    return H @ np.asarray(K, float) - 1.0, H, 2.0 * (x @ Ap - g)
+
+
+def k_row_variance(K: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
+    """Variance of the algebraic residual ``rows(x) @ K - 1`` (eqs 7, 11) from the noise of the
+    normalised outputs x, shape (n,), first order through ``k_jacobians``' x-gradient.
+
+    sigma2_x: per-axis variances of x, shape (n, 3), or full covariances, shape (n, 3, 3)."""
+    return _quadratic(k_jacobians(K, x)[2], sigma2_x)
+
+
+def _quadratic(g: Array, sigma2_x: ArrayLike) -> Array:
+    """``g_n^T S_n g_n`` per row, S per-axis variances (n, 3) or covariances (n, 3, 3)."""
     S = np.asarray(sigma2_x, float)
     if S.ndim == 2:
-        return np.einsum("ni,ni,ni->n", grad, S, grad)
-    return np.einsum("ni,nij,nj->n", grad, S, grad)
+        return np.einsum("ni,ni,ni->n", g, S, g)
+    return np.einsum("ni,nij,nj->n", g, S, g)

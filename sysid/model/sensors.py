@@ -254,6 +254,21 @@ class ImuPrior:
     gyro: TriadPrior = field(default_factory=lambda: TriadPrior(sigma_bias=100.0 * DEG_PER_H))
 
 
+def gyro_matrix_jacobians(gyro: TriadModel, C_d_b: ArrayLike) -> tuple[Array, Array, Array]:
+    """``M_g = T_g exp([phi x]) C_d_b`` (eq 24, C_d_b perturbed by a small rotation phi) and its
+    analytic Jacobians at phi = 0: ``dM/dp`` (3, 3, 9) over the gyro triad vector (the bias
+    does not enter) and ``dM/dphi`` (3, 3, 3), ``T_g [e_k x] C_d_b``."""
+    C = np.asarray(C_d_b, float)
+    T = gyro.T
+    dp = np.zeros((3, 3, 9))
+    for i in range(3):
+        dp[i, :, i] = C[i]
+    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
+        dp[i, :, 3 + k] = C[j]
+    dphi = np.stack([T @ skew(e) @ C for e in np.eye(3)], axis=2)
+    return T @ C, dp, dphi
+
+
 def skew_part(v: ArrayLike) -> Array:
     """First-order small-angle DCM ``I - [v x]`` (the form printed in eqs 13 and 18)."""
     return np.eye(3) - skew(v)
