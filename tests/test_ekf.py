@@ -83,9 +83,10 @@ def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
     cal = paper_ekf.estimate()
     z = (values(cal, SENSOR_PARAMETERS) - values(ref, SENSOR_PARAMETERS)) / sigmas(
         ref, SENSOR_PARAMETERS)
-    assert np.all(np.abs(z) < 0.5), dict(zip(SENSOR_PARAMETERS, z.round(3), strict=True))
+    # measured: 0.0066 sigma and 0.70% on sigma (stated densities); about 3x that
+    assert np.all(np.abs(z) < 0.02), dict(zip(SENSOR_PARAMETERS, z.round(4), strict=True))
     ratio = sigmas(cal, SENSOR_PARAMETERS) / sigmas(ref, SENSOR_PARAMETERS)
-    assert np.all(np.abs(ratio - 1) < 0.10), dict(zip(SENSOR_PARAMETERS, ratio, strict=True))
+    assert np.all(np.abs(ratio - 1) < 0.021), dict(zip(SENSOR_PARAMETERS, ratio, strict=True))
     assert cal.method == "ekf" and "unobservable" not in cal.diagnostics
     assert np.all(np.isfinite(values(cal)))  # body frame filled by the batch unification
     assert cal.diagnostics["unification"]["source"] == "batch unification on the EKF triads"
@@ -106,7 +107,9 @@ def test_filterpy_reference_path_is_identical_to_the_fast_path(paper, paper_ekf)
     for a, b in zip(paper_ekf.state_vector(), ref.state_vector(), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
     np.testing.assert_allclose(values(paper_ekf.estimate()), values(ref.estimate()), rtol=1e-12)
-    assert "filterpy" in ref.estimate(body=False).diagnostics["filter"]["path"]
+    path = ref.estimate(body=False).diagnostics["filter"]["path"]
+    assert path.startswith("filterpy ExtendedKalmanFilter (committed") and "one update per" in path
+    assert "numpy, vectorised" in paper_ekf.estimate(body=False).diagnostics["filter"]["path"]
 
 
 def test_monte_carlo_nees_inside_the_chi2_bounds():

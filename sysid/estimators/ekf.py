@@ -38,7 +38,11 @@ Noise
     included), ``auto`` (stated if the sidecar has it, else data). With ``data`` a segment is
     weighted by the estimate as it stands when the segment completes; segments that complete
     before any estimate exists (too short for two noise blocks) wait and are applied, in order,
-    as soon as one does. Until then there is no provisional update either.
+    as soon as one does. Until then there is no provisional update either. These weights are
+    provisional: at ``finish()`` (end of stream) the filter is re-run from its prior over the
+    segments it keeps, every update weighted by the final noise estimate (all segments), so
+    its final estimate is the one norm-exact weights by (they then agree within 0.1 sigma).
+    ``diagnostics["noise"]["weights"]`` says which: ``final`` or ``provisional``.
 
 Prior
     ``ImuPrior`` (datasheet figures, configurable) mapped into K by the Jacobian of
@@ -54,15 +58,17 @@ Gating
     ``diagnostics["accel_fit"]`` / ``["gyro_fit"]``: the weighted residuals of the applied
     segments at the committed K (chi2 with n - 9 dof, tested as batch does).
 
-Two paths, the same equations (scalar update, Joseph-form covariance)
-    ``fast=False``: the reference, filterpy's ``ExtendedKalmanFilter`` on all 18 states
-    (x kept 1-D, R passed at every update, ``predict()`` only with Q set: docs/library-notes.md).
-    ``fast=True`` (default): plain numpy. A segment's update repeats filterpy's operations in
-    their order, so the committed states of the two paths are identical (the covariance form's
-    precision is only eps times the prior-to-posterior variance ratio, ~1e10 for the gyro:
-    another summation order changes sigmas at 1e-7); the per-sample provisional states of a
-    chunk are one vectorised update of m alternative measurements on the 9-state block
-    (agreeing with filterpy's per-sample updates to ~1e-13 relative).
+Which code does what (filterpy and numpy)
+    Every committed update (one per completed segment, about 30 per session), the process-noise
+    prediction and the provisional update of the open segment go through filterpy's
+    ``ExtendedKalmanFilter`` on all 18 states (scalar update, Joseph-form covariance; x kept
+    1-D, R passed at every update, ``predict()`` only with Q set: docs/library-notes.md).
+    numpy serves only the per-sample preview of ``trace=True``: with ``fast=True`` (default)
+    the provisional states after every sample of a chunk are one vectorised update of m
+    alternative measurements on the 9-state block (``preview``; agreeing with filterpy's
+    per-sample updates to ~1e-13 relative); ``fast=False`` runs one filterpy update per sample
+    instead (the reference the benchmark times). The committed states do not depend on
+    ``fast``.
 
 Results
     ``estimate()`` (the Calibration, NaN where not yet informed), ``state_vector()`` (K and its
@@ -149,46 +155,6 @@ class _Running:
                        quantised=quantised)
 
 
-class _NumpyPath:
-    """The fast path in plain numpy. A segment's update repeats filterpy's operations in the
-    same order (once per segment, its cost does not matter): the covariance form's precision in
-    the directions the data inform is only about eps times the prior-to-posterior variance
-    ratio (about 1e-7 relative for the gyro), so another summation order would differ there.
-    The per-sample provisional states are vectorised over the run."""
-
-    name = "numpy (fast path)"
-
-    def predict(self, x: Array, P: Array, q: Array) -> tuple[Array, Array]:
-        return x, P + np.diag(q)
-
-    def update(self, x: Array, P: Array, blk: slice, h: Array, R: float
-               ) -> tuple[Array, Array, float]:
-        """Scalar update ``1 = h @ x[blk]`` with variance R, Joseph form; returns the new x, P
-        and the NIS."""
-        H = np.zeros((1, len(x)))
-        H[0, blk] = h
-        Rm = np.array([[R]])
-        PHT = P @ H.T
-        S = H @ PHT + Rm
-        K = PHT @ np.linalg.inv(S)
-        y = 1.0 - H @ x
-        x = x + K @ y
-        I_KH = np.eye(len(x)) - K @ H
-        P = (I_KH @ P) @ I_KH.T + (K @ Rm) @ K.T
-        return x, P, float(y[0] ** 2 / S[0, 0])
-
-    def states(self, x: Array, P: Array, blk: slice, H: Array, R: Array, gate: float) -> Array:
-        """x after each of m alternative updates (rows of H (m, 9), R (m,)) of the same (x, P),
-        shape (m, 18); rows whose NIS exceeds ``gate`` keep x."""
-        PH = H @ P[blk, blk].T
-        S = np.einsum("ij,ij->i", PH, H) + R
-        y = 1.0 - H @ x[blk]
-        out = np.repeat(x[None, :], len(H), axis=0)
-        step = PH * (1.0 / S)[:, None] * y[:, None]
-        out[:, blk] += np.where((y * y / S <= gate)[:, None], step, 0.0)
-        return out
-
-
 def _hx(x: Array, H: Array) -> Array:
     return H @ x  # shape (1,): x stays 1-D (docs/library-notes.md)
 
@@ -197,10 +163,10 @@ def _h_jacobian(x: Array, H: Array) -> Array:
     return H
 
 
-class _FilterpyPath:
-    """The reference path: filterpy's ExtendedKalmanFilter on all 18 states."""
-
-    name = "filterpy ExtendedKalmanFilter (reference path)"
+class _Filter:
+    """Every committed (and provisional single) update: filterpy's ExtendedKalmanFilter on all
+    18 states (x kept 1-D, R passed at every update, ``predict()`` only with Q set:
+    docs/library-notes.md). About one update per segment, so its cost does not matter."""
 
     def __init__(self) -> None:
         from filterpy.kalman import ExtendedKalmanFilter
@@ -217,6 +183,8 @@ class _FilterpyPath:
 
     def update(self, x: Array, P: Array, blk: slice, h: Array, R: float
                ) -> tuple[Array, Array, float]:
+        """Scalar update ``1 = h @ x[blk]`` with variance R (filterpy's Joseph form); returns
+        the new x, P and the NIS."""
         kf = self._kf
         kf.x, kf.P = x.copy(), P.copy()
         H = np.zeros((1, 18))
@@ -224,12 +192,28 @@ class _FilterpyPath:
         kf.update(np.ones(1), _h_jacobian, _hx, R=np.array([[R]]), args=(H,), hx_args=(H,))
         return kf.x, kf.P, float(kf.y[0] ** 2 / kf.S[0, 0])
 
-    def states(self, x: Array, P: Array, blk: slice, H: Array, R: Array, gate: float) -> Array:
+    def preview_each(self, x: Array, P: Array, blk: slice, H: Array, R: Array,
+                     gate: float) -> Array:
+        """``preview`` by one filterpy update per row (the reference, ``fast=False``)."""
         out = np.empty((len(H), 18))
         for i in range(len(H)):
             xi, _, nis = self.update(x, P, blk, H[i], float(R[i]))
             out[i] = xi if nis <= gate else x
         return out
+
+
+def preview(x: Array, P: Array, blk: slice, H: Array, R: Array, gate: float) -> Array:
+    """x after each of m alternative updates (rows of H (m, 9), R (m,)) of the same (x, P),
+    shape (m, 18), vectorised in numpy on the 9-state block (the per-sample provisional states,
+    ``fast=True``; agrees with filterpy's per-row updates to ~1e-13 relative); rows whose NIS
+    exceeds ``gate`` keep x. The states are never committed."""
+    PH = H @ P[blk, blk].T
+    S = np.einsum("ij,ij->i", PH, H) + R
+    y = 1.0 - H @ x[blk]
+    out = np.repeat(x[None, :], len(H), axis=0)
+    step = PH * (1.0 / S)[:, None] * y[:, None]
+    out[:, blk] += np.where((y * y / S <= gate)[:, None], step, 0.0)
+    return out
 
 
 def _sensor(mode: int) -> str:
@@ -320,18 +304,42 @@ class EkfEstimator(SegmentStreamMixin):
         self.gate_nis = float(chi2_dist.ppf(gate_probability, 1)) if gate_probability < 1 \
             else math.inf
         self.fast, self.trace = bool(fast), bool(trace)
-        self._path = _NumpyPath() if fast else _FilterpyPath()
+        self._filter = _Filter()
+        self._reset()
+        self.last_trace: Array | None = None
+        self._mapped: dict[str, tuple[bytes, Array, Array]] = {}
+
+    def _reset(self) -> None:
+        """The filter before any segment: the prior (accelerometer block; gyro waits for r0)."""
         x, P = np.zeros(18), np.zeros((18, 18))
         x[BLOCKS["accel"]], P[BLOCKS["accel"], BLOCKS["accel"]] = \
-            self._prior_k("accel", meta.gravity_mps2)
+            self._prior_k("accel", self.meta.gravity_mps2)
         self._state = _State(x, P, None)
         self._used = {s: 0 for s in SENSORS}
         self._gated: list[dict[str, Any]] = []
         self._pending = 0  # trailing segments waiting for a noise estimate
-        self.last_trace: Array | None = None
-        self._mapped: dict[str, tuple[bytes, Array, Array]] = {}
+        self._final_weights = False
 
     # -- streaming ----------------------------------------------------------------------------
+    def finish(self) -> list[SegmentStats]:
+        """End of stream: close the open segment, then re-weight every update with the final
+        noise estimate when the noise comes from the data (module docstring, Noise)."""
+        done = super().finish()
+        self.reweight()
+        return done
+
+    def reweight(self) -> None:
+        """Re-run the filter from its prior over the kept segments, each update weighted by the
+        noise estimated from all of them (nothing to do with stated densities). Gating is
+        decided again under those weights."""
+        noise = self._noise()
+        if noise is None or noise.source == "stated":
+            return
+        self._reset()
+        for i in range(len(self._segments)):
+            self._commit(i, noise)
+        self._final_weights = True
+
     def update(self, chunk: Chunk) -> list[SegmentStats]:
         """Consume a chunk; return the segments it completed (each applied as it completed).
         With ``trace=True`` ``last_trace`` holds the provisional K-state after every sample."""
@@ -368,6 +376,7 @@ class EkfEstimator(SegmentStreamMixin):
         self._on_segment(seg)
 
     def _on_segment(self, seg: SegmentStats) -> None:
+        self._final_weights = False
         self._pending += 1
         noise = self._noise()
         if noise is None:
@@ -381,7 +390,7 @@ class EkfEstimator(SegmentStreamMixin):
         seg = self._segments[index]
         sensor = _sensor(seg.mode)
         st, blk, H, R = self._observe(self._state, seg, noise)
-        x, P, nis = self._path.update(st.x, st.P, blk, H[0], float(R[0]))
+        x, P, nis = self._filter.update(st.x, st.P, blk, H[0], float(R[0]))
         if nis > self._gate(sensor):
             self._gated.append({"index": index, "segment": seg.segment, "sensor": sensor,
                                 "samples": seg.n, "nis": nis})
@@ -442,7 +451,7 @@ class EkfEstimator(SegmentStreamMixin):
             q = self.process_noise.copy()
             if st.r0 is None:
                 q[BLOCKS["gyro"]] = 0.0
-            st = _State(*self._path.predict(st.x, st.P, q), st.r0)
+            st = _State(*self._filter.predict(st.x, st.P, q), st.r0)
         blk = BLOCKS[sensor]
         x = np.atleast_2d(N / scale)
         _, H, _ = k_jacobians(st.x[blk], x)
@@ -474,7 +483,8 @@ class EkfEstimator(SegmentStreamMixin):
             if rows.stop <= rows.start:
                 continue
             st, blk, H, R = self._observe(self._state, run.select(rows, q), noise)
-            out[rows] = self._path.states(st.x, st.P, blk, H, R, self._gate(_sensor(run.mode)))
+            each = preview if self.fast else self._filter.preview_each
+            out[rows] = each(st.x, st.P, blk, H, R, self._gate(_sensor(run.mode)))
             if st.r0 is None:
                 out[rows, BLOCKS["gyro"]] = np.nan
         return out
@@ -490,11 +500,26 @@ class EkfEstimator(SegmentStreamMixin):
             return self._state, {**info, "applied": False,
                                  "reason": "waiting for a noise estimate"}
         st, blk, H, R = self._observe(self._state, seg, noise)
-        x, P, nis = self._path.update(st.x, st.P, blk, H[0], float(R[0]))
+        x, P, nis = self._filter.update(st.x, st.P, blk, H[0], float(R[0]))
         info["nis"] = nis
         if nis > self._gate(info["sensor"]):
             return self._state, {**info, "applied": False, "reason": "gated"}
         return _State(x, P, st.r0), {**info, "applied": True}
+
+    def _weights(self, noise: NoiseEstimate | None) -> str | None:
+        """Which noise weighted the committed updates (the document says so)."""
+        if noise is None:
+            return None
+        if noise.source == "stated" or self._final_weights:
+            return "final: every update weighted by the noise estimate of the whole session"
+        return ("provisional: each update weighted by the noise estimate when its segment "
+                "completed (re-weighted at finish())")
+
+    @property
+    def _path_name(self) -> str:
+        preview_by = "numpy, vectorised" if self.fast else "filterpy, one update per sample"
+        return (f"filterpy ExtendedKalmanFilter (committed per-segment updates); per-sample "
+                f"preview: {preview_by}")
 
     @staticmethod
     def _public(st: _State) -> tuple[Array, Array]:
@@ -636,8 +661,9 @@ class EkfEstimator(SegmentStreamMixin):
         modes = [s.mode for s in self._segments]
         diag: dict[str, Any] = {
             "segments": {"static": modes.count(STATIC), "rate": modes.count(RATE)},
-            "noise": {"source": None if noise is None else noise.source},
-            "filter": {"path": self._path.name, "state": "K-vectors of eqs 7 and 11 (accel "
+            "noise": {"source": None if noise is None else noise.source,
+                      "weights": self._weights(noise)},
+            "filter": {"path": self._path_name, "state": "K-vectors of eqs 7 and 11 (accel "
                        "outputs / g, gyro outputs / r0)", "gyro_r0_radps": self._state.r0,
                        "updates": used, "pending_segments": self._pending,
                        "process_noise": self.process_noise.tolist()},
@@ -665,7 +691,8 @@ class EkfEstimator(SegmentStreamMixin):
                         "block_samples": self._acc.block_samples},
             "filter": {"x": self._state.x.tolist(), "P": self._state.P.tolist(),
                        "gyro_r0": self._state.r0, "used": dict(self._used),
-                       "gated": [dict(g) for g in self._gated], "pending": self._pending},
+                       "gated": [dict(g) for g in self._gated], "pending": self._pending,
+                       "final_weights": self._final_weights},
             **self._stream_state(),
         }
 
@@ -682,4 +709,5 @@ class EkfEstimator(SegmentStreamMixin):
         est._used = {s: int(f["used"][s]) for s in SENSORS}
         est._gated = [dict(g) for g in f["gated"]]
         est._pending = int(f["pending"])
+        est._final_weights = bool(f.get("final_weights", False))
         return est

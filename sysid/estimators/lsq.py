@@ -1,5 +1,6 @@
 """Small least-squares tools shared by the solvers: Gauss-Newton with a numerical Jacobian for
-problems of a few unknowns, and first-order covariance propagation (explicit and implicit)."""
+problems of a few unknowns (refusing when it does not converge), and first-order covariance
+propagation (explicit and implicit)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 
 Residual = Callable[[Array, Array], Array]
@@ -31,17 +33,25 @@ def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float 
 
 
 def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 30,
-                 tol: float = 1e-13) -> Array:
-    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian."""
+                 tol: float = 1e-13, sigma_tol: float = 1e-6,
+                 what: str = "Gauss-Newton") -> Array:
+    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian. Converged when
+    the largest step is below ``tol`` (absolute, in q's units) or the step is below
+    ``sigma_tol`` in the information metric, ``|J step|`` (whitened residuals: a step of 1e-6
+    sigma; the numerical Jacobian's rounding floor is far above 1e-13 for some q); otherwise
+    CalibrationError."""
     q = np.asarray(q0, float).copy()
+    size = np.inf
     for _ in range(max_iter):
         r = res(q, x)
         J = numeric_jacobian(lambda qq: res(qq, x), q)
         step = np.linalg.lstsq(J, -r, rcond=None)[0]
         q += step
-        if np.max(np.abs(step)) < tol:
-            break
-    return q
+        size = float(np.linalg.norm(J @ step))
+        if np.max(np.abs(step)) < tol or size < sigma_tol:
+            return q
+    raise CalibrationError(f"{what}: did not converge in {max_iter} iterations (last step "
+                           f"{size:.2g} sigma, tolerance {sigma_tol:g})")
 
 
 def implicit_covariance(res: Residual, q: Array, x: Array, cov_x: Array,
