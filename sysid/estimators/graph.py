@@ -59,8 +59,9 @@ re-updates while the step exceeds ``tol`` key units (iSAM2 takes one step per up
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gtsam
@@ -72,7 +73,7 @@ from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.batch import chi2_check, nan_calibration, noise_for, set_body
 from sysid.estimators.lsq import numeric_jacobian
 from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information, exact_initial
-from sysid.io.calibration import Calibration
+from sysid.io.calibration import Calibration, Convergence
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -96,6 +97,10 @@ UNITS = {"accel": np.array([1e-6] * 6 + [1e-5] * 3), "gyro": np.array([1e-6] * 6
 UNIFY_UNIT = np.array([1e-6] * 3 + [1e-4] * 3)
 ATTITUDE_UNIT = np.full(5, 1e-6)
 HUBER_K = 1.345
+LM_MAX_ITERATIONS = 200
+#: converged: the Gauss-Newton step still pending is below this many sigmas
+CONVERGED_SIGMA = 1e-3
+ESTIMATE_STEPS = 20  # iSAM2 re-updates estimate() may take to converge
 FOLD_ERROR = 1e-3  # bound on a folded factor's linearisation error, in its sigmas
 MAX_LIVE = 64  # live factors of a triad that no data make observable are folded anyway
 LABEL = {"accel": "accelerometer", "gyro": "gyro"}
@@ -222,13 +227,35 @@ def huber_weight(r: Array, k: float | None) -> Array:
     return np.ones_like(r) if k is None else np.minimum(1.0, k / np.maximum(r, 1e-300))
 
 
-def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[gtsam.Values, int]:
+def pending_step_sigma(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
+    """Length of the Gauss-Newton step still pending at ``values``, in sigmas: ``sqrt(d^T H d)``
+    of the linearised graph's solution d (twice its error decrease)."""
+    lin = graph.linearize(values)
+    d = lin.optimize()
+    zero = gtsam.VectorValues(d)
+    zero.setZero()
+    return float(np.sqrt(max(2.0 * (lin.error(zero) - lin.error(d)), 0.0)))
+
+
+def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+              what: str = "graph") -> tuple[gtsam.Values, Convergence]:
+    """Levenberg-Marquardt until the pending Gauss-Newton step is below ``CONVERGED_SIGMA``
+    (LM's own error tolerances can stop it earlier: it is restarted from where it stopped), at
+    most ``LM_MAX_ITERATIONS`` iterations. The returned record says whether it converged."""
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-10)  # the error is chi2/2 ~ n: steps below 1e-4 sigma
     params.setAbsoluteErrorTol(1e-10)
-    params.setMaxIterations(50)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    return opt.optimize(), int(opt.iterations())
+    iterations, result, step = 0, values, math.inf
+    while iterations < LM_MAX_ITERATIONS:
+        params.setMaxIterations(LM_MAX_ITERATIONS - iterations)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, result, params)
+        result = opt.optimize()
+        iterations += max(int(opt.iterations()), 1)
+        step = pending_step_sigma(graph, result)
+        if step <= CONVERGED_SIGMA:
+            break
+    return result, Convergence(f"{what}: Levenberg-Marquardt", step <= CONVERGED_SIGMA,
+                               iterations, step, CONVERGED_SIGMA)
 
 
 def _scaled_cov(cov_z: Array, unit: Array) -> Array:
@@ -388,7 +415,9 @@ class _Unifier:
             graph.add(_observation_factor(o, (pa, pg)))
         for k in keys:
             values.insert(k, np.zeros(FREE_UNITS[k].size))
-        result, _ = _optimize(graph, values)
+        result, conv = _optimize(graph, values, "frame unification")
+        if not conv.converged:
+            raise CalibrationError(conv.message())
         unit = np.concatenate([FREE_UNITS[k] for k in keys])
         Cn = _joint_cov(gtsam.Marginals(graph, result), keys, [FREE_UNITS[k] for k in keys])
         vals = {k: result.atVector(k) * FREE_UNITS[k] for k in keys}
@@ -544,9 +573,13 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
         if body:
             why["body"] = NEEDS_TRIADS
         return _finish(_calibration(method, meta, {}, why, diag), why, partial)
-    result, iters = _optimize(graph, values)
+    result, conv = _optimize(graph, values)
+    iters = conv.iterations
     marginals = gtsam.Marginals(graph, result)
     diag["graph"].update({"factors": int(graph.size()), "lm_iterations": iters})
+    diag["convergence"] = [asdict(conv)]
+    if not conv.converged:
+        why["convergence"] = conv.message()
     fits, rows = {}, []
     for sensor, (x, r0, sig, ids) in obs.items():
         unit = UNITS[sensor]
@@ -634,36 +667,80 @@ class GraphEstimator(SegmentStreamMixin):
         return est
 
 
+def _summary_factor(key: int, hessian: gtsam.HessianFactor, point: Array
+                    ) -> gtsam.LinearContainerFactor:
+    values = gtsam.Values()
+    values.insert(key, np.asarray(point, float))
+    return gtsam.LinearContainerFactor(hessian, values)
+
+
 @dataclass
 class _Track:
     """Bookkeeping of one triad key in the iSAM2 graph (key units).
 
-    mean, info: the summary prior (datasheet plus folded factors); live: [factor index,
-    segment position, sigma] of the norm factors still in the graph; ss: the constant of the
-    folded factors' (weighted) chi2, ``sum w y^2`` with ``y = J z_lin - r``, so that their chi2
-    at z is ``z^T L z - 2 e^T z + ss`` (L, e: the summary's information and information vector
-    less the datasheet's); folded: rows (segment, whitened residual, weight) of the folded
+    hessian, point: the summary of the past, GTSAM's linearisation of the datasheet prior and
+    every folded norm factor (``NonlinearFactorGraph.linearize`` combined into one
+    ``gtsam.HessianFactor``) and the point it was linearised at; in the graph it is a
+    ``gtsam.LinearContainerFactor``. live: [factor index, segment position, sigma] of the norm
+    factors still in the graph; folded: rows (segment, whitened residual, weight) of the folded
     factors that were down-weighted."""
 
-    mean: Array
-    info: Array
+    hessian: gtsam.HessianFactor
+    point: Array
     prior_index: int | None = None
     live: list[list] = field(default_factory=list)
     n_data: int = 0
     forced: int = 0
-    ss: float = 0.0
     folded: list[list] = field(default_factory=list)
 
+    @classmethod
+    def datasheet(cls, prior: TriadPrior, sensor: str) -> _Track:
+        """The track before any data: the summary is the datasheet prior, linearised at its
+        mean."""
+        mean, info = datasheet_prior(prior, sensor)
+        return cls(_linearised([prior_factor(KEYS[sensor], mean, info)], KEYS[sensor], mean),
+                   mean)
+
+    @property
+    def summary(self) -> gtsam.LinearContainerFactor:
+        return _summary_factor(self.prior_key, self.hessian, self.point)
+
+    @property
+    def prior_key(self) -> int:
+        return int(self.hessian.keys()[0])
+
     def to_dict(self) -> dict[str, Any]:
-        return {"mean": self.mean.tolist(), "info": self.info.tolist(),
+        h = self.hessian
+        return {"summary": {"point": self.point.tolist(), "information": h.information().tolist(),
+                            "linear": h.linearTerm().reshape(-1).tolist(),
+                            "constant": float(h.constantTerm())},
                 "live": [[int(p), float(s)] for _, p, s in self.live], "n_data": self.n_data,
-                "forced": self.forced, "ss": self.ss, "folded": self.folded}
+                "forced": self.forced, "folded": self.folded}
+
+    @classmethod
+    def from_dict(cls, key: int, d: dict[str, Any]) -> _Track:
+        sm = d["summary"]
+        h = gtsam.HessianFactor(key, np.asarray(sm["information"], float),
+                                np.asarray(sm["linear"], float)[:, None], float(sm["constant"]))
+        return cls(h, np.asarray(sm["point"], float), n_data=int(d["n_data"]),
+                   forced=int(d["forced"]), folded=d["folded"])
+
+
+def _linearised(factors: list[gtsam.NonlinearFactor], key: int, z: Array) -> gtsam.HessianFactor:
+    """GTSAM's linearisation of ``factors`` at z (key units), combined into one HessianFactor
+    (its constant term keeps their chi2 at the linearisation point)."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for f in factors:
+        graph.add(f)
+    values.insert(key, np.asarray(z, float))
+    return gtsam.HessianFactor(graph.linearize(values))
 
 
 class IncrementalGraphEstimator(SegmentStreamMixin):
     """The factor graph solved by iSAM2 as segments complete (module docstring: bounded cost
-    by a summary prior per triad plus ``window`` live factors; relinearisation threshold and
-    convergence tolerance ``tol`` in key units, relinearise every update)."""
+    by GTSAM's linearised summary of the past per triad, a ``LinearContainerFactor``, plus
+    ``window`` live factors; relinearisation threshold and convergence tolerance ``tol`` in key
+    units, relinearise every update)."""
 
     name = "graph-incremental"
 
@@ -679,9 +756,13 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         self.prior = prior or ImuPrior()
         self.window, self.tol, self.max_steps = window, tol, max_steps
         self._init_stream(meta, block_samples)
-        self._tracks = {s: _Track(*datasheet_prior(getattr(self.prior, s), s)) for s in SENSORS}
         self._pending: list[int] = []
         self._pool: dict[int, SegmentStats] = {}
+        self._reset()
+
+    def _reset(self) -> None:
+        self._tracks = {s: _Track.datasheet(getattr(self.prior, s), s) for s in SENSORS}
+        self._final_weights = False
         self._new_isam()
 
     # -- iSAM2 plumbing -------------------------------------------------------------------
@@ -699,7 +780,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
     def _current(self, sensor: str) -> Array:
         """Current estimate of the triad, key units."""
         if not self._in_graph(sensor):
-            return self._tracks[sensor].mean.copy()
+            return self._tracks[sensor].point.copy()
         return self._isam.calculateEstimate().atVector(KEYS[sensor])
 
     def _converge(self, sensors: tuple[str, ...], max_steps: int) -> None:
@@ -740,6 +821,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
     def _on_segment(self, seg: SegmentStats) -> None:
         if seg.mode not in (STATIC, RATE):
             return
+        self._final_weights = False
         self._pool_add(seg)
         self._pending.append(len(self._segments) - 1)
         nm = self._noise()
@@ -756,7 +838,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         z = self._current(sensor)
         if not self._in_graph(sensor):
             values.insert(key, z)
-            new.add(prior_factor(key, tr.mean, tr.info))
+            new.add(tr.summary)
         elif len(tr.live) >= self.window and (
                 self._foldable(sensor, tr.live[:len(tr.live) + 1 - self.window], r0)
                 or len(tr.live) >= MAX_LIVE):
@@ -765,7 +847,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             tr.live = tr.live[len(fold):]
             self._fold(sensor, [p for _, p, _ in fold], z, nm)
             remove = [tr.prior_index] + [i for i, _, _ in fold]
-            new.add(prior_factor(key, tr.mean, tr.info))
+            new.add(tr.summary)
         sigma = float(np.sqrt(residual_variance(z * UNITS[sensor], x[None], var[None])[0]))
         new.add(norm_factor(sensor, x, r0, sigma, self.huber_k))
         idx = list(self._isam.update(new, values, remove).getNewFactorsIndices())
@@ -788,30 +870,27 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         return 0.5 * r0 * spread < FOLD_ERROR * min(sigma for _, _, sigma in fold)
 
     def _fold(self, sensor: str, positions: list[int], z: Array, nm: NoiseEstimate) -> None:
-        """Fold norm factors into the summary prior, linearised at z (key units) with their
-        sigma and Huber weight re-evaluated there."""
-        tr, unit = self._tracks[sensor], UNITS[sensor]
-        eta = tr.info @ tr.mean
+        """Fold norm factors into the summary of the past: the summary and the factors (sigma
+        and Huber weight re-evaluated at z, key units) linearised by GTSAM at z and combined
+        into one HessianFactor (``_linearised``)."""
+        tr, unit, key = self._tracks[sensor], UNITS[sensor], KEYS[sensor]
+        factors: list[gtsam.NonlinearFactor] = [tr.summary]
         for pos in positions:
             _, x, r0, var = self._observation(pos, nm)
             p = z * unit
             sigma = float(np.sqrt(residual_variance(p, x[None], var[None])[0]))
-            e, (J,) = norm_error(p, x, r0)
-            Jz, r = J[0] * unit / sigma, float(e[0]) / sigma
+            factors.append(norm_factor(sensor, x, r0, sigma, self.huber_k))
+            r = float(residual(p, x[None], r0)[0]) / sigma
             w = float(huber_weight(r, self.huber_k))
-            y = Jz @ z - r
-            tr.info = tr.info + w * np.outer(Jz, Jz)
-            eta = eta + w * Jz * y
-            tr.ss += w * y * y
             if w < 1.0:
                 tr.folded.append([int(self._segments[pos].segment), r, w])
-        tr.mean = np.linalg.solve(tr.info, eta)
+        tr.hessian, tr.point = _linearised(factors, key, z), z.copy()
 
     # -- estimate -------------------------------------------------------------------------
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
         """Converge the iSAM2 solution, read the triads and their marginal covariances, and
         (``body=True``) solve the unification on the stored statistics."""
-        self._converge(SENSORS, 20)
+        self._converge(SENSORS, ESTIMATE_STEPS)
         nm, reason = _noise_or_reason(list(self._pool.values()), self.meta, self.noise)
         diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
                                           "huber_k": self.huber_k, "window": self.window,
@@ -823,7 +902,15 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         if nm is None:
             why["noise"] = reason
             return _finish(_calibration(self.name, self.meta, {}, why, diag), why, partial)
-        diag["noise"] = {"source": nm.source}
+        diag["noise"] = {"source": nm.source, "weights": (
+            "final: every factor weighted by the noise estimate of the whole session"
+            if nm.source == "stated" or self._final_weights else
+            "provisional: each factor weighted by the noise estimate when its segment "
+            "completed (re-weighted at finish())")}
+        conv = self._convergence()
+        diag["convergence"] = [asdict(conv)]
+        if not conv.converged:
+            why["convergence"] = conv.message()
         fits, rows = {}, []
         values = self._isam.calculateEstimate()
         for sensor in SENSORS:
@@ -835,8 +922,9 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             z = values.atVector(KEYS[sensor])
             p = z * unit
             m0, info0 = datasheet_prior(getattr(self.prior, sensor), sensor)
-            data_info = tr.info - info0
-            chi2 = float(z @ data_info @ z - 2 * (tr.info @ tr.mean - info0 @ m0) @ z + tr.ss)
+            # the folded factors: the summary's information and chi2 less the datasheet's
+            data_info = tr.summary.linearize(values).information() - info0
+            chi2 = 2.0 * tr.summary.error(values) - float((z - m0) @ info0 @ (z - m0))
             for _, pos, sigma in tr.live:
                 _, x, r0, _ = self._observation(pos, nm)
                 e, (J,) = norm_error(p, x, r0)
@@ -866,6 +954,18 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             why.setdefault("body", NEEDS_TRIADS)
         return _finish(cal, why, partial)
 
+    def _convergence(self) -> Convergence:
+        """The iSAM2 solution's pending Gauss-Newton step in sigmas (``getDelta`` over the
+        marginal sigmas), after ``estimate()``'s re-updates."""
+        step = 0.0
+        for sensor in SENSORS:
+            if self._in_graph(sensor):
+                sigma = np.sqrt(np.diag(self._isam.marginalCovariance(KEYS[sensor])))
+                step = max(step, float(np.max(np.abs(self._isam.getDelta().at(KEYS[sensor]))
+                                              / sigma)))
+        return Convergence("graph-incremental: iSAM2", step <= CONVERGED_SIGMA,
+                           ESTIMATE_STEPS, step, CONVERGED_SIGMA)
+
     @staticmethod
     def _unobservable(sensor: str, n: int, info_si: Array) -> str | None:
         if n < MIN_POSITIONS:
@@ -888,7 +988,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
                 "window": self.window, "tol": self.tol,
                 "max_steps": self.max_steps, "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
-                "pending": list(self._pending),
+                "pending": list(self._pending), "final_weights": self._final_weights,
                 "pool": {str(k): v.to_dict() for k, v in self._pool.items()},
                 **self._stream_state()}
 
@@ -905,26 +1005,68 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         est._restore_stream(state)
         est._pending = [int(p) for p in state["pending"]]
         est._pool = {int(k): SegmentStats.from_dict(v) for k, v in state["pool"].items()}
+        est._final_weights = bool(state.get("final_weights", False))
         nm = est._noise()
         graph, values, order = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
         for s in SENSORS:
-            d = state["tracks"][s]
-            tr = est._tracks[s] = _Track(np.asarray(d["mean"], float), np.asarray(d["info"], float),
-                                         n_data=d["n_data"], forced=d["forced"], ss=d["ss"],
-                                         folded=d["folded"])
+            tr = est._tracks[s] = _Track.from_dict(KEYS[s], state["tracks"][s])
             if s not in state["estimate"]:
                 continue
             values.insert(KEYS[s], np.asarray(state["estimate"][s], float))
-            graph.add(prior_factor(KEYS[s], tr.mean, tr.info))
+            graph.add(tr.summary)
             order.append((s, None, None))
-            for pos, sigma in d["live"]:
+            for pos, sigma in state["tracks"][s]["live"]:
                 graph.add(est._factor(pos, sigma, nm))
                 order.append((s, pos, sigma))
-        if graph.size():
-            idx = list(est._isam.update(graph, values).getNewFactorsIndices())
-            for i, (s, pos, sigma) in zip(idx, order, strict=True):
-                if pos is None:
-                    est._tracks[s].prior_index = i
-                else:
-                    est._tracks[s].live.append([i, pos, sigma])
+        est._insert(graph, values, order)
         return est
+
+    def _insert(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                order: list[tuple[str, int | None, float | None]]) -> None:
+        """Add a rebuilt graph (summaries and live factors, ``order`` naming each factor: sensor,
+        segment position and sigma, None for a summary) to the empty iSAM2."""
+        if not graph.size():
+            return
+        idx = list(self._isam.update(graph, values).getNewFactorsIndices())
+        for i, (s, pos, sigma) in zip(idx, order, strict=True):
+            if pos is None:
+                self._tracks[s].prior_index = i
+            else:
+                self._tracks[s].live.append([i, pos, sigma])
+
+    # -- end of stream --------------------------------------------------------------------
+    def finish(self) -> list[SegmentStats]:
+        """End of stream: close the open segment, then re-weight every norm factor with the
+        final noise estimate when the noise comes from the data (module docstring)."""
+        done = super().finish()
+        self.reweight()
+        return done
+
+    def reweight(self) -> None:
+        """Rebuild the iSAM2 graph from the kept segment statistics: the datasheet priors and
+        every norm factor live, its sigma from the noise estimated from all segments at the
+        current estimate (nothing to do with stated densities)."""
+        nm = self._noise()
+        if nm is None or nm.source == "stated":
+            return
+        z = {s: self._current(s) for s in SENSORS if self._in_graph(s)}
+        positions = [i for i, seg in enumerate(self._segments) if seg.mode in (STATIC, RATE)]
+        self._pending = []
+        self._reset()
+        graph, values, order = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        for pos in positions:
+            sensor, x, _, var = self._observation(pos, nm)
+            if sensor not in z:
+                z[sensor] = self._current(sensor)
+            if not values.exists(KEYS[sensor]):
+                values.insert(KEYS[sensor], z[sensor])
+                graph.add(self._tracks[sensor].summary)
+                order.append((sensor, None, None))
+            sigma = float(np.sqrt(residual_variance(z[sensor] * UNITS[sensor], x[None],
+                                                    var[None])[0]))
+            graph.add(self._factor(pos, sigma, nm))
+            order.append((sensor, pos, sigma))
+            self._tracks[sensor].n_data += 1
+        self._insert(graph, values, order)
+        self._converge(SENSORS, ESTIMATE_STEPS)
+        self._final_weights = True

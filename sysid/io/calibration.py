@@ -52,6 +52,24 @@ PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
 SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
 
 
+@dataclass(frozen=True)
+class Convergence:
+    """Did an iterative solver converge? solver: what ran; iterations taken; last_step_sigma:
+    the step still pending when it stopped, in sigmas of the estimate; tolerance_sigma: the
+    step below which it counts as converged. In the document under
+    ``diagnostics["convergence"]`` (a list, ``dataclasses.asdict``)."""
+
+    solver: str
+    converged: bool
+    iterations: int
+    last_step_sigma: float
+    tolerance_sigma: float
+
+    def message(self) -> str:
+        return (f"{self.solver} did not converge in {self.iterations} iterations (pending step "
+                f"{self.last_step_sigma:.2g} sigma, tolerance {self.tolerance_sigma:g})")
+
+
 def _nan3() -> Array:
     return np.full(3, np.nan)
 
