@@ -29,3 +29,36 @@ def paper_session():
 def ideal_session():
     sim = ideal_simulator()
     return sim, segment_stats(sim.chunks(), sim.meta.sample_rate_hz)
+
+
+def unstated_session(seed: int, plan: str = "paper2018"):
+    """(meta, chunks) of a session whose sidecar states no noise densities (the estimators
+    estimate the noise from the data) and whose truth is a random draw (seeded) from the
+    datasheet priors, mounting angles 3e-3 rad: not the defaults the code was tuned on."""
+    import dataclasses
+
+    from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+    from sysid.model.sensors import ImuModel, ImuPrior
+
+    rng = np.random.default_rng(seed)
+    prior = ImuPrior()
+    truth = ImuModel(prior.accel.draw(rng), prior.gyro.draw(rng), rng.normal(0, 3e-3, 3),
+                     rng.normal(0, 3e-3, 3))
+    sim = paper2018_simulator(rng, truth=truth, plan=plan)
+    extra = {k: v for k, v in sim.meta.extra.items() if k not in (ACCEL_NOISE_KEY,
+                                                                   GYRO_NOISE_KEY)}
+    meta = dataclasses.replace(sim.meta, extra=extra)
+    assert meta.stated_noise is None
+    return meta, list(sim.chunks(5000))
+
+
+@pytest.fixture(scope="session", params=[(0, "paper2018"), (1, "paper2018"),
+                                         (2, "dodecahedron20")], ids=lambda p: f"{p[1]}-{p[0]}")
+def unstated(request):
+    """An unstated-noise, random-truth session and its norm-exact calibration."""
+    from sysid.estimators import make_estimator
+    from sysid.estimators.runner import run_estimator
+
+    meta, chunks = unstated_session(*request.param)
+    ref = run_estimator(make_estimator("norm-exact", meta), chunks, guard=False).calibration
+    return meta, chunks, ref

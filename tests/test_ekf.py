@@ -101,6 +101,28 @@ def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
             ref.diagnostics[f"{sensor}_fit"]["chi2"], rel=0.01)
 
 
+def test_with_noise_from_the_data_the_final_estimate_is_norm_exacts(unstated):
+    """Issue 13 item 5: no densities in the sidecar (noise from the data), random truth. The
+    provisional weights differ (up to 1 sigma before); finish() re-weights every update with
+    the final noise. Measured over the three sessions: 0.028 sigma and 0.8% on sigma."""
+    meta, chunks, ref = unstated
+    est = EkfEstimator(meta)
+    for c in chunks:
+        est.update(c)
+    assert est.estimate(body=False).diagnostics["noise"]["weights"].startswith("provisional")
+    est.finish()
+    cal = est.estimate()
+    names = [n for n in PARAMETER_NAMES if "tilt" not in n and np.isfinite(ref.sigmas()[n])]
+    z = (values(cal, names) - values(ref, names)) / sigmas(ref, names)
+    assert np.all(np.abs(z) < 0.08), dict(zip(names, z.round(3), strict=True))
+    ratio = sigmas(cal, names) / sigmas(ref, names)
+    assert np.all(np.abs(ratio - 1) < 0.025), dict(zip(names, ratio.round(4), strict=True))
+    assert cal.diagnostics["noise"]["source"] == "data"
+    assert cal.diagnostics["noise"]["weights"].startswith("final")
+    back = restore_estimator(json.loads(json.dumps(est.get_state())))
+    np.testing.assert_array_equal(values(back.estimate()), values(cal))
+
+
 def test_filterpy_reference_path_is_identical_to_the_fast_path(paper, paper_ekf):
     meta, whole, _ = paper
     ref = run(EkfEstimator(meta, fast=False), whole)

@@ -110,6 +110,91 @@ def test_incremental_graph_stays_bounded_on_a_long_stream():
     assert max(abs(v) for v in dz.values()) < 0.1, dz
 
 
+def test_incremental_summary_is_gtsams_linear_container(session):
+    meta, chunks, _ = session
+    est = stream(G.IncrementalGraphEstimator(meta), chunks[:8])
+    graph = est._isam.getFactorsUnsafe()
+    for s in G.SENSORS:
+        tr = est._tracks[s]
+        if tr.prior_index is not None:
+            assert isinstance(graph.at(tr.prior_index), gtsam.LinearContainerFactor)
+    assert any(est._tracks[s].prior_index is not None for s in G.SENSORS)
+
+
+@pytest.mark.parametrize("method", ["graph", "graph-incremental"])
+def test_with_noise_from_the_data_the_final_graph_estimate_is_norm_exacts(unstated, method):
+    """Issue 13 item 5: no densities in the sidecar, random truth; the final estimate uses the
+    final noise (graph-incremental re-weights its factors at finish()). Measured over the
+    three sessions: sensors 0.003 sigma and 1.2e-6 on sigma; body 0.026 sigma and 1.7%
+    (the graph's own two-stage unification)."""
+    meta, chunks, ref = unstated
+    cal = run_estimator(make_estimator(method, meta), chunks, guard=False).calibration
+    dz = z_diff(cal, ref, SENSOR_PARAMETERS)
+    assert max(abs(v) for v in dz.values()) < 0.01, dz
+    ratio = sigma_ratio(cal, ref, SENSOR_PARAMETERS)
+    assert all(abs(r - 1) < 1e-5 for r in ratio.values()), ratio
+    # dodecahedron20 has no Table 2 dwells: its body values are M_g only
+    body = [n for n in BODY if "tilt" not in n and np.isfinite(ref.sigmas()[n])]
+    assert len(body) >= 6
+    dz = z_diff(cal, ref, body)
+    assert max(abs(v) for v in dz.values()) < 0.08, dz
+    ratio = sigma_ratio(cal, ref, body)
+    assert all(abs(r - 1) < 0.05 for r in ratio.values()), ratio
+    assert cal.diagnostics["noise"]["source"] == "data"
+    assert cal.diagnostics["noise"]["weights"].startswith("final")
+    assert all(c["converged"] for c in cal.diagnostics["convergence"])
+
+
+def _nine_dwell_session(seed: int):
+    """paper2018 with only its first 9 dwells (exactly the 9 parameters), random truth."""
+    from sysid.model.plans import Plan
+    from sysid.model.sensors import ImuModel, ImuPrior
+
+    steps, dwells = [], 0
+    for st in load_plan("paper2018").steps:
+        dwells += st.mode == "static"
+        if st.mode != "static" or dwells <= 9:
+            steps.append(st)
+    rng = np.random.default_rng(seed)
+    prior = ImuPrior()
+    truth = ImuModel(prior.accel.draw(rng), prior.gyro.draw(rng), rng.normal(0, 3e-3, 3),
+                     rng.normal(0, 3e-3, 3))
+    sim = paper2018_simulator(rng, truth=truth, plan=Plan("nine-dwells", tuple(steps)))
+    return sim.meta, list(sim.chunks(5000))
+
+
+def test_nine_dwells_lm_runs_to_convergence_and_incremental_agrees():
+    """Issue 13 item 8: at exactly 9 dwells LM needs 52 iterations here (it stopped at a cap of
+    50 before, unchecked). Measured: graph-incremental within 0.0057 sigma and 0.71% on sigma
+    of the converged batch graph."""
+    meta, chunks = _nine_dwell_session(2)
+    batch = stream(G.GraphEstimator(meta), chunks).estimate(body=False)
+    (conv,) = batch.diagnostics["convergence"]
+    assert conv["converged"] and 50 < conv["iterations"] < G.LM_MAX_ITERATIONS, conv
+    assert conv["last_step_sigma"] < G.CONVERGED_SIGMA
+    inc = stream(G.IncrementalGraphEstimator(meta), chunks).estimate(body=False)
+    assert inc.diagnostics["convergence"][0]["converged"]
+    dz = z_diff(inc, batch, SENSOR_PARAMETERS)
+    assert max(abs(v) for v in dz.values()) < 0.02, dz
+    ratio = sigma_ratio(inc, batch, SENSOR_PARAMETERS)
+    assert all(abs(r - 1) < 0.021 for r in ratio.values()), ratio
+
+
+def test_lm_that_does_not_converge_is_refused(monkeypatch):
+    meta, chunks = _nine_dwell_session(2)
+    segs = segment_stats(chunks, meta.sample_rate_hz)
+    monkeypatch.setattr(G, "LM_MAX_ITERATIONS", 10)
+    cal = G.calibrate_graph(segs, meta, body=False)
+    (conv,) = cal.diagnostics["convergence"]
+    assert not conv["converged"] and conv["iterations"] == 10
+    assert "did not converge in 10 iterations" in cal.diagnostics["unobservable"]["convergence"]
+    with pytest.raises(CalibrationError, match=r"graph: Levenberg-Marquardt did not converge "
+                                                r"in 10 iterations \(pending step"):
+        G.calibrate_graph(segs, meta, body=False, partial=False)
+    with pytest.raises(CalibrationError, match="did not converge"):
+        run_estimator(G.GraphEstimator(meta), chunks, guard=False)
+
+
 def test_joint_graph_option(session, batch):
     meta, _, segs = session
     joint = G.calibrate_graph(segs, meta, joint=True)

@@ -15,7 +15,7 @@ from scipy.stats import chi2 as chi2_dist
 from sysid.estimators import unify
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.triad import TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, NOISE_WEIGHTS_FINAL, Calibration
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import earth_rate_n, rate_norm
 from sysid.model.errors import CalibrationError
@@ -126,7 +126,7 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
     diag: dict[str, Any] = {
         "segments": {"static": int(np.sum(seg.mode == STATIC)),
                      "rate": int(np.sum(seg.mode == RATE))},
-        "noise": {"source": nm.source,
+        "noise": {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL,
                   "accel_density_mps2_sqrt_s": _density(nm.acc_var, meta, "acc"),
                   "gyro_density_radps_sqrt_s": _density(nm.gyro_var, meta, "gyro")},
     }

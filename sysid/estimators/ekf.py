@@ -105,7 +105,7 @@ from sysid.estimators.batch import (
 )
 from sysid.estimators.lsq import propagate
 from sysid.estimators.triad import MIN_POSITIONS, TriadFit
-from sysid.io.calibration import Calibration
+from sysid.io.calibration import NOISE_WEIGHTS_FINAL, NOISE_WEIGHTS_PROVISIONAL, Calibration
 from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -511,9 +511,8 @@ class EkfEstimator(SegmentStreamMixin):
         if noise is None:
             return None
         if noise.source == "stated" or self._final_weights:
-            return "final: every update weighted by the noise estimate of the whole session"
-        return ("provisional: each update weighted by the noise estimate when its segment "
-                "completed (re-weighted at finish())")
+            return NOISE_WEIGHTS_FINAL
+        return NOISE_WEIGHTS_PROVISIONAL
 
     @property
     def _path_name(self) -> str:

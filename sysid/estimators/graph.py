@@ -73,7 +73,12 @@ from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.batch import chi2_check, nan_calibration, noise_for, set_body
 from sysid.estimators.lsq import numeric_jacobian
 from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information, exact_initial
-from sysid.io.calibration import Calibration, Convergence
+from sysid.io.calibration import (
+    NOISE_WEIGHTS_FINAL,
+    NOISE_WEIGHTS_PROVISIONAL,
+    Calibration,
+    Convergence,
+)
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -544,7 +549,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     seg = SegmentArrays.from_stats(segments, meta, nm)
     diag["segments"] = {"static": int(np.sum(seg.mode == STATIC)),
                         "rate": int(np.sum(seg.mode == RATE))}
-    diag["noise"] = {"source": nm.source}
+    diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL}
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     obs: dict[str, tuple] = {}
     for sensor in SENSORS:
@@ -902,11 +907,9 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         if nm is None:
             why["noise"] = reason
             return _finish(_calibration(self.name, self.meta, {}, why, diag), why, partial)
-        diag["noise"] = {"source": nm.source, "weights": (
-            "final: every factor weighted by the noise estimate of the whole session"
-            if nm.source == "stated" or self._final_weights else
-            "provisional: each factor weighted by the noise estimate when its segment "
-            "completed (re-weighted at finish())")}
+        diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
+                         if nm.source == "stated" or self._final_weights
+                         else NOISE_WEIGHTS_PROVISIONAL}
         conv = self._convergence()
         diag["convergence"] = [asdict(conv)]
         if not conv.converged:

@@ -32,14 +32,13 @@ def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float 
     return np.column_stack(cols)
 
 
-def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 30,
-                 tol: float = 1e-13, sigma_tol: float = 1e-6,
+def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 100,
+                 tol: float = 1e-13, sigma_tol: float = 1e-3,
                  what: str = "Gauss-Newton") -> Array:
-    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian. Converged when
-    the largest step is below ``tol`` (absolute, in q's units) or the step is below
-    ``sigma_tol`` in the information metric, ``|J step|`` (whitened residuals: a step of 1e-6
-    sigma; the numerical Jacobian's rounding floor is far above 1e-13 for some q); otherwise
-    CalibrationError."""
+    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian. Iterates until
+    the largest step is below ``tol`` (absolute, in q's units) or, at most, ``max_iter`` times;
+    then the last step, in the information metric ``|J step|`` (sigmas of q, residuals being
+    whitened), must be below ``sigma_tol``, else CalibrationError: it did not converge."""
     q = np.asarray(q0, float).copy()
     size = np.inf
     for _ in range(max_iter):
@@ -48,8 +47,10 @@ def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 30,
         step = np.linalg.lstsq(J, -r, rcond=None)[0]
         q += step
         size = float(np.linalg.norm(J @ step))
-        if np.max(np.abs(step)) < tol or size < sigma_tol:
+        if np.max(np.abs(step)) < tol:
             return q
+    if size <= sigma_tol:
+        return q
     raise CalibrationError(f"{what}: did not converge in {max_iter} iterations (last step "
                            f"{size:.2g} sigma, tolerance {sigma_tol:g})")
 

@@ -52,6 +52,12 @@ PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
 SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
 
 
+#: ``diagnostics["noise"]["weights"]``: which noise estimate weighted a method's observations
+NOISE_WEIGHTS_FINAL = "final: every observation weighted by the noise estimate of the whole session"
+NOISE_WEIGHTS_PROVISIONAL = ("provisional: each observation weighted by the noise estimate when "
+                             "its segment completed (re-weighted at finish())")
+
+
 @dataclass(frozen=True)
 class Convergence:
     """Did an iterative solver converge? solver: what ran; iterations taken; last_step_sigma:
