@@ -1,9 +1,15 @@
+import json
+from dataclasses import asdict
+
 import numpy as np
+import pytest
 from conftest import ideal_simulator
 
 from sysid.model.chunk import MOVE, RATE, STATIC, concat_chunks
+from sysid.model.errors import ConfigError
 from sysid.model.turntable import ideal_up_k
 from sysid.model.units import DEG
+from sysid.stream.noise import NoiseSource, NoiseSpec
 from sysid.stream.segments import NoiseEstimate, segment_stats
 from sysid.stream.simulate import SimConfig, Simulator, paper2018_config, paper2018_simulator
 
@@ -67,3 +73,120 @@ def test_static_means_match_the_commanded_chain_on_an_ideal_table(ideal_session)
         f_b = sim.truth.C_b_k @ up * sim.meta.gravity_mps2
         np.testing.assert_allclose(s.acc_mean_mps2(sim.meta), sim.truth.accel.apply(f_b),
                                    rtol=0, atol=1e-12)
+
+
+# -- the noise models (sysid.stream.noise) -------------------------------------------------
+
+ALL_MODELS = NoiseSpec(accel_density=2e-4, gyro_density=3e-7,
+                       accel_bias_instability_mps2=2e-5, gyro_bias_instability_radps=5e-8,
+                       accel_bias_rw_mps2_per_sqrt_s=1e-6, gyro_bias_rw_radps_per_sqrt_s=1e-9,
+                       temperature_rate_K_per_h=5.0, accel_temp_coeff_mps2_per_K=(1e-5, -2e-5, 0),
+                       gyro_temp_coeff_radps_per_K=1e-8, sample_jitter_s=1e-4, student_t_dof=5.0)
+
+
+def _adev(y: np.ndarray, m: int) -> np.ndarray:
+    """Overlapping Allan deviation of rate samples y (n, k) at dt = 1 over m samples."""
+    th = np.concatenate([np.zeros((1, y.shape[1])), np.cumsum(y, axis=0)])
+    d = th[2 * m:] - 2 * th[m:-m] + th[:-2 * m]
+    return np.sqrt(np.mean(d**2, axis=0) / (2 * m**2))
+
+
+def _increments(seed: int, n: int = 200_000, **spec) -> np.ndarray:
+    src = NoiseSource(NoiseSpec(**spec), 1.0, np.random.default_rng(seed))
+    return src.gyro.increments(np.arange(n + 1.0), 1.0)
+
+
+def test_every_noise_model_streams_independently_of_the_chunk_size_and_is_seeded():
+    def sim(seed):
+        return paper2018_simulator(np.random.default_rng(seed), plan="table2", noise=ALL_MODELS)
+
+    whole = sim(4).run()
+    parts = concat_chunks(sim(4).chunks(333))
+    for name in ("t_s", "acc", "gyro", "outer_deg"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    plain = paper2018_simulator(np.random.default_rng(4), plan="table2").run()
+    np.testing.assert_array_equal(whole.t_s, plain.t_s)  # jitter: the stamps stay nominal
+    assert not np.array_equal(sim(5).run().gyro, whole.gyro)
+
+
+def test_the_sidecar_states_what_was_simulated(tmp_path):
+    from sysid.io.session import read_meta, write_session
+
+    sim = paper2018_simulator(np.random.default_rng(0), plan="table2", noise=ALL_MODELS)
+    write_session(tmp_path / "s.csv", sim.meta, sim.chunks())
+    stated = read_meta(tmp_path / "s.csv").extra["simulator"]["noise"]
+    assert stated == json.loads(json.dumps(asdict(ALL_MODELS)))
+    assert stated["gyro_bias_rw_radps_per_sqrt_s"] == 1e-9
+
+
+def test_bias_instability_gives_the_flicker_floor_of_the_allan_deviation():
+    """IEEE Std 952: flicker of coefficient B has an Allan floor of 0.664 B; measured 0.65 at
+    30 s over 2e5 s, three axes."""
+    B = 1e-3
+    floor = _adev(_increments(1, gyro_bias_instability_radps=B), 30) / B
+    assert np.all((floor > 0.60) & (floor < 0.70)), floor
+
+
+def test_rate_random_walk_and_white_noise_give_their_allan_slopes():
+    K, N = 1e-3, 2e-2
+    rrw = _adev(_increments(2, gyro_bias_rw_radps_per_sqrt_s=K), 100) / (K * np.sqrt(100 / 3))
+    assert np.all((rrw > 0.85) & (rrw < 1.15)), rrw
+    white = _adev(_increments(3, gyro_density=N), 100) / (N / np.sqrt(100))
+    assert np.all((white > 0.95) & (white < 1.05)), white
+
+
+def test_student_t_noise_keeps_the_rms_and_has_heavy_tails():
+    N = 1.0
+    y = _increments(4, 300_000, gyro_density=N, student_t_dof=8.0)
+    assert np.all(np.abs(y.std(axis=0) / N - 1.0) < 0.02)
+    excess = np.mean(y**4, axis=0) / np.mean(y**2, axis=0) ** 2 - 3.0  # 6 / (dof - 4) = 1.5
+    assert np.all((excess > 1.0) & (excess < 2.2)), excess
+    gauss = _increments(4, 300_000, gyro_density=N)
+    assert np.all(np.abs(np.mean(gauss**4, axis=0) / np.mean(gauss**2, axis=0) ** 2 - 3) < 0.1)
+
+
+def test_temperature_drift_moves_the_bias_by_the_stated_coefficient():
+    y = _increments(0, 3600, temperature_rate_K_per_h=2.0, gyro_temp_coeff_radps_per_K=1e-6)
+    # white draws at zero density are zero: only the ramp, 2 K/h * 1e-6 /K over each second
+    np.testing.assert_allclose(y[:, 0], 2e-6 / 3600 * (np.arange(3600) + 0.5), rtol=1e-12)
+    assert np.all(y[:, 0] == y[:, 2])
+
+
+def test_jitter_moves_the_boundaries_continuously_and_keeps_the_stamps():
+    src = NoiseSource(NoiseSpec(sample_jitter_s=1e-4), 0.01, np.random.default_rng(0))
+    nominal = 0.01 * np.arange(100_001)
+    a, b = src.boundaries(nominal[:50_001]), src.boundaries(nominal[50_000:])
+    assert a[-1] == b[0] and a[0] == 0.0
+    off = np.concatenate([a, b[1:]]) - nominal
+    assert 0.97e-4 < off[1:].std() < 1.03e-4 and np.max(np.abs(off)) <= 3e-4 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("spec, what", [
+    ({"gyro_density": -1.0}, "gyro_density must be finite and >= 0"),
+    ({"student_t_dof": 2.0}, "student_t_dof must be > 2"),
+    ({"bias_instability_band_s": (10.0, 1.0)}, "0 < shortest < longest"),
+    ({"gyro_temp_coeff_radps_per_K": (1.0, 2.0)}, "one value or three"),
+])
+def test_bad_noise_settings_are_refused(spec, what):
+    with pytest.raises(ConfigError, match=what):
+        NoiseSpec(**spec)
+
+
+def test_jitter_beyond_a_sixth_of_the_interval_is_refused():
+    with pytest.raises(ConfigError, match="sample_jitter_s 0.002 s must be below"):
+        paper2018_simulator(np.random.default_rng(0), plan="table2",
+                            noise=NoiseSpec(sample_jitter_s=2e-3)).run()
+
+
+def test_simulate_cli_takes_the_noise_flags(tmp_path, capsys):
+    from sysid.cli.app import main
+    from sysid.io.session import read_meta
+    from sysid.model.units import DEG_PER_H
+
+    out = tmp_path / "n.csv"
+    assert main(["simulate", "--plan", "table2", "--out", str(out),
+                 "--gyro-bias-rw-dph-per-sqrt-s", "1.6e-4", "--student-t-dof", "6",
+                 "--accel-bias-instability-g", "1e-6"]) == 0
+    stated = read_meta(out).extra["simulator"]["noise"]
+    assert stated["gyro_bias_rw_radps_per_sqrt_s"] == pytest.approx(1.6e-4 * DEG_PER_H)
+    assert stated["student_t_dof"] == 6.0 and stated["accel_bias_instability_mps2"] > 0

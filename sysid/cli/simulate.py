@@ -6,6 +6,10 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sysid.stream.noise import NoiseSpec
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -19,9 +23,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--angle-error-arcsec", type=float, default=60.0,
                    help="half-width of the uniform angular-position error (default 60)")
     p.add_argument("--accel-noise-g", type=float, default=1e-5,
-                   help="accelerometer noise as the sigma of a 10 s position mean, g")
+                   help="accelerometer white noise (velocity random walk) as the sigma of a "
+                   "10 s position mean, g (default %(default)s)")
     p.add_argument("--gyro-noise-dph", type=float, default=0.01,
-                   help="gyro noise as the sigma of a 36 s rate-run mean, deg/h")
+                   help="gyro white noise (angle random walk) as the sigma of a 36 s rate-run "
+                   "mean, deg/h (default %(default)s)")
+    _add_noise_options(p)
     p.add_argument("--no-quantise", action="store_true", help="keep fractional pulses")
     p.add_argument("--lever-arm-m", type=float, nargs=3, default=(0.0, 0.0, 0.0),
                    metavar=("X", "Y", "Z"), help="IMU offset from the turntable centre in k, m")
@@ -29,6 +36,50 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample-rate-hz", type=float, default=100.0)
     p.add_argument("--out", default="paper2018.csv", help="output NAME.csv (default %(default)s)")
     p.set_defaults(entry="sysid.cli.simulate:run")
+
+
+#: Noise flags beyond the white noise: (flag, NoiseSpec field, factor to SI, help).
+NOISE_FLAGS = (
+    ("--accel-bias-instability-g", "accel_bias_instability_mps2", "g",
+     "accelerometer bias instability (flicker) B, g"),
+    ("--gyro-bias-instability-dph", "gyro_bias_instability_radps", "dph",
+     "gyro bias instability (flicker) B, deg/h"),
+    ("--accel-bias-rw-g-per-sqrt-s", "accel_bias_rw_mps2_per_sqrt_s", "g",
+     "accelerometer rate random walk (bias random walk) K, g/sqrt(s)"),
+    ("--gyro-bias-rw-dph-per-sqrt-s", "gyro_bias_rw_radps_per_sqrt_s", "dph",
+     "gyro rate random walk (bias random walk) K, deg/h/sqrt(s)"),
+    ("--temperature-rate-k-per-h", "temperature_rate_K_per_h", "",
+     "temperature ramp from the start, K/h (the biases follow by the coefficients below)"),
+    ("--accel-temp-coeff-g-per-k", "accel_temp_coeff_mps2_per_K", "g",
+     "accelerometer bias change per kelvin, g/K, all axes"),
+    ("--gyro-temp-coeff-dph-per-k", "gyro_temp_coeff_radps_per_K", "dph",
+     "gyro bias change per kelvin, deg/h/K, all axes"),
+    ("--sample-jitter-s", "sample_jitter_s", "", "RMS time error of each sample boundary, s "
+     "(the pulses count over the true intervals, the stamps are nominal)"),
+    ("--student-t-dof", "student_t_dof", "", "heavy-tailed white noise: Student-t degrees of "
+     "freedom (> 2, same RMS), 0 for Gaussian"),
+)
+
+
+def _add_noise_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("further noise models (all off by default; see sysid.stream.noise)")
+    for flag, _, _, text in NOISE_FLAGS:
+        g.add_argument(flag, type=float, default=0.0, help=f"{text} (default %(default)s)")
+    g.add_argument("--bias-instability-band-s", type=float, nargs=2, default=(1.0, 1000.0),
+                   metavar=("SHORTEST", "LONGEST"), help="correlation times over which the bias "
+                   "instability is flicker, s (default 1 1000)")
+
+
+def _noise(args: argparse.Namespace, gravity_mps2: float) -> NoiseSpec:
+    from sysid.model.units import DEG_PER_H
+    from sysid.stream.noise import NoiseSpec
+
+    factor = {"g": gravity_mps2, "dph": DEG_PER_H, "": 1.0}
+    others = {field: getattr(args, flag[2:].replace("-", "_")) * factor[unit]
+              for flag, field, unit, _ in NOISE_FLAGS}
+    return NoiseSpec.position_sigma(args.accel_noise_g, 10.0, args.gyro_noise_dph, 36.0,
+                                    gravity_mps2, **others,
+                                    bias_instability_band_s=tuple(args.bias_instability_band_s))
 
 
 def _size(path: Path) -> str:
@@ -42,17 +93,17 @@ def run(args: argparse.Namespace) -> int:
     from sysid.io.calibration import Calibration
     from sysid.io.session import truth_path, write_session
     from sysid.model.earth import normal_gravity_mps2
+    from sysid.model.errors import ConfigError
     from sysid.model.plans import load_plan
     from sysid.model.units import ARCSEC, DEG
-    from sysid.stream.simulate import NoiseSpec, paper2018_simulator
+    from sysid.stream.simulate import paper2018_simulator
 
     if args.repeat < 1:
-        raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
+        raise ConfigError(f"--repeat must be >= 1, got {args.repeat}")
     plan = load_plan(args.plan or "paper2018")
     if args.repeat > 1:
         plan = plan.repeated(args.repeat)
-    noise = NoiseSpec.position_sigma(args.accel_noise_g, 10.0, args.gyro_noise_dph, 36.0,
-                                     normal_gravity_mps2(45 * DEG))
+    noise = _noise(args, normal_gravity_mps2(45 * DEG))
     sim = paper2018_simulator(np.random.default_rng(args.seed),
                               angle_error_rad=args.angle_error_arcsec * ARCSEC, plan=plan,
                               noise=noise, quantise=not args.no_quantise,

@@ -23,3 +23,8 @@ class CalibrationError(SysidError):
 
 class CalibrationFormatError(SysidError):
     """A calibration document that cannot be read; the message names the file and key."""
+
+
+class ConfigError(SysidError):
+    """A setting that cannot be used (an option, a simulator setting); the message names it
+    and the accepted range."""

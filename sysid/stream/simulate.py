@@ -3,15 +3,17 @@
 Every sample is the integral of the sensor model over its interval: exact for dwells and for
 the constant-rate outer axis (closed-form integral of the rotating Earth rate and gravity), and
 to second order in the sample interval during moves, whose samples are labelled ``move``.
-White noise is specified as a density (SI units times sqrt(s)); ``NoiseSpec.position_sigma``
-converts the paper's reading (the sigma of one position's mean). Pulses are quantised to
+The sensor noise is a ``NoiseSpec`` (sysid.stream.noise): white noise as a density (SI units
+times sqrt(s); ``NoiseSpec.position_sigma`` converts the paper's reading, the sigma of one
+position's mean), bias instability, rate random walk, temperature drift, sample-time jitter and
+heavy tails. Pulses are quantised to
 integers with the fraction carried, as real counters do.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -34,23 +36,10 @@ from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
 from sysid.model.units import ARCMIN, DEG, DEG_PER_H
+from sysid.stream.noise import NoiseSource, NoiseSpec
 
-
-@dataclass(frozen=True)
-class NoiseSpec:
-    """White-noise densities of the outputs: accelerometer in m/s^2 sqrt(s) (= m/s^2/sqrt(Hz)),
-    gyro in rad/s sqrt(s) (= rad/sqrt(s), angle random walk)."""
-
-    accel_density: float = 0.0
-    gyro_density: float = 0.0
-
-    @classmethod
-    def position_sigma(cls, accel_g: float, accel_dwell_s: float, gyro_dph: float,
-                       gyro_run_s: float, gravity_mps2: float) -> NoiseSpec:
-        """Noise given as the sigma of a position's mean (the paper's reading): accel_g over a
-        dwell of accel_dwell_s, gyro_dph (deg/h) over a rate run of gyro_run_s."""
-        return cls(accel_g * gravity_mps2 * np.sqrt(accel_dwell_s),
-                   gyro_dph * DEG_PER_H * np.sqrt(gyro_run_s))
+__all__ = ["NoiseSpec", "SimConfig", "Simulator", "paper2018_config", "paper2018_simulator",
+           "paper2018_truth"]
 
 
 @dataclass(frozen=True)
@@ -122,7 +111,8 @@ class Simulator:
                 # uniform in [-e, e]: sigma e / sqrt(3)
                 TURNTABLE_ANGLE_SIGMA_KEY: self.turntable.errors.angle_error_rad / np.sqrt(3),
                 "simulator": {
-                "quantise": c.quantise, "lever_arm_k_m": list(c.lever_arm_k_m),
+                "noise": asdict(c.noise), "quantise": c.quantise,
+                "lever_arm_k_m": list(c.lever_arm_k_m),
                 "turntable_errors_rad": vars(self.turntable.errors).copy()}})
 
     def run(self) -> Chunk:
@@ -135,7 +125,8 @@ class Simulator:
     # -- schedule ---------------------------------------------------------------------------
     def _pieces(self) -> Iterator[Chunk]:
         c = self.config
-        self._t = 0.0
+        self._t = 0.0  # nominal time of the last sample boundary, s
+        self._noise = NoiseSource(c.noise, self.dt, self.rng)
         self._carry = {"acc": self.rng.uniform(size=3), "gyro": self.rng.uniform(size=3)}
         angles = np.zeros(3)  # commanded gamma, alpha, beta, rad
         errors = np.zeros(2)
@@ -164,17 +155,21 @@ class Simulator:
             yield from self._spin(angles, errors, rate, 0.0)
 
     def _times(self, duration: float) -> Array:
+        """True sample boundaries over ``duration`` from the last one, s, shape (n+1,); their
+        nominal times (the stamps) are kept for ``_chunk``."""
         n = max(int(round(duration / self.dt)), 0)
-        return self._t + self.dt * np.arange(n + 1)  # sample boundaries
+        self._nominal = self._t + self.dt * np.arange(n + 1)
+        return self._noise.boundaries(self._nominal)
 
-    def _sensor(self, int_f_k: Array, int_w_k: Array, dt: Array) -> tuple[Array, Array]:
-        """Pulse increments from the integrals of f_k (m/s^2 s) and w_k (rad), shape (n, 3)."""
+    def _sensor(self, int_f_k: Array, int_w_k: Array, tb: Array) -> tuple[Array, Array]:
+        """Pulse increments from the integrals of f_k (m/s^2 s) and w_k (rad), shape (n, 3),
+        over the sample intervals with boundaries tb (s, shape (n+1,))."""
         tr, c = self.truth, self.config
+        dt = np.diff(tb)
         acc = int_f_k @ (tr.accel.T @ tr.C_b_k).T + np.outer(dt, tr.accel.bias)
         gyr = int_w_k @ (tr.gyro.T @ tr.C_d_k).T + np.outer(dt, tr.gyro.bias)
-        sq = np.sqrt(dt)[:, None]
-        acc = acc + self.rng.standard_normal(acc.shape) * sq * c.noise.accel_density
-        gyr = gyr + self.rng.standard_normal(gyr.shape) * sq * c.noise.gyro_density
+        acc = acc + self._noise.acc.increments(tb, self.dt)
+        gyr = gyr + self._noise.gyro.increments(tb, self.dt)
         acc = acc * c.scale.accel_pulses_per_mps2_s(self.g)
         gyr = gyr * c.scale.gyro_pulses_per_rad()
         return self._quantise("acc", acc), self._quantise("gyro", gyr)
@@ -190,9 +185,10 @@ class Simulator:
     def _chunk(self, tb: Array, segment: int, mode: int, cmd: Array, rate_dps: Array,
                acc: Array, gyr: Array) -> Chunk:
         n = len(tb) - 1
-        self._t = float(tb[-1])
+        stamps = self._nominal[1:]
+        self._t = float(self._nominal[-1])
         return Chunk(
-            t_s=tb[1:].copy(), segment=np.full(n, segment, np.int64),
+            t_s=stamps.copy(), segment=np.full(n, segment, np.int64),
             mode=np.full(n, mode, np.int8),
             outer_deg=cmd[:, 0] / DEG, middle_deg=cmd[:, 1] / DEG, inner_deg=cmd[:, 2] / DEG,
             outer_rate_dps=np.broadcast_to(rate_dps, (n,)).astype(float), acc=acc, gyro=gyr)
@@ -221,7 +217,7 @@ class Simulator:
             int_w = int_w + np.outer(dt, w * u_k)
             centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
             int_f = int_f + np.outer(dt, centripetal)
-        acc, gyr = self._sensor(int_f, int_w, dt)
+        acc, gyr = self._sensor(int_f, int_w, tb)
         n = len(dt)
         cmd = np.tile(angles, (n, 1))
         if w != 0.0:
@@ -267,7 +263,7 @@ class Simulator:
         lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
         up = np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g]))
         int_f = (up + lever) * dt[:, None]
-        acc, gyr = self._sensor(int_f, int_w, dt)
+        acc, gyr = self._sensor(int_f, int_w, tb)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
                            if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)
 
