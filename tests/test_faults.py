@@ -13,23 +13,21 @@ import numpy as np
 import pytest
 
 from sysid.estimators import make_estimator
+from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.estimators.runner import calibrate_stream, run_estimator
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.model.chunk import MOVE, Chunk, concat_chunks, rechunk
 from sysid.model.errors import CalibrationError, SessionError
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import PulseScale
-from sysid.stream.guard import (
+from sysid.stream.faults import (
     ACCEL_RANGE_KEY,
     COUNTER_BITS_KEY,
     CounterDecoder,
     FaultReport,
-    StreamGuard,
-    check_calibration,
-    check_segments,
     counters_to_increments,
-    enforce,
 )
+from sysid.stream.guard import StreamGuard
 from sysid.stream.segments import segment_stats
 from sysid.stream.simulate import paper2018_simulator
 

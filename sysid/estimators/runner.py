@@ -12,10 +12,12 @@ from typing import Any
 import numpy as np
 
 from sysid.estimators import make_estimator
+from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import MOVE, Chunk, SessionMeta
 from sysid.model.errors import CalibrationError
-from sysid.stream.guard import FaultReport, StreamGuard, check_calibration, check_segments, enforce
+from sysid.stream.faults import FaultReport
+from sysid.stream.guard import StreamGuard
 from sysid.stream.segments import SegmentStats
 
 SegmentCallback = Callable[[Any, SegmentStats], None]
@@ -41,8 +43,8 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
 
     With ``final=True`` an estimate that leaves something unobservable is refused with
     ``CalibrationError`` (the reason is the estimator's own), and so is an implausible one
-    (``faults.check_segments``, ``faults.check_calibration``; flags go to
-    ``diagnostics["plausibility"]``). ``guard``: the ``faults.StreamGuard`` between the chunks
+    (``plausibility.check_segments``, ``plausibility.check_calibration``; flags go to
+    ``diagnostics["plausibility"]``). ``guard``: the ``guard.StreamGuard`` between the chunks
     and the estimator (True: one with default settings; False: none); its report is
     ``RunResult.faults`` and ``diagnostics["faults"]``."""
     t0 = time.perf_counter()

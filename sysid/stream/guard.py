@@ -1,5 +1,6 @@
-"""Faults in the stream and implausible results: a guard between the source and the estimator,
-and plausibility checks of the segments and of the final calibration.
+"""The stream guard between the source and the estimator: detects, reports and handles the
+faults of a stream (report types and counter decoding in ``sysid.stream.faults``; the
+plausibility of segments and results in ``sysid.estimators.plausibility``).
 
 Data flows one way: source -> chunks -> ``StreamGuard`` -> segment statistics -> estimator.
 The guard passes ``move`` samples on at once and holds one segment at a time (memory: the
@@ -39,199 +40,39 @@ by the mean rate of the segment's accepted samples over its own interval (rounde
 fraction carried when the data are integer counts), so the segment mean is that of the
 accepted samples while the time base stays whole. Trimmed heads and refused segments are
 relabelled ``move``, which no estimator uses.
-
-``check_segments`` and ``check_calibration`` return ``Problem``s (refuse or flag, with the
-parameters concerned); ``enforce`` raises ``CalibrationError`` for the refusals.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from numpy.typing import ArrayLike
 
 from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
 from sysid.model.earth import rate_norm
-from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.errors import SessionError
 from sysid.model.frames import Array
-from sysid.model.units import DEG, DEG_PER_S
-from sysid.stream.segments import NoiseEstimate, SegmentStats
+from sysid.model.units import DEG
+from sysid.stream.faults import (
+    ACCEL_RANGE_KEY,
+    AXES,
+    COUNTER_BITS_KEY,
+    GYRO_RANGE_KEY,
+    CounterDecoder,
+    Fault,
+    FaultReport,
+    as_number,
+    sidecar_key,
+)
+from sysid.stream.segments import NoiseEstimate
 
-#: Sidecar keys read by the guard.
-COUNTER_BITS_KEY = "pulse_counter_bits"
-ACCEL_RANGE_KEY = "accel_range_g"
-GYRO_RANGE_KEY = "gyro_range_dps"
-
-FAULT_KINDS = ("gap", "duplicate", "nonfinite", "counter_wrap", "saturated", "spike",
-               "unsettled", "refused")
-AXES = ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
 GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
 _MAD_SIGMA = 1.4826  # sigma of a normal distribution per median absolute deviation
 _SPAN = 25  # samples per span sum in the white-noise estimate of the settling test
-
-
-# ---------------------------------------------------------------------------------- report
-
-
-@dataclass
-class Fault:
-    """One detected fault. sample: index of its first sample in the input stream (0-based);
-    t_s: that sample's time (NaN if it had none); segment: its segment id (-1 in a move);
-    axis: one of ``AXES`` or None; count: samples concerned; detail: what was seen."""
-
-    kind: str
-    sample: int
-    t_s: float
-    segment: int
-    axis: str | None = None
-    count: int = 1
-    detail: str = ""
-
-    def __str__(self) -> str:
-        where = f"sample {self.sample}" + (f"+{self.count - 1}" if self.count > 1 else "")
-        t = "t ?" if math.isnan(self.t_s) else f"t {self.t_s:.6g} s"
-        seg = "move" if self.segment < 0 else f"segment {self.segment}"
-        axis = f", {self.axis}" if self.axis else ""
-        return f"{self.kind}: {where} ({t}, {seg}{axis}): {self.detail}"
-
-
-@dataclass
-class FaultReport:
-    """What the guard found. events/samples: per kind, the number of faults and of samples
-    concerned (exact); faults: the first ``max_records`` faults of each kind; refused: segment
-    id -> reason; trimmed: segment id -> samples trimmed from its head; rejected: segment id ->
-    samples whose pulses were replaced; notes: remarks that are not faults."""
-
-    events: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
-    samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
-    faults: list[Fault] = field(default_factory=list)
-    refused: dict[int, str] = field(default_factory=dict)
-    trimmed: dict[int, int] = field(default_factory=dict)
-    rejected: dict[int, int] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
-    max_records: int = 100
-
-    def add(self, fault: Fault) -> None:
-        self.events[fault.kind] += 1
-        self.samples[fault.kind] += fault.count
-        if self.events[fault.kind] <= self.max_records:
-            self.faults.append(fault)
-
-    def __bool__(self) -> bool:
-        """True when anything was found."""
-        return any(self.events.values())
-
-    def of_kind(self, kind: str) -> list[Fault]:
-        return [f for f in self.faults if f.kind == kind]
-
-    def summary(self) -> str:
-        """One line: the counts per kind."""
-        parts = [f"{self.events[k]} {k}" + (f" ({self.samples[k]} samples)"
-                                             if self.samples[k] != self.events[k] else "")
-                 for k in FAULT_KINDS if self.events[k]]
-        return "stream guard: " + (", ".join(parts) if parts else "no faults")
-
-    def format(self, max_lines: int = 20) -> str:
-        """The summary, then one line per recorded fault (at most ``max_lines``)."""
-        lines = [self.summary(), *(f"  {n}" for n in self.notes)]
-        lines += [f"  {f}" for f in self.faults[:max_lines]]
-        hidden = sum(self.events.values()) - min(len(self.faults), max_lines)
-        if hidden > 0:
-            lines.append(f"  ... and {hidden} more")
-        return "\n".join(lines)
-
-    def note(self) -> str:
-        """What was found, for the message of a calibration that then fails: "" when the
-        stream was clean, else " (summary; refused segment(s) id: reason; ...)"."""
-        if not self:
-            return ""
-        text = self.summary()
-        if self.refused:
-            ids = sorted(self.refused)
-            text += "; refused segment(s) " + "; ".join(f"{i}: {self.refused[i]}"
-                                                        for i in ids[:3])
-            text += f"; and {len(ids) - 3} more" if len(ids) > 3 else ""
-        return f" ({text})"
-
-    def to_dict(self, max_faults: int | None = None) -> dict[str, Any]:
-        """JSON-safe; ``max_faults`` keeps only the first records (the counts stay exact)."""
-        d = asdict(self)
-        if max_faults is not None:
-            d["faults"] = d["faults"][:max_faults]
-        for k in ("refused", "trimmed", "rejected"):
-            d[k] = {str(i): v for i, v in d[k].items()}
-        for f in d["faults"]:
-            f["t_s"] = None if math.isnan(f["t_s"]) else f["t_s"]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> FaultReport:
-        d = dict(d)
-        d["faults"] = [Fault(**{**f, "t_s": math.nan if f["t_s"] is None else f["t_s"]})
-                       for f in d["faults"]]
-        for k in ("refused", "trimmed", "rejected"):
-            d[k] = {int(i): v for i, v in d[k].items()}
-        return cls(**d)
-
-
-# ---------------------------------------------------------------------------------- counters
-
-
-def counters_to_increments(counts: ArrayLike, bits: int,
-                           previous: ArrayLike | None = None) -> tuple[Array, np.ndarray]:
-    """Pulse increments from free-running counters of ``bits`` bits (signed or unsigned).
-
-    counts: counter readings, shape (n, m), integers; previous: the readings just before the
-    first row, shape (m,); without it the first row's increments are NaN. An increment is
-    the difference modulo 2^bits in [-2^(bits-1), 2^(bits-1)), exact as long as no counter
-    moves by half its range between two readings. Returns (increments (n, m) float, wraps
-    (n, m) bool: where the modular difference differs from the plain one).
-    """
-    if not (isinstance(bits, int | np.integer) and 2 <= bits <= 53):
-        raise ValueError(f"counter bits must be an integer in [2, 53], got {bits!r}")
-    c = np.asarray(counts, float)
-    if c.ndim != 2:
-        raise ValueError(f"counts must have shape (n, m), got {c.shape}")
-    first = (np.full((1, c.shape[1]), np.nan) if previous is None
-             else np.asarray(previous, float).reshape(1, -1))
-    allc = np.vstack([first, c])
-    known = np.isfinite(allc)
-    if np.any(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53))):
-        i, j = np.argwhere(known & ((allc != np.round(allc)) | (np.abs(allc) >= 2.0**53)))[0]
-        raise SessionError(f"counters: reading {float(allc[i, j])!r} (row {i - 1}, column {j}) is "
-                           "not an integer count")
-    raw = np.diff(allc, axis=0)
-    mod, half = 2.0**bits, 2.0 ** (bits - 1)
-    inc = np.mod(raw + half, mod) - half  # exact: every operand is an integer below 2^54
-    wraps = np.isfinite(raw) & (inc != raw)
-    return inc, wraps
-
-
-class CounterDecoder:
-    """``counters_to_increments`` over a stream: keeps the last reading between chunks."""
-
-    def __init__(self, bits: int, previous: ArrayLike | None = None) -> None:
-        counters_to_increments(np.zeros((0, 1)), bits)  # validates bits
-        self.bits = int(bits)
-        self.previous = None if previous is None else np.asarray(previous, float)
-
-    def decode(self, counts: ArrayLike) -> tuple[Array, np.ndarray]:
-        """Increments and wraps of the next rows (see ``counters_to_increments``)."""
-        c = np.asarray(counts, float)
-        if len(c) == 0:
-            return c.copy(), np.zeros(c.shape, bool)
-        inc, wraps = counters_to_increments(c, self.bits, self.previous)
-        self.previous = c[-1].copy()
-        return inc, wraps
-
-
-# ---------------------------------------------------------------------------------- guard
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -256,33 +97,6 @@ def _plan_steps(plan: Any) -> list[dict[str, Any]] | None:
         steps = plan["steps"]
         return steps if all(isinstance(s, dict) for s in steps) else None
     return None
-
-
-def _sidecar(meta: SessionMeta, key: str) -> float | None:
-    """The guard's optional sidecar ``key``, validated: None when absent."""
-    if key not in meta.extra:
-        return None
-    v = meta.extra[key]
-    if key == COUNTER_BITS_KEY:
-        if isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 53:
-            return float(v)
-        raise SessionError(f"sidecar: key {key!r}: must be an integer in [2, 53], found {v!r}")
-    x = _number(v)
-    if x is None or not 0 < x <= 1e9:
-        raise SessionError(f"sidecar: key {key!r}: must be a number > 0 (and <= 1e9), "
-                           f"found {v!r}")
-    return x
-
-
-def _number(v: Any) -> float | None:
-    """A finite float from a JSON number, or None (booleans, huge integers, NaN, others)."""
-    if not isinstance(v, int | float) or isinstance(v, bool):
-        return None
-    try:
-        x = float(v)
-    except OverflowError:  # an integer beyond the float range
-        return None
-    return x if math.isfinite(x) else None
 
 
 class StreamGuard:
@@ -317,10 +131,10 @@ class StreamGuard:
                         "max_norm_error": float(max_norm_error),
                         "min_dwell_fraction": float(min_dwell_fraction),
                         "max_records": int(max_records)}
-        bits = counter_bits if counter_bits is not None else _sidecar(meta, COUNTER_BITS_KEY)
+        bits = counter_bits if counter_bits is not None else sidecar_key(meta, COUNTER_BITS_KEY)
         self.decoder = None if bits is None else CounterDecoder(int(bits))
-        a_range = accel_range_g if accel_range_g is not None else _sidecar(meta, ACCEL_RANGE_KEY)
-        g_range = gyro_range_dps if gyro_range_dps is not None else _sidecar(meta, GYRO_RANGE_KEY)
+        a_range = sidecar_key(meta, ACCEL_RANGE_KEY) if accel_range_g is None else accel_range_g
+        g_range = sidecar_key(meta, GYRO_RANGE_KEY) if gyro_range_dps is None else gyro_range_dps
         self.ranges = (a_range, g_range)
         # saturation limits in pulses per nominal sample interval, per axis (inf: none stated)
         lim = np.full(6, np.inf)
@@ -671,11 +485,11 @@ class StreamGuard:
             if whole < 1 or abs(travel - 360.0 * whole) > 0.5 * abs(rate) * self.dt:
                 return (f"rate run cut short: its commanded outer angle covers {revs:.4g} "
                         "revolutions, not a whole number")
-            planned = _number(step.get("revolutions")) if step is not None else None
+            planned = as_number(step.get("revolutions")) if step is not None else None
             if planned is not None and whole != planned:
                 return f"rate run of {whole} revolution(s), the plan's step has {planned:g}"
         elif mode == STATIC and step is not None:
-            planned = _number(step.get("dwell_s"))
+            planned = as_number(step.get("dwell_s"))
             if planned is not None and duration < self.options["min_dwell_fraction"] * planned:
                 return f"dwell cut short: {duration:.4g} s of the plan's {planned:.4g} s"
         return None
@@ -754,128 +568,4 @@ def _impute(pulses: Array, bad: np.ndarray, w: Array) -> Array:
     return out
 
 
-# ---------------------------------------------------------------------------------- plausibility
-
-
-@dataclass(frozen=True)
-class Problem:
-    """A reason to refuse (``severity='refuse'``) or to flag (``'flag'``) a calibration, with
-    the flat parameter names (``calibration.PARAMETER_NAMES``) it concerns."""
-
-    severity: str
-    parameters: tuple[str, ...]
-    reason: str
-
-    def __str__(self) -> str:
-        return f"{', '.join(self.parameters)}: {self.reason}"
-
-
-def _axis_parameters(sensor: str, axis: int) -> tuple[str, ...]:
-    """The triad parameters of one output axis (its row of T, and its bias)."""
-    a = "xyz"[axis]
-    rows = {0: (), 1: ("yx",), 2: ("zx", "zy")}[axis]
-    return (f"{sensor}.dK{a}", *(f"{sensor}.{k}" for k in rows), f"{sensor}.b{a}")
-
-
-def check_segments(segments: list[SegmentStats], meta: SessionMeta,
-                   min_spread: float = 0.01) -> list[Problem]:
-    """Dead or stuck channels, before a fit: an accelerometer axis whose mean output hardly
-    changes over the static dwells (spread below ``min_spread`` g), or a gyro axis over the
-    rate runs (below ``min_spread`` of the table's rate), although the commanded attitudes
-    turn that axis through at least half its full input. (When they do not, the plan is at
-    fault, and the estimator's observability check says which parameters it leaves out.)"""
-    from sysid.model.turntable import ideal_outer_axis_k, ideal_up_k
-
-    def angles(segs: list[SegmentStats]) -> tuple[Array, Array, Array]:
-        return tuple(np.deg2rad([getattr(s, k) for s in segs])
-                     for k in ("middle_deg", "inner_deg", "outer_deg"))
-
-    out: list[Problem] = []
-    static = [s for s in segments if s.mode == STATIC and s.duration_s > 0]
-    rate = [s for s in segments if s.mode == RATE and s.duration_s > 0]
-    checks = []
-    if len(static) >= 2:
-        a, b, g = angles(static)
-        checks.append(("accel", static, np.array([s.acc_mean_mps2(meta) for s in static]),
-                       meta.gravity_mps2 * ideal_up_k(a, b, g), meta.gravity_mps2,
-                       1.0 / meta.gravity_mps2, "g", "static dwells"))
-    if len(rate) >= 2:
-        a, b, _ = angles(rate)
-        w = np.deg2rad([abs(s.rate_dps) for s in rate])
-        checks.append(("gyro", rate, np.array([s.gyro_mean_radps(meta) for s in rate]),
-                       w[:, None] * ideal_outer_axis_k(a, b), float(w.max()),
-                       1.0 / DEG_PER_S, "deg/s", "rate runs"))
-    for sensor, segs, means, commanded, full, k, unit, what in checks:
-        spread = means.max(axis=0) - means.min(axis=0)
-        expected = commanded.max(axis=0) - commanded.min(axis=0)
-        for i in np.flatnonzero((spread < min_spread * full) & (expected > 0.5 * full)):
-            seen = ("reads zero" if np.all(means[:, i] == 0.0) else
-                    f"hardly changes (spread {spread[i] * k:.3g} {unit})")
-            out.append(Problem("refuse", _axis_parameters(sensor, i),
-                               f"{sensor} {'xyz'[i]} {seen} over the {len(segs)} {what}, "
-                               f"which turn it through {expected[i] * k:.3g} {unit}: a dead "
-                               "or stuck channel"))
-    return out
-
-
-def check_calibration(cal: Any, meta: SessionMeta, max_scale_error: float = 0.2,
-                      max_misalignment_rad: float = 0.1, accel_range_g: float | None = None,
-                      gyro_range_dps: float | None = None,
-                      max_rate_dps: float | None = None) -> list[Problem]:
-    """Plausibility of a final calibration (a ``Calibration``).
-
-    Refused: a sensor parameter that is not finite; a scale-factor error beyond
-    ``max_scale_error`` (a wrong pulse scale in the sidecar shows here: 10x gives -0.9);
-    a misalignment beyond ``max_misalignment_rad``; a bias beyond the sensor's range
-    (sidecar ``accel_range_g`` / ``gyro_range_dps``; without one, 1 g, and the largest
-    commanded rate ``max_rate_dps``, which the fit could not tell from a bias).
-    """
-    from sysid.io.calibration import SENSOR_PARAMETERS
-
-    v = cal.values()
-    out: list[Problem] = []
-    bad = [p for p in SENSOR_PARAMETERS if not math.isfinite(v[p])]
-    if bad:
-        out.append(Problem("refuse", tuple(bad), "not finite"))
-    a_range = accel_range_g if accel_range_g is not None else (
-        _sidecar(meta, ACCEL_RANGE_KEY) or 1.0)
-    g_range = gyro_range_dps if gyro_range_dps is not None else (
-        _sidecar(meta, GYRO_RANGE_KEY) or max_rate_dps)
-    for sensor, key in (("accel", "accel_scale_pps_per_g"),
-                        ("gyro", "gyro_scale_pulses_per_arcsec")):
-        names = [f"{sensor}.dK{a}" for a in "xyz"]
-        off = [n for n in names if abs(v[n]) > max_scale_error]
-        if off:
-            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"scale-factor error {vals} beyond "
-                               f"+-{max_scale_error:g}: is the sidecar's {key} right?"))
-        names = [f"{sensor}.{k}" for k in ("yx", "zx", "zy")]
-        off = [n for n in names if abs(v[n]) > max_misalignment_rad]
-        if off:
-            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"misalignment {vals} rad beyond "
-                               f"+-{max_misalignment_rad:g} rad"))
-    checks = [("accel", a_range, 1.0, "g")]
-    if g_range is not None:
-        checks.append(("gyro", g_range * 3600.0, 1.0 / 3600.0, "deg/s"))  # deg/h in values
-    for sensor, limit, k, unit in checks:
-        names = [f"{sensor}.b{a}" for a in "xyz"]
-        off = [n for n in names if abs(v[n]) > limit]
-        if off:
-            vals = ", ".join(f"{v[n] * k:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"bias {vals} {unit} beyond the sensor's "
-                               f"range {limit * k:g} {unit}"))
-    return out
-
-
-def enforce(problems: list[Problem], note: str = "") -> list[Problem]:
-    """Raise ``CalibrationError`` naming every refusal (and ``note``); return the flags."""
-    refuse = [p for p in problems if p.severity == "refuse"]
-    if refuse:
-        raise CalibrationError("implausible: " + "; ".join(map(str, refuse)) + note)
-    return [p for p in problems if p.severity != "refuse"]
-
-
-__all__ = ["ACCEL_RANGE_KEY", "AXES", "COUNTER_BITS_KEY", "FAULT_KINDS", "GYRO_RANGE_KEY",
-           "CounterDecoder", "Fault", "FaultReport", "Problem", "StreamGuard", "check_calibration",
-           "check_segments", "counters_to_increments", "enforce"]
+__all__ = ["GAP_FACTOR", "StreamGuard", "settle_z"]
