@@ -19,6 +19,7 @@ from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.runner import run_estimator
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC, concat_chunks
+from sysid.model.errors import InputError
 from sysid.model.frames import exp_so3
 from sysid.model.plans import icosahedron_vertices
 from sysid.model.turntable import Turntable, ideal_up_k
@@ -235,7 +236,7 @@ def test_review_missing_or_unreadable_file(tmp_path, capsys):
     missing = tmp_path / "none.rrd"
     assert main(["review", str(missing)]) == 2
     assert capsys.readouterr().err == f"sysid review: error: {missing}: no such file\n"
-    with pytest.raises(FileNotFoundError, match="no such file"):
+    with pytest.raises(InputError, match="no such file"):
         summarize_rrd(missing)
     bad = tmp_path / "bad.rrd"
     bad.write_bytes(b"not a log at all" * 4)

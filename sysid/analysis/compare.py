@@ -25,6 +25,7 @@ from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk
+from sysid.model.errors import ConfigError
 
 UNITS = dict(PARAMETERS)
 #: exceptions a method may end in without stopping the comparison (the message is shown)
@@ -45,7 +46,7 @@ def available_methods(methods: Sequence[str] | None = None) -> tuple[list[str], 
             estimator_class(name)
         except (ImportError, AttributeError) as exc:
             if methods is not None:
-                raise ValueError(f"method {name!r} is not available: {exc}") from None
+                raise ConfigError(f"method {name!r} is not available: {exc}") from None
             skipped[name] = f"{type(exc).__name__}: {exc}"
         else:
             ok.append(name)

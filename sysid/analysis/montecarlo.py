@@ -40,6 +40,7 @@ from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_estimator
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.model.errors import ConfigError, InputError
 from sysid.model.plans import Plan, load_plan
 from sysid.model.units import ARCSEC, DEG
 from sysid.stream.simulate import NoiseSpec, Simulator, paper2018_simulator
@@ -90,7 +91,7 @@ class Scenario:
 
     def with_setting(self, name: str, value: float) -> Scenario:
         if name not in SWEEPS:
-            raise ValueError(f"cannot sweep {name!r}; choose from {', '.join(SWEEPS)}")
+            raise ConfigError(f"cannot sweep {name!r}; choose from {', '.join(SWEEPS)}")
         return replace(self, **{name: int(value) if name == "revolutions" else float(value)})
 
     def to_dict(self) -> dict[str, Any]:
@@ -108,14 +109,14 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
     name, sep, values = text.partition("=")
     name = name.strip()
     if not sep or name not in SWEEPS:
-        raise ValueError(f"--sweep must be NAME=V1,V2,... with NAME one of {', '.join(SWEEPS)}; "
+        raise ConfigError(f"--sweep must be NAME=V1,V2,... with NAME one of {', '.join(SWEEPS)}; "
                          f"got {text!r}")
     try:
         vals = [float(v) for v in values.split(",") if v.strip()]
     except ValueError:
-        raise ValueError(f"--sweep {name}: values must be numbers, got {values!r}") from None
+        raise ConfigError(f"--sweep {name}: values must be numbers, got {values!r}") from None
     if not vals:
-        raise ValueError(f"--sweep {name}: no values")
+        raise ConfigError(f"--sweep {name}: no values")
     return name, vals
 
 
@@ -267,28 +268,71 @@ class Progress:
         sys.stderr.flush()
 
 
+#: Seconds to wait for a Dask scheduler that does not answer.
+CONNECT_TIMEOUT_S = 5.0
+
+
 @contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
-    """A ``distributed.Client``: connected to ``scheduler`` when an address is given, else on a
-    new ``LocalCluster`` of ``workers`` (default 2) processes with one thread each."""
+    """A ``distributed.Client``: connected to ``scheduler`` when an address is given (within
+    ``CONNECT_TIMEOUT_S``, else ``ConfigError``), else on a new ``LocalCluster`` of ``workers``
+    (default 2) processes with one thread each, which ignore Ctrl-C: an interrupt stops this
+    process, which closes them, with Dask's shutdown logs silenced."""
     import logging
 
     from distributed import Client, LocalCluster
 
     if scheduler:
-        client = Client(scheduler)
         try:
-            yield client
-        finally:
-            client.close()
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"Dask scheduler {scheduler}: cannot connect ("
+                              f"{' '.join(str(exc).split())[:200]}); is one running there "
+                              "(`dask scheduler`)?") from None
+        with _quiet_on_interrupt():
+            try:
+                yield client
+            finally:
+                client.close()
         return
     n = 2 if workers is None else workers
     if n < 1:
-        raise ValueError(f"a local cluster needs >= 1 worker, got {n}")
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
+        raise ConfigError(f"a local cluster needs >= 1 worker, got {n}")
+    with _sigint_ignored():  # the worker processes inherit the disposition
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=":0", silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as client, _quiet_on_interrupt():
         yield client
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT while processes are started (from the main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextmanager
+def _quiet_on_interrupt() -> Iterator[None]:
+    """On Ctrl-C, silence Dask's loggers before the client and cluster close, so the user
+    sees the interruption, not the tracebacks of cancelled tasks and closing comms."""
+    import logging
+
+    try:
+        yield
+    except KeyboardInterrupt:
+        for name in ("distributed", "tornado", "asyncio"):
+            logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        raise
 
 
 @contextmanager
@@ -359,7 +403,7 @@ def load_results(path: str | Path) -> MonteCarloResult:
     tab = pq.read_table(path)
     meta = json.loads(tab.schema.metadata[b"sysid"])
     if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a {FORMAT} file")
+        raise InputError(f"{path}: not a {FORMAT} file")
     table = {n: (np.array(c.to_pylist(), object) if pa.types.is_string(c.type) else
                  c.to_numpy()) for n, c in zip(tab.column_names, tab.columns, strict=True)}
     return MonteCarloResult(table, [Scenario.from_dict(p) for p in meta["points"]],
@@ -375,10 +419,10 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
     method). ``client``: a ``distributed.Client`` (None: serial, in this process).
     The table's row order is (point, trial, method, parameter) whatever the execution order."""
     if runs < 1:
-        raise ValueError(f"runs must be >= 1, got {runs}")
+        raise ConfigError(f"runs must be >= 1, got {runs}")
     names, skipped = available_methods(methods)
     if not names:
-        raise ValueError("no method to run")
+        raise ConfigError("no method to run")
     specs = [TrialSpec(seed, p, i, sc, tuple(names)) for p, sc in enumerate(points)
              for i in range(runs)]
     workers = worker_count(client) if client is not None else 0

@@ -1,7 +1,8 @@
 """The ``sysid`` command line: one module per command in ``sysid.cli``, each with
 ``add_parser(sub)`` and ``run(args)``. Command modules import the heavy libraries inside
 ``run`` (or lazily at the top of a module ``run`` needs), so that ``sysid --help`` starts fast.
-Bad input and refusals end in a one-line message and exit status 2."""
+Bad input and refusals (``SysidError``) end in a one-line message and exit status 2; Ctrl-C in
+"interrupted" and status 130; anything else is a bug and ends in its traceback, status 1."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import sys
 from importlib import import_module
 
 EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
 #: Command modules, in the order ``sysid --help`` lists them.
 COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "demo")
 
@@ -26,25 +28,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _known_errors() -> tuple[type[BaseException], ...]:
-    from sysid.model.errors import SysidError
-
-    return (SysidError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return EXIT_BAD_INPUT
+    from sysid.model.errors import SysidError
+
     try:
         module, func = args.entry.split(":")
         return int(getattr(import_module(module), func)(args))
-    except _known_errors() as exc:
+    except SysidError as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"sysid {args.command}: error: {msg}", file=sys.stderr)
+        print(f"{_fresh_line()}sysid {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"sysid {args.command}: interrupted", file=sys.stderr)
-        return 130
+        print(f"{_fresh_line()}sysid {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _fresh_line() -> str:
+    """A line break when standard error is a terminal, where a progress line may be open."""
+    return "\n" if sys.stderr.isatty() else ""

@@ -11,7 +11,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.estimators import METHODS
 
     p = sub.add_parser("calibrate", help="calibrate a session and write the document")
-    p.add_argument("session", help="NAME.csv (with NAME.json beside it)")
+    p.add_argument("session", help="NAME.csv or NAME.csv.gz (with NAME.json beside it)")
     p.add_argument("--method", default="norm-exact", choices=list(METHODS))
     p.add_argument("--unification", default="auto",
                    choices=["auto", "table2-linear", "table2-exact", "angle-free"])
@@ -34,11 +34,17 @@ def _load_truth(session: Path):
 def run(args: argparse.Namespace) -> int:
     from sysid.estimators import BATCH, make_estimator
     from sysid.estimators.runner import run_estimator
+    from sysid.io.atomic import check_output
     from sysid.io.calibration import format_table
-    from sysid.io.session import iter_session, read_meta
+    from sysid.io.session import iter_session, read_meta, session_base
 
     session = Path(args.session)
     meta = read_meta(session)
+    out = check_output(Path(args.out) if args.out else
+                       session_base(session).with_name(f"{session_base(session).name}."
+                                                       f"{args.method}.json"))
+    if args.rrd:
+        check_output(args.rrd)
     opts = {"unification": args.unification, "noise": args.noise}
     est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
                                                 {"noise": args.noise}))
@@ -55,7 +61,6 @@ def run(args: argparse.Namespace) -> int:
                            on_chunk=obs.on_chunk if obs else None)
     cal = result.calibration
     cal.diagnostics["session"] = str(session)
-    out = Path(args.out) if args.out else session.with_suffix(f".{args.method}.json")
     cal.save(out)
     if logger:
         obs.finish(est, cal)

@@ -58,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
         sweep_points,
         write_summary,
     )
+    from sysid.io.atomic import check_output
     from sysid.model.plans import load_plan
 
+    check_output(args.out)
     name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
     points = sweep_points(Scenario(plan=args.plan), name, values)
     load_plan(args.plan)  # a bad plan name fails here, with its message

@@ -26,7 +26,9 @@ BATCH = ("norm-exact", "norm-linear", "traditional")
 
 def estimator_class(method: str) -> type:
     if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        from sysid.model.errors import ConfigError
+
+        raise ConfigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     module, cls = METHODS[method].split(":")
     return getattr(import_module(module), cls)
 

@@ -79,11 +79,8 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
         if final:
             enforce(check_segments(est.segments, est.meta))
         cal = est.estimate()
-    except CalibrationError as exc:
+    except CalibrationError as exc:  # a refusal gets what the guard found; anything else is a bug
         raise CalibrationError(f"{exc}{note}") from None
-    except np.linalg.LinAlgError as exc:  # a solver that breaks down on hostile data
-        raise CalibrationError(f"{getattr(est, 'name', 'estimator')}: the solver failed on "
-                               f"this data ({exc}){note}") from None
     seconds = time.perf_counter() - t0
     why = cal.diagnostics.get("unobservable")
     if final and why:

@@ -84,7 +84,7 @@ from sysid.estimators.triad import TriadFit, fit_norm_exact
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
-from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.errors import CalibrationError, ConfigError, SessionError
 from sysid.model.frames import Array, lower_times_rotation, rot_z
 from sysid.model.observation import residual
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
@@ -1063,11 +1063,11 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         if x is not None and x.shape != (len(t), 3):
             raise ValueError(f"{name} must have shape ({len(t)}, 3), got {x.shape}")
     if not -90.0 <= latitude_deg <= 90.0:
-        raise ValueError(f"latitude {latitude_deg!r} deg is not in [-90, 90]")
+        raise ConfigError(f"latitude {latitude_deg!r} deg is not in [-90, 90]")
     gravity = normal_gravity_mps2(latitude_deg * DEG) if gravity_mps2 is None \
         else float(gravity_mps2)
     if not 9.0 <= gravity <= 10.5:
-        raise ValueError(f"gravity {gravity!r} m/s^2 is not in [9, 10.5]")
+        raise ConfigError(f"gravity {gravity!r} m/s^2 is not in [9, 10.5]")
     flags, intervals = detect_static(t, a, g, config)
     accel, afit, norm = calibrate_accel(a, intervals, gravity, counts)
     gyr = None

@@ -12,6 +12,8 @@ from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import IO, Any
 
+from sysid.model.errors import OutputError
+
 _MODES = ("w", "wt", "wb")
 
 
@@ -30,8 +32,12 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w",
     # Same directory, so os.replace is a rename within one file system (atomic on POSIX and
     # Windows); a leading dot keeps the temporary out of globs such as *.csv.
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
+    check_output(path)
     # os.open with 0o666 honours the umask, unlike tempfile.mkstemp's 0o600.
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except OSError as e:  # named by the target, not by the temporary file
+        raise OutputError(f"{path}: cannot write: {e.strerror}") from None
     try:
         if mode == "wb":
             f: IO[Any] = os.fdopen(fd, "wb")
@@ -47,6 +53,22 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w",
             os.unlink(tmp)
         raise
     _fsync_dir(path.parent)
+
+
+def check_output(path: str | os.PathLike[str]) -> Path:
+    """``path`` if a file can be written there, else ``OutputError`` saying why (its folder
+    is missing or not writable, or it is a folder): call it before long work."""
+    path = Path(path)
+    folder = path.parent
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; give a file name")
+    if not folder.is_dir():
+        raise OutputError(f"{path}: folder {folder} does not exist (create it first)")
+    if not os.access(folder, os.W_OK):
+        raise OutputError(f"{path}: folder {folder} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputError(f"{path}: exists and is not writable")
+    return path
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "utf-8") -> None:

@@ -12,10 +12,12 @@ and the line (1-based, the header is line 1) or the key, and what is wrong.
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import math
 import os
 import sys
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import AbstractContextManager
 from pathlib import Path
@@ -40,7 +42,7 @@ from sysid.model.chunk import (
     SessionMeta,
     concat_chunks,
 )
-from sysid.model.errors import SessionError
+from sysid.model.errors import ConfigError, SessionError
 from sysid.model.sensors import PulseScale
 
 PathLike = str | os.PathLike[str]
@@ -80,24 +82,55 @@ _OPTIONAL_NUMBERS = (ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY)
 # ---------------------------------------------------------------------------------- paths
 
 
-def sidecar_path(csv_path: PathLike) -> Path:
-    """``NAME.csv`` -> ``NAME.json``, the session's metadata."""
+def session_base(csv_path: PathLike) -> Path:
+    """``NAME.csv`` or ``NAME.csv.gz`` -> ``NAME``, the stem its companion files share."""
     p = Path(csv_path)
-    return p.with_name(p.stem + ".json")
+    name = p.name.removesuffix(".gz")
+    return p.with_name(name.removesuffix(".csv") if name.endswith(".csv") else Path(name).stem)
+
+
+def sidecar_path(csv_path: PathLike) -> Path:
+    """``NAME.csv`` (or ``NAME.csv.gz``) -> ``NAME.json``, the session's metadata."""
+    return _companion(csv_path, ".json")
 
 
 def truth_path(csv_path: PathLike) -> Path:
-    """``NAME.csv`` -> ``NAME.truth.json``, the simulator's true parameters."""
+    """``NAME.csv`` (or ``NAME.csv.gz``) -> ``NAME.truth.json``, the simulator's truth."""
+    return _companion(csv_path, ".truth.json")
+
+
+def _companion(csv_path: PathLike, suffix: str) -> Path:
+    base = session_base(csv_path)
+    return base.with_name(base.name + suffix)
+
+
+def check_session_path(csv_path: PathLike) -> Path:
+    """The session file ``csv_path``, or ``SessionError`` when it is missing or a folder."""
     p = Path(csv_path)
-    return p.with_name(p.stem + ".truth.json")
+    if p.is_dir():
+        raise SessionError(f"{p}: is a folder, not a session file (give NAME.csv, with "
+                           "NAME.json beside it)")
+    if not p.exists():
+        raise SessionError(f"{p}: session file not found")
+    return p
+
+
+def _open_data(path: Path) -> IO[bytes]:
+    """The session's bytes: gunzipped when the file is gzip (by its magic bytes, whatever
+    its name), so ``NAME.csv.gz`` reads directly."""
+    f = open(path, "rb")  # noqa: SIM115 (returned to a with-block)
+    if f.peek(2)[:2] == b"\x1f\x8b":
+        return gzip.GzipFile(fileobj=f, mode="rb")  # type: ignore[return-value]
+    return f
 
 
 # ---------------------------------------------------------------------------------- sidecar
 
 
 def read_meta(csv_path: PathLike) -> SessionMeta:
-    """Read and validate the sidecar of the session ``csv_path`` (``NAME.csv``)."""
-    side = sidecar_path(csv_path)
+    """Read and validate the sidecar of the session ``csv_path`` (``NAME.csv``); the session
+    file itself must exist."""
+    side = sidecar_path(check_session_path(csv_path))
     try:
         raw = side.read_bytes()
     except FileNotFoundError:
@@ -233,7 +266,7 @@ def iter_session(csv_path: PathLike, chunk_rows: int = 65536) -> Iterator[Chunk]
     ``SessionError`` when the stream reaches it, after the good chunks before it.
     """
     if chunk_rows < 1:
-        raise ValueError(f"chunk_rows must be >= 1, got {chunk_rows}")
+        raise ConfigError(f"chunk_rows must be >= 1, got {chunk_rows}")
     path = Path(csv_path)
     names = _read_header(path)
     return _recut(_read_blocks(path, names), chunk_rows)
@@ -260,13 +293,12 @@ def _concat(chunks: list[Chunk]) -> Chunk:
 
 def _read_header(path: Path) -> list[str]:
     """Column names of line 1, validated: every column of COLUMNS present, none twice."""
+    check_session_path(path)
     try:
-        with open(path, "rb") as f:
+        with _open_data(path) as f:
             line = f.readline(_MAX_LINE_BYTES + 1)
-    except FileNotFoundError:
-        raise SessionError(f"{path}: session file not found") from None
-    except OSError as e:
-        raise SessionError(f"{path}: cannot read: {e.strerror}") from None
+    except (OSError, EOFError, zlib.error) as e:
+        raise _read_error(path, e) from None
     if len(line) > _MAX_LINE_BYTES:
         raise SessionError(f"{path}:1: line longer than {_MAX_LINE_BYTES} bytes")
     text = _decode(path, 1, line.rstrip(b"\r\n")).removeprefix("\ufeff")
@@ -302,7 +334,7 @@ def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
     rows = 0
     prev_t = -math.inf
     try:
-        with open(path, "rb") as f:
+        with _open_data(path) as f:
             f.readline()  # the header, checked by _read_header
             tail = b""
             while True:
@@ -327,8 +359,15 @@ def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
                         rows += len(chunk)
                         prev_t = float(chunk.t_s[-1])
                         yield chunk
-    except OSError as e:
-        raise SessionError(f"{path}: cannot read: {e.strerror}") from None
+    except (OSError, EOFError, zlib.error) as e:
+        raise _read_error(path, e) from None
+
+
+def _read_error(path: Path, e: OSError | EOFError | zlib.error) -> SessionError:
+    """A read failure as a one-line ``SessionError`` (a damaged gzip file says so)."""
+    if isinstance(e, gzip.BadGzipFile | EOFError | zlib.error):
+        return SessionError(f"{path}: damaged gzip file: {e}")
+    return SessionError(f"{path}: cannot read: {getattr(e, 'strerror', None) or e}")
 
 
 def _parse_block(path: Path, block: bytes, arrow_names: list[str], names: list[str],

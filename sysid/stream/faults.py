@@ -26,6 +26,10 @@ GYRO_RANGE_KEY = "gyro_range_dps"
 
 FAULT_KINDS = ("gap", "duplicate", "nonfinite", "counter_wrap", "saturated", "spike",
                "unsettled", "refused")
+#: The statistic of each detector, recorded per segment in ``FaultReport.statistics``: the
+#: largest time step in sample intervals (gaps), the largest spike score in robust sigmas, the
+#: largest pulse as a share of the stated range (saturation), the settling score in sigmas.
+DETECTOR_STATISTICS = ("gap_steps", "spike_z", "range_fraction", "settle_z")
 AXES = ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z")
 
 
@@ -56,7 +60,9 @@ class FaultReport:
     """What the guard found. events/samples: per kind, the number of faults and of samples
     concerned (exact); faults: the first ``max_records`` faults of each kind; refused: segment
     id -> reason; trimmed: segment id -> samples trimmed from its head; rejected: segment id ->
-    samples whose pulses were replaced; notes: remarks that are not faults."""
+    samples whose pulses were replaced; statistics: segment id -> each detector's statistic
+    on it (``DETECTOR_STATISTICS``), whether or not it alarmed; notes: remarks that are not
+    faults."""
 
     events: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
     samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(FAULT_KINDS, 0))
@@ -64,6 +70,7 @@ class FaultReport:
     refused: dict[int, str] = field(default_factory=dict)
     trimmed: dict[int, int] = field(default_factory=dict)
     rejected: dict[int, int] = field(default_factory=dict)
+    statistics: dict[int, dict[str, float]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     max_records: int = 100
 
@@ -114,8 +121,10 @@ class FaultReport:
         d = asdict(self)
         if max_faults is not None:
             d["faults"] = d["faults"][:max_faults]
-        for k in ("refused", "trimmed", "rejected"):
+        for k in ("refused", "trimmed", "rejected", "statistics"):
             d[k] = {str(i): v for i, v in d[k].items()}
+        d["statistics"] = {i: {k: None if math.isnan(x) else x for k, x in v.items()}
+                           for i, v in d["statistics"].items()}
         for f in d["faults"]:
             f["t_s"] = None if math.isnan(f["t_s"]) else f["t_s"]
         return d
@@ -125,8 +134,10 @@ class FaultReport:
         d = dict(d)
         d["faults"] = [Fault(**{**f, "t_s": math.nan if f["t_s"] is None else f["t_s"]})
                        for f in d["faults"]]
-        for k in ("refused", "trimmed", "rejected"):
-            d[k] = {int(i): v for i, v in d[k].items()}
+        for k in ("refused", "trimmed", "rejected", "statistics"):
+            d[k] = {int(i): v for i, v in d.get(k, {}).items()}
+        d["statistics"] = {i: {k: math.nan if x is None else x for k, x in v.items()}
+                           for i, v in d["statistics"].items()}
         return cls(**d)
 
 
@@ -212,6 +223,6 @@ def as_number(v: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
-__all__ = ["ACCEL_RANGE_KEY", "AXES", "COUNTER_BITS_KEY", "FAULT_KINDS", "GYRO_RANGE_KEY",
-           "CounterDecoder", "Fault", "FaultReport", "as_number", "counters_to_increments",
-           "sidecar_key"]
+__all__ = ["ACCEL_RANGE_KEY", "AXES", "COUNTER_BITS_KEY", "DETECTOR_STATISTICS", "FAULT_KINDS",
+           "GYRO_RANGE_KEY", "CounterDecoder", "Fault", "FaultReport", "as_number",
+           "counters_to_increments", "sidecar_key"]

@@ -45,11 +45,12 @@ relabelled ``move``, which no estimator uses.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from scipy.ndimage import median_filter
 
 from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
 from sysid.model.earth import rate_norm
@@ -342,6 +343,7 @@ class StreamGuard:
             return odd, c
         dt = np.diff(c.t_s, prepend=c.t_s[0] - self.dt if prev_t is None else prev_t)
         w = dt / self.dt  # sample lengths in nominal intervals
+        self._report.statistics[seg_id] = {"gap_steps": float(w.max())}
         span = float(dt.sum())
         if span > 2 * n * self.dt:
             return (f"{span - n * self.dt:.6g} s of its {span:.6g} s are gaps "
@@ -358,20 +360,26 @@ class StreamGuard:
             pulses = _impute(pulses, bad, w)
             c = Chunk(**{**vars(c), "acc": pulses[:, :3], "gyro": pulses[:, 3:]})
             self._report.rejected[seg_id] = int(rows.sum())
-        head, settled = self._unsettled_head(c, pulses, w)
+        head, settled, z_last = self._unsettled_head(seg_id, c, pulses, w)
         if head or not settled:
             t_head = float(dt[:head].sum())
+            thr = self.options["settle_sigma"]
+            z0 = self._report.statistics[seg_id]["settle_z"]
+            score = f"settle_z {z0:.3g} > threshold {thr:.3g}"
             if mode == RATE:
                 self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id,
-                                       None, max(head, 1), f"transient over the first "
-                                       f"{t_head:.3g} s"))
-                return (f"rate run not settled: transient over its first {t_head:.3g} s (the "
-                        "head cannot be trimmed without breaking whole revolutions)"), c
+                                       None, max(head, 1), f"{score}: transient over the "
+                                       f"first {t_head:.3g} s"))
+                return (f"rate run not settled: {score}, transient over its first "
+                        f"{t_head:.3g} s (the head cannot be trimmed without breaking whole "
+                        "revolutions)"), c
             if head > n // 2 or not settled:
-                return ("dwell not settled: transient over more than half of it" if settled
-                        else f"dwell not settled: still drifting after {t_head:.3g} s trimmed"), c
+                return (f"dwell not settled: {score}, transient over more than half of it"
+                        if settled else f"dwell not settled: {score}, still drifting after "
+                        f"{t_head:.3g} s trimmed (settle_z {z_last:.3g})"), c
             self._report.add(Fault("unsettled", int(index[0]), float(c.t_s[0]), seg_id, None,
-                                   head, f"transient over the first {t_head:.3g} s: trimmed"))
+                                   head, f"{score}: transient over the first {t_head:.3g} s: "
+                                   "trimmed"))
             self._report.trimmed[seg_id] = head
             c = concat_chunks([_as_move(c[:head]), c[head:]])
             dt, w = dt[head:], w[head:]
@@ -399,41 +407,50 @@ class StreamGuard:
 
     def _reject(self, seg_id: int, c: Chunk, index: np.ndarray, pulses: Array,
                 w: Array) -> np.ndarray:
-        """(n, 6) mask of rejected pulses (non-finite, saturated, spikes), reported."""
+        """(n, 6) mask of rejected pulses (non-finite, saturated, spikes), reported. Records
+        the statistics ``spike_z`` (the largest |pulse - running median| in robust sigmas
+        over the finite, unsaturated pulses) and ``range_fraction`` (the largest |pulse| as a
+        share of the stated range, NaN without one)."""
         finite = np.isfinite(pulses)
         p = pulses / w[:, None]  # per nominal interval
         nonfinite = ~finite
         if nonfinite.any():
-            p = np.where(finite, p, np.nan)
-            med = np.nanmedian(p, axis=0)
+            with warnings.catch_warnings():  # an axis with no finite pulse: median 0
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
             p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        else:
-            med = np.median(p, axis=0)
-        med = np.where(np.isfinite(med), med, 0.0)
-        dev = p - med
+        local = median_filter(p, size=(self.options["spike_window"], 1), mode="nearest")
+        dev = p - local
+        # the running median's residuals: a rate run's rotating gravity does not widen sigma
         sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(dev), axis=0), 1.0)
-        thr = self.options["spike_sigma"] * sigma
+        z = np.abs(dev) / sigma
         stated = finite & (np.abs(p) >= self._limit - 1.0)
-        cand = (np.abs(dev) > thr) & finite & ~stated
-        spike = np.zeros_like(cand)
+        usable = finite & ~stated
+        stats = self._report.statistics.setdefault(seg_id, {})
+        stats["spike_z"] = float(np.max(z, where=usable, initial=0.0))
+        stats["range_fraction"] = (float(np.max(np.abs(p) / self._limit, where=finite,
+                                                initial=0.0))
+                                   if np.isfinite(self._limit).any() else math.nan)
+        thr = self.options["spike_sigma"]
+        cand = (z > thr) & usable
+        # a flat top (clipped at one value) longer than half the window moves the running
+        # median with it: its candidates are the outliers from the segment's median
+        g_dev = p - np.median(p, axis=0)
+        g_sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(g_dev), axis=0), 1.0)
+        top = cand | ((np.abs(g_dev) > thr * g_sigma) & usable)
         flat = np.zeros_like(cand)
-        rows = np.flatnonzero(cand.any(axis=1))
-        if rows.size:
-            h = self.options["spike_window"] // 2
-            win = sliding_window_view(np.pad(p, ((h, h), (0, 0)), mode="edge"),
-                                      2 * h + 1, axis=0)
-            local = np.median(win[rows], axis=-1)
-            spike[rows] = cand[rows] & (np.abs(p[rows] - local) > thr)
-            for j in np.flatnonzero(cand.any(axis=0)):  # a flat top: clipped at one value
-                col, cj = pulses[:, j], cand[:, j]
-                for v in (col[cj].max(), col[cj].min()):
-                    hit = cj & (col == v)
-                    if hit.sum() >= 2 and v in (np.nanmax(col), np.nanmin(col)):
-                        flat[:, j] |= hit
-            spike &= ~flat
-        def peak(j: int, a: int, m: int) -> float:
-            d = dev[a:a + m, j]
-            return float(d[np.argmax(np.abs(d))])
+        for j in np.flatnonzero(top.any(axis=0)):
+            col, cj = pulses[:, j], top[:, j]
+            for v in (col[cj].max(), col[cj].min()):
+                hit = cj & (col == v)
+                if hit.sum() >= 2 and v in (np.nanmax(col), np.nanmin(col)):
+                    flat[:, j] |= hit
+        spike = cand & ~flat
+
+        def peak(j: int, a: int, m: int) -> str:
+            k = a + int(np.argmax(z[a:a + m, j]))
+            return (f"spike_z {z[k, j]:.3g} > threshold {thr:.3g} ({dev[k, j]:+.6g} counts "
+                    f"from the running median, robust sigma {sigma[j]:.3g})")
 
         details = (
             ("nonfinite", nonfinite, lambda j, a, m: "pulse not finite"),
@@ -441,8 +458,7 @@ class StreamGuard:
                                                   f"({self._limit[j]:.6g} counts/sample)"),
             ("saturated", flat, lambda j, a, m: f"clipped at {pulses[a, j]:.6g} counts "
                                                 "(repeated extreme value)"),
-            ("spike", spike, lambda j, a, m: f"{peak(j, a, m):+.6g} counts from the median "
-                                             f"(threshold {thr[j]:.3g})"))
+            ("spike", spike, peak))
         for kind, mask, what in details:
             for j in np.flatnonzero(mask.any(axis=0)):
                 for a, m in _runs(mask[:, j]):
@@ -450,8 +466,10 @@ class StreamGuard:
                                            AXES[j], m, what(j, a, m)))
         return nonfinite | stated | flat | spike
 
-    def _unsettled_head(self, c: Chunk, pulses: Array, w: Array) -> tuple[int, bool]:
-        """(samples to trim from the head, settled after the trim) by ``settle_z``. Above
+    def _unsettled_head(self, seg_id: int, c: Chunk, pulses: Array,
+                        w: Array) -> tuple[int, bool, float]:
+        """(samples to trim from the head, settled after the trim, the last test's statistic)
+        by ``settle_z``; records the untrimmed segment's statistic ``settle_z``. Above
         ``settle_sigma`` the head is trimmed where |D_h| peaks and the test repeated on the
         rest, so that a long transient goes in full; still unsettled after three trims (or a
         rate run after one), the segment has not settled."""
@@ -461,15 +479,20 @@ class StreamGuard:
             X = np.column_stack([np.ones(n), np.cos(phi), np.sin(phi)]) * w[:, None]
         else:
             X = w[:, None]
-        start, tries = 0, 1 if int(c.mode[0]) == RATE else 4
+        start, tries, z_max = 0, 1 if int(c.mode[0]) == RATE else 4, math.nan
+        stats = self._report.statistics.setdefault(seg_id, {})
+        stats["settle_z"] = math.nan
         for _ in range(tries):
             if n - start < 8 * _SPAN:
-                return start, True
+                return start, True, z_max
             z = settle_z(X[start:], pulses[start:], w[start:], self._white_var)
-            if z.max() <= self.options["settle_sigma"]:
-                return start, True
+            z_max = float(z.max())
+            if start == 0:
+                stats["settle_z"] = z_max
+            if z_max <= self.options["settle_sigma"]:
+                return start, True, z_max
             start += int(np.argmax(z)) + 1
-        return start, False
+        return start, False, z_max
 
     def _check_length(self, step: dict[str, Any] | None, mode: int, c: Chunk,
                       dt: Array) -> str | None:
@@ -504,27 +527,31 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
 
     D_h, the cumulative sum over the first h samples of the residuals from the fit of the
     whole segment, is a bridge from 0 to 0 when the segment is settled. Its variance is
-    propagated through the fit from the white noise (estimated from differences of span sums
-    of the second half's residuals, floored at ``white_var``) and from the quantisation
-    (three carried fractions, 1/12 count^2 each). Returns max over axes of |D_h| / sigma(D_h),
-    sigma floored at its value for h = m / 8.
+    propagated through the fit from two parts of the noise, both estimated from the second
+    half's residuals: the white noise (from differences of span sums) and the endpoint noise,
+    which telescopes in a sum (the carried quantisation fraction, 1/12 count^2, and the
+    sample-time jitter: the negative lag-one autocovariance of the pulses, floored at 1/12).
+    Returns max over axes of |D_h| / sigma(D_h), sigma floored at its value for h = m / 8.
     """
     m = len(pulses)
     Gi = np.linalg.pinv(X.T @ X)  # pinv: a rate run whose outer angle never moves
     r = pulses - X @ (Gi @ (X.T @ pulses))
     half = m // 2
+    tail = r[half:]
+    # x_k = a_k - a_(k-1) + white: cov(x_k, x_(k+1)) = -var(a)
+    endpoint = np.maximum(-np.mean(tail[1:] * tail[:-1], axis=0), 1.0 / 12.0)
     k = (m - half) // _SPAN
     sums = r[m - k * _SPAN:].reshape(k, _SPAN, -1).sum(axis=1)
-    # differences of adjacent span sums ignore a slow drift; their quantisation error is
-    # f2 - 2 f1 + f0 (variance 6/12), their white part 2 _SPAN s^2
+    # differences of adjacent span sums ignore a slow drift; their endpoint part is
+    # a2 - 2 a1 + a0 (variance 6 var(a)), their white part 2 _SPAN s^2
     d2 = np.mean(np.diff(sums, axis=0) ** 2, axis=0)
-    white = np.maximum((d2 - 0.5) / (2 * _SPAN), white_var)
+    white = np.maximum((d2 - 6.0 * endpoint) / (2 * _SPAN), white_var)
     S = np.cumsum(X[:half], axis=0)  # regressor sums of the first h samples
     SG = S @ Gi
     leak = np.cumsum(w[:half]) - np.einsum("hk,hk->h", SG, S)
     u, v = SG @ X[0], SG @ X[-1]
-    quant = ((1.0 - u) ** 2 + 1.0 + v**2) / 12.0
-    sig = np.sqrt(quant[:, None] + np.maximum(leak, 0.0)[:, None] * white)
+    ends = np.outer((1.0 - u) ** 2 + 1.0 + v**2, endpoint)
+    sig = np.sqrt(ends + np.maximum(leak, 0.0)[:, None] * white)
     # Floored at its value a quarter into the head: a short blip with a small |D_h| moves
     # the mean little, and the floor spares the test the many small scales (false alarms).
     sig = np.maximum(sig, sig[half // 4])

@@ -62,7 +62,7 @@ from sysid.io.atomic import atomic_open
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration, format_table
 from sysid.model.chunk import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, InputError
 from sysid.model.frames import Array
 from sysid.model.observation import residual, residual_variance
 from sysid.model.plans import Plan, icosahedron_vertices
@@ -686,20 +686,20 @@ def _list_rows(col: pa.Array) -> list[Array]:
 def _open_rrd(path: str | os.PathLike[str]) -> tuple[list[Any], bool]:
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
+        raise InputError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
     try:
         reader = RrdReader(p)
         return list(reader.stream().to_chunks()), len(reader.blueprints()) > 0
     except (RuntimeError, ValueError) as exc:
         msg = " ".join(str(exc).split())
-        raise ValueError(f"{p}: not a readable rerun log ({msg})") from None
+        raise InputError(f"{p}: not a readable rerun log ({msg})") from None
 
 
 def summarize_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
     """What a log holds: entity paths (with row counts), the range of each timeline (``t`` in
     s), and each estimator's final logged estimate per flat parameter (value, sigma, truth).
 
-    Raises FileNotFoundError for a missing file and ValueError for one rerun cannot read."""
+    Raises InputError for a missing file and for one rerun cannot read."""
     chunks, has_blueprint = _open_rrd(path)
     rows: dict[str, int] = {}
     ranges: dict[str, list[float]] = {}
