@@ -95,10 +95,11 @@ def choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
 
 def unify_segments(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
                    gyro: TriadFit) -> unify.Unification:
-    """Run one unification variant with the session's gravity, latitude and stated turntable
-    angular-position scatter."""
-    sigma = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
-    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, sigma)
+    """Run one unification variant with the session's gravity, latitude and the turntable
+    error sigmas of its sidecar (``unify.TurntableSigma.from_extra``: the angular scatter
+    estimated from the dwells when not stated, 5 arcsec zero and perpendicularity errors)."""
+    ts = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
+    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, ts)
 
 
 def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Array) -> Array:
