@@ -7,10 +7,13 @@
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import replace
+from types import SimpleNamespace
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
+from scipy.stats import f as f_dist
 
 from sysid.estimators import unify
 from sysid.estimators.base import SegmentStreamMixin
@@ -47,17 +50,45 @@ def noise_for(segments: list[SegmentStats], meta: SessionMeta,
     return noise
 
 
-def chi2_check(fit: TriadFit) -> dict[str, Any]:
-    """Do the fit's residuals agree with the noise model? Two-sided 1% test."""
-    if fit.dof <= 0:
-        return {"chi2": fit.chi2, "dof": fit.dof, "p_value": None, "consistent": None}
-    p = float(chi2_dist.sf(fit.chi2, fit.dof))
-    ok = 0.005 < p < 0.995
-    out = {"chi2": fit.chi2, "dof": fit.dof, "p_value": p, "consistent": ok}
-    if not ok:
-        out["warning"] = (f"residuals disagree with the noise model: chi2 = {fit.chi2:.3g} for "
-                          f"{fit.dof} dof (p = {p:.2g})")
+#: significance of the noise-model test (each tail); a chi2 in the upper tail scales the sigmas
+NOISE_TEST_P = 0.01
+
+
+class FitStatistic(Protocol):
+    chi2: float
+    dof: int
+
+
+def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
+    """Do a fit's residuals agree with the noise model? ``fit.chi2`` of the residuals normalised
+    by the model's noise, ``fit.dof`` their degrees of freedom (positions - unknowns). Noise
+    stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
+    on ``noise_dof`` degrees of freedom, chi2 / dof ~ F(dof, noise_dof). Two-sided test at
+    ``NOISE_TEST_P`` per tail. In the upper tail the data scatter more than the model says (a
+    drifting bias, unmodelled noise): ``scale`` is the Birge ratio sqrt(chi2 / dof) by which
+    the sigmas are inflated, with a warning; otherwise ``scale`` is 1."""
+    chi2, dof = float(fit.chi2), int(fit.dof)
+    out: dict[str, Any] = {"chi2": chi2, "dof": dof, "noise_dof": int(noise_dof),
+                           "p_value": None, "consistent": None, "scale": 1.0}
+    if dof <= 0 or not np.isfinite(chi2):
+        return out
+    ratio = chi2 / dof
+    p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
+    out.update(p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
+    if p <= NOISE_TEST_P:
+        out["scale"] = float(np.sqrt(ratio))
+        out["warning"] = (f"residuals disagree with the noise model: chi2 = {chi2:.3g} for {dof} "
+                          f"dof (p = {p:.2g}); sigmas scaled by the Birge ratio "
+                          f"{out['scale']:.3g}")
+    elif p >= 1.0 - NOISE_TEST_P:
+        out["warning"] = (f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for "
+                          f"{dof} dof (p = {1.0 - p:.2g} low tail); the stated noise may be "
+                          f"too large")
     return out
+
+
+def _scaled(fit: TriadFit, check: dict[str, Any]) -> TriadFit:
+    return replace(fit, covariance=fit.covariance * check["scale"] ** 2)
 
 
 def _rate_r0(seg: SegmentArrays, meta: SessionMeta) -> Array:
@@ -156,7 +187,9 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
             raise
         unobservable["sensors"] = str(exc)
         return nan_calibration(method, meta, diag, unobservable)
-    diag["accel_fit"], diag["gyro_fit"] = chi2_check(fa), chi2_check(fg)
+    diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
+    diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
+    fa, fg = _scaled(fa, diag["accel_fit"]), _scaled(fg, diag["gyro_fit"])
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
                       diagnostics=diag)
     cal.set_triad_sigma("accel", fa.covariance)
@@ -172,8 +205,36 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         unobservable["body"] = str(exc)
         diag["unobservable"] = unobservable
         return cal
+    if "chi2" in u.diagnostics:
+        fa, fg = _joint_misfit(cal, u, fa, fg, nm)
     set_body(cal, u, fg)
     return cal
+
+
+def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: TriadFit,
+                  nm: NoiseEstimate) -> tuple[TriadFit, TriadFit]:
+    """The angle-free rotation fit (3 per rate run - 6 dof, accelerometer and gyro outputs
+    together) tests the noise model far more sharply than a triad's own positions - 9: a bias
+    that drifts through the session is mostly absorbed by the triad's parameters, so its own
+    Birge ratio understates the harm. When this test fails, neither triad's sigmas are trusted:
+    both are scaled by at least its Birge ratio, and so is C_d_b."""
+    check = chi2_check(SimpleNamespace(**u.diagnostics), nm.gyro_dof)
+    u.diagnostics["fit"] = check
+    k = check["scale"]
+    if k == 1.0:
+        return fa, fg
+    u.cov_C_d_b = u.cov_C_d_b * k**2
+    u.cov_lambda4 = u.cov_lambda4 * k**2
+    out = []
+    for name, fit in (("accel", fa), ("gyro", fg)):
+        own = cal.diagnostics[f"{name}_fit"]
+        extra = max(k / own["scale"], 1.0)
+        own["scale"] = own["scale"] * extra
+        own.setdefault("warning", check["warning"])
+        fit = replace(fit, covariance=fit.covariance * extra**2)
+        cal.set_triad_sigma(name, fit.covariance)
+        out.append(fit)
+    return out[0], out[1]
 
 
 def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:

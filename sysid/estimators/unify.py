@@ -457,14 +457,19 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
                               axis=2).reshape(-1, 18)
     J_blocks = np.concatenate([sw[:, :, None] * Ta_i, Juy @ Tg_i], axis=2)  # (n, 3, 6)
     Jf = Jq.reshape(-1, k)
+    cov_shared = block_diag(accel.covariance, gyro.covariance)
     H_inv = np.linalg.inv(Jf.T @ Jf)
     A_s = -H_inv @ Jf.T @ J_shared
-    cov_shared = block_diag(accel.covariance, gyro.covariance)
     A_b = -np.einsum("kl,nrl,nrm->nkm", H_inv, Jq, J_blocks)
     var_blocks = np.hstack([seg.acc_var[rm], seg.gyro_var[rm]])
     cov_q = A_s @ cov_shared @ A_s.T + np.einsum("nkm,nm,nlm->kl", A_b, var_blocks, A_b)
     C_d_b = C
-    chi2 = float(np.sum(r**2))
+    # chi2 under the residuals' own covariance: output noise per run, the triads' errors
+    # common to all runs, after the fit's projection (the weights above are approximate)
+    V = block_diag(*np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)) \
+        + J_shared @ cov_shared @ J_shared.T
+    R = np.eye(3 * n) - Jf @ H_inv @ Jf.T
+    chi2 = float(r.reshape(-1) @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r.reshape(-1))
     diag: dict[str, Any] = {"rate_runs": n, "chi2": chi2, "dof": int(3 * n - k)}
     try:
         ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
