@@ -12,10 +12,12 @@ from typing import Any
 import numpy as np
 
 from sysid.estimators import make_estimator
+from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import MOVE, Chunk, SessionMeta
 from sysid.model.errors import CalibrationError
-from sysid.stream.guard import FaultReport, StreamGuard, check_calibration, check_segments, enforce
+from sysid.stream.faults import FaultReport
+from sysid.stream.guard import StreamGuard
 from sysid.stream.segments import SegmentStats
 
 SegmentCallback = Callable[[Any, SegmentStats], None]
@@ -41,8 +43,8 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
 
     With ``final=True`` an estimate that leaves something unobservable is refused with
     ``CalibrationError`` (the reason is the estimator's own), and so is an implausible one
-    (``faults.check_segments``, ``faults.check_calibration``; flags go to
-    ``diagnostics["plausibility"]``). ``guard``: the ``faults.StreamGuard`` between the chunks
+    (``plausibility.check_segments``, ``plausibility.check_calibration``; flags go to
+    ``diagnostics["plausibility"]``). ``guard``: the ``guard.StreamGuard`` between the chunks
     and the estimator (True: one with default settings; False: none); its report is
     ``RunResult.faults`` and ``diagnostics["faults"]``."""
     t0 = time.perf_counter()
@@ -77,11 +79,8 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
         if final:
             enforce(check_segments(est.segments, est.meta))
         cal = est.estimate()
-    except CalibrationError as exc:
+    except CalibrationError as exc:  # a refusal gets what the guard found; anything else is a bug
         raise CalibrationError(f"{exc}{note}") from None
-    except np.linalg.LinAlgError as exc:  # a solver that breaks down on hostile data
-        raise CalibrationError(f"{getattr(est, 'name', 'estimator')}: the solver failed on "
-                               f"this data ({exc}){note}") from None
     seconds = time.perf_counter() - t0
     why = cal.diagnostics.get("unobservable")
     if final and why:
