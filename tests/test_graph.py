@@ -69,11 +69,18 @@ def test_batch_graph_reproduces_norm_exact(session, batch):
     ratio = sigma_ratio(batch, ne, SENSOR_PARAMETERS)
     assert all(abs(r - 1) < 0.05 for r in ratio.values()), ratio
     # the two-stage unification: same residuals, full (not diagonal) noise weighting
+    # and the same turntable error model (unify.turntable_covariance), but the graph weights
+    # the four Table 2 dwells by that full covariance where norm-exact weights them by the
+    # noise and carries the turntable in a sandwich covariance: the per-gimbal angle errors
+    # leave the direction of tilt_y0 out, so its GLS sigma is 0.126x norm-exact's (measured)
     dz = z_diff(batch, ne, BODY)
     assert max(abs(v) for v in dz.values()) < 0.2, dz
-    ratio = sigma_ratio(batch, ne, BODY)
+    ratio = sigma_ratio(batch, ne, [n for n in BODY if n != "body.tilt_y0"])
     assert all(abs(r - 1) < 0.05 for r in ratio.values()), ratio
+    assert 0.04 < sigma_ratio(batch, ne, ["body.tilt_y0"])["body.tilt_y0"] < 0.4
     assert batch.diagnostics["unification"]["formulation"] == "two-stage"
+    assert batch.diagnostics["unification"]["turntable"] == ne.diagnostics["unification"][
+        "turntable"]
     assert "unobservable" not in batch.diagnostics
     assert batch.diagnostics["accel_fit"]["dof"] == 16 - 9
 

@@ -384,23 +384,46 @@ class _Unifier:
             cov = _output_covariance([(-H[0][:, 6:], r.acc_var[i]), (-H[1][:, 6:], r.gyro_var[i])])
             self.runs.append(_Observation((UNIFY_KEY,), run, cov))
         masks = unify.table2_dwells(seg)
-        sigma_t = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
+        self.turntable = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
         self.dwells: list[_Observation] = []
         if all(m.any() for m in masks):
-            d = seg.select(np.any(masks, axis=0))
-            for i in range(len(d)):
-                args = (d.acc[i], float(d.alpha[i]), float(d.gamma[i]), g)
+            self.dwells.append(self._attitude(seg, masks, pa, g))
 
-                def dwell(a: Array, b: Array, v: Array, args=args) -> tuple[Array, list[Array]]:
-                    e, (Ha, Hv) = attitude_error(a, v, *args)
-                    return e, [Ha, np.zeros((3, 9)), Hv]
+    def _attitude(self, seg: SegmentArrays, masks: list[Array], pa: Array,
+                  g: float) -> _Observation:
+        """One attitude observation of the four Table 2 dwell means (residual (12,), in g),
+        with the noise and the turntable's errors as they act (``unify.turntable_covariance``:
+        angular position per gimbal axis, zero and perpendicularity errors common to the four;
+        the angular scatter estimated from the dwells when the sidecar does not state it, as
+        norm-exact does)."""
+        ts = self.turntable
+        if ts.angle_rad is None:
+            fit = TriadFit(TriadModel.from_vector(pa), np.zeros((9, 9)), np.zeros(0), 0.0, 0)
+            sigma, dof = unify.estimate_angle_sigma(seg, fit, g)
+            ts = self.turntable = ts.with_angle(
+                sigma, f"estimated from the static dwells' attitude residuals ({dof} dof)")
+        n = np.array([m.sum() for m in masks], float)
+        acc = np.array([seg.acc[m].mean(axis=0) for m in masks])
+        var = np.array([seg.acc_var[m].mean(axis=0) / m.sum() for m in masks])
+        angles = [(float(seg.alpha[m][0]), float(seg.beta[m][0]), float(seg.gamma[m][0]))
+                  for m in masks]
 
-                _, H = dwell(pa, pg, np.zeros(5))
-                f = compensation(pa, d.acc[i])[0] / g
-                # a position off by an angle of sigma_t per axis turns f: sigma_t^2 (|f|^2 - f f^T)
-                turn = sigma_t**2 * (f @ f * np.eye(3) - np.outer(f, f))
-                cov = _output_covariance([(-H[0][:, 6:], d.acc_var[i])]) + turn
-                self.dwells.append(_Observation((ATTITUDE_KEY,), dwell, cov))
+        def dwells(a: Array, b: Array, v: Array) -> tuple[Array, list[Array]]:
+            es, has, hvs = [], [], []
+            for x, (alpha, _, gamma) in zip(acc, angles, strict=True):
+                e, (Ha, Hv) = attitude_error(a, v, x, alpha, gamma, g)
+                es.append(e)
+                has.append(Ha)
+                hvs.append(Hv)
+            return np.concatenate(es), [np.vstack(has), np.zeros((12, 9)), np.vstack(hvs)]
+
+        _, H = dwells(pa, np.zeros(9), np.zeros(5))
+        noise = block_diag(*[_output_covariance([(-H[0][3 * i:3 * i + 3, 6:], var[i])])
+                             for i in range(4)])
+        f_b = compensation(pa, acc)[0]  # SI; the turntable turns the input itself
+        turn = unify.turntable_covariance(f_b, np.array([a for a, _, _ in angles]),
+                                          np.array([b for _, b, _ in angles]), n, ts) / g**2
+        return _Observation((ATTITUDE_KEY,), dwells, noise + turn)
 
     def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """The angle-free factors on the triad keys (joint graph)."""
@@ -451,7 +474,7 @@ class _Unifier:
         dwells) with their joint covariance (SI, 6 or 11 square)."""
         C_d_b = exp_so3(q[:3]) @ self.C0
         diag = {**diag, "rate_runs": len(self.runs), "dof": 3 * len(self.runs) - 6,
-                "attitude_dwells": len(self.dwells)}
+                "attitude_dwells": 4 * len(self.dwells), "turntable": self.turntable.to_dict()}
         if v is None:
             nan3 = np.full(3, np.nan)
             diag["attitude"] = "frame unification: the session lacks the four Table 2 dwells"

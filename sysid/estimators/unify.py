@@ -45,7 +45,8 @@ from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
-from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel, mounting_dcm, skew_part
+from sysid.model.observation import compensation
+from sysid.model.sensors import TriadModel, mounting_dcm, skew_part
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import SegmentArrays
 
@@ -384,20 +385,6 @@ def angle_free_axes_ok(seg: SegmentArrays) -> bool:
     return bool(s[-1] > 0.1 * s[0])
 
 
-def compensation_jacobians(model: TriadModel, N: Array) -> tuple[Array, Array, Array]:
-    """y = T^-1 (N - b) for outputs N (n, 3), dy/dp (n, 3, 9) and dy/dN = T^-1 (3, 3), with
-    p = [dK(3), misalignment(3), bias(3)]: dy/dT_ij = -T^-1[:, i] y_j, dy/db = -T^-1."""
-    Ti = np.linalg.inv(model.T)
-    y = (N - model.bias) @ Ti.T
-    J = np.empty((len(N), 3, 9))
-    for k in range(3):
-        J[:, :, k] = -Ti[:, k] * y[:, k:k + 1]
-    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
-        J[:, :, 3 + k] = -Ti[:, i] * y[:, j:j + 1]
-    J[:, :, 6:] = -Ti
-    return y, J, Ti
-
-
 def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                latitude_rad: float, turntable: TurntableSigma | None = None,
                estimate_lever_arm: bool = True) -> Unification:
@@ -414,8 +401,8 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     n = int(rm.sum())
     s = seg.rate[rm] ** 2
     Na, Ng = seg.acc[rm], seg.gyro[rm]
-    a, Ja_p, Ta_i = compensation_jacobians(accel.model, Na)
-    y, Jy_p, Tg_i = compensation_jacobians(gyro.model, Ng)
+    a, Ja_p, Ta_i = compensation(accel.model.to_vector(), Na)
+    y, Jy_p, Tg_i = compensation(gyro.model.to_vector(), Ng)
     ny = np.linalg.norm(y, axis=1)
     u_d = y / ny[:, None]
     C = wahba(u_d, a / np.linalg.norm(a, axis=1)[:, None])  # C_d_b, no lever arm
