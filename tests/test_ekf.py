@@ -233,10 +233,13 @@ def test_outlier_dwell_is_gated_and_both_paths_agree(paper):
     gated = cal.diagnostics["gated"]
     n10 = next(s.n for s in segs if s.segment == 10)
     assert gated["count"] == 1 and gated["samples"] == n10
-    (g,) = gated["segments"]
-    assert g["segment"] == 10 and g["sensor"] == "accel" and g["nis"] > gated["threshold_nis"]
+    (g,) = cal.diagnostics["rejections"]
+    assert (g["segment"], g["sensor"], g["status"], g["quantity"]) == (10, "accel", "gated",
+                                                                       "nis")
+    assert g["value"] > g["gate"] == gated["threshold_nis"] and g["samples"] == n10
     assert gated["threshold_nis"] == pytest.approx(chi2.ppf(0.9999, 1))
     assert cal_ref.diagnostics["gated"] == gated
+    assert cal_ref.diagnostics["rejections"] == cal.diagnostics["rejections"]
     np.testing.assert_allclose(values(cal), values(cal_ref), rtol=1e-12)
     # what is left agrees with norm-exact on the clean segments without the outlier
     clean = calibrate_segments([s for s in segs if s.segment != 10], meta)

@@ -345,13 +345,15 @@ def test_robust_graph_resists_a_contaminated_dwell_and_reports_it(session, batch
     accel = SENSOR_PARAMETERS[:9]
     assert max(abs(v) for v in z_diff(plain, batch, accel).values()) > 3
     assert max(abs(v) for v in z_diff(robust, batch, SENSOR_PARAMETERS).values()) < 3
-    worst = robust.diagnostics["downweighted"][0]
-    assert (worst["segment"], worst["sensor"]) == (target, "accel")
-    assert worst["weight"] < 0.1 and abs(worst["residual_sigma"]) > 10
-    assert "downweighted" not in plain.diagnostics
+    worst = robust.diagnostics["rejections"][0]
+    assert (worst["segment"], worst["sensor"], worst["status"]) == (target, "accel",
+                                                                    "downweighted")
+    assert worst["weight"] < 0.1 and abs(worst["value"]) > 10 and worst["gate"] == 1.345
+    assert worst["quantity"] == "residual_sigma"
+    assert "rejections" not in plain.diagnostics
     # the streaming robust graph flags the same segment
     inc = stream(G.IncrementalGraphEstimator(meta, robust=True), dirty).estimate(body=False)
-    assert inc.diagnostics["downweighted"][0]["segment"] == target
+    assert inc.diagnostics["rejections"][0]["segment"] == target
     assert max(abs(v) for v in z_diff(inc, batch, SENSOR_PARAMETERS).values()) < 3
 
 

@@ -95,3 +95,43 @@ def test_prior_draw_uses_the_generator():
     a, b = p.draw(np.random.default_rng(9)), p.draw(np.random.default_rng(9))
     np.testing.assert_array_equal(a.to_vector(), b.to_vector())
     assert ImuModel().gyro_matrix.shape == (3, 3)
+
+
+def test_unknown_triad_is_explicit_and_still_validated():
+    from sysid.model.sensors import UnknownTriad
+
+    p = np.arange(9, dtype=float) * 1e-3
+    p[[1, 7]] = np.nan
+    tri = TriadModel.unknown(p)
+    assert isinstance(tri, UnknownTriad) and isinstance(tri, TriadModel)
+    np.testing.assert_array_equal(np.isnan(tri.to_vector()), np.isnan(p))
+    assert np.all(np.isnan(TriadModel.unknown().to_vector()))
+    assert type(TriadModel.unknown(np.zeros(9))) is TriadModel  # finite: the plain model
+    with pytest.raises(ValueError, match="bias must be finite"):
+        TriadModel.unknown([0, 0, 0, 0, 0, 0, 0, np.inf, 0])
+    with pytest.raises(ValueError, match="9 elements"):
+        TriadModel.unknown(np.zeros(8))
+
+
+def test_prior_serialiser_round_trip():
+    import json
+
+    from sysid.model.sensors import ImuPrior
+
+    prior = ImuPrior(TriadPrior(PAPER_ACCEL, 2e-3, 3e-3, 4e-2), TriadPrior(sigma_bias=1e-5))
+    back = ImuPrior.from_dict(json.loads(json.dumps(prior.to_dict())))
+    np.testing.assert_array_equal(back.accel.mean.to_vector(), PAPER_ACCEL.to_vector())
+    assert (back.accel.sigma_scale_factor, back.accel.sigma_misalignment_rad,
+            back.accel.sigma_bias, back.gyro.sigma_bias) == (2e-3, 3e-3, 4e-2, 1e-5)
+
+
+def test_a_partial_calibration_document_loads_back(tmp_path):
+    from sysid.io.calibration import Calibration
+
+    p = PAPER_ACCEL.to_vector()
+    p[3] = np.nan
+    cal = Calibration("ekf", TriadModel.unknown(p), TriadModel.unknown(), gravity_mps2=9.8)
+    cal.save(tmp_path / "c.json")
+    back = Calibration.load(tmp_path / "c.json")
+    np.testing.assert_array_equal(back.accel.to_vector(), p)
+    assert np.all(np.isnan(back.gyro.to_vector()))

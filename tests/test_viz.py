@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from sysid.cli import main, review
 from sysid.estimators import make_estimator
 from sysid.estimators.batch import calibrate_segments
 from sysid.estimators.runner import run_estimator
-from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration, Rejection
 from sysid.model.chunk import STATIC, concat_chunks
 from sysid.model.errors import InputError
 from sysid.model.frames import exp_so3
@@ -247,10 +248,10 @@ def test_review_missing_or_unreadable_file(tmp_path, capsys):
 
 
 def test_estimators_side_by_side_with_reported_rejections(tmp_path):
-    """Two observers on one logger, no truth. Rejections reported in the formats of the EKF
-    (``gated.segments`` with ``threshold_nis``) and the robust graph (``downweighted`` with
-    ``graph.huber_k``), accepted innovations and a plain id list become series and events at
-    the segments' end times; the rig is logged once."""
+    """Two observers on one logger, no truth. Rejections reported as typed records
+    (``calibration.Rejection`` under ``diagnostics["rejections"]``: the EKF's gated segment,
+    the robust graph's down-weighted one) become series and events at the segments' end times;
+    the rig is logged once."""
     sim = paper2018_simulator(np.random.default_rng(2))
     chunks = list(sim.chunks())
     path = tmp_path / "two.rrd"
@@ -258,13 +259,10 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
     with pytest.raises(ValueError, match="observer name must be"):
         logger.observer("a/b")
     reports = {
-        "norm-exact": {"downweighted": [{"segment": 3, "sensor": "accel", "weight": 0.5,
-                                         "residual_sigma": 2.7}], "graph": {"huber_k": 1.345}},
-        "norm-linear": {
-            "gated": {"count": 1, "threshold_nis": 15.1, "segments": [
-                {"index": 20, "segment": 20, "sensor": "gyro", "samples": 3600, "nis": 40.0}]},
-            "innovations": [{"segment": 4, "sensor": "accel", "value": 1.0, "gate": 3.0}],
-            "robust": {"rejected_segments": [5]}}}
+        "norm-exact": {"rejections": [asdict(Rejection(3, "accel", "downweighted",
+                                                       "residual_sigma", 2.7, 1.345, 0.5))]},
+        "norm-linear": {"rejections": [asdict(Rejection(20, "gyro", "gated", "nis", 40.0, 15.1,
+                                                        samples=3600))]}}
     results = {}
     for method in ("norm-exact", "norm-linear"):
         obs = logger.observer(method)
@@ -285,7 +283,6 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
     t_end = {s.segment: s.t_end_s for s in results["norm-linear"].segments}
     for path, values, segments in (
             ("norm-exact/innovations/accel", [[2.7, 1.345]], [3]),
-            ("norm-linear/innovations/accel", [[1.0, 3.0]], [4]),
             ("norm-linear/innovations/gyro", [[40.0, 15.1]], [20])):
         rows = log[f"/estimators/{path}"]
         np.testing.assert_array_equal(rows["Scalars:scalars"], values)
@@ -293,8 +290,7 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
     for name, text, segments in (
             ("norm-exact", ["segment 3 accel: downweighted (residual_sigma 2.7, gate 1.34, "
                             "weight 0.5)"], [3]),
-            ("norm-linear", ["segment 5 all: rejected_segments",
-                             "segment 20 gyro: gated (nis 40, gate 15.1)"], [5, 20])):
+            ("norm-linear", ["segment 20 gyro: gated (nis 40, gate 15.1)"], [20])):
         events = log[f"/estimators/{name}/events"]
         assert list(events["TextLog:text"]) == text
         np.testing.assert_allclose(events["t"], [t_end[k] for k in segments])

@@ -262,11 +262,9 @@ def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
 
 def nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
     """A calibration with every value NaN and the reasons in ``diagnostics['unobservable']``."""
-    nan = TriadModel.__new__(TriadModel)
-    for name in ("scale_factor_error", "misalignment", "bias"):
-        object.__setattr__(nan, name, np.full(3, np.nan))
     diag["unobservable"] = why
-    return Calibration(method, nan, nan, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    return Calibration(method, TriadModel.unknown(), TriadModel.unknown(),
+                       gravity_mps2=meta.gravity_mps2, diagnostics=diag)
 
 
 def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) -> Calibration:

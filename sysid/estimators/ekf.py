@@ -54,7 +54,8 @@ Gating
     the ``gate_probability`` quantile (default 0.9999). It is applied from the
     ``gate_after``-th update of a sensor on (default 9): before 9 positions the state is not
     determined by the data, and an innovation cannot tell an outlier from a prior that misses
-    the sensor. Gated segments are skipped, counted and reported in ``diagnostics["gated"]``.
+    the sensor. Gated segments are skipped, counted in ``diagnostics["gated"]`` and listed in
+    ``diagnostics["rejections"]`` (``calibration.Rejection`` records).
     ``diagnostics["accel_fit"]`` / ``["gyro_fit"]``: the weighted residuals of the applied
     segments at the committed K (chi2 with n - 9 dof, tested as batch does).
 
@@ -86,7 +87,7 @@ Body frame
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -105,7 +106,12 @@ from sysid.estimators.batch import (
 )
 from sysid.estimators.lsq import propagate
 from sysid.estimators.triad import MIN_POSITIONS, TriadFit
-from sysid.io.calibration import NOISE_WEIGHTS_FINAL, NOISE_WEIGHTS_PROVISIONAL, Calibration
+from sysid.io.calibration import (
+    NOISE_WEIGHTS_FINAL,
+    NOISE_WEIGHTS_PROVISIONAL,
+    Calibration,
+    Rejection,
+)
 from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -220,18 +226,6 @@ def _sensor(mode: int) -> str:
     return "accel" if mode == STATIC else "gyro"
 
 
-def _triad(p: Array) -> TriadModel:
-    """A TriadModel from a 9-vector that may hold NaN for unobservable entries (the model's
-    constructor refuses non-finite values)."""
-    if np.all(np.isfinite(p)):
-        return TriadModel.from_vector(p)
-    model = object.__new__(TriadModel)
-    for name, v in zip(("scale_factor_error", "misalignment", "bias"), (p[:3], p[3:6], p[6:]),
-                       strict=True):
-        object.__setattr__(model, name, np.array(v, float))
-    return model
-
-
 def _k_to_triad(K: Array, P: Array, scale: float) -> tuple[Array, Array]:
     """Triad vector (SI) and its covariance from a K-vector (9,) with covariance P (9, 9), for
     outputs normalised by ``scale``, by the symmetric sigma-point (unscented, kappa = 0)
@@ -251,19 +245,6 @@ def _k_to_triad(K: Array, P: Array, scale: float) -> tuple[Array, Array]:
     p = f(K)
     D = np.array([f(K + s * L[:, j]) - p for j in range(n) for s in (1.0, -1.0)])
     return p, D.T @ D / (2 * n)
-
-
-def _prior_to_dict(prior: ImuPrior) -> dict[str, Any]:
-    return {s: {"mean": getattr(prior, s).mean.to_vector().tolist(),
-                "sigma_scale_factor": getattr(prior, s).sigma_scale_factor,
-                "sigma_misalignment_rad": getattr(prior, s).sigma_misalignment_rad,
-                "sigma_bias": getattr(prior, s).sigma_bias} for s in SENSORS}
-
-
-def _prior_from_dict(d: dict[str, Any]) -> ImuPrior:
-    return ImuPrior(**{s: TriadPrior(TriadModel.from_vector(d[s]["mean"]),
-                                     d[s]["sigma_scale_factor"], d[s]["sigma_misalignment_rad"],
-                                     d[s]["sigma_bias"]) for s in SENSORS})
 
 
 class EkfEstimator(SegmentStreamMixin):
@@ -579,7 +560,8 @@ class EkfEstimator(SegmentStreamMixin):
         if seg is not None:
             for sensor in SENSORS:
                 diag[f"{sensor}_fit"] = self._fit_check(sensor, seg)
-        cal = Calibration("ekf", _triad(triads["accel"][0]), _triad(triads["gyro"][0]),
+        cal = Calibration("ekf", TriadModel.unknown(triads["accel"][0]),
+                          TriadModel.unknown(triads["gyro"][0]),
                           gravity_mps2=self.meta.gravity_mps2, diagnostics=diag)
         for sensor in SENSORS:
             cal.set_triad_sigma(sensor, triads[sensor][1])
@@ -670,8 +652,11 @@ class EkfEstimator(SegmentStreamMixin):
             "gated": {"count": len(self._gated),
                       "samples": int(sum(g["samples"] for g in self._gated)),
                       "probability": self.gate_probability, "threshold_nis": self.gate_nis,
-                      "after_updates": self.gate_after,
-                      "segments": [dict(g) for g in self._gated]},
+                      "after_updates": self.gate_after},
+            "rejections": [asdict(Rejection(int(g["segment"]), g["sensor"], "gated", "nis",
+                                            float(g["nis"]), self.gate_nis,
+                                            samples=int(g["samples"])))
+                           for g in self._gated],
         }
         return diag
 
@@ -683,7 +668,7 @@ class EkfEstimator(SegmentStreamMixin):
         return {
             "estimator": "ekf", "method": "ekf", "meta": meta_to_dict(self.meta),
             "options": {"noise": self.noise, "unification": self.unification,
-                        "prior": _prior_to_dict(self.prior),
+                        "prior": self.prior.to_dict(),
                         "process_noise": self.process_noise.tolist(),
                         "gate_probability": self.gate_probability, "gate_after": self.gate_after,
                         "fast": self.fast, "trace": self.trace,
@@ -700,7 +685,7 @@ class EkfEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_from_dict
 
         opts = dict(state["options"])
-        opts["prior"] = _prior_from_dict(opts["prior"])
+        opts["prior"] = ImuPrior.from_dict(opts["prior"])
         est = cls(meta_from_dict(state["meta"], "<state>"), **opts)
         est._restore_stream(state)
         f = state["filter"]

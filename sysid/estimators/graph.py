@@ -78,6 +78,7 @@ from sysid.io.calibration import (
     NOISE_WEIGHTS_PROVISIONAL,
     Calibration,
     Convergence,
+    Rejection,
 )
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import rate_norm
@@ -317,11 +318,13 @@ def _initial(x: Array, r0: Array, prior: TriadPrior) -> Array:
         return prior.mean.to_vector()
 
 
-def _downweighted(rows: list[tuple[int, str, float, float]]) -> list[dict[str, Any]]:
-    """(segment, sensor, whitened residual, weight) -> the report, weakest first."""
-    out = [{"segment": int(s), "sensor": sensor, "weight": float(w), "residual_sigma": float(r)}
-           for s, sensor, r, w in rows if w < 1.0]
-    return sorted(out, key=lambda d: d["weight"])
+def _downweighted(rows: list[tuple[int, str, float, float]],
+                  huber_k: float) -> list[dict[str, Any]]:
+    """(segment, sensor, whitened residual, weight) -> ``Rejection`` records of the factors the
+    Huber loss down-weighted, weakest first (``diagnostics["rejections"]``)."""
+    out = [Rejection(int(s), sensor, "downweighted", "residual_sigma", float(r), huber_k,
+                     float(w)) for s, sensor, r, w in rows if w < 1.0]
+    return [asdict(r) for r in sorted(out, key=lambda r: r.weight or 0.0)]
 
 
 # -- frame unification (stage 2) ------------------------------------------------------------
@@ -619,7 +622,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
         rows += [(s, sensor, r, w) for s, r, w in zip(ids, res, huber_weight(res, huber_k),
                                                         strict=True)]
     if huber_k is not None:
-        diag["downweighted"] = _downweighted(rows)
+        diag["rejections"] = _downweighted(rows, huber_k)
     cal = _calibration(method, meta, fits, why, diag)
     if body and len(fits) == 2:
         try:
@@ -634,19 +637,6 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
 
 
 # -- streaming estimators ------------------------------------------------------------------
-
-def _prior_state(prior: ImuPrior) -> dict[str, Any]:
-    return {s: {"mean": getattr(prior, s).mean.to_vector().tolist(),
-                "sigma_scale_factor": getattr(prior, s).sigma_scale_factor,
-                "sigma_misalignment_rad": getattr(prior, s).sigma_misalignment_rad,
-                "sigma_bias": getattr(prior, s).sigma_bias} for s in SENSORS}
-
-
-def _prior_from_state(d: dict[str, Any]) -> ImuPrior:
-    return ImuPrior(**{s: TriadPrior(TriadModel.from_vector(d[s]["mean"]),
-                                     d[s]["sigma_scale_factor"], d[s]["sigma_misalignment_rad"],
-                                     d[s]["sigma_bias"]) for s in SENSORS})
-
 
 def _huber(robust: bool, huber_k: float | None) -> float | None:
     if huber_k is not None:
@@ -680,7 +670,7 @@ class GraphEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_to_dict
 
         return {"estimator": "graph", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "joint": self.joint, "prior": _prior_state(self.prior),
+                "huber_k": self.huber_k, "joint": self.joint, "prior": self.prior.to_dict(),
                 "meta": meta_to_dict(self.meta), **self._stream_state()}
 
     @classmethod
@@ -689,7 +679,7 @@ class GraphEstimator(SegmentStreamMixin):
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
                   huber_k=state["huber_k"], joint=state["joint"],
-                  prior=_prior_from_state(state["prior"]),
+                  prior=ImuPrior.from_dict(state["prior"]),
                   block_samples=state["accumulator"]["block_samples"])
         est._restore_stream(state)
         return est
@@ -968,7 +958,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             fits[sensor] = TriadFit(TriadModel.from_vector(p), cov, np.zeros(0), chi2,
                                     tr.n_data - MIN_POSITIONS)
         if self.huber_k is not None:
-            diag["downweighted"] = _downweighted(rows)
+            diag["rejections"] = _downweighted(rows, self.huber_k)
         cal = _calibration(self.name, self.meta, fits, why, diag)
         if body and len(fits) == 2:
             try:
@@ -1010,7 +1000,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
         return {"estimator": "graph-incremental", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "prior": _prior_state(self.prior),
+                "huber_k": self.huber_k, "prior": self.prior.to_dict(),
                 "window": self.window, "tol": self.tol,
                 "max_steps": self.max_steps, "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
@@ -1024,7 +1014,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_from_dict
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
-                  huber_k=state["huber_k"], prior=_prior_from_state(state["prior"]),
+                  huber_k=state["huber_k"], prior=ImuPrior.from_dict(state["prior"]),
                   window=state["window"], tol=state["tol"],
                   max_steps=state["max_steps"],
                   block_samples=state["accumulator"]["block_samples"])

@@ -59,6 +59,27 @@ NOISE_WEIGHTS_PROVISIONAL = ("provisional: each observation weighted by the nois
 
 
 @dataclass(frozen=True)
+class Rejection:
+    """A segment whose observation an estimator set aside or down-weighted. In the document
+    under ``diagnostics["rejections"]`` (a list, ``dataclasses.asdict``).
+
+    status: ``gated`` (not applied: its innovation failed the gate) or ``downweighted`` (a
+    robust loss gave it a weight below 1); quantity: what ``value`` is, ``nis`` (normalised
+    innovation squared) or ``residual_sigma`` (whitened residual); gate: the threshold on that
+    quantity (NIS quantile, Huber k); weight: the weight applied (None when not applied);
+    samples: the segment's samples."""
+
+    segment: int
+    sensor: str
+    status: str
+    quantity: str
+    value: float
+    gate: float | None
+    weight: float | None = None
+    samples: int | None = None
+
+
+@dataclass(frozen=True)
 class Convergence:
     """Did an iterative solver converge? solver: what ran; iterations taken; last_step_sigma:
     the step still pending when it stopped, in sigmas of the estimate; tolerance_sigma: the
@@ -226,8 +247,8 @@ class Calibration:
 
             def triad(d: dict, bias_key: str, bscale: float) -> TriadModel:
                 mis = [_val(d["misalignment_rad"][k]) for k in MISALIGNMENT_KEYS]
-                return TriadModel(_vals(d["scale_factor_error"]), mis,
-                                  _vals(d[bias_key]) * bscale)
+                return TriadModel.unknown(np.concatenate([_vals(d["scale_factor_error"]), mis,
+                                                          _vals(d[bias_key]) * bscale]))
 
             accel = triad(doc["accel"], "bias_g", g)
             gyro = triad(doc["gyro"], "bias_deg_per_h", DEG_PER_H)
@@ -340,5 +361,5 @@ def _fmt(x: float, width: int) -> str:
     return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
-__all__ = ["CALIBRATION_FORMAT", "Calibration", "PARAMETERS",
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "PARAMETERS", "Rejection",
            "PARAMETER_NAMES", "SENSOR_PARAMETERS", "format_table"]

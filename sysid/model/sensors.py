@@ -10,6 +10,7 @@ input's SI unit), the order used by every estimator and every covariance in the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -24,11 +25,11 @@ MISALIGNMENT_INDEX = ((1, 0), (2, 0), (2, 1))
 MISALIGNMENT_KEYS = ("yx", "zx", "zy")
 
 
-def _vec3(v: ArrayLike, name: str) -> Array:
+def _vec3(v: ArrayLike, name: str, allow_nan: bool = False) -> Array:
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.shape != (3,):
         raise ValueError(f"{name} must have 3 elements, got shape {np.shape(v)}")
-    if not np.all(np.isfinite(a)):
+    if not np.all(np.isfinite(a) | (allow_nan & np.isnan(a))):
         raise ValueError(f"{name} must be finite, got {a.tolist()}")
     return a
 
@@ -46,11 +47,25 @@ class TriadModel:
     misalignment: Array = field(default_factory=lambda: np.zeros(3))
     bias: Array = field(default_factory=lambda: np.zeros(3))
 
+    #: NaN entries allowed (``UnknownTriad``): the plain model refuses them as bad input
+    allows_unknown: ClassVar[bool] = False
+
     def __post_init__(self) -> None:
         for name in ("scale_factor_error", "misalignment", "bias"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+            object.__setattr__(self, name, _vec3(getattr(self, name), name,
+                                                 self.allows_unknown))
         if np.any(self.scale_factor_error <= -1.0):
             raise ValueError("scale_factor_error must be > -1 (a positive scale)")
+
+    @staticmethod
+    def unknown(p: ArrayLike | None = None) -> TriadModel:
+        """A triad whose NaN entries are unknown (not yet observable): from a 9-vector that may
+        hold NaN (every entry NaN without one). A finite vector gives the plain model."""
+        v = np.full(9, np.nan) if p is None else np.asarray(p, float).reshape(-1)
+        if v.shape != (9,):
+            raise ValueError(f"a triad parameter vector has 9 elements, got shape {v.shape}")
+        cls = TriadModel if np.all(np.isfinite(v)) else UnknownTriad
+        return cls(v[0:3], v[3:6], v[6:9])
 
     @property
     def T(self) -> Array:
@@ -123,6 +138,14 @@ class TriadModel:
         )
         bias = K[6:9] / K[0:3]
         return cls(dK, mis, bias * r0)
+
+
+@dataclass(frozen=True)
+class UnknownTriad(TriadModel):
+    """A triad with unknown (NaN) entries, made by ``TriadModel.unknown``: an estimate that the
+    data do not determine yet. Infinite entries are still refused."""
+
+    allows_unknown: ClassVar[bool] = True
 
 
 def k_vector_to_ellipsoid(K: ArrayLike) -> tuple[Array, Array]:
@@ -252,6 +275,19 @@ class ImuPrior:
 
     accel: TriadPrior = field(default_factory=lambda: TriadPrior(sigma_bias=0.1))
     gyro: TriadPrior = field(default_factory=lambda: TriadPrior(sigma_bias=100.0 * DEG_PER_H))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable: per sensor the mean 9-vector and the three sigmas (SI)."""
+        return {s: {"mean": getattr(self, s).mean.to_vector().tolist(),
+                    "sigma_scale_factor": getattr(self, s).sigma_scale_factor,
+                    "sigma_misalignment_rad": getattr(self, s).sigma_misalignment_rad,
+                    "sigma_bias": getattr(self, s).sigma_bias} for s in ("accel", "gyro")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ImuPrior:
+        return cls(**{s: TriadPrior(TriadModel.from_vector(d[s]["mean"]),
+                                    d[s]["sigma_scale_factor"], d[s]["sigma_misalignment_rad"],
+                                    d[s]["sigma_bias"]) for s in ("accel", "gyro")})
 
 
 def gyro_matrix_jacobians(gyro: TriadModel, C_d_b: ArrayLike) -> tuple[Array, Array, Array]:

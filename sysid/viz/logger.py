@@ -29,14 +29,10 @@ Timelines: ``t`` (duration, the stream time in s; for estimates the segment end 
 ``RunLogger``'s ``spacing``); the final row is the ``Calibration`` passed to ``finish``.
 NaN values (not observable yet) are not logged.
 
-Estimator diagnostics the logger reads (all optional; what is absent is not logged): lists of
-per-segment records ``{"segment": int, "sensor": "accel" | "gyro", a value (``value``,
-``normalised``, ``residual_sigma`` or ``nis``), "gate": float, "weight": float, "status"}``
-under ``innovations`` or under any key, up to three levels deep, naming a rejection
-(``gated``, ``downweight``, ``reject``, ``outlier``: the EKF's ``gated.segments``, the
-graph's ``downweighted``), or plain lists of segment ids under such keys. The gate, when a
-record has none, is read from ``gate``, ``threshold_nis`` or ``huber_k`` beside the list or
-anywhere in the diagnostics. Any string under ``warning`` becomes an event too.
+Estimator diagnostics the logger reads (all optional; what is absent is not logged): the typed
+``calibration.Rejection`` records under ``diagnostics["rejections"]`` (the EKF's gated segments,
+the robust graph's down-weighted ones) become innovation series and events. Any string under
+``warning`` becomes an event too.
 """
 
 from __future__ import annotations
@@ -59,7 +55,7 @@ from rerun.chunk import RrdReader
 
 from sysid.estimators.batch import noise_for
 from sysid.io.atomic import atomic_open
-from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration, format_table
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration, Rejection, format_table
 from sysid.model.chunk import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError, InputError
@@ -73,9 +69,6 @@ RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpo
 SIGMA_BAND = 3.0
 GROUPS = ("accel", "gyro", "body")
 _UNITS = dict(PARAMETERS)
-_FLAG_WORDS = ("gated", "downweight", "reject", "outlier")
-_VALUE_KEYS = ("value", "normalised", "residual_sigma", "nis")
-_GATE_KEYS = ("gate", "threshold_nis", "huber_k")
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
             (140, 86, 75), (227, 119, 194), (127, 127, 127))
 _TRUTH_COLOUR = (230, 230, 230)
@@ -388,55 +381,13 @@ class Observer:
                         f"{self.name} {flat}"]), static=True)
 
 
-def _number(x: Any) -> float | None:
-    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else None
-
-
-def _find_gate(d: Any, depth: int = 0) -> float | None:
-    """The first gate-like number in a diagnostics tree (this level first)."""
-    if not isinstance(d, dict) or depth > 2:
-        return None
-    for k in _GATE_KEYS:
-        if _number(d.get(k)) is not None:
-            return _number(d[k])
-    return next((g for v in d.values() if (g := _find_gate(v, depth + 1)) is not None), None)
-
-
 def diagnostic_records(diag: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per-segment records an estimator reports in its diagnostics (see the module notes),
-    normalised to ``{"segment", "sensor", "status", "quantity", "value", "gate", "weight"}``
-    (value, gate, weight None when not reported)."""
-    fallback_gate = _find_gate(diag)
-    out: list[dict[str, Any]] = []
-
-    def walk(d: dict[str, Any], status: str | None, depth: int) -> None:
-        for key, val in d.items():
-            flag = key if any(w in str(key).lower() for w in _FLAG_WORDS) else status
-            if isinstance(val, dict) and depth < 2:
-                walk(val, flag, depth + 1)
-            if not isinstance(val, list) or not (flag or key == "innovations"):
-                continue
-            gate = _find_gate({k: d[k] for k in _GATE_KEYS if k in d})
-            for item in val:
-                if isinstance(item, int) and not isinstance(item, bool):
-                    item = {"segment": item}
-                if not isinstance(item, dict) or _number(item.get("segment")) is None:
-                    continue
-                quantity = next((k for k in _VALUE_KEYS if _number(item.get(k)) is not None),
-                                "value")
-                value = _number(item.get(quantity))
-                g = _number(item.get("gate"))
-                if g is None and value is not None:  # a gate means nothing without a value
-                    g = gate if gate is not None else fallback_gate
-                out.append({"segment": int(item["segment"]),
-                            "sensor": str(item.get("sensor", "all")),
-                            "status": str(item.get("status") or flag or "accepted"),
-                            "quantity": quantity, "value": value, "gate": g,
-                            "weight": _number(item.get("weight"))})
-
-    if isinstance(diag, dict):
-        walk(diag, None, 0)
-    return out
+    """The per-segment rejections an estimator reports, its typed ``calibration.Rejection``
+    records under ``diagnostics["rejections"]``, as ``{"segment", "sensor", "status",
+    "quantity", "value", "gate", "weight"}``."""
+    keys = ("segment", "sensor", "status", "quantity", "value", "gate", "weight")
+    rows = diag.get("rejections", []) if isinstance(diag, dict) else []
+    return [{k: getattr(r, k) for k in keys} for r in (Rejection(**d) for d in rows)]
 
 
 def _warnings(diag: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, str]]:
