@@ -71,7 +71,9 @@ def test_batch_graph_reproduces_norm_exact(session, batch):
     # the two-stage unification: same residuals, full (not diagonal) noise weighting
     dz = z_diff(batch, ne, BODY)
     assert max(abs(v) for v in dz.values()) < 0.2, dz
-    ratio = sigma_ratio(batch, ne, BODY)
+    # m_ij only: theta4, lambda4 and the tilt of norm-exact now carry the turntable errors as
+    # they act (unify.turntable_covariance); graph's _Unifier has yet to adopt it
+    ratio = sigma_ratio(batch, ne, [n for n in BODY if n.startswith("body.m")])
     assert all(abs(r - 1) < 0.05 for r in ratio.values()), ratio
     assert batch.diagnostics["unification"]["formulation"] == "two-stage"
     assert "unobservable" not in batch.diagnostics

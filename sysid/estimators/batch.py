@@ -65,8 +65,9 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
     stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
     on ``noise_dof`` degrees of freedom, chi2 / dof ~ F(dof, noise_dof). Two-sided test at
     ``NOISE_TEST_P`` per tail. In the upper tail the data scatter more than the model says (a
-    drifting bias, unmodelled noise): ``scale`` is the Birge ratio sqrt(chi2 / dof) by which
-    the sigmas are inflated, with a warning; otherwise ``scale`` is 1."""
+    drifting bias, unmodelled noise): a warning, and ``scale`` is the Birge ratio
+    sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
+    whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
     chi2, dof = float(fit.chi2), int(fit.dof)
     out: dict[str, Any] = {"chi2": chi2, "dof": dof, "noise_dof": int(noise_dof),
                            "p_value": None, "consistent": None, "scale": 1.0}
@@ -230,7 +231,8 @@ def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: Tria
         own = cal.diagnostics[f"{name}_fit"]
         extra = max(k / own["scale"], 1.0)
         own["scale"] = own["scale"] * extra
-        own.setdefault("warning", check["warning"])
+        if "warning" in check:
+            own.setdefault("warning", check["warning"])
         fit = replace(fit, covariance=fit.covariance * extra**2)
         cal.set_triad_sigma(name, fit.covariance)
         out.append(fit)

@@ -122,8 +122,11 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
         info = (J * w[:, None]).T @ J
         step = np.linalg.solve(info, -(J * w[:, None]).T @ (h - r0))
         p = p + step
-        scale = np.abs(p) + np.sqrt(np.diag(np.linalg.inv(info)))
-        if np.all(np.abs(step) <= tol * scale + 1e-300):
+        sigma = np.sqrt(np.diag(np.linalg.inv(info)))
+        # converged when the step is negligible against the value or, at the rounding floor
+        # of the weights, a millionth of its own sigma
+        if (np.all(np.abs(step) <= tol * (np.abs(p) + sigma) + 1e-300)
+                or np.all(np.abs(step) <= 1e-6 * sigma)):
             break
     else:
         raise CalibrationError(f"norm-exact: Gauss-Newton did not converge in {max_iter} "

@@ -1,0 +1,160 @@
+"""Monte Carlo consistency of every reported number: for all 32 parameters of the document
+(``PARAMETERS``: both triads, body m_ij, theta4, lambda4, the tilt) the RMS of error / sigma
+over 200 seeded sessions lies in [0.8, 1.25], per noise model; and a bias that drifts through
+the session is flagged and scaled, not silently trusted.
+
+Each session draws its own truth (around the paper's), its turntable's zero, perpendicularity
+and tilt errors (normal, 5 arcsec: the uncertainty the unification carries by default) and its
+1' angular-position errors. 20 Hz sampling with the paper's densities: the same statistics as
+100 Hz at a fifth of the simulation cost. The fastest path: segment statistics straight into
+``calibrate_segments`` (norm-exact, angle-free unification).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import replace
+from functools import cache
+
+import numpy as np
+import pytest
+
+from sysid.estimators.batch import calibrate_segments
+from sysid.io.calibration import PARAMETER_NAMES, Calibration
+from sysid.model.chunk import (
+    ACCEL_NOISE_KEY,
+    GYRO_NOISE_KEY,
+    TURNTABLE_ANGLE_SIGMA_KEY,
+    Chunk,
+    SessionMeta,
+)
+from sysid.model.plans import load_plan
+from sysid.model.sensors import ImuModel, TriadModel
+from sysid.model.turntable import Turntable, TurntableErrors
+from sysid.model.units import ARCMIN, ARCSEC, DEG_PER_H
+from sysid.stream.segments import segment_stats
+from sysid.stream.simulate import Simulator, paper2018_config, paper2018_truth
+
+RUNS = 200
+RATE_HZ = 20.0
+#: the mild bias random walk of issue 13 (gyro rad/s/sqrt(s), accelerometer in g/sqrt(s))
+MILD_GYRO_RW, MILD_ACCEL_RW_G = 1.6e-4 * DEG_PER_H, 1.6e-7
+GROUPS = {"accel": slice(0, 9), "gyro": slice(9, 18), "theta4": slice(18, 21),
+          "lambda4": slice(21, 24), "tilt": slice(24, 26), "body m_ij": slice(26, 32)}
+
+
+def drifting(chunks: Iterator[Chunk], meta: SessionMeta, rng: np.random.Generator,
+             gyro_rw: float, accel_rw_g: float) -> Iterator[Chunk]:
+    """Add a bias random walk, continuous across segments, to every sample's pulses (re-quantised
+    with a carried fraction, as a counter would)."""
+    dt = 1.0 / meta.sample_rate_hz
+    k_g = meta.scale.gyro_pulses_per_arcsec / ARCSEC * dt  # pulses per (rad/s) per sample
+    k_a = meta.scale.accel_pps_per_g * dt  # pulses per g per sample
+    bias, carry = np.zeros(6), np.zeros(6)
+    step = np.concatenate([np.broadcast_to(gyro_rw * k_g, 3),
+                           np.broadcast_to(accel_rw_g * k_a, 3)]) * np.sqrt(dt)
+    for c in chunks:
+        walk = bias + np.cumsum(rng.standard_normal((len(c), 6)) * step, axis=0)
+        bias = walk[-1]
+        total = carry + np.cumsum(walk, axis=0)
+        q = np.floor(total)
+        carry = total[-1] - q[-1]
+        d = np.diff(q, axis=0, prepend=np.zeros((1, 6)))
+        yield replace(c, gyro=c.gyro + d[:, :3], acc=c.acc + d[:, 3:])
+
+
+def _truth(rng: np.random.Generator) -> ImuModel:
+    base = paper2018_truth()
+
+    def near(t: TriadModel, bias_sigma: float) -> TriadModel:
+        return TriadModel(t.scale_factor_error + rng.normal(0, 1e-3, 3),
+                          t.misalignment + rng.normal(0, 1e-3, 3),
+                          t.bias + rng.normal(0, bias_sigma, 3))
+
+    return ImuModel(near(base.accel, 0.01), near(base.gyro, 0.5 * DEG_PER_H),
+                    rng.normal(0, 10 * ARCMIN, 3), rng.normal(0, 10 * ARCMIN, 3))
+
+
+def trial(i: int, model: str, seed: int = 2026) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(error, sigma) of the 32 parameters in document units and the diagnostics, session i."""
+    rng = np.random.default_rng([seed, i])
+    geometry = rng.normal(0.0, 5 * ARCSEC, 6)  # tilt_x0, tilt_y0, perp_mo, perp_mi, zeros
+    sim = Simulator(load_plan("paper2018"), _truth(rng),
+                    Turntable(TurntableErrors(*geometry, angle_error_rad=ARCMIN)),
+                    paper2018_config(sample_rate_hz=RATE_HZ), rng)
+    meta = sim.meta
+    chunks = sim.chunks()
+    if model == "white-unstated":  # noise and angular scatter estimated from the data
+        for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY):
+            del meta.extra[key]
+    elif model.startswith("drift"):
+        k = 10.0 if model == "drift-10x" else 1.0
+        chunks = drifting(chunks, meta, rng, k * MILD_GYRO_RW, k * MILD_ACCEL_RW_G)
+    cal = calibrate_segments(segment_stats(chunks, RATE_HZ), meta)
+    e = sim.turntable.errors
+    truth = Calibration.from_truth(sim.truth, meta.gravity_mps2, (e.tilt_x0, e.tilt_y0)).values()
+    v, s = cal.values(), cal.sigmas()
+    err = np.array([v[p] - truth[p] for p in PARAMETER_NAMES])
+    return err, np.array([s[p] for p in PARAMETER_NAMES]), cal.diagnostics
+
+
+@cache
+def normalised(model: str, runs: int = RUNS) -> np.ndarray:
+    """error / sigma, shape (runs, 32); a trial that raises fails the test (no silent drop)."""
+    return np.array([(lambda e, s, _: e / s)(*trial(i, model)) for i in range(runs)])
+
+
+def _out_of_band(z: np.ndarray) -> dict[str, float]:
+    rms = np.sqrt(np.mean(z**2, axis=0))
+    return {p: round(float(r), 3) for p, r in zip(PARAMETER_NAMES, rms, strict=True)
+            if not 0.8 <= r <= 1.25}
+
+
+@pytest.mark.parametrize("model", ["white", "white-unstated"])
+def test_every_reported_sigma_is_right_under_white_noise(model):
+    z = normalised(model)
+    assert np.all(np.isfinite(z))
+    assert _out_of_band(z) == {}
+    for name, sl in GROUPS.items():  # each group as a whole, tighter
+        assert 0.88 <= np.sqrt(np.mean(z[:, sl] ** 2)) <= 1.12, name
+
+
+@pytest.mark.slow
+def test_every_reported_sigma_is_right_under_a_mild_drifting_bias():
+    """Known limit: the gyro biases come out about 1.27 (measured, 200 runs). The rate runs
+    come late in the session, so their mean bias is the walk's value then, which no white-noise
+    sigma carries, and at this level no noise-model test can see it."""
+    z = normalised("drift")
+    assert np.all(np.isfinite(z))
+    biases = {"gyro.bx", "gyro.by", "gyro.bz"}
+    assert set(_out_of_band(z)) <= biases
+    rms = np.sqrt(np.mean(z**2, axis=0))
+    assert all(rms[PARAMETER_NAMES.index(p)] < 1.45 for p in biases)
+
+
+def test_theta4_unbiased_when_the_turntable_geometry_is_drawn():
+    """The zero and perpendicularity errors are carried in the sigma, not absorbed as a bias:
+    with them drawn per session, theta4_y and lambda4_y have no mean error (|t| < 3.5)."""
+    z = normalised("white")
+    for p in ("body.theta4_y", "body.lambda4_y"):
+        k = PARAMETER_NAMES.index(p)
+        t = z[:, k].mean() / (z[:, k].std(ddof=1) / np.sqrt(len(z)))
+        assert abs(t) < 3.5, (p, t)
+
+
+def test_white_noise_rarely_triggers_the_noise_model_test():
+    scaled = [trial(i, "white")[2]["unification"]["fit"]["scale"] > 1.0 for i in range(40)]
+    assert sum(scaled) <= 3  # 1% per session expected
+
+
+@pytest.mark.slow
+def test_a_strongly_drifting_bias_is_flagged_and_scaled():
+    """At ten times the mild drift the gyro's errors reach 11 sigma unscaled; the angle-free
+    fit's chi2 (36 dof) flags every session and its Birge ratio scales both triads."""
+    runs = [trial(i, "drift-10x") for i in range(30)]
+    for _, _, d in runs:
+        assert d["unification"]["fit"]["scale"] > 1.5
+        assert "warning" in d["gyro_fit"] and "warning" in d["accel_fit"]
+    z = np.array([e / s for e, s, _ in runs])
+    gyro = np.sqrt(np.mean(z[:, GROUPS["gyro"]] ** 2))
+    assert 0.6 <= gyro <= 1.6  # 2.8 without the scaling
