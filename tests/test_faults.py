@@ -600,7 +600,7 @@ def _writers(clean, tmp_path):
     """(name, target files, write()) for every writer of the package."""
     from sysid.analysis.compare import CompareResult, MethodRun
     from sysid.analysis.montecarlo import MonteCarloResult
-    from sysid.fieldlogs.logs import write_log
+    from sysid.io.logs import write_log
     from sysid.io.session import write_session
     from sysid.viz.logger import RunLogger
 

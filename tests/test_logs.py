@@ -15,7 +15,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sysid.cli import main
-from sysid.fieldlogs import logs
+from sysid.fieldlogs import calibrate, detect, document, forms, motions, simulate
+from sysid.io import logs
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE
 from sysid.model.errors import CalibrationError, SessionError
@@ -68,9 +69,7 @@ def test_write_log_reads_back_exactly(tmp_path: Path) -> None:
     ("t x y z\n0.01 1 2 3\n0.02 4 five 6\n", r"a\.txt:3: column 'y': not a number: 'five'"),
     ("0.01 1 2 3\n0.02 4 5 nan\n", r"a\.txt:2: column 'z': value nan is not finite"),
     ("0.01 1 2 3\n0.02 inf 5 6\n", r"a\.txt:2: column 'x': value inf is not finite"),
-    ("0.01 1 2 3\n\n0.01 4 5 6\n",
-     r"a\.txt:3: time not strictly increasing: 0\.01 after 0\.01 on line 1"),
-    ("0.02 1 2 3\n0.01 4 5 6\n", r"a\.txt:2: time not strictly increasing: 0\.01 after 0\.02"),
+    ("0.02 1 2 3\n\n0.01 4 5 6\n", r"a\.txt:3: time runs backwards: 0\.01 after 0\.02 on line 1"),
 ])
 def test_read_log_bad_input_one_line_error(tmp_path: Path, text: str, match: str) -> None:
     with pytest.raises(SessionError, match=match) as e:
@@ -116,24 +115,24 @@ def test_cli_bad_input_exit_2_one_line(tmp_path: Path, capsys: pytest.CaptureFix
 
 def _random_matrix(rng: np.random.Generator, scale: float) -> np.ndarray:
     rot = Rotation.from_rotvec(rng.normal(0, 0.03, 3)).as_matrix()
-    return logs.model_matrix(scale * rng.uniform(0.95, 1.05, 3), rng.normal(0, 0.02, 3), rot)
+    return forms.model_matrix(scale * rng.uniform(0.95, 1.05, 3), rng.normal(0, 0.02, 3), rot)
 
 
 def test_model_forms_round_trip() -> None:
     rng = np.random.default_rng(7)
     for _ in range(20):
         M = _random_matrix(rng, 415.0)
-        D, L, C = logs.lower_form(M)
-        np.testing.assert_allclose(logs.model_matrix(D, L, C), M, rtol=1e-13, atol=1e-12)
-        K, U, R = logs.upper_form(M)
-        np.testing.assert_allclose(logs.from_upper_form(K, U, R), M, rtol=1e-12)
+        D, L, C = forms.lower_form(M)
+        np.testing.assert_allclose(forms.model_matrix(D, L, C), M, rtol=1e-13, atol=1e-12)
+        K, U, R = forms.upper_form(M)
+        np.testing.assert_allclose(forms.from_upper_form(K, U, R), M, rtol=1e-12)
         # lower -> upper -> lower
-        D2, L2, C2 = logs.lower_form(logs.from_upper_form(K, U, R))
+        D2, L2, C2 = forms.lower_form(forms.from_upper_form(K, U, R))
         np.testing.assert_allclose(np.r_[D2, L2], np.r_[D, L], rtol=1e-11, atol=1e-14)
         np.testing.assert_allclose(C2, C, atol=1e-13)
     # An IMU-TK-style matrix (u = (I + U) K (c - b), R = I) comes back as itself.
     K0, U0 = np.array([1 / 415.0, 1 / 413.0, 1 / 415.0]), np.array([-0.01, 0.02, -0.01])
-    K, U, R = logs.upper_form(logs.from_upper_form(K0, U0))
+    K, U, R = forms.upper_form(forms.from_upper_form(K0, U0))
     np.testing.assert_allclose(K, K0, rtol=1e-13)
     np.testing.assert_allclose(U, U0, atol=1e-15)
     np.testing.assert_allclose(R, np.eye(3), atol=1e-15)
@@ -142,7 +141,7 @@ def test_model_forms_round_trip() -> None:
 def test_counts_triad_apply_compensate_and_si_triad() -> None:
     rng = np.random.default_rng(8)
     M = _random_matrix(rng, 4770.0)
-    tri = logs.CountsTriad.from_matrix(M, [32768.0, 32500.0, 32600.0])
+    tri = forms.CountsTriad.from_matrix(M, [32768.0, 32500.0, 32600.0])
     u = rng.standard_normal((50, 3))
     c = tri.apply(u)
     np.testing.assert_allclose(c, u @ M.T + tri.bias, rtol=1e-14)
@@ -156,8 +155,8 @@ def test_counts_triad_apply_compensate_and_si_triad() -> None:
 def test_compose_increments_matches_sequential_product() -> None:
     rng = np.random.default_rng(9)
     lengths = [1, 31, 32, 33, 200, 7]
-    offsets, table = logs.motion_blocks(lengths)
-    flat = np.zeros(((table.max() + 1) * logs.BLOCK, 3))
+    offsets, table = motions.motion_blocks(lengths)
+    flat = np.zeros(((table.max() + 1) * motions.BLOCK, 3))
     expected = []
     for off, n in zip(offsets, lengths, strict=True):
         v = rng.normal(0, 0.05, (n, 3))
@@ -166,7 +165,7 @@ def test_compose_increments_matches_sequential_product() -> None:
         for vk in v:
             R = R * Rotation.from_rotvec(vk)
         expected.append(R.as_matrix())
-    np.testing.assert_allclose(logs.compose_increments(flat, table), expected, atol=1e-13)
+    np.testing.assert_allclose(motions.compose_increments(flat, table), expected, atol=1e-13)
 
 
 # ---------------------------------------------------------------------------------- Xsens
@@ -200,7 +199,7 @@ def test_xsens_scale_factors_near_factory(xsens: tuple[dict, str]) -> None:
     assert doc["diagnostics"]["gyro_fit"]["direction_residual_rms_deg"] < 0.3
     n = len(doc["diagnostics"]["static_intervals"])
     assert 36 <= n <= 40 and fit["positions"] == n
-    assert f"{n} static intervals (#0 is the initial rest)" in text
+    assert f"{n} static intervals:" in text
     assert "norm residual RMS" in text and " mg" in text
 
 
@@ -213,7 +212,7 @@ def test_xsens_document_keys_and_model(xsens: tuple[dict, str]) -> None:
         assert d["scale_factor_error"] == [0.0, 0.0, 0.0]
         assert all(s > 0 for s in doc["sigma"][sensor][f"scale_counts_per_{per}"])
         # the full matrix is D (I + L) C, the same numbers in another form
-        M = logs.model_matrix(d[f"scale_counts_per_{per}"],
+        M = forms.model_matrix(d[f"scale_counts_per_{per}"],
                               [d["misalignment_rad"][k] for k in ("yx", "zx", "zy")],
                               d.get("C_d_b"))
         np.testing.assert_allclose(d[f"matrix_counts_per_{per}"], M, rtol=1e-12)
@@ -229,11 +228,11 @@ def test_xsens_document_keys_and_model(xsens: tuple[dict, str]) -> None:
 
 
 @pytest.fixture(scope="module")
-def simulated() -> logs.SimulatedLog:
-    return logs.simulated_log(np.random.default_rng(1), quantise=False)
+def simulated() -> simulate.SimulatedLog:
+    return simulate.simulated_log(np.random.default_rng(1), quantise=False)
 
 
-def _assert_within(result: logs.LogCalibration, sim: logs.SimulatedLog, counts: bool,
+def _assert_within(result: document.LogCalibration, sim: simulate.SimulatedLog, counts: bool,
                    k: float = 3.0) -> None:
     true_acc, true_gyr = sim.truth(counts)
     for res, truth, n in ((result.accel, true_acc, 9), (result.gyro, true_gyr, 12)):
@@ -253,7 +252,7 @@ def _doc_vector(doc: dict, sensor: str, per: str) -> tuple[np.ndarray, np.ndarra
     return value, sigma
 
 
-def test_simulated_unlabelled_log_within_3_sigma(simulated: logs.SimulatedLog, tmp_path: Path,
+def test_simulated_unlabelled_log_within_3_sigma(simulated: simulate.SimulatedLog, tmp_path: Path,
                                                  capsys: pytest.CaptureFixture) -> None:
     sim = simulated
     acc_path, gyr_path, out = tmp_path / "acc.csv", tmp_path / "gyro.txt", tmp_path / "cal.json"
@@ -282,9 +281,9 @@ def test_simulated_unlabelled_log_within_3_sigma(simulated: logs.SimulatedLog, t
     assert fit["consistent"] and gfit["consistent"]  # chi2 agrees with the noise model
 
 
-def test_simulated_log_in_si_units(simulated: logs.SimulatedLog) -> None:
+def test_simulated_log_in_si_units(simulated: simulate.SimulatedLog) -> None:
     sim = simulated
-    result = logs.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, sim.gyro / sim.gyro_scale,
+    result = calibrate.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, sim.gyro / sim.gyro_scale,
                                 gravity_mps2=sim.sim.g, latitude_deg=45.0)
     _assert_within(result, sim, counts=False)
     # an SI log gives the toolkit's usual triads: N = T u + b with dK away from zero
@@ -294,9 +293,9 @@ def test_simulated_log_in_si_units(simulated: logs.SimulatedLog) -> None:
     assert np.all(np.abs(err / sig) < 3)
 
 
-def test_static_detection_and_calibration_survive_spikes(simulated: logs.SimulatedLog) -> None:
+def test_static_detection_and_calibration_survive_spikes(simulated: simulate.SimulatedLog) -> None:
     sim = simulated
-    flags, clean = logs.detect_static(sim.t_s, sim.acc, sim.gyro)
+    clean = detect.detect_static(sim.t_s, sim.acc, sim.gyro).intervals
     rng = np.random.default_rng(5)
     acc, gyro = sim.acc.copy(), sim.gyro.copy()
     for iv in clean:  # one or two spikes of 1000 sigma in the middle of every interval
@@ -304,14 +303,15 @@ def test_static_detection_and_calibration_survive_spikes(simulated: logs.Simulat
         for k in rng.choice(np.arange(mid - iv.n // 4, mid + iv.n // 4), 2, replace=False):
             acc[k, rng.integers(3)] += rng.choice([-1, 1]) * 3400.0
             gyro[k, rng.integers(3)] += rng.choice([-1, 1]) * 700.0
-    _, spiky = logs.detect_static(sim.t_s, acc, gyro)
+    spiky = detect.detect_static(sim.t_s, acc, gyro).intervals
     assert [(iv.start, iv.stop) for iv in spiky] == [(iv.start, iv.stop) for iv in clean]
-    result = logs.calibrate_log(sim.t_s, acc, gyro, counts=True, gravity_mps2=sim.sim.g)
+    result = calibrate.calibrate_log(sim.t_s, acc, gyro, counts=True, gravity_mps2=sim.sim.g)
     _assert_within(result, sim, counts=True)
 
 
-def test_log_must_start_at_rest(simulated: logs.SimulatedLog) -> None:
+def test_log_must_start_at_rest(simulated: simulate.SimulatedLog) -> None:
     sim = simulated
     late = sim.t_s > 31.0  # drop the initial rest: the log starts with a move
     with pytest.raises(CalibrationError, match="does not start at rest"):
-        logs.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late])
+        detect.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late],
+                             detect.StaticConfig(rest_s=30.0))

@@ -6,15 +6,46 @@ import argparse
 import time
 from pathlib import Path
 
+UNITS_HELP = ("Units: SI unless stated (accelerometer m/s^2, gyro rad/s); --accel-unit and "
+              "--gyro-unit or --counts say otherwise (g is 9.80665 m/s^2).")
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log")
-    p.add_argument("--accel", required=True, help="accelerometer log: time and x y z per line")
-    p.add_argument("--gyro", default=None, help="gyro log with the same time stamps")
-    p.add_argument("--counts", action="store_true", help="the logs hold raw counts")
+    p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log",
+                       description="Calibrate an accelerometer and a gyro from an unlabelled "
+                       "log: hand-placed static poses, Ferraris turns, or turntable runs. "
+                       + UNITS_HELP,
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--accel", required=True, help="accelerometer log (t x y z per line), or "
+                   "one CSV with named columns for both sensors; .gz is read directly")
+    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps")
+    p.add_argument("--columns", default=None, help="the one-file log's columns in order, "
+                   "e.g. index,gx,gy,gz,ax,ay,az (names: t index ax ay az gx gy gz, - to "
+                   "skip); default: recognised from the header")
+    p.add_argument("--rate-hz", type=float, default=None, help="sample rate, Hz, for a log "
+                   "with no time column (overrides the fitted rate of a rebuilt clock)")
+    p.add_argument("--accel-unit", default="m/s^2", choices=("m/s^2", "g", "counts"),
+                   help="unit of the accelerometer values")
+    p.add_argument("--gyro-unit", default="rad/s", choices=("rad/s", "deg/s", "counts"),
+                   help="unit of the gyro values")
+    p.add_argument("--counts", action="store_true", help="both logs hold raw counts (same as "
+                   "--accel-unit counts --gyro-unit counts)")
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
-    p.add_argument("--latitude", type=float, default=45.0, help="deg, for the default gravity")
+    p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg: sets the "
+                   "default gravity and the Earth rate in the gyro model")
+    p.add_argument("--rest-s", type=float, default=None, help="noise reference: the first "
+                   "REST_S seconds, which must be at rest (default: the quietest windows)")
+    p.add_argument("--window-s", type=float, default=None, help="detector window, s "
+                   "(default: 0.5 s, at least 10 samples)")
+    p.add_argument("--min-static-s", type=float, default=None, help="shortest static pose "
+                   "kept, s (default: 1 s)")
+    p.add_argument("--threshold", type=float, default=None, help="detector: allowed moving "
+                   "variance over the reference's (default: per sensor, from the gap between "
+                   "the quiet and the moving windows, 4 to 20)")
+    p.add_argument("--fix", action="append", default=None, metavar="NAME=VALUE",
+                   help="hold a parameter (repeatable), e.g. accel.misalignment=0, "
+                   "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01")
     p.add_argument("--out", default=None, help="calibration document (default: beside the "
                    "accelerometer log, NAME.cal.json)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals")
@@ -24,30 +55,61 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
-    from sysid.fieldlogs.logs import calibrate_log, format_intervals, read_logs
+    from sysid.fieldlogs.calibrate import calibrate_imu_log
+    from sysid.fieldlogs.detect import StaticConfig, format_intervals
+    from sysid.fieldlogs.params import parse_fixes
+    from sysid.io.logs import load_log
 
     t0 = time.perf_counter()
-    acc, gyr = read_logs(args.accel, args.gyro)
-    result = calibrate_log(acc.t_s, acc.values, None if gyr is None else gyr.values,
-                           counts=args.counts, gravity_mps2=args.gravity,
-                           latitude_deg=args.latitude)
-    print(format_intervals(result.intervals))
+    au, gu = ("counts", "counts") if args.counts else (args.accel_unit, args.gyro_unit)
+    log = load_log(args.accel, args.gyro, columns=args.columns, rate_hz=args.rate_hz,
+                   accel_unit=au, gyro_unit=gu)
+    fixes = parse_fixes(args.fix)
+    config = StaticConfig(rest_s=args.rest_s, window_s=args.window_s,
+                          min_static_s=args.min_static_s, threshold=args.threshold)
+    result = calibrate_imu_log(log, gravity_mps2=args.gravity, latitude_deg=args.latitude,
+                               config=config, fixes=fixes)
+    diag = result.calibration.diagnostics
+    print(f"read {', '.join(log.source)}: {len(log)} samples; units accel {au}, gyro {gu}"
+          + ("" if (log.accel_unit, log.gyro_unit) == (au, gu) else
+             f" (converted to {log.accel_unit}, {log.gyro_unit})"))
+    if log.clock is not None:
+        print(f"clock: {log.clock.action}, {log.clock.rate_hz:.6g} Hz"
+              + (f"; {log.clock.note}" if log.clock.note else ""))
+    d = diag["detector"]
+    th = ", ".join(f"{k} {v:.3g}" for k, v in d["thresholds"].items())
+    print(f"detector: window {d['window_s']:g} s ({d['window_samples']} samples), thresholds "
+          f"{th}, margin {d['margin_s']:g} s, poses of {d['min_static_s']:g} s "
+          f"or more; noise from the {d['noise_reference']}")
+    print(format_intervals([type(iv)(iv.start, iv.stop, iv.t_start_s - diag["t0_s"],
+                                     iv.t_end_s - diag["t0_s"]) for iv in result.intervals]))
+    if result.gyro is not None:
+        print(_motions_table(result.gyro.stats["per_motion"]))
+    if fixes:
+        print("fixed: " + ", ".join(f"{k}={v:g}" for k, v in fixes.items()))
     print(result.summary())
-    out = Path(args.out) if args.out else acc.path.with_suffix(".cal.json")
+    out = Path(args.out) if args.out else Path(log.source[0]).with_suffix(".cal.json")
     result.save(out)
     wrote = [str(out)]
     if args.rrd:
         from sysid.viz import logger as viz
 
-        log = getattr(viz, "log_static_intervals", None)
-        if log is None:
-            print(f"note: no rerun log of the static intervals yet (sysid.viz has no "
-                  f"log_static_intervals); {args.rrd} not written")
-        else:
-            log(args.rrd, result.t_s, result.flags,
-                [(iv.t_start_s, iv.t_end_s) for iv in result.intervals])
-            wrote.append(str(args.rrd))
-    print(f"{len(acc)} samples, {len(result.intervals)} static intervals; calibrated in "
+        viz.log_static_intervals(args.rrd, result.t_s, result.flags,
+                                 [(iv.t_start_s, iv.t_end_s) for iv in result.intervals])
+        wrote.append(str(args.rrd))
+    print(f"{len(log)} samples, {len(result.intervals)} static intervals; calibrated in "
           f"{result.seconds:.2f} s ({time.perf_counter() - t0:.2f} s with reading); wrote "
           + " and ".join(wrote))
     return 0
+
+
+def _motions_table(motions: list[dict]) -> str:
+    lines = [f"{len(motions)} motions:", f"{'#':>4}{'start s':>10}{'end s':>10}{'kind':>11}"
+             f"{'tilt deg':>10}{'vert deg':>10}{'miss deg':>10}{'turn res deg':>14}"]
+    for k, m in enumerate(motions):
+        miss = "-" if m["direction_miss_deg"] is None else f"{m['direction_miss_deg']:.3f}"
+        turn = "-" if m["turn_residual_deg"] is None else f"{m['turn_residual_deg']:.3f}"
+        lines.append(f"{k:>4}{m['t_start_s']:>10.2f}{m['t_end_s']:>10.2f}{m['kind']:>11}"
+                     f"{m['tilt_deg']:>10.1f}{m['vertical_turn_deg']:>10.1f}{miss:>10}"
+                     f"{turn:>14}")
+    return "\n".join(lines)

@@ -1,0 +1,522 @@
+"""The gyro of an unlabelled log, without a rate table.
+
+Model ``x = M w_b + b + G f_b``: M full (``= T_g C_d_b``, eq 24), G the g-sensitivity (on by
+default: a MEMS gyro's bias moves with attitude, by up to 0.16 (deg/s)/g on the Xsens
+recording, which alone turns 0.13 deg of direction residual into 0.5 deg). The rate
+compensated with (M, b, G; f from the calibrated accelerometer) is integrated over each motion
+between consecutive static poses (``motions``); each motion contributes what it carries:
+- its rotation must carry pose i's calibrated gravity (up) direction into pose i+1's (two
+  residuals, whitened by the accelerometer's direction noise at both poses and the angle random
+  walk over the motion);
+- a whole turn about the vertical (``Motion.turns``) must turn by that whole number of turns
+  about the vertical (one residual, sigma ``TURN_SIGMA_DEG``: how well a hand turn returns to
+  its start), the Ferraris protocol's constraint on the scale.
+The static gyro means (the longest, usually the first, weighs most) fix b and G. The Earth rate
+is modelled at ``latitude`` (each pose's attitude is chained through the motions and
+re-levelled on its gravity direction; the initial heading is a nuisance parameter).
+
+Solver: Levenberg-Marquardt with analytic Jacobians. A perturbation dw_j of sample j's rate
+turns the motion's rotation R = P_L by ``R^T P_j J_r(phi_j) dt_j dw_j`` (right perturbation;
+P_j the running product, J_r the right Jacobian of exp, to first order), and w = M^-1 (x - b -
+G f) is linear in b, G and in M^-1; the chained attitude of each pose enters only through the
+Earth rate and is held fixed in the Jacobian (its effect is the Earth rate times the motion's
+duration, 1e-4 of the terms kept). The heading's column is a difference of the cheap chain
+with the rotations integrated once. For raw counts the nominal scale comes from a
+one-dimensional search first (which also catches a rate in the wrong unit). The covariance
+includes the accelerometer calibration's; both are scaled by chi2/dof when the residuals
+reject the noise model.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sysid.estimators.lsq import numeric_jacobian
+from sysid.fieldlogs.accel import (
+    AccelFit,
+    SensorResult,
+    interval_means,
+    noise_check,
+    up_directions,
+)
+from sysid.fieldlogs.detect import StaticInterval, sample_intervals
+from sysid.fieldlogs.forms import CountsTriad
+from sysid.fieldlogs.motions import (
+    BLOCK,
+    Motion,
+    classify_motions,
+    compose_blocks,
+    compose_increments,
+    motion_blocks,
+    prefix_products,
+    rotvec_quat,
+)
+from sysid.fieldlogs.params import check_determined
+from sysid.model.earth import earth_rate_n
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, rot_z, skew
+from sysid.model.sensors import TriadModel
+
+_E_Z = np.array([0.0, 0.0, 1.0])
+#: Gyro fit parameters q: vec(M - I) (9), bias b (3), g-sensitivity vec(G) (9), heading (1).
+_Q_SIZE, _HEADING = 22, 21
+_Q_MB, _Q_G = np.arange(12), np.arange(12, 21)
+#: How well a whole turn by hand returns to its start heading (one sigma).
+TURN_SIGMA_DEG = 1.0
+HEADING_PRIOR_RAD = math.pi
+
+
+@dataclass
+class _GyroProblem:
+    """The data of the gyro fit, in normalised units x = (c - c_ref) / s0."""
+
+    X: Array  # (n, 3) gyro over the motions in the layout of ``motion_blocks``, zero-padded
+    F: Array  # (n, 3) calibrated specific force (m/s^2) over the motions, same layout
+    DT: Array  # (n,) sample intervals, zero in the padding
+    table: np.ndarray  # the block table of ``motion_blocks``
+    means: Array  # (k, 3) static gyro means
+    mean_sigma: Array  # (k, 3)
+    arw_var: Array  # (m,) variance of the rotation error from the gyro noise over each motion
+    w_ie_n: Array
+    earth: Array  # (m, 3, 3) the Earth's rotation over each motion, exp([w_ie x] span)
+    acc_x: Array  # (k, 3) normalised accel means
+    acc_var: Array  # (k, 3)
+    use: np.ndarray  # (m,) motions that carry a direction (not across a clock gap)
+    turns: np.ndarray  # (m,) whole turns about the vertical, 0 where none is claimed
+
+    def block_sums(self, v: Array) -> Array:
+        """Per-motion sums of v (n_flat, ...) in the flat layout: (m, ...)."""
+        b = v.reshape((-1, BLOCK) + v.shape[1:]).sum(axis=1)
+        b = np.concatenate([b, np.zeros((1,) + b.shape[1:])])
+        return b[self.table].sum(axis=1)
+
+
+def _gyro_problem(t: Array, x: Array, f: Array, intervals: list[StaticInterval], sigma: Array,
+                  latitude_rad: float, acc_x: Array, acc_var: Array, gaps: np.ndarray
+                  ) -> tuple[_GyroProblem, list[tuple[int, int]]]:
+    """x: normalised gyro (n, 3); f: calibrated specific force (n, 3); sigma: the gyro's
+    per-sample reference sigma (3,) in x's unit; gaps: per-sample clock-gap flags."""
+    dt = sample_intervals(t)
+    spans = [(a.stop, b.start) for a, b in zip(intervals[:-1], intervals[1:], strict=True)]
+    offsets, table = motion_blocks([hi - lo for lo, hi in spans])
+    X = np.zeros(((table.max() + 1) * BLOCK, 3))
+    F, DT = np.zeros_like(X), np.zeros(len(X))
+    span, dt2 = np.zeros(len(spans)), np.zeros(len(spans))
+    use = np.ones(len(spans), bool)
+    for k, (lo, hi) in enumerate(spans):
+        sl = slice(offsets[k], offsets[k] + hi - lo)
+        X[sl], F[sl], DT[sl] = x[lo:hi], f[lo:hi], dt[lo:hi]
+        span[k], dt2[k] = t[hi - 1] - t[lo - 1], np.sum(dt[lo:hi] ** 2)
+        use[k] = not gaps[lo:hi + 1].any()
+    means, _, n = interval_means(x, intervals)
+    w_ie = earth_rate_n(latitude_rad)
+    E = np.array([_exp(v) for v in np.outer(span, w_ie)])
+    return _GyroProblem(X, F, DT, table, means, sigma[None, :] / np.sqrt(n)[:, None],
+                        np.mean(sigma**2) * dt2, w_ie, E, acc_x, acc_var, use,
+                        np.zeros(len(spans), int)), spans
+
+
+def _exp(v: Array) -> Array:
+    """Rotation matrix of the rotation vector v (3,) (Rodrigues)."""
+    a = float(np.linalg.norm(v))
+    K = skew(v)
+    if a < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + math.sin(a) / a * K + (1 - math.cos(a)) / a**2 * K @ K
+
+
+def _unpack(q: Array) -> tuple[Array, Array, Array, float]:
+    return (np.eye(3) + q[:9].reshape(3, 3), q[9:12], q[12:21].reshape(3, 3),
+            float(q[_HEADING]))
+
+
+def _rates(prob: _GyroProblem, q: Array) -> tuple[Array, Array]:
+    """Compensated rates w = M^-1 (x - b - G f) (n_flat, 3) and N = M^-1."""
+    M, b, G, _ = _unpack(q)
+    N = np.linalg.inv(M)
+    return (prob.X - b - prob.F @ G.T) @ N.T, N
+
+
+def _align_up(v: Array) -> Array:
+    """The smallest rotation that takes the unit vector v to e_z (Rodrigues)."""
+    kx, ky, c = v[1], -v[0], v[2]  # k = v x e_z
+    if c < -1.0 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    K = np.array([[0.0, 0.0, ky], [0.0, 0.0, -kx], [-ky, kx, 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
+def _chain(prob: _GyroProblem, R: Array, u: Array, heading: float) -> tuple[Array, Array]:
+    """Predicted up directions at poses 1..k-1 (k-1, 3) and every pose's C_b_n (k, 3, 3),
+    chained through the motions (C_n_b(t1) = exp(-[w_ie x] dt) C_n_b(t0) R) and re-levelled on
+    the measured up direction at each pose."""
+    C_n_b = rot_z(heading) @ _align_up(u[0])
+    Cs = np.empty((len(u), 3, 3))
+    Cs[0] = C_n_b.T
+    pred = np.empty((len(R), 3))
+    for i, (Ri, E) in enumerate(zip(R, prob.earth, strict=True)):
+        pred[i] = Ri.T @ (C_n_b.T @ (E @ _E_Z))
+        C_n_b = E.T @ C_n_b @ Ri
+        C_n_b = _align_up(C_n_b @ u[i + 1]) @ C_n_b
+        Cs[i + 1] = C_n_b.T
+    return pred, Cs
+
+
+def _tangent_whiteners(u_next: Array, cov: Array) -> Array:
+    """(m, 2, 3) maps of a residual at the unit vectors u_next to whitened 2-vectors."""
+    out = np.empty((len(u_next), 2, 3))
+    for i, (v, S) in enumerate(zip(u_next, cov, strict=True)):
+        a = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        E = np.column_stack([a, np.cross(v, a)])
+        out[i] = np.linalg.solve(np.linalg.cholesky(E.T @ S @ E), E.T)
+    return out
+
+
+class _GyroFit:
+    """The whitened residuals of the gyro fit and their Jacobian, as functions of q
+    (``_unpack``) and of the accelerometer triad p (which gives the up directions)."""
+
+    def __init__(self, prob: _GyroProblem, p_accel: Array) -> None:
+        self.prob = prob
+        self.p_accel = p_accel
+        self.u, self.P = up_directions(p_accel, prob.acc_x, prob.acc_var)
+        self.W = np.zeros((len(self.u) - 1, 2, 3))
+        self.turn = np.flatnonzero(prob.turns)
+        self.turn_sigma = np.zeros(len(self.turn))
+
+    def reweight(self, q: Array) -> None:
+        """Weights of the direction residuals at q: the accel direction noise at both poses
+        and the gyro's angle random walk over the motion; motions across a gap weigh 0."""
+        w, _ = _rates(self.prob, q)
+        R = compose_increments(w * self.prob.DT[:, None], self.prob.table)
+        u, P = self.u, self.P
+        cov = P[1:] + np.einsum("nji,njk,nkl->nil", R, P[:-1], R)
+        tang = np.eye(3)[None] - u[1:, :, None] * u[1:, None, :]
+        self.W = _tangent_whiteners(u[1:], cov + self.prob.arw_var[:, None, None] * tang)
+        self.W[~self.prob.use] = 0.0
+        self.turn_sigma = np.sqrt(math.radians(TURN_SIGMA_DEG) ** 2
+                                  + self.prob.arw_var[self.turn])
+
+    def turn_axes(self, u: Array) -> Array:
+        a = u[self.turn] + u[self.turn + 1]
+        return a / np.linalg.norm(a, axis=1)[:, None]
+
+    def residual(self, q: Array, p_accel: Array | None = None, R: Array | None = None,
+                 wsum: Array | None = None) -> Array:
+        """Whitened residuals: the up-direction misses of the motions (2 each), the whole-turn
+        angles, the static gyro means (3 each), and a weak prior on the heading. R, wsum: the
+        motions' rotations and rate integrals if already integrated with q."""
+        M, b, G, heading = _unpack(q)
+        prob = self.prob
+        u = self.u if p_accel is None else up_directions(p_accel, prob.acc_x, prob.acc_var)[0]
+        if R is None or wsum is None:
+            w, _ = _rates(prob, q)
+            R = compose_increments(w * prob.DT[:, None], prob.table)
+            wsum = prob.block_sums(w * prob.DT[:, None])
+        pred, Cs = _chain(prob, R, u, heading)
+        r_move = np.einsum("nij,nj->ni", self.W, u[1:] - pred).ravel()
+        theta = np.einsum("ni,ni->n", self.turn_axes(u), wsum[self.turn])
+        r_turn = (theta - 2 * math.pi * prob.turns[self.turn]) / self.turn_sigma
+        f = self.static_force(p_accel)
+        model = np.einsum("nij,j->ni", Cs, prob.w_ie_n) @ M.T + b + f @ G.T
+        r_static = ((prob.means - model) / prob.mean_sigma).ravel()
+        return np.concatenate([r_move, r_turn, r_static, [heading / HEADING_PRIOR_RAD]])
+
+    def jacobian(self, q: Array) -> tuple[Array, Array, Array, Array]:
+        """Residuals (r,), their analytic Jacobian (r, 22) (module docstring), and the
+        motions' rotations and rate integrals at q."""
+        prob = self.prob
+        M, b, G, heading = _unpack(q)
+        w, N = _rates(prob, q)
+        phi = w * prob.DT[:, None]
+        P, R = prefix_products(phi, prob.table)
+        wsum = prob.block_sums(phi)
+        r = self.residual(q, R=R, wsum=wsum)
+        m, k, nt = len(R), len(prob.means), len(self.turn)
+        J = np.zeros((len(r), _Q_SIZE))
+        # d(rho)/d(theta) of each motion: sums of A_j = R^T P_j J_r(phi_j) weighted by dt,
+        # dt w_c and dt f_c
+        A = P - 0.5 * P @ skew_batch(phi)
+        wts = np.concatenate([prob.DT[:, None], phi, prob.F * prob.DT[:, None]], axis=1)
+        S = prob.block_sums(np.einsum("nc,nab->ncab", wts, A))  # (m, 7, 3, 3)
+        S = np.einsum("mba,mcbd->mcad", R, S)  # R^T S
+        d_b = -S[:, 0] @ N  # (m, 3, 3)
+        d_M = -np.einsum("mcab,br->marc", S[:, 1:4], N).reshape(m, 3, 9)
+        d_G = -np.einsum("mcab,br->marc", S[:, 4:7], N).reshape(m, 3, 9)
+        pred, _ = _chain(prob, R, self.u, heading)
+        Wp = -np.einsum("nij,njk->nik", self.W, skew_batch(pred))  # (m, 2, 3)
+        rows = slice(0, 2 * m)
+        J[rows, 0:9] = np.einsum("nij,njk->nik", Wp, d_M).reshape(2 * m, 9)
+        J[rows, 9:12] = np.einsum("nij,njk->nik", Wp, d_b).reshape(2 * m, 3)
+        J[rows, 12:21] = np.einsum("nij,njk->nik", Wp, d_G).reshape(2 * m, 9)
+        # whole turns: theta = a^T N Y, Y = sum dt y
+        if nt:
+            aN = self.turn_axes(self.u) @ N  # (nt, 3): a^T N
+            s = 1.0 / self.turn_sigma[:, None, None]
+            Y = prob.block_sums(prob.DT)[self.turn]
+            Fs = prob.block_sums(prob.F * prob.DT[:, None])[self.turn]
+            t_rows = slice(2 * m, 2 * m + nt)
+            J[t_rows, 0:9] = -(s * aN[:, :, None] * wsum[self.turn][:, None, :]).reshape(nt, 9)
+            J[t_rows, 9:12] = -aN * Y[:, None] / self.turn_sigma[:, None]
+            J[t_rows, 12:21] = -(s * aN[:, :, None] * Fs[:, None, :]).reshape(nt, 9)
+        # static means: model = (C_b_n w_ie) M^T + b + f G^T. C_b_n of pose k moves with the
+        # motions before it through its heading only (the re-levelling takes the tilt): a
+        # rotation error d_rho_i of motion i turns the heading of every later pose by
+        # u_(i+1) . d_rho_i, which turns C_b_n w_ie by -eta C_b_n (e_z x w_ie).
+        _, Cs = _chain(prob, R, self.u, heading)
+        cw = np.einsum("nij,j->ni", Cs, prob.w_ie_n)
+        f = self.static_force(None)
+        sig = prob.mean_sigma
+        s_rows = slice(2 * m + nt, 2 * m + nt + 3 * k)
+        Js = np.zeros((k, 3, _Q_SIZE))
+        for i in range(3):
+            Js[:, i, 3 * i:3 * i + 3] = -cw / sig[:, i:i + 1]
+            Js[:, i, 9 + i] = -1.0 / sig[:, i]
+            Js[:, i, 12 + 3 * i:15 + 3 * i] = -f / sig[:, i:i + 1]
+        d_rho = np.zeros((m, 3, _Q_SIZE))
+        d_rho[:, :, 0:9], d_rho[:, :, 9:12], d_rho[:, :, 12:21] = d_M, d_b, d_G
+        d_eta = np.zeros((k, _Q_SIZE))
+        d_eta[1:] = np.cumsum(np.einsum("mi,mij->mj", self.u[1:], d_rho), axis=0)
+        Mv = np.einsum("ij,nj->ni", M, Cs @ np.cross(_E_Z, prob.w_ie_n))
+        Js += (Mv / sig)[:, :, None] * d_eta[:, None, :]
+        J[s_rows] = Js.reshape(3 * k, _Q_SIZE)
+        h = 1e-6
+        qh = q.copy()
+        qh[_HEADING] += h
+        J[:, _HEADING] = (self.residual(qh, R=R, wsum=wsum) - r) / h
+        return r, J, R, wsum
+
+    def static_force(self, p_accel: Array | None) -> Array:
+        """Calibrated specific force of the static means, m/s^2, (k, 3)."""
+        tri = TriadModel.from_vector(self.p_accel if p_accel is None else p_accel)
+        return tri.compensate(self.prob.acc_x)
+
+    def best_heading(self, q: Array) -> Array:
+        """q with the heading that minimises the cost for q's other parameters: a grid, then
+        finer grids about the best point (the rotations are integrated once)."""
+        w, _ = _rates(self.prob, q)
+        R = compose_increments(w * self.prob.DT[:, None], self.prob.table)
+        wsum = self.prob.block_sums(w * self.prob.DT[:, None])
+
+        def cost(h: float) -> float:
+            qq = q.copy()
+            qq[_HEADING] = h
+            return float(np.sum(self.residual(qq, R=R, wsum=wsum) ** 2))
+
+        h = _grid_minimum(cost, np.arange(-math.pi, math.pi, 2 * math.pi / 24), levels=4)
+        out = q.copy()
+        out[_HEADING] = (h + math.pi) % (2 * math.pi) - math.pi
+        return out
+
+
+def skew_batch(v: Array) -> Array:
+    """Cross-product matrices (n, 3, 3) of vectors v (n, 3)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: int = 30,
+                         tol: float = 1e-8) -> tuple[Array, int]:
+    """Minimise |r(q)|^2 over q[free] with the analytic Jacobian (trial steps cost a residual
+    only); stops when a step lowers the cost by less than tol of it. Returns q, evaluations."""
+    r, J, _, _ = fit.jacobian(q)
+    cost, lam, nfev = float(r @ r), 1e-3, 1
+    for _ in range(max_iter):
+        Jf = J[:, free]
+        A, g = Jf.T @ Jf, Jf.T @ r
+        d = np.diag(A).copy()
+        for _ in range(10):
+            qn = q.copy()
+            qn[free] += np.linalg.solve(A + lam * np.diag(d), -g)
+            rn = fit.residual(qn)
+            nfev += 1
+            cn = float(rn @ rn)
+            if cn <= cost:
+                break
+            lam *= 4.0
+        else:
+            return q, nfev
+        done = cost - cn <= tol * cost
+        q, cost, lam = qn, cn, max(lam / 4.0, 1e-9)
+        if done:
+            break
+        r, J, _, _ = fit.jacobian(q)
+    return q, nfev
+
+
+def _scale_search(prob: _GyroProblem, u: Array) -> float:
+    """Common gyro scale (relative to the normalisation) that best carries each pose's up
+    direction into the next, ignoring everything else: a log grid over rates from 0.05 to
+    30 rad/s at the log's peak, then two finer grids; on increments summed over 8 samples
+    (a coarse search: the fit refines it)."""
+    peak = float(np.max(np.linalg.norm(prob.X, axis=1)))
+    V = (prob.X * prob.DT[:, None]).reshape(-1, BLOCK // 8, 8, 3).sum(axis=2)
+    use = prob.use
+
+    def cost(log_k: float) -> float:
+        q = rotvec_quat(V * math.exp(-log_k))
+        R = compose_blocks(q, prob.table)
+        miss = u[1:] - np.einsum("nji,nj->ni", R, u[:-1])
+        return float(np.sum(miss[use] ** 2))
+
+    return math.exp(_grid_minimum(cost, np.arange(math.log(peak / 30.0), math.log(peak / 0.05),
+                                                  0.05), levels=3))
+
+
+def _grid_minimum(cost: Callable[[float], float], grid: Array, levels: int) -> float:
+    """Minimum of a scalar function: the best point of the grid, then ``levels - 1`` grids of
+    9 points spanning the neighbours of the best point, then the vertex of the parabola
+    through the best point and its neighbours."""
+    step = float(grid[1] - grid[0])
+    for _ in range(levels):
+        c = np.array([cost(float(g)) for g in grid])
+        k = int(np.argmin(c))
+        if 0 < k < len(grid) - 1:
+            best, lo, hi = c[k], c[k - 1], c[k + 1]
+        x = float(grid[k])
+        grid = x + np.linspace(-step, step, 9)
+        step /= 4
+    curv = lo - 2 * best + hi
+    step *= 4
+    return x + 0.5 * step * (lo - hi) / curv if curv > 0 else x
+
+
+def check_gyro_unit(scale: float, unit: str) -> None:
+    """Refuse a nominal gyro scale (SI log: the factor between the rates as read and the ones
+    that carry the gravity directions) far from 1: name the likely unit mistake."""
+    if 0.5 <= scale <= 2.0:
+        return
+    deg = 180.0 / math.pi
+    guess = ("deg/s (give --gyro-unit deg/s)" if 0.6 * deg <= scale <= 1.6 * deg else
+             "rad/s read as deg/s (give --gyro-unit rad/s)" if 0.6 / deg <= scale <= 1.6 / deg
+             else "raw counts (give --gyro-unit counts, or --counts)" if scale > 200 else
+             "another unit or a badly scaled gyro")
+    raise CalibrationError(f"gyro: the rates as read in {unit} turn the gravity direction "
+                           f"{scale:.3g} times too far between the poses: the log looks like "
+                           f"{guess}")
+
+
+def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel: AccelFit,
+                   acc: Array, counts: bool, latitude_rad: float,
+                   fixed: dict[int, float] | None = None, gaps: np.ndarray | None = None,
+                   unit: str = "rad/s") -> tuple[SensorResult, list[Motion]]:
+    """Gyro matrix M (= D (I + L) C_d_b), bias, the g-sensitivity G (unless fixed) and the
+    initial heading, from the motions between consecutive static poses and the static gyro
+    means (module docstring); ``fixed``: {index in q: value} (``params``). Returns the result
+    and the motions with what each carried. The covariance includes the accelerometer fit's.
+    Refuses a fit the motions do not determine (``params.check_determined``)."""
+    fixed = fixed or {}
+    if len(intervals) < 4:
+        raise CalibrationError(f"gyro: need at least 4 static poses (3 motions), got "
+                               f"{len(intervals)}")
+    gaps = np.zeros(len(t), bool) if gaps is None else gaps
+    ref = max(intervals, key=lambda iv: iv.n)  # the longest rest sets the noise and centre
+    c_ref = gyro[ref.start:ref.stop].mean(axis=0)
+    sigma = gyro[ref.start:ref.stop].std(axis=0, ddof=1)
+    xa = (acc - accel.c0) / accel.s0
+    f = accel.model.compensate(xa)
+
+    def problem(s0: float) -> tuple[_GyroProblem, list[tuple[int, int]]]:
+        return _gyro_problem(t, (gyro - c_ref) / s0, f, intervals, sigma / s0, latitude_rad,
+                             accel.x, accel.var_x, gaps)
+
+    u0 = up_directions(accel.p, accel.x, accel.var_x)[0]
+    prob, spans = problem(1.0)
+    s0 = _scale_search(prob, u0)
+    if counts:
+        prob, spans = problem(s0)
+    else:
+        check_gyro_unit(s0, unit)
+        s0 = 1.0
+    w_nominal = (gyro - c_ref) / s0
+    motions = classify_motions(spans, t, u0, w_nominal, gaps)
+    prob.turns = np.array([mo.turns for mo in motions])
+    fit = _GyroFit(prob, accel.p)
+    q = np.zeros(_Q_SIZE)
+    for i, v in fixed.items():
+        q[i] = v
+    q[9:12] = prob.means[0] - q[12:21].reshape(3, 3) @ fit.static_force(None)[0]
+    free = np.array([i for i in range(_HEADING) if i not in fixed])
+    fit.reweight(q)
+    q = fit.best_heading(q)
+    # The heading enters only through the Earth rate: on a MEMS log it is all but unobservable
+    # and a joint fit from far away wanders along it, so the rest is solved first with the
+    # heading of a grid search, then everything together.
+    q, nfev = _levenberg_marquardt(fit, q, free)
+    fit.reweight(q)
+    q = fit.best_heading(q)
+    est = np.append(free, _HEADING)
+    q, n = _levenberg_marquardt(fit, q, est)
+    nfev += n
+    res, J, R, wsum = fit.jacobian(q)
+    n_obs = len(res) - 1 - 2 * int(np.sum(~prob.use))
+    factor, check = noise_check(float(res[:-1] @ res[:-1]), n_obs - len(free))
+    Je = J[:, est]
+    H = Je.T @ Je
+    try:
+        H_inv = np.linalg.inv(H)
+        if np.linalg.cond(H) > 1e14:
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        H_inv = np.full_like(H, np.inf)
+    cov_q = H_inv * factor
+    sig_q = np.sqrt(np.clip(np.diag(cov_q), 0, None)) if np.all(np.isfinite(cov_q)) else \
+        np.full(len(est), np.inf)
+    check_determined("gyro", free, sig_q[:-1], n_obs, "fix them with --fix (for example "
+                     "gyro.misalignment=0 or gyro.g_sensitivity=0) or add motions that turn "
+                     "about other axes")
+    # the accelerometer's uncertainty through the up directions and the static forces
+    Jx = numeric_jacobian(lambda pa: fit.residual(q, pa, R=R, wsum=wsum), accel.p, 1e-7)
+    D = -H_inv @ Je.T @ Jx
+    cov_q = cov_q + D @ accel.covariance @ D.T
+
+    def counts_vector(x: Array) -> Array:
+        qq = q.copy()
+        qq[est] = x
+        M, b, G, heading = _unpack(qq)
+        tri = CountsTriad.from_matrix(s0 * M, c_ref + s0 * b)
+        return np.concatenate([tri.vector(), (s0 * G).ravel(), [heading]])
+
+    v = counts_vector(q[est])
+    Jv = numeric_jacobian(counts_vector, q[est], 1e-7)
+    cov = Jv @ cov_q @ Jv.T
+    model = CountsTriad(v[0:3], v[3:6], v[6:9], _exp(v[9:12]))
+    pred, _ = _chain(prob, R, fit.u, q[_HEADING])
+    miss = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", pred, fit.u[1:]), -1.0, 1.0)))
+    theta = np.degrees(np.einsum("ni,ni->n", fit.turn_axes(fit.u), wsum[fit.turn]))
+    turn_res = theta - 360.0 * prob.turns[fit.turn]
+    sig = np.sqrt(np.clip(np.diag(cov), 0, None))
+    used = miss[prob.use]
+    stats = {"motions": len(motions), "motions_used": int(prob.use.sum()),
+             "turns": len(fit.turn), "nominal_scale": s0,
+             "direction_residual_rms_deg": float(np.sqrt(np.mean(used**2))),
+             "direction_residual_max_deg": float(np.max(used)),
+             "turn_residual_rms_deg": float(np.sqrt(np.mean(turn_res**2))) if len(turn_res)
+             else None, **check, "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
+             "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
+             "g_sensitivity": not all(i in fixed and fixed[i] == 0 for i in _Q_G),
+             "free_parameters": len(free)}
+    per_motion = []
+    k_turn = {int(i): float(r) for i, r in zip(fit.turn, turn_res, strict=True)}
+    for mo, d in zip(motions, miss, strict=True):
+        per_motion.append({"pose_from": mo.i, "t_start_s": mo.t_start_s, "t_end_s": mo.t_end_s,
+                           "kind": mo.kind, "tilt_deg": mo.tilt_deg,
+                           "vertical_turn_deg": mo.vertical_deg, "turns": mo.turns,
+                           "direction_miss_deg": float(d) if prob.use[mo.i] else None,
+                           "turn_residual_deg": k_turn.get(mo.i)})
+    stats["per_motion"] = per_motion
+    if stats["g_sensitivity"]:  # in the log's unit (counts or rad/s) per m/s^2
+        stats["g_sensitivity_per_mps2"] = v[12:21].reshape(3, 3).tolist()
+        stats["g_sensitivity_sigma_per_mps2"] = sig[12:21].reshape(3, 3).tolist()
+    return SensorResult(model, cov[:12, :12], miss, check["chi2"], check["dof"], stats), motions
+
+
+__all__ = ["HEADING_PRIOR_RAD", "TURN_SIGMA_DEG", "calibrate_gyro", "check_gyro_unit",
+           "skew_batch"]
