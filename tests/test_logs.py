@@ -315,3 +315,88 @@ def test_log_must_start_at_rest(simulated: simulate.SimulatedLog) -> None:
     with pytest.raises(CalibrationError, match="does not start at rest"):
         detect.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late],
                              detect.StaticConfig(rest_s=30.0))
+
+
+# ---------------------------------------------------------------------------------- clock, units
+
+
+def test_coarse_stamps_on_a_regular_clock_rebuilt() -> None:
+    k = np.arange(2000)
+    t = np.floor((1000.0 + k / 200.0) * 100.0) / 100.0  # 200 Hz printed to 0.01 s
+    out, rep = logs.repair_clock(t, len(t))
+    assert rep.action == "rebuilt" and rep.repeated == int(np.sum(np.diff(t) == 0))
+    assert rep.rate_hz == pytest.approx(200.0, rel=1e-3)
+    np.testing.assert_allclose(np.diff(out), 1 / rep.rate_hz, rtol=1e-9)
+    assert np.max(np.abs(out - (1000.0 + k / 200.0))) < 0.01
+    assert "times rebuilt from the sample index" in rep.note
+
+
+def test_clock_backwards_gaps_and_rate() -> None:
+    t = np.arange(100) * 0.01
+    t[50] = t[48]
+    with pytest.raises(SessionError, match=r"log sample 50: time runs backwards"):
+        logs.repair_clock(t, len(t))
+    t = np.concatenate([np.arange(100) * 0.01, 5.0 + np.arange(100) * 0.01])
+    out, rep = logs.repair_clock(t, len(t))
+    assert rep.action == "as recorded" and rep.gaps == [(0.99, pytest.approx(4.01))]
+    np.testing.assert_array_equal(out, t)
+    t = np.repeat(np.arange(50) * 0.01, 2)
+    t[60:] += 0.5  # repeats and a jump: not one regular clock
+    with pytest.raises(SessionError, match="gaps or an irregular clock cannot be rebuilt"):
+        logs.repair_clock(t, len(t))
+    out, rep = logs.repair_clock(None, 5, rate_hz=102.4)
+    np.testing.assert_allclose(out, np.arange(5) / 102.4)
+    with pytest.raises(SessionError, match=r"no time column: give the sample rate \(--rate-hz\)"):
+        logs.repair_clock(None, 5)
+
+
+def test_one_file_csv_columns_by_name_or_given(tmp_path: Path) -> None:
+    text = "n_samples,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,1,2,3,4,5,6\n1,7,8,9,10,11,12\n"
+    path = _write(tmp_path / "f.csv", text)
+    log = logs.load_log(path, rate_hz=100.0, gyro_unit="deg/s")
+    np.testing.assert_array_equal(log.acc, [[4, 5, 6], [10, 11, 12]])
+    np.testing.assert_allclose(log.gyro, np.radians([[1, 2, 3], [7, 8, 9]]))
+    assert log.units_read == ("m/s^2", "deg/s") and log.gyro_unit == "rad/s"
+    np.testing.assert_allclose(log.t_s, [0.0, 0.01])
+    gz = tmp_path / "f.csv.gz"
+    gz.write_bytes(gzip.compress(path.read_bytes()))
+    np.testing.assert_array_equal(logs.load_log(gz, rate_hz=100.0).acc, log.acc)
+    bare = _write(tmp_path / "b.txt", "0.0 1 2 3 4 5 6\n0.01 7 8 9 10 11 12\n")
+    log = logs.load_log(bare, columns="t,gx,gy,gz,ax,ay,az", accel_unit="g")
+    np.testing.assert_allclose(log.acc, np.array([[4, 5, 6], [10, 11, 12]]) * 9.80665)
+    with pytest.raises(SessionError, match=r"no header line to name the columns: give --columns"):
+        logs.load_log(bare)
+    with pytest.raises(SessionError, match=r"--columns: unknown name\(s\) q"):
+        logs.load_log(bare, columns="t,q,gy,gz,ax,ay,az")
+
+
+def test_unit_mistakes_named(tmp_path: Path) -> None:
+    from sysid.fieldlogs.accel import check_unit
+
+    check_unit(9.42, 9.80)  # 4 % low: a sensor, not a unit
+    for norm, unit, hint in ((1.0, "m/s^2", "give --accel-unit g"),
+                             (96.2, "g", r"give --accel-unit m/s\^2"),
+                             (4000.0, "m/s^2", "give --accel-unit counts")):
+        with pytest.raises(CalibrationError, match=hint):
+            check_unit(norm, 9.80665, unit)
+
+
+def test_xsens_counts_without_counts_flag_names_the_unit(tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    args = ["calibrate-log", "--accel", str(XSENS / "xsens_acc.txt.gz"), "--gyro",
+            str(XSENS / "xsens_gyro.txt.gz"), "--out", str(tmp_path / "x.json")]
+    assert main(args) == 2
+    assert "looks like raw counts (give --accel-unit counts, or --counts)" in \
+        capsys.readouterr().err
+
+
+def test_fix_names_checked() -> None:
+    from sysid.fieldlogs.params import UndeterminedError, parse_fixes
+
+    assert parse_fixes(["gyro.misalignment=0"]) == {f"gyro.matrix.{a}{b}": 0.0 for a in "xyz"
+                                                   for b in "xyz" if a != b}
+    assert parse_fixes(["accel.bias.x=0.1"]) == {"accel.bias.x": 0.1}
+    with pytest.raises(UndeterminedError, match="--fix 'accel.tilt': unknown parameter"):
+        parse_fixes(["accel.tilt=0"])
+    with pytest.raises(UndeterminedError, match="expected NAME=VALUE with a number"):
+        parse_fixes(["accel.bias=x"])
