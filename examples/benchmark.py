@@ -18,14 +18,19 @@ also as a multiple of real time at the session's sample rate:
 Then: where the time of a file -> norm-exact calibration goes (read, statistics, solve); the
 iSAM2 per-segment update cost at the start and at the end of a 10x stream; the rerun logging
 overhead; the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
-(``Plan.repeated``). Each section is a function ``(Bench) -> list[Row]`` listed in
-``SECTIONS``.
+(``Plan.repeated``); the whole-process CPU time of ``sysid calibrate-log`` on the Xsens recording
+(tests/data/xsens-mti, unpacked; a subprocess, CPU from ``resource.getrusage`` of children).
+Each section is a function ``(Bench) -> list[Row]`` listed in ``SECTIONS``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 import tracemalloc
@@ -303,8 +308,36 @@ def isam2_cost(b: Bench) -> list[Row]:
                 note="must stay below 2")]
 
 
+#: the real recording ``calibrate_log_cpu`` runs (shipped with the tests)
+XSENS = Path(__file__).resolve().parents[1] / "tests" / "data" / "xsens-mti"
+
+
+def calibrate_log_cpu(b: Bench) -> list[Row]:
+    """Whole-process CPU time (user + system: start-up, imports, reading, detection, both fits,
+    the document) of ``sysid calibrate-log --counts`` on the Xsens recording, best of the
+    repeats; the C++ IMU-TK tool takes 0.65 s on the same file."""
+    if not XSENS.is_dir():
+        return [Row("calibrate-log", "Xsens MTi, whole process", value="-",
+                    note=f"skipped: {XSENS} not found")]
+    paths = []
+    for name in ("xsens_acc.txt", "xsens_gyro.txt"):
+        paths.append(b.workdir / name)
+        paths[-1].write_bytes(gzip.decompress((XSENS / f"{name}.gz").read_bytes()))
+    cmd = [sys.executable, "-m", "sysid", "calibrate-log", "--accel", str(paths[0]), "--gyro",
+           str(paths[1]), "--counts", "--out", str(b.workdir / "xsens.cal.json")]
+    best = None
+    for _ in range(max(b.repeats, 3)):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        best = cpu if best is None else min(best, cpu)
+    return [Row("calibrate-log", "Xsens MTi, whole process (51,175 samples)",
+                value=f"{best:.2f} s CPU", note="target <= 0.65 s (the C++ tool, same file)")]
+
+
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
-                                                logging_overhead, memory]
+                                                logging_overhead, memory, calibrate_log_cpu]
 
 
 # -- the table --------------------------------------------------------------------------------

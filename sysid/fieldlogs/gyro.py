@@ -143,11 +143,13 @@ def _rates(prob: _GyroProblem, q: Array) -> tuple[Array, Array]:
 
 def _align_up(v: Array) -> Array:
     """The smallest rotation that takes the unit vector v to e_z (Rodrigues)."""
-    kx, ky, c = v[1], -v[0], v[2]  # k = v x e_z
+    x, y, c = float(v[0]), float(v[1]), float(v[2])
     if c < -1.0 + 1e-12:
         return np.diag([1.0, -1.0, -1.0])
-    K = np.array([[0.0, 0.0, ky], [0.0, 0.0, -kx], [-ky, kx, 0.0]])
-    return np.eye(3) + K + K @ K / (1.0 + c)
+    k = 1.0 / (1.0 + c)  # I + K + K^2 / (1 + c), K = [v x e_z]x
+    return np.array([[1.0 - k * x * x, -k * x * y, -x],
+                     [-k * x * y, 1.0 - k * y * y, -y],
+                     [x, y, 1.0 - k * (x * x + y * y)]])
 
 
 def _chain(prob: _GyroProblem, R: Array, u: Array, heading: float) -> tuple[Array, Array]:
@@ -187,6 +189,7 @@ class _GyroFit:
         self.u, self.P = up_directions(p_accel, prob.acc_x, prob.acc_var)
         self.W = np.zeros((len(self.u) - 1, 2, 3))
         self.turn = np.flatnonzero(prob.turns)
+        self.f_static = TriadModel.from_vector(p_accel).compensate(prob.acc_x)
         self.turn_sigma = np.zeros(len(self.turn))
 
     def reweight(self, q: Array) -> None:
@@ -241,9 +244,12 @@ class _GyroFit:
         J = np.zeros((len(r), _Q_SIZE))
         # d(rho)/d(theta) of each motion: sums of A_j = R^T P_j J_r(phi_j) weighted by dt,
         # dt w_c and dt f_c
-        A = P - 0.5 * P @ skew_batch(phi)
+        A = P - 0.5 * np.cross(P, phi[:, None, :])  # row i of P [phi x] is P_i x phi
         wts = np.concatenate([prob.DT[:, None], phi, prob.F * prob.DT[:, None]], axis=1)
-        S = prob.block_sums(np.einsum("nc,nab->ncab", wts, A))  # (m, 7, 3, 3)
+        blocks = np.matmul(wts.reshape(-1, BLOCK, 7).transpose(0, 2, 1),
+                           A.reshape(-1, BLOCK, 9))  # per block: sum_j wts_jc A_j
+        S = np.concatenate([blocks, np.zeros((1, 7, 9))])[prob.table].sum(axis=1)
+        S = S.reshape(m, 7, 3, 3)
         S = np.einsum("mba,mcbd->mcad", R, S)  # R^T S
         d_b = -S[:, 0] @ N  # (m, 3, 3)
         d_M = -np.einsum("mcab,br->marc", S[:, 1:4], N).reshape(m, 3, 9)
@@ -293,8 +299,9 @@ class _GyroFit:
 
     def static_force(self, p_accel: Array | None) -> Array:
         """Calibrated specific force of the static means, m/s^2, (k, 3)."""
-        tri = TriadModel.from_vector(self.p_accel if p_accel is None else p_accel)
-        return tri.compensate(self.prob.acc_x)
+        if p_accel is None:
+            return self.f_static
+        return TriadModel.from_vector(p_accel).compensate(self.prob.acc_x)
 
     def best_heading(self, q: Array) -> Array:
         """q with the heading that minimises the cost for q's other parameters: a grid, then
@@ -308,7 +315,7 @@ class _GyroFit:
             qq[_HEADING] = h
             return float(np.sum(self.residual(qq, R=R, wsum=wsum) ** 2))
 
-        h = _grid_minimum(cost, np.arange(-math.pi, math.pi, 2 * math.pi / 24), levels=4)
+        h = _grid_minimum(cost, np.arange(-math.pi, math.pi, 2 * math.pi / 16), levels=3)
         out = q.copy()
         out[_HEADING] = (h + math.pi) % (2 * math.pi) - math.pi
         return out
@@ -323,7 +330,7 @@ def skew_batch(v: Array) -> Array:
 
 
 def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: int = 30,
-                         tol: float = 1e-8) -> tuple[Array, int]:
+                         tol: float = 1e-7) -> tuple[Array, int]:
     """Minimise |r(q)|^2 over q[free] with the analytic Jacobian (trial steps cost a residual
     only); stops when a step lowers the cost by less than tol of it. Returns q, evaluations."""
     r, J, _, _ = fit.jacobian(q)
@@ -367,7 +374,7 @@ def _scale_search(prob: _GyroProblem, u: Array) -> float:
         return float(np.sum(miss[use] ** 2))
 
     return math.exp(_grid_minimum(cost, np.arange(math.log(peak / 30.0), math.log(peak / 0.05),
-                                                  0.05), levels=3))
+                                                  0.1), levels=3))
 
 
 def _grid_minimum(cost: Callable[[float], float], grid: Array, levels: int) -> float:
