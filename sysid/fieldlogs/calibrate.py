@@ -17,6 +17,7 @@ from sysid.fieldlogs.gyro import calibrate_gyro
 from sysid.fieldlogs.params import fixed_indices
 from sysid.io.logs import GAP_FACTOR, ImuLog
 from sysid.model.earth import normal_gravity_mps2
+from sysid.model.errors import ConfigError
 from sysid.model.units import DEG
 
 
@@ -41,11 +42,11 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         if x is not None and x.shape != (len(t), 3):
             raise ValueError(f"{name} must have shape ({len(t)}, 3), got {x.shape}")
     if not -90.0 <= latitude_deg <= 90.0:
-        raise ValueError(f"latitude {latitude_deg!r} deg is not in [-90, 90]")
+        raise ConfigError(f"latitude {latitude_deg!r} deg is not in [-90, 90]")
     gravity = normal_gravity_mps2(latitude_deg * DEG) if gravity_mps2 is None \
         else float(gravity_mps2)
     if not 9.0 <= gravity <= 10.5:
-        raise ValueError(f"gravity {gravity!r} m/s^2 is not in [9, 10.5]")
+        raise ConfigError(f"gravity {gravity!r} m/s^2 is not in [9, 10.5]")
     fixes = fixes or {}
     units = units or (("counts", "counts") if counts else ("m/s^2", "rad/s"))
     det = detect_static(t, a, g, config or StaticConfig())
