@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from sysid.cli.app import main
-from sysid.fieldlogs.logs import calibrate_log, read_logs
+from sysid.fieldlogs.calibrate import calibrate_log
 from sysid.io.bags import read_bag, write_bag
+from sysid.io.logs import read_logs
 from sysid.model.errors import SessionError
 
 XSENS = Path(__file__).parent / "data" / "xsens-mti"

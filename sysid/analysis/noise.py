@@ -280,10 +280,11 @@ def identify_noise(acc: ArrayLike, gyro: ArrayLike | None, rate_hz: float,
 
 def rest_span(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None) -> slice:
     """The samples of the initial rest, as the static-interval detector finds it (interval
-    #0 of ``sysid.fieldlogs.logs.detect_static``)."""
-    from sysid.fieldlogs.logs import detect_static
+    #0 of ``sysid.fieldlogs.detect.detect_static`` with the first 30 s as its noise
+    reference: the log must start at rest)."""
+    from sysid.fieldlogs.detect import StaticConfig, detect_static
 
-    _, intervals = detect_static(t_s, acc, gyro)
+    intervals = detect_static(t_s, acc, gyro, StaticConfig(rest_s=30.0)).intervals
     return slice(intervals[0].start, intervals[0].stop)
 
 

@@ -7,20 +7,23 @@
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import replace
+from types import SimpleNamespace
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
+from scipy.stats import f as f_dist
 
 from sysid.estimators import unify
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.triad import TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, NOISE_WEIGHTS_FINAL, Calibration
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import earth_rate_n, rate_norm
 from sysid.model.errors import CalibrationError
-from sysid.model.frames import Array, exp_so3, log_so3, lower_times_rotation
-from sysid.model.sensors import TriadModel
+from sysid.model.frames import Array, log_so3, lower_times_rotation
+from sysid.model.sensors import TriadModel, gyro_matrix_jacobians
 from sysid.model.turntable import Turntable, ideal_outer_axis_k, ideal_up_k
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
@@ -47,17 +50,46 @@ def noise_for(segments: list[SegmentStats], meta: SessionMeta,
     return noise
 
 
-def chi2_check(fit: TriadFit) -> dict[str, Any]:
-    """Do the fit's residuals agree with the noise model? Two-sided 1% test."""
-    if fit.dof <= 0:
-        return {"chi2": fit.chi2, "dof": fit.dof, "p_value": None, "consistent": None}
-    p = float(chi2_dist.sf(fit.chi2, fit.dof))
-    ok = 0.005 < p < 0.995
-    out = {"chi2": fit.chi2, "dof": fit.dof, "p_value": p, "consistent": ok}
-    if not ok:
-        out["warning"] = (f"residuals disagree with the noise model: chi2 = {fit.chi2:.3g} for "
-                          f"{fit.dof} dof (p = {p:.2g})")
+#: significance of the noise-model test (each tail); a chi2 in the upper tail scales the sigmas
+NOISE_TEST_P = 0.01
+
+
+class FitStatistic(Protocol):
+    chi2: float
+    dof: int
+
+
+def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
+    """Do a fit's residuals agree with the noise model? ``fit.chi2`` of the residuals normalised
+    by the model's noise, ``fit.dof`` their degrees of freedom (positions - unknowns). Noise
+    stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
+    on ``noise_dof`` degrees of freedom, chi2 / dof ~ F(dof, noise_dof). Two-sided test at
+    ``NOISE_TEST_P`` per tail. In the upper tail the data scatter more than the model says (a
+    drifting bias, unmodelled noise): a warning, and ``scale`` is the Birge ratio
+    sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
+    whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
+    chi2, dof = float(fit.chi2), int(fit.dof)
+    out: dict[str, Any] = {"chi2": chi2, "dof": dof, "noise_dof": int(noise_dof),
+                           "p_value": None, "consistent": None, "scale": 1.0}
+    if dof <= 0 or not np.isfinite(chi2):
+        return out
+    ratio = chi2 / dof
+    p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
+    out.update(p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
+    if p <= NOISE_TEST_P:
+        out["scale"] = float(np.sqrt(ratio))
+        out["warning"] = (f"residuals disagree with the noise model: chi2 = {chi2:.3g} for {dof} "
+                          f"dof (p = {p:.2g}); sigmas scaled by the Birge ratio "
+                          f"{out['scale']:.3g}")
+    elif p >= 1.0 - NOISE_TEST_P:
+        out["warning"] = (f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for "
+                          f"{dof} dof (p = {1.0 - p:.2g} low tail); the stated noise may be "
+                          f"too large")
     return out
+
+
+def _scaled(fit: TriadFit, check: dict[str, Any]) -> TriadFit:
+    return replace(fit, covariance=fit.covariance * check["scale"] ** 2)
 
 
 def _rate_r0(seg: SegmentArrays, meta: SessionMeta) -> Array:
@@ -95,30 +127,21 @@ def choose_unification(seg: SegmentArrays, method: str, requested: str) -> str:
 
 def unify_segments(seg: SegmentArrays, meta: SessionMeta, variant: str, accel: TriadFit,
                    gyro: TriadFit) -> unify.Unification:
-    """Run one unification variant with the session's gravity, latitude and stated turntable
-    angular-position scatter."""
-    sigma = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
-    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, sigma)
+    """Run one unification variant with the session's gravity, latitude and the turntable
+    error sigmas of its sidecar (``unify.TurntableSigma.from_extra``: the angular scatter
+    estimated from the dwells when not stated, 5 arcsec zero and perpendicularity errors)."""
+    ts = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
+    return unify.UNIFIERS[variant](seg, accel, gyro, meta.gravity_mps2, meta.latitude_rad, ts)
 
 
 def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Array) -> Array:
     """One-sigma of the off-diagonals of M_g = T_g C_d_b (m12 ... m32), treating the triad and
-    the rotation as independent."""
-    p0 = gyro.to_vector()
-
-    def offdiag(q: Array) -> Array:
-        M = TriadModel.from_vector(q[:9]).T @ exp_so3(q[9:]) @ C_d_b
-        return np.array([M[i, j] for i, j in M_INDEX])
-
-    cov = np.zeros((12, 12))
-    cov[:9, :9], cov[9:, 9:] = gyro_cov, cov_C
-    J = np.empty((6, 12))
-    q0 = np.concatenate([p0, np.zeros(3)])
-    for k in range(12):
-        e = np.zeros(12)
-        e[k] = 1e-7
-        J[:, k] = (offdiag(q0 + e) - offdiag(q0 - e)) / 2e-7
-    return np.sqrt(np.clip(np.diag(J @ cov @ J.T), 0.0, None))
+    the rotation as independent (analytic Jacobians, ``sensors.gyro_matrix_jacobians``)."""
+    _, dp, dphi = gyro_matrix_jacobians(gyro, C_d_b)
+    rows, cols = zip(*M_INDEX, strict=True)
+    Jp, Jphi = dp[rows, cols], dphi[rows, cols]  # (6, 9), (6, 3)
+    var = np.einsum("ij,jk,ik->i", Jp, gyro_cov, Jp) + np.einsum("ij,jk,ik->i", Jphi, cov_C, Jphi)
+    return np.sqrt(np.clip(var, 0.0, None))
 
 
 def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
@@ -136,7 +159,7 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
     diag: dict[str, Any] = {
         "segments": {"static": int(np.sum(seg.mode == STATIC)),
                      "rate": int(np.sum(seg.mode == RATE))},
-        "noise": {"source": nm.source,
+        "noise": {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL,
                   "accel_density_mps2_sqrt_s": _density(nm.acc_var, meta, "acc"),
                   "gyro_density_radps_sqrt_s": _density(nm.gyro_var, meta, "gyro")},
     }
@@ -155,7 +178,9 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
             raise
         unobservable["sensors"] = str(exc)
         return nan_calibration(method, meta, diag, unobservable)
-    diag["accel_fit"], diag["gyro_fit"] = chi2_check(fa), chi2_check(fg)
+    diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
+    diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
+    fa, fg = _scaled(fa, diag["accel_fit"]), _scaled(fg, diag["gyro_fit"])
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
                       diagnostics=diag)
     cal.set_triad_sigma("accel", fa.covariance)
@@ -171,8 +196,37 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         unobservable["body"] = str(exc)
         diag["unobservable"] = unobservable
         return cal
+    if "chi2" in u.diagnostics:
+        fa, fg = _joint_misfit(cal, u, fa, fg, nm)
     set_body(cal, u, fg)
     return cal
+
+
+def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: TriadFit,
+                  nm: NoiseEstimate) -> tuple[TriadFit, TriadFit]:
+    """The angle-free rotation fit (3 per rate run - 6 dof, accelerometer and gyro outputs
+    together) tests the noise model far more sharply than a triad's own positions - 9: a bias
+    that drifts through the session is mostly absorbed by the triad's parameters, so its own
+    Birge ratio understates the harm. When this test fails, neither triad's sigmas are trusted:
+    both are scaled by at least its Birge ratio, and so is C_d_b."""
+    check = chi2_check(SimpleNamespace(**u.diagnostics), nm.gyro_dof)
+    u.diagnostics["fit"] = check
+    k = check["scale"]
+    if k == 1.0:
+        return fa, fg
+    u.cov_C_d_b = u.cov_C_d_b * k**2
+    u.cov_lambda4 = u.cov_lambda4 * k**2
+    out = []
+    for name, fit in (("accel", fa), ("gyro", fg)):
+        own = cal.diagnostics[f"{name}_fit"]
+        extra = max(k / own["scale"], 1.0)
+        own["scale"] = own["scale"] * extra
+        if "warning" in check:
+            own.setdefault("warning", check["warning"])
+        fit = replace(fit, covariance=fit.covariance * extra**2)
+        cal.set_triad_sigma(name, fit.covariance)
+        out.append(fit)
+    return out[0], out[1]
 
 
 def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
@@ -210,11 +264,9 @@ def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
 
 def nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
     """A calibration with every value NaN and the reasons in ``diagnostics['unobservable']``."""
-    nan = TriadModel.__new__(TriadModel)
-    for name in ("scale_factor_error", "misalignment", "bias"):
-        object.__setattr__(nan, name, np.full(3, np.nan))
     diag["unobservable"] = why
-    return Calibration(method, nan, nan, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    return Calibration(method, TriadModel.unknown(), TriadModel.unknown(),
+                       gravity_mps2=meta.gravity_mps2, diagnostics=diag)
 
 
 def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) -> Calibration:
