@@ -127,6 +127,14 @@ def test_xsens_rest(xsens_logs: Path) -> None:
     stored = json.loads(cal.read_text())["diagnostics"]["allan_noise"]
     assert stored[GYRO_NOISE_KEY] == doc[GYRO_NOISE_KEY] and "adev" not in stored["gyro"]
     assert _quiet(["export", str(cal), "--format", "kalibr"])[0] == 0
+    # calibrate-log --noise FILE carries the figures into a new calibration
+    cal2 = xsens_logs / "x2.json"
+    code, text = _quiet(["calibrate-log", "--accel", str(acc), "--gyro", str(gyr), "--counts",
+                         "--noise", str(xsens_logs / "xsens_acc.noise.json"), "--out",
+                         str(cal2)])
+    assert code == 0 and "stored as diagnostics.allan_noise" in text
+    got = json.loads(cal2.read_text())["diagnostics"]["allan_noise"]
+    assert got[GYRO_NOISE_KEY] == doc[GYRO_NOISE_KEY]
     # raw counts without a calibration: figures in counts, no SI sidecar keys
     assert _quiet(["noise", str(acc), "--counts", "--out", str(xsens_logs / "c.json"),
                    "--png", str(xsens_logs / "c.png")])[0] == 0

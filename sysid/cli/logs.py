@@ -16,20 +16,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "log: hand-placed static poses, Ferraris turns, or turntable runs. "
                        + UNITS_HELP,
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--accel", required=True, help="accelerometer log (t x y z per line), or "
-                   "one CSV with named columns for both sensors; .gz is read directly")
-    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps")
-    p.add_argument("--columns", default=None, help="the one-file log's columns in order, "
-                   "e.g. index,gx,gy,gz,ax,ay,az (names: t index ax ay az gx gy gz, - to "
-                   "skip); default: recognised from the header")
-    p.add_argument("--rate-hz", type=float, default=None, help="sample rate, Hz, for a log "
-                   "with no time column (overrides the fitted rate of a rebuilt clock)")
-    p.add_argument("--accel-unit", default="m/s^2", choices=("m/s^2", "g", "counts"),
-                   help="unit of the accelerometer values")
-    p.add_argument("--gyro-unit", default="rad/s", choices=("rad/s", "deg/s", "counts"),
-                   help="unit of the gyro values")
-    p.add_argument("--counts", action="store_true", help="both logs hold raw counts (same as "
-                   "--accel-unit counts --gyro-unit counts)")
+    p.add_argument("--accel", default=None, help="accelerometer log (t x y z per line), or "
+                   "one CSV with named columns for both sensors; .gz is read directly (or "
+                   "use --bag)")
+    add_input_arguments(p)
+    p.add_argument("--noise", default=None, metavar="FILE", help="sysid-noise/1 document "
+                   "(sysid noise): its Allan figures go into the calibration's "
+                   "diagnostics.allan_noise, where sysid export finds them")
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
     p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg: sets the "
@@ -52,18 +45,64 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(entry="sysid.cli.logs:run")
 
 
+def add_input_arguments(p: argparse.ArgumentParser) -> None:
+    """The reader options calibrate-log and noise share: the gyro log, one-file columns,
+    rate, units, and a ROS bag instead of text logs."""
+    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps")
+    p.add_argument("--columns", default=None, help="the one-file log's columns in order, "
+                   "e.g. index,gx,gy,gz,ax,ay,az (names: t index ax ay az gx gy gz, - to "
+                   "skip); default: recognised from the header")
+    p.add_argument("--rate-hz", type=float, default=None, help="sample rate, Hz, for a log "
+                   "with no time column (overrides the fitted rate of a rebuilt clock)")
+    p.add_argument("--accel-unit", default="m/s^2", choices=("m/s^2", "g", "counts"),
+                   help="unit of the accelerometer values")
+    p.add_argument("--gyro-unit", default="rad/s", choices=("rad/s", "deg/s", "counts"),
+                   help="unit of the gyro values")
+    p.add_argument("--counts", action="store_true", help="both logs hold raw counts (same as "
+                   "--accel-unit counts --gyro-unit counts)")
+    p.add_argument("--bag", default=None, help="ROS 1 .bag or ROS 2 bag folder (sqlite3 or "
+                   "MCAP) with sensor_msgs/Imu messages, instead of text logs")
+    p.add_argument("--topic", default=None, help="the bag's Imu topic (default: its only one)")
+    p.add_argument("--stamp", default="header", choices=("header", "receive"),
+                   help="bag time: the messages' header stamps or the recorder's receive "
+                   "times; either goes through the text logs' clock repair")
+
+
+def read_input(args: argparse.Namespace):
+    """The ``ImuLog`` of ``--bag`` or of the text logs (``args.accel``, ``args.gyro``)."""
+    from sysid.model.errors import SessionError
+
+    au, gu = ("counts", "counts") if args.counts else (args.accel_unit, args.gyro_unit)
+    if args.bag:
+        if args.accel or args.gyro or args.columns:
+            raise SessionError("give either --bag or text logs, not both")
+        from sysid.io.bags import load_bag
+
+        return load_bag(args.bag, args.topic, args.stamp, rate_hz=args.rate_hz,
+                        accel_unit=au, gyro_unit=gu)
+    if not args.accel:
+        raise SessionError("no input: give an accelerometer log (with --gyro) or --bag")
+    from sysid.io.logs import load_log
+
+    return load_log(args.accel, args.gyro, columns=args.columns, rate_hz=args.rate_hz,
+                    accel_unit=au, gyro_unit=gu)
+
+
 def run(args: argparse.Namespace) -> int:
     """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
     from sysid.fieldlogs.calibrate import calibrate_imu_log
     from sysid.fieldlogs.detect import StaticConfig, format_intervals
     from sysid.fieldlogs.params import parse_fixes
-    from sysid.io.logs import load_log
 
     t0 = time.perf_counter()
     au, gu = ("counts", "counts") if args.counts else (args.accel_unit, args.gyro_unit)
-    log = load_log(args.accel, args.gyro, columns=args.columns, rate_hz=args.rate_hz,
-                   accel_unit=au, gyro_unit=gu)
+    log = read_input(args)
+    noise = None
+    if args.noise:
+        from sysid.io.exports import read_noise_document
+
+        noise = read_noise_document(args.noise)
     fixes = parse_fixes(args.fix)
     config = StaticConfig(rest_s=args.rest_s, window_s=args.window_s,
                           min_static_s=args.min_static_s, threshold=args.threshold)
@@ -88,6 +127,11 @@ def run(args: argparse.Namespace) -> int:
     if fixes:
         print("fixed: " + ", ".join(f"{k}={v:g}" for k, v in fixes.items()))
     print(result.summary())
+    if noise is not None:
+        result.calibration.diagnostics["allan_noise"] = noise
+        print(f"noise: {args.noise} (accel {noise['accel_noise_density_mps2_sqrt_s']:.3g} "
+              f"m/s^2/sqrt(Hz), gyro {noise['gyro_noise_density_radps_sqrt_s']:.3g} "
+              "rad/s/sqrt(Hz)) stored as diagnostics.allan_noise")
     out = Path(args.out) if args.out else Path(log.source[0]).with_suffix(".cal.json")
     result.save(out)
     wrote = [str(out)]

@@ -4,8 +4,9 @@ ROS install). Returns plain arrays: times t_s (s), specific force acc (m/s^2) an
 (rad/s), each (n, 3) in the message's frame, as ``sensor_msgs/Imu`` defines them (REP 145).
 
 Stamps: ``header`` (the driver's ``header.stamp``, the sample's time) or ``receive`` (the time
-the recorder logged the message). Either goes through the same clock check as a text log's
-time column: strictly increasing, else ``SessionError`` naming the bag, topic and message.
+the recorder logged the message). ``load_bag`` passes either through the text logs' clock
+repair (``sysid.io.logs.repair_clock``: coarse repeated stamps rebuilt, gaps reported, a clock
+that runs backwards refused) and returns the ``ImuLog`` every reader gives the calibration.
 ``write_bag`` writes such a bag with rosbags' own writers (tests, and converting text logs).
 """
 
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
+from sysid.io.logs import ImuLog, repair_clock, to_si_accel, to_si_gyro
 from sysid.model.errors import SessionError
 from sysid.model.frames import Array
 
@@ -49,18 +51,9 @@ def _typestore():
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-def check_stamps(t_s: Array, where: str) -> None:
-    """The text logs' clock check on bag stamps: strictly increasing (1-based message)."""
-    back = np.flatnonzero(np.diff(t_s) <= 0)
-    if len(back):
-        i = int(back[0]) + 1
-        raise SessionError(f"{where}: message {i + 1}: time not strictly increasing: "
-                           f"{float(t_s[i])!r} after {float(t_s[i - 1])!r} (try the other "
-                           "--stamp)")
-
-
 def read_bag(path: str | Path, topic: str | None = None, stamp: str = "header") -> BagImu:
-    """Read the ``sensor_msgs/Imu`` messages of ``topic`` (default: the bag's only IMU topic)."""
+    """Read the ``sensor_msgs/Imu`` messages of ``topic`` (default: the bag's only IMU topic),
+    in the order the bag stores them (receive time); the stamps as recorded (unchecked)."""
     from rosbags.highlevel import AnyReader
     from rosbags.highlevel.anyreader import AnyReaderError
 
@@ -100,11 +93,31 @@ def read_bag(path: str | Path, topic: str | None = None, stamp: str = "header") 
     ns = np.array([r[0] for r in rows], np.int64)
     v = np.array([r[1:] for r in rows], float)
     t = ns * 1e-9
-    check_stamps(t, f"{p}: topic {topic}")
     if not np.all(np.isfinite(v)):
         i = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise SessionError(f"{p}: topic {topic}: message {i + 1}: a value is not finite")
     return BagImu(p, topic, t, v[:, :3].copy(), v[:, 3:].copy(), stamp, frame)
+
+
+def load_bag(path: str | Path, topic: str | None = None, stamp: str = "header", *,
+             rate_hz: float | None = None, accel_unit: str = "m/s^2",
+             gyro_unit: str = "rad/s", g_mps2: float = 9.80665) -> ImuLog:
+    """A bag's IMU topic as the ``ImuLog`` of ``sysid.io.logs.load_log``: the stamps through
+    ``repair_clock`` (``rate_hz`` as there), units as stated (``sensor_msgs/Imu`` means SI;
+    ``counts`` for a bag that carries raw counts in those fields)."""
+    bag = read_bag(path, topic, stamp)
+    where = f"{bag.path}: topic {bag.topic} ({stamp} stamps)"
+    try:
+        t, clock = repair_clock(bag.t_s, len(bag), rate_hz, where)
+    except SessionError as exc:
+        other = STAMPS[1 - STAMPS.index(stamp)]
+        raise SessionError(f"{exc} (try --stamp {other})") from None
+    if (accel_unit == "counts") != (gyro_unit == "counts"):
+        raise SessionError("--accel-unit and --gyro-unit: both raw counts or neither "
+                           f"(got {accel_unit} and {gyro_unit})")
+    acc, au = to_si_accel(bag.acc, accel_unit, g_mps2)
+    gyr, gu = to_si_gyro(bag.gyro, gyro_unit)
+    return ImuLog(t, acc, gyr, au, gu, clock, [str(bag.path)], (accel_unit, gyro_unit))
 
 
 def write_bag(path: str | Path, t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike,
@@ -163,5 +176,4 @@ def write_bag(path: str | Path, t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike,
     return p
 
 
-__all__ = ["BagImu", "IMU_TYPES", "STAMPS", "STORAGES", "check_stamps", "read_bag",
-           "write_bag"]
+__all__ = ["BagImu", "IMU_TYPES", "STAMPS", "STORAGES", "load_bag", "read_bag", "write_bag"]
