@@ -279,13 +279,17 @@ def identify_noise(acc: ArrayLike, gyro: ArrayLike | None, rate_hz: float,
 
 
 def rest_span(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None) -> slice:
-    """The samples of the initial rest, as the static-interval detector finds it (interval
-    #0 of ``sysid.fieldlogs.detect.detect_static`` with the first 30 s as its noise
-    reference: the log must start at rest)."""
-    from sysid.fieldlogs.detect import StaticConfig, detect_static
+    """The samples of the longest static interval ``sysid.fieldlogs.detect.detect_static``
+    finds with its default settings (noise reference: the quietest windows): the initial rest
+    of a log that starts with one, else its longest pose. acc, gyro: (n, 3), any unit."""
+    from sysid.fieldlogs.detect import detect_static
 
-    intervals = detect_static(t_s, acc, gyro, StaticConfig(rest_s=30.0)).intervals
-    return slice(intervals[0].start, intervals[0].stop)
+    intervals = detect_static(t_s, acc, gyro).intervals
+    if not intervals:
+        raise CalibrationError("noise: the static detector finds no rest in the log: give "
+                               "--span T0:T1")
+    iv = max(intervals, key=lambda v: v.duration_s)
+    return slice(iv.start, iv.stop)
 
 
 def simulate_noise(rng: np.random.Generator, n: int, rate_hz: float, N: float, B: float,

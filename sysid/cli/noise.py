@@ -18,8 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
                    "store the figures in its diagnostics.allan_noise")
-    p.add_argument("--span", default="auto", help="samples to analyse: auto (the initial "
-                   "rest the static detector finds), all, or T0:T1 in s from the first sample")
+    p.add_argument("--span", default="auto", help="samples to analyse: auto (the longest "
+                   "static interval the detector finds: the initial rest of a log that starts "
+                   "with one), all, or T0:T1 in s from the first sample")
     p.add_argument("--out", default=None, help="noise document (default LOG.noise.json)")
     p.add_argument("--png", default=None, help="Allan plot (default LOG.allan.png)")
     p.set_defaults(entry="sysid.cli.noise:run")
