@@ -178,3 +178,22 @@ def test_held_samples_fit_past_the_hump() -> None:
     c = ax.curve
     sure = (c.tau_s >= ax.fit_from_tau_s) & (c.edf > 20)
     assert np.all(np.abs(ax.model_adev(c.tau_s[sure]) / c.adev[sure] - 1) < 0.15)
+
+
+def test_t265_rest(tmp_path: Path) -> None:
+    """The T265's rest through the text logs' clock repair (0.01 s stamps of a 200 Hz clock).
+    Its accelerometer is published at 200 Hz but sampled slower: the fit starts past the hump
+    (measured 0.08 s); gyro N 1.29e-4 .. 1.71e-4 rad/s/sqrt(Hz), accel N 1.18e-3 .. 1.41e-3
+    m/s^2/sqrt(Hz) on the 50 s rest from 8.2 s."""
+    data = Path(__file__).parent / "data" / "t265-realsense"
+    out = tmp_path / "t265.noise.json"
+    code, text = _quiet(["noise", str(data / "t265_acc.txt.gz"), "--gyro",
+                         str(data / "t265_gyro.txt.gz"), "--out", str(out), "--png",
+                         str(tmp_path / "t265.png")])
+    assert code == 0, text
+    doc = json.loads(out.read_text())
+    assert 45 < doc["span_s"][1] - doc["span_s"][0] < 55
+    assert all(0.04 < t < 0.2 for t in doc["accel"]["fit_from_tau_s"])
+    assert all(1.1e-4 < n < 1.9e-4 for n in doc["gyro"]["N"])
+    assert all(1.0e-3 < n < 1.6e-3 for n in doc["accel"]["N"])
+    assert any("rebuilt" in n for n in doc["notes"])
