@@ -123,6 +123,7 @@ def test_xsens_rest(xsens_logs: Path) -> None:
     assert 7.0e-4 < doc[ACCEL_NOISE_KEY] < 8.8e-4
     assert 5.0e-4 < doc[GYRO_NOISE_KEY] < 6.3e-4
     assert not all(doc["gyro"]["K_resolved"])
+    assert all(k > 0 for k in doc["gyro"]["K_upper"])  # the bound where K is unresolved
     assert (xsens_logs / "xsens_acc.allan.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stored = json.loads(cal.read_text())["diagnostics"]["allan_noise"]
     assert stored[GYRO_NOISE_KEY] == doc[GYRO_NOISE_KEY] and "adev" not in stored["gyro"]

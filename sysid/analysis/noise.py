@@ -194,8 +194,9 @@ class NoiseReport:
 
     def document(self, curves: bool = True) -> dict[str, Any]:
         """The ``sysid-noise/1`` document: top-level sidecar keys (SI only) the estimators read
-        and Kalibr's random walks, then per sensor and axis N, B, K (sigmas, resolved) and,
-        with ``curves``, the Allan curves."""
+        and Kalibr's random walks, then per sensor and axis N, B, K (sigmas, resolved, and
+        ``*_upper``: the value, or its 2-sigma bound where unresolved) and, with ``curves``,
+        the Allan curves."""
         doc: dict[str, Any] = {"format": NOISE_FORMAT, "source": self.source,
                                "sample_rate_hz": self.rate_hz, "span_s": list(self.span_s),
                                "samples": self.samples, "si": self.si,
@@ -215,6 +216,7 @@ class NoiseReport:
                 d[t] = [getattr(a, t) for a in s.axes]
                 d[f"{t}_sigma"] = [_finite(a.sigma[t]) for a in s.axes]
                 d[f"{t}_resolved"] = [a.resolved[t] for a in s.axes]
+                d[f"{t}_upper"] = [a.upper(t) for a in s.axes]
             d["fit_from_tau_s"] = [a.fit_from_tau_s for a in s.axes]
             if curves:
                 d["tau_s"] = s.axes[0].curve.tau_s.tolist()
