@@ -21,10 +21,10 @@ from sysid.estimators.lsq import numeric_jacobian
 from sysid.fieldlogs.accel import SensorResult
 from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import MODEL_COUNTS, model_matrix
-from sysid.fieldlogs.motions import Motion
+from sysid.fieldlogs.motions import Motion, matrix_rotvec, rotvec_matrix
 from sysid.io.atomic import atomic_write_text
 from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
-from sysid.model.frames import Array, exp_so3, log_so3
+from sysid.model.frames import Array
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
 from sysid.model.units import DEG
 
@@ -99,7 +99,7 @@ class LogCalibration:
             row(f"{name} misalign yx zx zy rad", m.misalignment, s[3:6], ".3e")
             row(f"{name} bias {unit}", m.bias, s[6:9], ".7g")
             if name == "gyro":
-                row("gyro C_d_b rotvec rad", log_so3(m.rotation),
+                row("gyro C_d_b rotvec rad", matrix_rotvec(m.rotation),
                     s[9:12], ".3e")
                 G = res.stats.get("g_sensitivity_per_mps2")
                 if G is not None:  # per row: the output axis; (deg/s)/g
@@ -168,7 +168,7 @@ def make_calibration(accel: SensorResult, gyro: SensorResult | None, counts: boo
         cal.set_triad_sigma("gyro", gyr_cov)
 
         def offdiag(v: Array) -> Array:
-            M = model_matrix(v[0:3], v[3:6], exp_so3(v[9:12]))
+            M = model_matrix(v[0:3], v[3:6], rotvec_matrix(v[9:12]))
             return np.array([M[i, j] / ref[i] for i, j in M_INDEX])
 
         v = gyro.model.vector()

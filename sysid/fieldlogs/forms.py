@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sysid.model.frames import Array, log_so3, lower_times_rotation
+from sysid.fieldlogs.motions import matrix_rotvec
+from sysid.model.frames import Array, lower_times_rotation
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
 
 MODEL_COUNTS = ("c = D (I + L) C u + b_c: u in b (m/s^2 or rad/s); C = C_d_b (gyro), identity "
@@ -113,7 +114,7 @@ class CountsTriad:
     def vector(self) -> Array:
         """[D (3), L (3), b_c (3), rotation vector of C (3)]."""
         return np.concatenate([self.scale, self.misalignment, self.bias,
-                               log_so3(self.rotation)])
+                               matrix_rotvec(self.rotation)])
 
 
 

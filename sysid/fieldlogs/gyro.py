@@ -53,12 +53,13 @@ from sysid.fieldlogs.motions import (
     compose_increments,
     motion_blocks,
     prefix_products,
+    rotvec_matrix,
     rotvec_quat,
 )
 from sysid.fieldlogs.params import check_determined
 from sysid.model.earth import earth_rate_n
 from sysid.model.errors import CalibrationError
-from sysid.model.frames import Array, rot_z, skew
+from sysid.model.frames import Array, rot_z
 from sysid.model.sensors import TriadModel
 
 _E_Z = np.array([0.0, 0.0, 1.0])
@@ -114,19 +115,10 @@ def _gyro_problem(t: Array, x: Array, f: Array, intervals: list[StaticInterval],
         use[k] = not gaps[lo:hi + 1].any()
     means, _, n = interval_means(x, intervals)
     w_ie = earth_rate_n(latitude_rad)
-    E = np.array([_exp(v) for v in np.outer(span, w_ie)])
+    E = rotvec_matrix(np.outer(span, w_ie))
     return _GyroProblem(X, F, DT, table, means, sigma[None, :] / np.sqrt(n)[:, None],
                         np.mean(sigma**2) * dt2, w_ie, E, acc_x, acc_var, use,
                         np.zeros(len(spans), int)), spans
-
-
-def _exp(v: Array) -> Array:
-    """Rotation matrix of the rotation vector v (3,) (Rodrigues)."""
-    a = float(np.linalg.norm(v))
-    K = skew(v)
-    if a < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(a) / a * K + (1 - math.cos(a)) / a**2 * K @ K
 
 
 def _unpack(q: Array) -> tuple[Array, Array, Array, float]:
@@ -330,18 +322,23 @@ def skew_batch(v: Array) -> Array:
 
 
 def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: int = 30,
-                         tol: float = 1e-7) -> tuple[Array, int]:
+                         tol: float = 0.05) -> tuple[Array, int]:
     """Minimise |r(q)|^2 over q[free] with the analytic Jacobian (trial steps cost a residual
-    only); stops when a step lowers the cost by less than tol of it. Returns q, evaluations."""
+    only); stops when an accepted step moves every parameter by less than tol of its sigma
+    (from the Gauss-Newton information): along a direction the data barely see (the heading
+    of a MEMS log) Gauss-Newton converges only linearly (by about half a step each time on
+    the Xsens recording), so the last step bounds the remaining error to about tol sigma.
+    Returns q and the evaluations."""
     r, J, _, _ = fit.jacobian(q)
-    cost, lam, nfev = float(r @ r), 1e-3, 1
+    cost, lam, nfev = float(r @ r), 1e-6, 1
     for _ in range(max_iter):
         Jf = J[:, free]
         A, g = Jf.T @ Jf, Jf.T @ r
         d = np.diag(A).copy()
         for _ in range(10):
+            step = np.linalg.solve(A + lam * np.diag(d), -g)
             qn = q.copy()
-            qn[free] += np.linalg.solve(A + lam * np.diag(d), -g)
+            qn[free] += step
             rn = fit.residual(qn)
             nfev += 1
             cn = float(rn @ rn)
@@ -350,7 +347,8 @@ def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: in
             lam *= 4.0
         else:
             return q, nfev
-        done = cost - cn <= tol * cost
+        sigma = np.sqrt(np.abs(np.diag(np.linalg.pinv(A))))
+        done = bool(np.all(np.abs(step) <= tol * sigma))
         q, cost, lam = qn, cn, max(lam / 4.0, 1e-9)
         if done:
             break
@@ -453,13 +451,12 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     free = np.array([i for i in range(_HEADING) if i not in fixed])
     fit.reweight(q)
     q = fit.best_heading(q)
-    # The heading enters only through the Earth rate: on a MEMS log it is all but unobservable
-    # and a joint fit from far away wanders along it, so the rest is solved first with the
-    # heading of a grid search, then everything together.
-    q, nfev = _levenberg_marquardt(fit, q, free)
-    fit.reweight(q)
-    q = fit.best_heading(q)
+    # The heading enters only through the Earth rate (on a MEMS log it is all but
+    # unobservable): a grid search gives it a start, then everything is solved together,
+    # reweighted once near the solution.
     est = np.append(free, _HEADING)
+    q, nfev = _levenberg_marquardt(fit, q, est, tol=1.0)  # near enough to reweight
+    fit.reweight(q)
     q, n = _levenberg_marquardt(fit, q, est)
     nfev += n
     res, J, R, wsum = fit.jacobian(q)
@@ -494,7 +491,7 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     v = counts_vector(q[est])
     Jv = numeric_jacobian(counts_vector, q[est], 1e-7)
     cov = Jv @ cov_q @ Jv.T
-    model = CountsTriad(v[0:3], v[3:6], v[6:9], _exp(v[9:12]))
+    model = CountsTriad(v[0:3], v[3:6], v[6:9], rotvec_matrix(v[9:12]))
     pred, _ = _chain(prob, R, fit.u, q[_HEADING])
     miss = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", pred, fit.u[1:]), -1.0, 1.0)))
     theta = np.degrees(np.einsum("ni,ni->n", fit.turn_axes(fit.u), wsum[fit.turn]))

@@ -63,6 +63,25 @@ def quat_matrix(q: Array) -> Array:
                     axis=-1).reshape(q.shape[:-1] + (3, 3))
 
 
+def rotvec_matrix(v: ArrayLike) -> Array:
+    """Rotation matrices (..., 3, 3) of rotation vectors v (..., 3), rad: ``exp([v x])``."""
+    return quat_matrix(rotvec_quat(np.asarray(v, float)))
+
+
+def matrix_rotvec(C: ArrayLike) -> Array:
+    """Rotation vector (3,) of a rotation matrix C (3, 3): ``log``; numpy only (this command
+    avoids importing scipy.spatial), scipy's for angles within 1e-6 rad of pi."""
+    C = np.asarray(C, float)
+    c = float(np.clip(0.5 * (np.trace(C) - 1.0), -1.0, 1.0))
+    a = math.acos(c)
+    if a > math.pi - 1e-6:
+        from sysid.model.frames import log_so3
+
+        return log_so3(C)
+    w = 0.5 * np.array([C[2, 1] - C[1, 2], C[0, 2] - C[2, 0], C[1, 0] - C[0, 1]])
+    return w * (a / math.sin(a) if a > 1e-8 else 1.0)
+
+
 def _reduce(q: Array) -> Array:
     """Ordered product of quaternions along axis 1 of (m, L, 4), pairwise: (m, 4)."""
     while q.shape[1] > 1:
@@ -167,4 +186,4 @@ def classify_motions(spans: list[tuple[int, int]], t_s: Array, u: Array, w_radps
 
 __all__ = ["BLOCK", "TURN_MAX_TILT_DEG", "TURN_WINDOW_DEG", "Motion", "classify_motions",
            "compose_blocks", "compose_increments", "motion_blocks", "prefix_products",
-           "quat_matrix", "quat_mul", "rotvec_quat"]
+           "matrix_rotvec", "quat_matrix", "quat_mul", "rotvec_matrix", "rotvec_quat"]
