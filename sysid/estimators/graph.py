@@ -73,7 +73,13 @@ from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.batch import chi2_check, nan_calibration, noise_for, set_body
 from sysid.estimators.lsq import numeric_jacobian
 from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information, exact_initial
-from sysid.io.calibration import Calibration, Convergence
+from sysid.io.calibration import (
+    NOISE_WEIGHTS_FINAL,
+    NOISE_WEIGHTS_PROVISIONAL,
+    Calibration,
+    Convergence,
+    Rejection,
+)
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -312,11 +318,13 @@ def _initial(x: Array, r0: Array, prior: TriadPrior) -> Array:
         return prior.mean.to_vector()
 
 
-def _downweighted(rows: list[tuple[int, str, float, float]]) -> list[dict[str, Any]]:
-    """(segment, sensor, whitened residual, weight) -> the report, weakest first."""
-    out = [{"segment": int(s), "sensor": sensor, "weight": float(w), "residual_sigma": float(r)}
-           for s, sensor, r, w in rows if w < 1.0]
-    return sorted(out, key=lambda d: d["weight"])
+def _downweighted(rows: list[tuple[int, str, float, float]],
+                  huber_k: float) -> list[dict[str, Any]]:
+    """(segment, sensor, whitened residual, weight) -> ``Rejection`` records of the factors the
+    Huber loss down-weighted, weakest first (``diagnostics["rejections"]``)."""
+    out = [Rejection(int(s), sensor, "downweighted", "residual_sigma", float(r), huber_k,
+                     float(w)) for s, sensor, r, w in rows if w < 1.0]
+    return [asdict(r) for r in sorted(out, key=lambda r: r.weight or 0.0)]
 
 
 # -- frame unification (stage 2) ------------------------------------------------------------
@@ -379,23 +387,46 @@ class _Unifier:
             cov = _output_covariance([(-H[0][:, 6:], r.acc_var[i]), (-H[1][:, 6:], r.gyro_var[i])])
             self.runs.append(_Observation((UNIFY_KEY,), run, cov))
         masks = unify.table2_dwells(seg)
-        sigma_t = float(meta.extra.get(TURNTABLE_ANGLE_SIGMA_KEY, 0.0))
+        self.turntable = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
         self.dwells: list[_Observation] = []
         if all(m.any() for m in masks):
-            d = seg.select(np.any(masks, axis=0))
-            for i in range(len(d)):
-                args = (d.acc[i], float(d.alpha[i]), float(d.gamma[i]), g)
+            self.dwells.append(self._attitude(seg, masks, pa, g))
 
-                def dwell(a: Array, b: Array, v: Array, args=args) -> tuple[Array, list[Array]]:
-                    e, (Ha, Hv) = attitude_error(a, v, *args)
-                    return e, [Ha, np.zeros((3, 9)), Hv]
+    def _attitude(self, seg: SegmentArrays, masks: list[Array], pa: Array,
+                  g: float) -> _Observation:
+        """One attitude observation of the four Table 2 dwell means (residual (12,), in g),
+        with the noise and the turntable's errors as they act (``unify.turntable_covariance``:
+        angular position per gimbal axis, zero and perpendicularity errors common to the four;
+        the angular scatter estimated from the dwells when the sidecar does not state it, as
+        norm-exact does)."""
+        ts = self.turntable
+        if ts.angle_rad is None:
+            fit = TriadFit(TriadModel.from_vector(pa), np.zeros((9, 9)), np.zeros(0), 0.0, 0)
+            sigma, dof = unify.estimate_angle_sigma(seg, fit, g)
+            ts = self.turntable = ts.with_angle(
+                sigma, f"estimated from the static dwells' attitude residuals ({dof} dof)")
+        n = np.array([m.sum() for m in masks], float)
+        acc = np.array([seg.acc[m].mean(axis=0) for m in masks])
+        var = np.array([seg.acc_var[m].mean(axis=0) / m.sum() for m in masks])
+        angles = [(float(seg.alpha[m][0]), float(seg.beta[m][0]), float(seg.gamma[m][0]))
+                  for m in masks]
 
-                _, H = dwell(pa, pg, np.zeros(5))
-                f = compensation(pa, d.acc[i])[0] / g
-                # a position off by an angle of sigma_t per axis turns f: sigma_t^2 (|f|^2 - f f^T)
-                turn = sigma_t**2 * (f @ f * np.eye(3) - np.outer(f, f))
-                cov = _output_covariance([(-H[0][:, 6:], d.acc_var[i])]) + turn
-                self.dwells.append(_Observation((ATTITUDE_KEY,), dwell, cov))
+        def dwells(a: Array, b: Array, v: Array) -> tuple[Array, list[Array]]:
+            es, has, hvs = [], [], []
+            for x, (alpha, _, gamma) in zip(acc, angles, strict=True):
+                e, (Ha, Hv) = attitude_error(a, v, x, alpha, gamma, g)
+                es.append(e)
+                has.append(Ha)
+                hvs.append(Hv)
+            return np.concatenate(es), [np.vstack(has), np.zeros((12, 9)), np.vstack(hvs)]
+
+        _, H = dwells(pa, np.zeros(9), np.zeros(5))
+        noise = block_diag(*[_output_covariance([(-H[0][3 * i:3 * i + 3, 6:], var[i])])
+                             for i in range(4)])
+        f_b = compensation(pa, acc)[0]  # SI; the turntable turns the input itself
+        turn = unify.turntable_covariance(f_b, np.array([a for a, _, _ in angles]),
+                                          np.array([b for _, b, _ in angles]), n, ts) / g**2
+        return _Observation((ATTITUDE_KEY,), dwells, noise + turn)
 
     def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """The angle-free factors on the triad keys (joint graph)."""
@@ -446,7 +477,7 @@ class _Unifier:
         dwells) with their joint covariance (SI, 6 or 11 square)."""
         C_d_b = exp_so3(q[:3]) @ self.C0
         diag = {**diag, "rate_runs": len(self.runs), "dof": 3 * len(self.runs) - 6,
-                "attitude_dwells": len(self.dwells)}
+                "attitude_dwells": 4 * len(self.dwells), "turntable": self.turntable.to_dict()}
         if v is None:
             nan3 = np.full(3, np.nan)
             diag["attitude"] = "frame unification: the session lacks the four Table 2 dwells"
@@ -544,7 +575,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     seg = SegmentArrays.from_stats(segments, meta, nm)
     diag["segments"] = {"static": int(np.sum(seg.mode == STATIC)),
                         "rate": int(np.sum(seg.mode == RATE))}
-    diag["noise"] = {"source": nm.source}
+    diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL}
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     obs: dict[str, tuple] = {}
     for sensor in SENSORS:
@@ -591,7 +622,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
         rows += [(s, sensor, r, w) for s, r, w in zip(ids, res, huber_weight(res, huber_k),
                                                         strict=True)]
     if huber_k is not None:
-        diag["downweighted"] = _downweighted(rows)
+        diag["rejections"] = _downweighted(rows, huber_k)
     cal = _calibration(method, meta, fits, why, diag)
     if body and len(fits) == 2:
         try:
@@ -606,19 +637,6 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
 
 
 # -- streaming estimators ------------------------------------------------------------------
-
-def _prior_state(prior: ImuPrior) -> dict[str, Any]:
-    return {s: {"mean": getattr(prior, s).mean.to_vector().tolist(),
-                "sigma_scale_factor": getattr(prior, s).sigma_scale_factor,
-                "sigma_misalignment_rad": getattr(prior, s).sigma_misalignment_rad,
-                "sigma_bias": getattr(prior, s).sigma_bias} for s in SENSORS}
-
-
-def _prior_from_state(d: dict[str, Any]) -> ImuPrior:
-    return ImuPrior(**{s: TriadPrior(TriadModel.from_vector(d[s]["mean"]),
-                                     d[s]["sigma_scale_factor"], d[s]["sigma_misalignment_rad"],
-                                     d[s]["sigma_bias"]) for s in SENSORS})
-
 
 def _huber(robust: bool, huber_k: float | None) -> float | None:
     if huber_k is not None:
@@ -652,7 +670,7 @@ class GraphEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_to_dict
 
         return {"estimator": "graph", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "joint": self.joint, "prior": _prior_state(self.prior),
+                "huber_k": self.huber_k, "joint": self.joint, "prior": self.prior.to_dict(),
                 "meta": meta_to_dict(self.meta), **self._stream_state()}
 
     @classmethod
@@ -661,7 +679,7 @@ class GraphEstimator(SegmentStreamMixin):
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
                   huber_k=state["huber_k"], joint=state["joint"],
-                  prior=_prior_from_state(state["prior"]),
+                  prior=ImuPrior.from_dict(state["prior"]),
                   block_samples=state["accumulator"]["block_samples"])
         est._restore_stream(state)
         return est
@@ -902,11 +920,9 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         if nm is None:
             why["noise"] = reason
             return _finish(_calibration(self.name, self.meta, {}, why, diag), why, partial)
-        diag["noise"] = {"source": nm.source, "weights": (
-            "final: every factor weighted by the noise estimate of the whole session"
-            if nm.source == "stated" or self._final_weights else
-            "provisional: each factor weighted by the noise estimate when its segment "
-            "completed (re-weighted at finish())")}
+        diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
+                         if nm.source == "stated" or self._final_weights
+                         else NOISE_WEIGHTS_PROVISIONAL}
         conv = self._convergence()
         diag["convergence"] = [asdict(conv)]
         if not conv.converged:
@@ -942,7 +958,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             fits[sensor] = TriadFit(TriadModel.from_vector(p), cov, np.zeros(0), chi2,
                                     tr.n_data - MIN_POSITIONS)
         if self.huber_k is not None:
-            diag["downweighted"] = _downweighted(rows)
+            diag["rejections"] = _downweighted(rows, self.huber_k)
         cal = _calibration(self.name, self.meta, fits, why, diag)
         if body and len(fits) == 2:
             try:
@@ -984,7 +1000,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
         return {"estimator": "graph-incremental", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "prior": _prior_state(self.prior),
+                "huber_k": self.huber_k, "prior": self.prior.to_dict(),
                 "window": self.window, "tol": self.tol,
                 "max_steps": self.max_steps, "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
@@ -998,7 +1014,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_from_dict
 
         est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
-                  huber_k=state["huber_k"], prior=_prior_from_state(state["prior"]),
+                  huber_k=state["huber_k"], prior=ImuPrior.from_dict(state["prior"]),
                   window=state["window"], tol=state["tol"],
                   max_steps=state["max_steps"],
                   block_samples=state["accumulator"]["block_samples"])
