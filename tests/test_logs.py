@@ -400,3 +400,14 @@ def test_fix_names_checked() -> None:
         parse_fixes(["accel.tilt=0"])
     with pytest.raises(UndeterminedError, match="expected NAME=VALUE with a number"):
         parse_fixes(["accel.bias=x"])
+
+
+def test_accelerometer_alone(simulated: simulate.SimulatedLog) -> None:
+    sim = simulated
+    result = calibrate.calibrate_log(sim.t_s, sim.acc, None, counts=True, gravity_mps2=sim.sim.g)
+    assert result.gyro is None
+    err = (result.accel.model.vector() - sim.truth()[0].vector())[:9] / result.accel.sigma[:9]
+    assert np.all(np.abs(err) < 3), err
+    doc = result.document()
+    assert doc["gyro"]["scale_factor_error"] == [None, None, None]
+    assert doc["diagnostics"]["unobservable"] == {"gyro": "no gyro log given"}

@@ -154,10 +154,7 @@ def make_calibration(accel: SensorResult, gyro: SensorResult | None, counts: boo
 
     acc_tri, acc_cov, _ = triad(accel)
     if gyro is None:
-        gyr_tri = TriadModel.__new__(TriadModel)  # unobservable: NaN, as elsewhere
-        for name in ("scale_factor_error", "misalignment", "bias"):
-            object.__setattr__(gyr_tri, name, np.full(3, np.nan))
-        cal = Calibration("calibrate-log", acc_tri, gyr_tri, gravity_mps2=gravity,
+        cal = Calibration("calibrate-log", acc_tri, TriadModel.unknown(), gravity_mps2=gravity,
                           gyro_matrix=np.full((3, 3), np.nan), diagnostics=diagnostics)
         cal.diagnostics.setdefault("unobservable", {})["gyro"] = "no gyro log given"
     else:
