@@ -411,3 +411,27 @@ def test_accelerometer_alone(simulated: simulate.SimulatedLog) -> None:
     doc = result.document()
     assert doc["gyro"]["scale_factor_error"] == [None, None, None]
     assert doc["diagnostics"]["unobservable"] == {"gyro": "no gyro log given"}
+
+
+def test_clock_gap_in_a_motion_leaves_that_motion_out(tmp_path: Path,
+                                                       xsens: tuple[dict, str]) -> None:
+    doc, _ = xsens
+    acc, gyr = logs.read_logs(XSENS / "xsens_acc.txt.gz", XSENS / "xsens_gyro.txt.gz")
+    spans = np.array(doc["diagnostics"]["static_intervals"]) + doc["diagnostics"]["t0_s"]
+    mid = 0.5 * (spans[5, 1] + spans[6, 0])  # inside the motion after pose 5
+    keep = np.abs(acc.t_s - mid) > 0.3  # 0.6 s of samples lost
+    for name, log in (("acc.txt", acc), ("gyro.txt", gyr)):
+        logs.write_log(tmp_path / name, log.t_s[keep], log.values[keep])
+    out = tmp_path / "cal.json"
+    assert main(["calibrate-log", "--accel", str(tmp_path / "acc.txt"), "--gyro",
+                 str(tmp_path / "gyro.txt"), "--counts", "--out", str(out)]) == 0
+    gap = json.loads(out.read_text())["diagnostics"]
+    assert gap["clock"]["action"] == "as recorded" and len(gap["clock"]["gaps"]) == 1
+    assert gap["clock"]["gaps"][0][1] == pytest.approx(0.61, abs=0.02)
+    fit = gap["gyro_fit"]
+    kinds = [m["kind"] for m in fit["per_motion"]]
+    assert kinds.count("gap") == 1 and fit["motions_used"] == fit["motions"] - 1
+    lost = fit["per_motion"][kinds.index("gap")]
+    assert lost["direction_miss_deg"] is None
+    assert lost["t_start_s"] < mid - gap["t0_s"] < lost["t_end_s"]
+    assert fit["direction_residual_rms_deg"] < 0.3  # the rest still carry the directions
