@@ -494,8 +494,13 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     model = CountsTriad(v[0:3], v[3:6], v[6:9], rotvec_matrix(v[9:12]))
     pred, _ = _chain(prob, R, fit.u, q[_HEADING])
     miss = np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", pred, fit.u[1:]), -1.0, 1.0)))
-    theta = np.degrees(np.einsum("ni,ni->n", fit.turn_axes(fit.u), wsum[fit.turn]))
+    axes = fit.turn_axes(fit.u)
+    theta = np.degrees(np.einsum("ni,ni->n", axes, wsum[fit.turn]))
     turn_res = theta - 360.0 * prob.turns[fit.turn]
+    # the rate integral off the vertical: a hand turn's wobble (not fitted: a wobbling turn's
+    # rate integral is not its net rotation, which the direction residual already checks)
+    off_axis = np.degrees(np.linalg.norm(wsum[fit.turn] - np.radians(theta)[:, None] * axes,
+                                         axis=1))
     sig = np.sqrt(np.clip(np.diag(cov), 0, None))
     used = miss[prob.use]
     stats = {"motions": len(motions), "motions_used": int(prob.use.sum()),
@@ -509,12 +514,14 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
              "free_parameters": len(free)}
     per_motion = []
     k_turn = {int(i): float(r) for i, r in zip(fit.turn, turn_res, strict=True)}
+    k_off = {int(i): float(r) for i, r in zip(fit.turn, off_axis, strict=True)}
     for mo, d in zip(motions, miss, strict=True):
         per_motion.append({"pose_from": mo.i, "t_start_s": mo.t_start_s, "t_end_s": mo.t_end_s,
                            "kind": mo.kind, "tilt_deg": mo.tilt_deg,
                            "vertical_turn_deg": mo.vertical_deg, "turns": mo.turns,
                            "direction_miss_deg": float(d) if prob.use[mo.i] else None,
-                           "turn_residual_deg": k_turn.get(mo.i)})
+                           "turn_residual_deg": k_turn.get(mo.i),
+                           "turn_off_axis_deg": k_off.get(mo.i)})
     stats["per_motion"] = per_motion
     if stats["g_sensitivity"]:  # in the log's unit (counts or rad/s) per m/s^2
         stats["g_sensitivity_per_mps2"] = v[12:21].reshape(3, 3).tolist()
