@@ -14,26 +14,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log",
                        description="Calibrate an accelerometer and a gyro from an unlabelled "
                        "log: hand-placed static poses, Ferraris turns, or turntable runs. "
-                       + UNITS_HELP,
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       + UNITS_HELP)
     p.add_argument("--accel", required=True, help="accelerometer log (t x y z per line), or "
                    "one CSV with named columns for both sensors; .gz is read directly")
-    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps")
+    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps "
+                   "(default: none, or the gyro columns of a one-file log)")
     p.add_argument("--columns", default=None, help="the one-file log's columns in order, "
                    "e.g. index,gx,gy,gz,ax,ay,az (names: t index ax ay az gx gy gz, - to "
-                   "skip); default: recognised from the header")
+                   "skip; default: recognised from the header)")
     p.add_argument("--rate-hz", type=float, default=None, help="sample rate, Hz, for a log "
-                   "with no time column (overrides the fitted rate of a rebuilt clock)")
+                   "with no time column (default: from the time stamps; given, it overrides "
+                   "the fitted rate of a rebuilt clock)")
     p.add_argument("--accel-unit", default="m/s^2", choices=("m/s^2", "g", "counts"),
-                   help="unit of the accelerometer values")
+                   help="unit of the accelerometer values (default: m/s^2)")
     p.add_argument("--gyro-unit", default="rad/s", choices=("rad/s", "deg/s", "counts"),
-                   help="unit of the gyro values")
+                   help="unit of the gyro values (default: rad/s)")
     p.add_argument("--counts", action="store_true", help="both logs hold raw counts (same as "
-                   "--accel-unit counts --gyro-unit counts)")
+                   "--accel-unit counts --gyro-unit counts; default: off)")
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
     p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg: sets the "
-                   "default gravity and the Earth rate in the gyro model")
+                   "default gravity and the Earth rate in the gyro model (default: 45)")
     p.add_argument("--rest-s", type=float, default=None, help="noise reference: the first "
                    "REST_S seconds, which must be at rest (default: the quietest windows)")
     p.add_argument("--window-s", type=float, default=None, help="detector window, s "
@@ -45,10 +46,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "the quiet and the moving windows, 4 to 20)")
     p.add_argument("--fix", action="append", default=None, metavar="NAME=VALUE",
                    help="hold a parameter (repeatable), e.g. accel.misalignment=0, "
-                   "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01")
+                   "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01 (default: "
+                   "nothing fixed)")
     p.add_argument("--out", default=None, help="calibration document (default: beside the "
                    "accelerometer log, NAME.cal.json)")
-    p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals")
+    p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals "
+                   "(default: none)")
     p.set_defaults(entry="sysid.cli.logs:run")
 
 
