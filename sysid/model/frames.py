@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 Array = NDArray[np.float64]
 
@@ -39,11 +38,15 @@ def skew(v: ArrayLike) -> Array:
 
 def exp_so3(phi: ArrayLike) -> Array:
     """Rotation matrix ``expm([phi x])`` of a rotation vector ``phi`` (rad)."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial costs 0.3 s to import
+
     return Rotation.from_rotvec(np.asarray(phi, dtype=float)).as_matrix()
 
 
 def log_so3(C: ArrayLike) -> Array:
     """Rotation vector ``phi`` with ``exp_so3(phi) == C``."""
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_matrix(np.asarray(C, dtype=float)).as_rotvec()
 
 
@@ -52,6 +55,8 @@ def wahba(v_a: ArrayLike, v_b: ArrayLike, weights: ArrayLike | None = None) -> A
 
     ``v_a``, ``v_b``: shape ``(n, 3)``, n >= 2 non-parallel directions.
     """
+    from scipy.spatial.transform import Rotation
+
     C, _ = Rotation.align_vectors(np.asarray(v_a, float), np.asarray(v_b, float), weights)
     return C.as_matrix()
 
