@@ -267,6 +267,14 @@ def _read_header(path: Path) -> list[str]:
         raise SessionError(f"{path}: session file not found") from None
     except OSError as e:
         raise SessionError(f"{path}: cannot read: {e.strerror}") from None
+    return header_names(path, line)
+
+
+def header_names(path: PathLike, line: bytes) -> list[str]:
+    """Column names of the header ``line`` (raw bytes with its line break) of the session
+    ``path`` (a file name, or a label such as ``<stdin>`` for messages), validated: every
+    column of COLUMNS present, none twice."""
+    path = Path(path)
     if len(line) > _MAX_LINE_BYTES:
         raise SessionError(f"{path}:1: line longer than {_MAX_LINE_BYTES} bytes")
     text = _decode(path, 1, line.rstrip(b"\r\n")).removeprefix("\ufeff")
@@ -297,8 +305,6 @@ def _decode(path: Path, line: int, raw: bytes) -> str:
 
 def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
     """Parse the data lines block by block into validated Chunks (one per Arrow batch)."""
-    # Unknown columns get unique placeholder names, so that duplicates among them are harmless.
-    arrow_names = [n if n in COLUMNS else f"\0extra{i}" for i, n in enumerate(names)]
     rows = 0
     prev_t = -math.inf
     try:
@@ -320,15 +326,30 @@ def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
                         raise SessionError(f"{path}:{rows + 2}: line longer than "
                                            f"{_MAX_LINE_BYTES} bytes")
                     continue
-                table = _parse_block(path, block, arrow_names, names, rows + 2, prev_t)
-                for batch in table.to_batches():
-                    if batch.num_rows:
-                        chunk = _batch_to_chunk(path, batch, rows + 2, prev_t)
-                        rows += len(chunk)
-                        prev_t = float(chunk.t_s[-1])
-                        yield chunk
+                for chunk in parse_lines(path, block, names, rows + 2, prev_t):
+                    rows += len(chunk)
+                    prev_t = float(chunk.t_s[-1])
+                    yield chunk
     except OSError as e:
         raise SessionError(f"{path}: cannot read: {e.strerror}") from None
+
+
+def parse_lines(path: PathLike, block: bytes, names: list[str], first_line: int,
+                prev_t: float) -> Iterator[Chunk]:
+    """Validated Chunks of ``block``, whole data lines (each ending in a line break) of the
+    session ``path`` whose header held ``names``; the first line of the block is file line
+    ``first_line`` and its time must follow ``prev_t``. Raises ``SessionError`` naming the
+    first bad line. Live sources (``stream.source``) parse what arrives with it."""
+    path = Path(path)
+    # Unknown columns get unique placeholder names, so that duplicates among them are harmless.
+    arrow_names = [n if n in COLUMNS else f"\0extra{i}" for i, n in enumerate(names)]
+    table = _parse_block(path, block, arrow_names, names, first_line, prev_t)
+    for batch in table.to_batches():
+        if batch.num_rows:
+            chunk = _batch_to_chunk(path, batch, first_line, prev_t)
+            first_line += len(chunk)
+            prev_t = float(chunk.t_s[-1])
+            yield chunk
 
 
 def _parse_block(path: Path, block: bytes, arrow_names: list[str], names: list[str],
@@ -540,9 +561,7 @@ class SessionWriter:
             raise SessionError(f"{self.path}: cannot write sample {k} (line {k + 2}): {msg}")
         if not len(chunk):
             return
-        columns["segment"] = columns["segment"].astype(np.int64)
-        columns["mode"] = pc.take(_MODE_VALUE_SET, pa.array(columns["mode"]))
-        self._writer.write_batch(pa.record_batch([columns[c] for c in COLUMNS], schema=_SCHEMA))
+        self._writer.write_batch(_record_batch(columns))
         self._rows += len(chunk)
         self._prev_t = float(chunk.t_s[-1])
 
@@ -573,6 +592,23 @@ def write_session(csv_path: PathLike, meta: SessionMeta, chunks: Iterable[Chunk]
     with SessionWriter(csv_path, meta, truth) as writer:
         for chunk in chunks:
             writer.write(chunk)
+
+
+def csv_lines(chunk: Chunk, header: bool = False) -> bytes:
+    """The session CSV lines of ``chunk`` exactly as ``SessionWriter`` writes them (with the
+    header line first when ``header``), for live writers (``sysid simulate --realtime``)."""
+    sink = pa.BufferOutputStream()
+    if len(chunk):
+        columns = _chunk_columns(Path("<chunk>"), chunk, 0)
+        pacsv.write_csv(_record_batch(columns), sink, write_options=_WRITE_OPTIONS)
+    return (_HEADER if header else b"") + sink.getvalue().to_pybytes()
+
+
+def _record_batch(columns: dict[str, np.ndarray]) -> pa.RecordBatch:
+    """The Arrow batch of checked columns, in file order with mode names."""
+    columns = {**columns, "segment": columns["segment"].astype(np.int64),
+               "mode": pc.take(_MODE_VALUE_SET, pa.array(columns["mode"]))}
+    return pa.record_batch([columns[c] for c in COLUMNS], schema=_SCHEMA)
 
 
 def _chunk_columns(path: Path, chunk: Chunk, first: int) -> dict[str, np.ndarray]:
