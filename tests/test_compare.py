@@ -4,8 +4,6 @@ observers, skipped methods."""
 from __future__ import annotations
 
 import csv
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +75,7 @@ def test_skipped_and_refused_methods(monkeypatch):
         available_methods(["norm-exact", "nope"])
 
 
-def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path, monkeypatch):
+def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path):
     calls: list[tuple] = []
 
     class Observer:
@@ -103,10 +101,9 @@ def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path, monkeyp
         def close(self) -> None:
             calls.append(("close",))
 
-    monkeypatch.setitem(sys.modules, "sysid.viz.logger", types.SimpleNamespace(RunLogger=RunLogger))
     rrd = tmp_path / "log.rrd"
-    res = run_compare(session, ["norm-exact", "traditional"], rrd=rrd, out_dir=tmp_path,
-                      echo=False)
+    run_compare(session, ["norm-exact", "traditional"], out_dir=tmp_path, echo=False,
+                observe=lambda meta, truth: RunLogger(rrd, meta, truth))
     assert calls[0] == ("open", str(rrd), True) and calls[-1] == ("close",)
     finishes = [c for c in calls if c[0] == "finish"]
     assert finishes == [("finish", "norm-exact", "norm-exact"),
@@ -114,7 +111,6 @@ def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path, monkeyp
     n_segments = sum(1 for c in calls if c == ("segment", "norm-exact"))
     assert n_segments == 30  # the 30 steps of the paper2018 plan (moves are not segments)
     assert ("chunk", "traditional") in calls
-    assert res.files["rrd"] == rrd
 
 
 def test_cli_compare(session: Path, tmp_path: Path, capsys):

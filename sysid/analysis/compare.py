@@ -4,8 +4,9 @@ Each method streams the session from its file (so memory stays bounded whatever 
 its time is the estimator's own (updates and the final estimate), the file reading is timed
 apart. Where the truth is known (``NAME.truth.json``) every estimate gets its error
 (estimate - truth) and its normalised error (error / the method's own sigma). Outputs: a
-terminal table, a markdown and a CSV table, and a PNG figure of the estimates (or errors) with
-their one-sigma error bars; with ``rrd``, one rerun log with one observer per method.
+terminal table, a markdown and a CSV table, and a PNG figure (error / sigma per method with +-3
+guides, with a truth; else the estimates with one-sigma bars); with an ``ObserverFactory``
+(the CLI passes a rerun logger's), one observer per method.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from __future__ import annotations
 import csv
 import math
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -24,9 +26,13 @@ from sysid.estimators.runner import run_estimator
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
-from sysid.model.chunk import Chunk
+from sysid.model.chunk import Chunk, SessionMeta
+from sysid.stream.segments import SegmentStats
 
 UNITS = dict(PARAMETERS)
+#: The baseline method, whose errors do not set the figure's scale.
+BASELINE = "traditional"
+SIGMA_GUIDE = 3.0
 #: exceptions a method may end in without stopping the comparison (the message is shown)
 METHOD_FAILURES = (ValueError, ArithmeticError, RuntimeError)
 
@@ -218,8 +224,10 @@ class CompareResult:
                 w.writerow({k: (f"{v:.17g}" if isinstance(v, float) else v) for k, v in r.items()})
 
     def plot(self, path: Path) -> None:
-        """One panel per parameter: each method's estimate (error, with a truth) and its
-        one-sigma bar."""
+        """One panel per parameter. With a truth: each method's error / its own sigma, with
+        +-3 guides, on a scale set by the methods other than the baseline (``traditional``,
+        whose errors are many sigma): a point beyond the scale sits on the edge as a triangle
+        with its value written beside it. Without a truth: the estimates with one-sigma bars."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -231,15 +239,33 @@ class CompareResult:
         nrow = math.ceil(len(table) / ncol)
         fig, axes = plt.subplots(nrow, ncol, figsize=(2.4 * ncol, 2.1 * nrow), squeeze=False)
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-        key = "error" if self.truth is not None else "value"
+        truth = self.truth is not None
         for ax, (name, cells) in zip(axes.flat, table.items(), strict=False):
-            for i, m in enumerate(methods):
-                y, s = cells[m][key], cells[m]["sigma"]
-                if math.isfinite(y):
-                    ax.errorbar([i], [y], yerr=[s] if math.isfinite(s) else None, fmt="o",
-                                color=colors[i % len(colors)], capsize=3, ms=4)
-            if self.truth is not None:
+            if truth:
+                z = {m: cells[m]["normalised"] for m in methods}
+                core = [abs(v) for m, v in z.items() if m != BASELINE and math.isfinite(v)]
+                lim = 1.15 * max([SIGMA_GUIDE + 1.0, *core])
+                for g in (-SIGMA_GUIDE, SIGMA_GUIDE):
+                    ax.axhline(g, color="tab:red", lw=0.8, ls="--")
                 ax.axhline(0.0, color="0.6", lw=0.8)
+                for i, m in enumerate(methods):
+                    if not math.isfinite(z[m]):
+                        continue
+                    c = colors[i % len(colors)]
+                    if abs(z[m]) <= lim:
+                        ax.plot([i], [z[m]], "o", color=c, ms=4)
+                    else:
+                        edge = math.copysign(0.93 * lim, z[m])
+                        ax.plot([i], [edge], "^" if z[m] > 0 else "v", color=c, ms=6)
+                        ax.annotate(f"{z[m]:+.0f}", (i, edge), xytext=(4, 0),
+                                    textcoords="offset points", fontsize=6, va="center")
+                ax.set_ylim(-lim, lim)
+            else:
+                for i, m in enumerate(methods):
+                    y, s = cells[m]["value"], cells[m]["sigma"]
+                    if math.isfinite(y):
+                        ax.errorbar([i], [y], yerr=[s] if math.isfinite(s) else None, fmt="o",
+                                    color=colors[i % len(colors)], capsize=3, ms=4)
             ax.set_title(f"{name} [{UNITS[name]}]", fontsize=8)
             ax.set_xticks(range(len(methods)))
             ax.set_xticklabels([])
@@ -251,8 +277,9 @@ class CompareResult:
         handles = [plt.Line2D([], [], marker="o", ls="", color=colors[i % len(colors)])
                    for i in range(len(methods))]
         fig.legend(handles, methods, loc="lower center", ncol=len(methods), fontsize=9)
-        what = "error (estimate - truth)" if self.truth is not None else "estimate"
-        fig.suptitle(f"{self.session.name}: {what} with one-sigma bars", fontsize=10)
+        what = ("error / sigma (each method's own sigma), ±3 guides; a triangle: beyond the "
+                "scale, value beside it" if truth else "estimate with one-sigma bars")
+        fig.suptitle(f"{self.session.name}: {what}", fontsize=10)
         fig.tight_layout(rect=(0, 0.04, 1, 0.97))
         with atomic_open(path, "wb") as f:
             fig.savefig(f, format="png", dpi=90)
@@ -286,22 +313,41 @@ class _TimedChunks:
             yield chunk
 
 
+class RunObserver(Protocol):
+    """Watches one method's run (``runner.run_estimator`` callbacks, then the final estimate)."""
+
+    def on_chunk(self, est: Any, chunk: Chunk) -> None: ...
+    def on_segment(self, est: Any, seg: SegmentStats) -> None: ...
+    def finish(self, est: Any, cal: Calibration) -> None: ...
+
+
+class RunRecorder(Protocol):
+    """What an ``ObserverFactory`` returns: one observer per method, closed at the end (a rerun
+    ``viz.logger.RunLogger`` is one)."""
+
+    def observer(self, name: str) -> RunObserver: ...
+    def close(self) -> None: ...
+
+
+#: Builds the recorder of a comparison from the session's meta and truth (None when unknown),
+#: e.g. ``functools.partial(RunLogger, "log.rrd")``: the caller (CLI, demo) picks it, so this
+#: module never imports the layers above it.
+ObserverFactory = Callable[[SessionMeta, Calibration | None], RunRecorder]
+
+
 def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
-                rrd: str | Path | None = None, out_dir: str | Path | None = None,
-                echo: bool = True) -> CompareResult:
+                out_dir: str | Path | None = None, echo: bool = True,
+                observe: ObserverFactory | None = None) -> CompareResult:
     """Run every method (default: every importable method) on the session ``session_csv``,
     print the table (``echo``), and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
-    ``out_dir`` (default: beside the session) and, with ``rrd``, a rerun log."""
+    ``out_dir`` (default: beside the session); with ``observe``, every method's run is watched
+    by an observer of the recorder it builds (closed at the end, also on failure)."""
     session = Path(session_csv)
     meta = read_meta(session)
     names, skipped = available_methods(methods)
     tp = truth_path(session)
     truth = Calibration.load(tp) if tp.is_file() else None
-    logger = None
-    if rrd is not None:
-        from sysid.viz.logger import RunLogger
-
-        logger = RunLogger(rrd, meta=meta, truth=truth)
+    logger = observe(meta, truth) if observe is not None else None
     runs = []
     try:
         for method in names:
@@ -319,15 +365,14 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     atomic_write_text(result.files["markdown"], result.markdown())
     result.write_csv(result.files["csv"])
     result.plot(result.files["figure"])
-    if rrd is not None:
-        result.files["rrd"] = Path(rrd)
     if echo:
         print(result.format())
         print("wrote " + ", ".join(str(p) for p in result.files.values()))
     return result
 
 
-def _run_one(method: str, session: Path, meta, logger) -> MethodRun:
+def _run_one(method: str, session: Path, meta: SessionMeta,
+             logger: RunRecorder | None) -> MethodRun:
     obs = logger.observer(method) if logger is not None else None
     chunks = _TimedChunks(iter_session(session))
     est = make_estimator(method, meta)

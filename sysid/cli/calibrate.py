@@ -1,8 +1,12 @@
-"""``sysid calibrate``: one method on one session; prints the table and writes the document."""
+"""``sysid calibrate``: one method on one session (a file, a file still being written, standard
+input or a socket); prints the table and writes the document. While the data flow it can write
+the estimate after every segment (``--estimates``), stream to a rerun viewer
+(``--rerun-connect``, ``--rerun-spawn``) and show progress on a terminal."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -11,15 +15,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.estimators import METHODS
 
     p = sub.add_parser("calibrate", help="calibrate a session and write the document")
-    p.add_argument("session", help="NAME.csv (with NAME.json beside it)")
-    p.add_argument("--method", default="norm-exact", choices=list(METHODS))
+    p.add_argument("session", help="NAME.csv (with NAME.json beside it), - (rows on standard "
+                   "input) or tcp://HOST:PORT (rows from a socket); the last two need --sidecar")
+    p.add_argument("--method", default="norm-exact", choices=list(METHODS),
+                   help="estimator (default %(default)s)")
     p.add_argument("--unification", default="auto",
-                   choices=["auto", "table2-linear", "table2-exact", "angle-free"])
+                   choices=["auto", "table2-linear", "table2-exact", "angle-free"],
+                   help="body-frame unification of the batch methods (default %(default)s)")
     p.add_argument("--noise", default="auto", choices=["auto", "data", "stated"],
-                   help="noise model: stated in the sidecar, or estimated from the data")
-    p.add_argument("--out", default=None, help="calibration document (default NAME.<method>.json)")
+                   help="noise model: stated in the sidecar, or estimated from the data "
+                   "(default %(default)s)")
+    p.add_argument("--sidecar", default=None, metavar="FILE.json",
+                   help="the session's sidecar (default: NAME.json beside NAME.csv; required "
+                   "for - and tcp://); NAME.truth.json beside it is read when present")
+    p.add_argument("--follow", action="store_true",
+                   help="read NAME.csv while it is being written; the stream ends when the file "
+                   "has not grown for --idle-s seconds")
+    p.add_argument("--idle-s", type=float, default=10.0,
+                   help="with --follow: seconds without growth that end the stream "
+                   "(default %(default)s)")
+    p.add_argument("--out", default=None, help="calibration document (default "
+                   "NAME.<method>.json beside the session or its sidecar)")
+    p.add_argument("--estimates", default=None, metavar="FILE.jsonl",
+                   help="write the estimate after every completed segment, one JSON line each, "
+                   "flushed at once (- for standard output)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the convergence")
-    p.add_argument("--chunk-rows", type=int, default=65536)
+    p.add_argument("--rerun-connect", default=None, metavar="URL",
+                   help="stream the convergence to a running rerun viewer while the data flow, "
+                   "e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--rerun-spawn", action="store_true",
+                   help="start a rerun viewer and stream the convergence to it")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress line (it is shown only when standard error is a terminal)")
+    p.add_argument("--chunk-rows", type=int, default=65536,
+                   help="rows per chunk when reading a file (default %(default)s)")
     p.set_defaults(entry="sysid.cli.calibrate:run")
 
 
@@ -35,31 +64,44 @@ def run(args: argparse.Namespace) -> int:
     from sysid.estimators import BATCH, make_estimator
     from sysid.estimators.runner import run_estimator
     from sysid.io.calibration import format_table
-    from sysid.io.session import iter_session, read_meta
+    from sysid.io.session import read_meta
+    from sysid.model.errors import SessionError
+    from sysid.stream.source import is_live, open_live, open_stream, peek
 
-    session = Path(args.session)
-    meta = read_meta(session)
+    live = is_live(args.session)
+    if live and args.sidecar is None:
+        raise SessionError(f"{args.session}: a live source carries no sidecar: give it with "
+                           "--sidecar FILE.json")
+    if live and args.follow:
+        raise SessionError(f"--follow reads a file, not {args.session}")
+    # the session's name: the CSV, or for a live source its sidecar (NAME.json -> NAME)
+    name = Path(args.sidecar).with_suffix(".csv") if live else Path(args.session)
+    side = Path(args.sidecar).with_suffix(".csv") if args.sidecar else name
+    if live:  # the writer puts the sidecar down before its first row: read it after that
+        chunks = peek(open_live(args.session))
+        meta = read_meta(side)
+    else:
+        meta, chunks = open_stream(args.session, meta=read_meta(side),
+                                   chunk_rows=args.chunk_rows, follow=args.follow,
+                                   idle_s=args.idle_s)
     opts = {"unification": args.unification, "noise": args.noise}
     est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
                                                 {"noise": args.noise}))
-    truth = _load_truth(session)
-    logger = obs = None
-    if args.rrd:
-        from sysid.viz.logger import RunLogger
-
-        logger = RunLogger(args.rrd, meta=meta, truth=truth)
-        obs = logger.observer(args.method)
+    truth = _load_truth(name)
+    on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
     t0 = time.perf_counter()
-    result = run_estimator(est, iter_session(session, args.chunk_rows),
-                           on_segment=obs.on_segment if obs else None,
-                           on_chunk=obs.on_chunk if obs else None)
+    try:
+        result = run_estimator(est, chunks, on_segment=on_segment, on_chunk=on_chunk)
+    finally:
+        for close in closers:
+            close()
     cal = result.calibration
-    cal.diagnostics["session"] = str(session)
-    out = Path(args.out) if args.out else session.with_suffix(f".{args.method}.json")
+    cal.diagnostics["session"] = str(args.session)
+    out = Path(args.out) if args.out else name.with_suffix(f".{args.method}.json")
     cal.save(out)
-    if logger:
+    if obs is not None:
         obs.finish(est, cal)
-        logger.close()
+        obs.logger.close()
     print(format_table(cal, truth))
     for key in ("accel_fit", "gyro_fit"):
         warn = cal.diagnostics.get(key, {}).get("warning")
@@ -76,3 +118,35 @@ def run(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - t0:.3f} s; wrote {out}"
           + (f" and {args.rrd}" if args.rrd else ""))
     return 0
+
+
+def _watchers(args: argparse.Namespace, meta, truth):
+    """The run's callbacks from the options: (on_segment, on_chunk, closers, rerun observer).
+    With only ``--rrd`` the observer thins its estimates on long streams; with anything live
+    the estimate after every segment is computed once and goes to every sink."""
+    from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, plan_bounds
+
+    sinks, closers = [], []
+    if args.estimates:
+        f = sys.stdout if args.estimates == "-" else open(args.estimates, "w")  # noqa: SIM115
+        if f is not sys.stdout:
+            closers.append(f.close)
+        sinks.append(EstimatesWriter(f))
+    if not args.no_progress and sys.stderr.isatty():
+        steps = len(meta.plan["steps"]) if isinstance(meta.plan, dict) and \
+            isinstance(meta.plan.get("steps"), list) else None
+        progress = Progress(sys.stderr, steps, plan_bounds(meta))
+        sinks.append(progress)
+        closers.append(progress.close)
+    obs = None
+    if args.rrd or args.rerun_connect or args.rerun_spawn:
+        from sysid.viz.logger import RunLogger
+
+        logger = RunLogger(args.rrd, meta=meta, truth=truth, connect=args.rerun_connect,
+                           spawn=args.rerun_spawn)
+        obs = logger.observer(args.method)
+        if sinks or args.rerun_connect or args.rerun_spawn:
+            sinks.append(lambda seg, cal, samples: obs.record(seg, cal))
+    if not sinks:
+        return (obs.on_segment if obs else None), (obs.on_chunk if obs else None), closers, obs
+    return SegmentTap(sinks), (obs.on_chunk if obs else None), closers, obs

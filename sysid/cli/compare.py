@@ -11,7 +11,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="every method on one session, side by side")
     p.add_argument("session")
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS))
-    p.add_argument("--rrd", default=None)
+    p.add_argument("--rrd", default=None, help="write a rerun log of every method's convergence")
     p.add_argument("--out-dir", default=None, help="where the table and figure go "
                    "(default: beside the session)")
     p.set_defaults(entry="sysid.cli.compare:run")
@@ -21,5 +21,17 @@ def run(args: argparse.Namespace) -> int:
     """``sysid compare SESSION [--methods ...] [--rrd LOG] [--out-dir DIR]``."""
     from sysid.analysis.compare import run_compare
 
-    result = run_compare(args.session, args.methods, args.rrd, args.out_dir)
+    result = run_compare(args.session, args.methods, args.out_dir,
+                         observe=rerun_factory(args.rrd) if args.rrd else None)
+    if args.rrd:
+        print(f"wrote {args.rrd}")
     return 0 if any(r.error is None for r in result.runs) else 1
+
+
+def rerun_factory(rrd: str):
+    """The ``ObserverFactory`` of a rerun log at ``rrd`` (one observer per method)."""
+    from functools import partial
+
+    from sysid.viz.logger import RunLogger
+
+    return partial(RunLogger, rrd)

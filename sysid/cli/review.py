@@ -1,4 +1,4 @@
-"""``sysid review``: argparse and printing over the API."""
+"""``sysid review``: argparse and printing over ``sysid.viz.review``."""
 
 from __future__ import annotations
 
@@ -10,9 +10,14 @@ import sys
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("review", help="open a rerun log, or summarise it without a display")
+    p = sub.add_parser("review", help="open a rerun log, summarise it, or draw it as PNGs "
+                       "without a display")
     p.add_argument("rrd")
-    p.add_argument("--summary", action="store_true", help="print the summary, never open a viewer")
+    p.add_argument("--summary", action="store_true",
+                   help="print each estimator's final table and events, never open a viewer")
+    p.add_argument("--png", metavar="DIR", default=None,
+                   help="draw the convergence (one PNG per parameter group, and summary.png) "
+                   "into DIR with matplotlib, never open a viewer")
     p.set_defaults(entry="sysid.cli.review:run")
 
 
@@ -23,13 +28,19 @@ def _has_display() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``sysid review LOG.rrd [--summary]``: open the viewer when there is a display, else say
-    so and print the summary. A missing or unreadable file raises (the CLI exits 2)."""
-    from sysid.viz.logger import format_summary, summarize_rrd
+    """``sysid review LOG.rrd [--summary] [--png DIR]``: open the viewer when there is a
+    display and neither option is given, else say so and print the summary. A missing or
+    unreadable file raises (the CLI exits 2)."""
+    from sysid.viz.review import format_summary, render_pngs, summarize_rrd
 
     summary = summarize_rrd(args.rrd)
+    png = getattr(args, "png", None)
+    if png:
+        files = render_pngs(args.rrd, png)
+        print(f"wrote {len(files)} figures to {png}: " + ", ".join(f.name for f in files))
     if args.summary:
         print(format_summary(summary))
+    if png or args.summary:
         return 0
     if not _has_display():
         print(f"no display (DISPLAY and WAYLAND_DISPLAY are unset): cannot open the viewer; "

@@ -4,6 +4,7 @@ NAME.truth.json)."""
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -27,7 +28,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    metavar=("X", "Y", "Z"), help="IMU offset from the turntable centre in k, m")
     p.add_argument("--repeat", type=int, default=1, help="run the plan N times in a row")
     p.add_argument("--sample-rate-hz", type=float, default=100.0)
-    p.add_argument("--out", default="paper2018.csv", help="output NAME.csv (default %(default)s)")
+    p.add_argument("--out", default="paper2018.csv", help="output NAME.csv (default "
+                   "%(default)s); with --realtime also - (standard output) or tcp://HOST:PORT "
+                   "(listen there, port 0 for a free one, and serve one client)")
+    p.add_argument("--realtime", action="store_true",
+                   help="write the rows at wall-clock pace (times --speed) as they are "
+                   "simulated, for live demos and tests; the sidecar is written first")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="with --realtime: stream seconds per wall-clock second "
+                   "(default %(default)s)")
+    p.add_argument("--sidecar", default=None, metavar="FILE.json",
+                   help="with --realtime: where the sidecar (and FILE.truth.json) go "
+                   "(default: beside --out, or paper2018.json for - and tcp://)")
     p.set_defaults(entry="sysid.cli.simulate:run")
 
 
@@ -48,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
+    if not args.speed > 0:
+        raise ValueError(f"--speed must be > 0, got {args.speed}")
     plan = load_plan(args.plan or "paper2018")
     if args.repeat > 1:
         plan = plan.repeated(args.repeat)
@@ -58,13 +72,61 @@ def run(args: argparse.Namespace) -> int:
                               noise=noise, quantise=not args.no_quantise,
                               lever_arm_k_m=tuple(args.lever_arm_m),
                               sample_rate_hz=args.sample_rate_hz)
-    out = Path(args.out)
     t0 = time.perf_counter()
     e = sim.turntable.errors
     truth = Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0),
                                    seed=args.seed, plan=plan.name)
+    if args.realtime:
+        return _realtime(args, sim, truth)
+    out = Path(args.out)
     write_session(out, sim.meta, sim.chunks(), truth=truth.to_document())
     dt = time.perf_counter() - t0
     print(f"wrote {out} ({_size(out)}), {out.with_suffix('.json')}, {truth_path(out)} "
           f"in {dt:.2f} s")
+    return 0
+
+
+def _realtime(args: argparse.Namespace, sim, truth) -> int:
+    """``--realtime``: the sidecar and truth first, then the rows paced to the wall clock into
+    a file (appended and flushed as they go), standard output or one socket client.
+    Messages go to standard error, so that standard output carries the rows only."""
+    import sys
+
+    from sysid.io.atomic import atomic_write_text
+    from sysid.io.session import meta_to_dict, sidecar_path, truth_path
+    from sysid.model.errors import SessionError
+    from sysid.stream.source import STDIN, is_live, parse_tcp, serve_once, write_realtime
+
+    live = is_live(args.out)
+    side = Path(args.sidecar) if args.sidecar else (
+        Path("paper2018.json") if live else sidecar_path(args.out))
+    truth.save(truth_path(side.with_suffix(".csv")))
+    atomic_write_text(side, json.dumps(meta_to_dict(sim.meta), indent=2) + "\n")
+    t0 = time.perf_counter()
+    if args.out == STDIN:
+        out = sys.stdout.buffer
+
+        def write(data: bytes) -> None:
+            out.write(data)
+            out.flush()
+
+        try:
+            rows = write_realtime(sim.chunks(), write, args.speed)
+        except BrokenPipeError:  # the reader stopped: say so once, not with a traceback
+            sys.stdout = None  # else the interpreter flushes the broken pipe again at exit
+            raise SessionError("standard output: the reader closed the stream") from None
+    elif live:
+        conn, write = serve_once(*parse_tcp(args.out), on_listening=lambda url: print(
+            f"listening on {url}", file=sys.stderr, flush=True))
+        with conn:
+            rows = write_realtime(sim.chunks(), write, args.speed)
+    else:
+        with open(args.out, "wb") as f:
+            def write(data: bytes) -> None:
+                f.write(data)
+                f.flush()
+
+            rows = write_realtime(sim.chunks(), write, args.speed)
+    print(f"streamed {rows} rows to {args.out} in {time.perf_counter() - t0:.1f} s "
+          f"(sidecar {side})", file=sys.stderr)
     return 0

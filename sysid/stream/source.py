@@ -11,6 +11,7 @@ writing side, ``write_realtime``, paces a stream at wall-clock speed for demos a
 
 from __future__ import annotations
 
+import itertools
 import math
 import socket
 import time
@@ -66,7 +67,7 @@ def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, n
         if meta is None:
             raise SessionError(f"{source}: a live source carries no sidecar: give its "
                                "SessionMeta (sysid calibrate: --sidecar FILE.json)")
-        return meta, _open_live(source)
+        return meta, open_live(source)
     if isinstance(source, str | Path):
         from sysid.io.session import iter_session, read_meta
 
@@ -81,7 +82,10 @@ def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, n
     return meta, _as_chunks(source)
 
 
-def _open_live(spec: str) -> Iterator[Chunk]:
+def open_live(spec: str) -> Iterator[Chunk]:
+    """The chunks of the live source ``spec`` (``-`` or ``tcp://HOST:PORT``), without a meta:
+    a caller may read the sidecar once the first rows are in (``peek``), since a writer such
+    as ``sysid simulate --realtime`` writes it before its first row."""
     import sys
 
     if spec == STDIN:
@@ -93,6 +97,13 @@ def _open_live(spec: str) -> Iterator[Chunk]:
         raise SessionError(f"{spec}: cannot connect: {e.strerror or e}") from None
     sock.settimeout(None)  # a rig may pause between plan steps
     return _closing(iter_lines(sock.makefile("rb"), spec), sock.close)
+
+
+def peek(chunks: Iterator[Chunk]) -> Iterator[Chunk]:
+    """Wait for the first chunk of ``chunks`` (which may raise, e.g. on a bad header) and return
+    an iterator over all of them."""
+    first = next(chunks, None)
+    return chunks if first is None else itertools.chain([first], chunks)
 
 
 def _closing(chunks: Iterator[Chunk], close: Callable[[], None]) -> Iterator[Chunk]:
@@ -221,5 +232,5 @@ def _as_chunks(items: Iterable[Chunk | Mapping[str, np.ndarray]]) -> Iterator[Ch
         yield item if isinstance(item, Chunk) else Chunk.from_columns(dict(item))
 
 
-__all__ = ["open_stream", "rechunk", "iter_lines", "write_realtime", "serve_once", "is_live",
-           "parse_tcp"]
+__all__ = ["open_stream", "open_live", "peek", "rechunk", "iter_lines", "write_realtime",
+           "serve_once", "is_live", "parse_tcp"]

@@ -1,33 +1,41 @@
-"""Rerun logs of a calibration run, and ``sysid review``. The one module that imports rerun
-(rerun-sdk 0.41; the API changes between versions, so every call lives here).
+"""Rerun logs of a calibration run. With ``viz.blueprint`` (the default layout) and
+``viz.review`` (reading logs back) the only modules that import rerun (rerun-sdk 0.41; the API
+changes between versions, so every call lives here).
 
 A ``RunLogger`` holds one recording; each estimator gets an ``Observer`` fed by the
-``pipeline.run_estimator`` callbacks. Observers only buffer numpy rows while the stream runs;
+``runner.run_estimator`` callbacks. Observers buffer numpy rows while the stream runs;
 ``RunLogger.close()`` sends everything column-wise (``send_columns``), adds the default
-blueprint and writes the ``.rrd`` atomically, so logging costs little next to estimating.
+blueprint and writes the ``.rrd`` atomically, so logging costs little next to estimating. With
+``connect`` (a viewer's gRPC URL) or ``spawn``, the same entities also stream live: at each
+completed segment the rows new since the last one go out as one batch per entity (never one
+call per sample), and the final entities at ``close()``.
 
 Entity tree (``{name}`` is the observer's name, ``{group}/{param}`` a flat calibration name
 such as ``accel/dKx``, ``gyro/bz``, ``body/theta4_x``; values in document units)::
 
     /estimators/{name}/{group}/{param}              [estimate, -3 sigma, +3 sigma(, truth)]
+    /estimators/{name}/error/{group}/{param}        [error, error -3 sigma, error +3 sigma]
+                                                    (error = estimate - truth, with a truth)
     /estimators/{name}/error_sigma/{group}/{param}  (estimate - truth) / sigma (with a truth)
     /estimators/{name}/residuals/{accel,gyro}       segment norm residual / its sigma under
                                                     the final calibration (eqs 3, 4)
     /estimators/{name}/innovations/{accel,gyro}     [value(, gate)] as the estimator reports
     /estimators/{name}/events                       gated / down-weighted segments, warnings
     /estimators/{name}/final, .../diagnostics       final table and diagnostics (text, static)
-    /stream/angles_deg                              commanded [outer, middle, inner] angles
+    /summary                                        every estimator's final values (markdown)
+    /stream/angles_deg                              commanded [outer, middle, inner] angles,
+                                                    wrapped to [-180, 180)
     /stream/segments, /stream/rejected_samples      one row per completed segment
-    /stream/three_sigma                             the +-3 reference of the residual plots
+    /stream/three_sigma, /stream/zero               guides: [-3, +3] and 0, per segment end
     /rig/outer/middle/inner                         gimbals: Rz(gamma), Rx(alpha), Ry(beta)
     /sphere/icosahedron, /sphere/plan/{up,axis}     Table 1 vertices, the plan's directions (k)
     /sphere/{name}/{specific_force,rate}            measured directions in b, by segment
 
 Timelines: ``t`` (duration, the stream time in s; for estimates the segment end time) and
-``segment`` (the plan-step id). An estimate is logged at each segment end from
-``est.estimate(body=False)`` (on long streams at every 5% of the segments seen: see
-``RunLogger``'s ``spacing``); the final row is the ``Calibration`` passed to ``finish``.
-NaN values (not observable yet) are not logged.
+``segment`` (the plan-step id). An estimate, body frame included, is logged at each segment
+end (on long streams at every 5% of the segments seen: see ``RunLogger``'s ``spacing``); the
+final row is the ``Calibration`` passed to ``finish``. NaN values (not observable yet) are not
+logged.
 
 Estimator diagnostics the logger reads (all optional; what is absent is not logged): lists of
 per-segment records ``{"segment": int, "sensor": "accel" | "gyro", a value (``value``,
@@ -46,20 +54,17 @@ import json
 import math
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
-from itertools import groupby
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-from rerun.chunk import RrdReader
 
 from sysid.estimators.batch import noise_for
 from sysid.io.atomic import atomic_open
-from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration, format_table
+from sysid.io.calibration import PARAMETER_NAMES, Calibration, format_table
 from sysid.model.chunk import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -68,47 +73,31 @@ from sysid.model.observation import residual, residual_variance
 from sysid.model.plans import Plan, icosahedron_vertices
 from sysid.model.turntable import ideal_outer_axis_k, ideal_up_k
 from sysid.stream.segments import SegmentArrays, SegmentStats
+from sysid.viz.blueprint import (
+    ANGLES_PATH,
+    BASELINE,
+    GUIDES_PATH,
+    SUMMARY_PATH,
+    UNITS,
+    ZERO_PATH,
+    default_blueprint,
+    error_path,
+    param_path,
+    zscore_path,
+)
+from sysid.viz.live import current_estimate
 
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
 SIGMA_BAND = 3.0
-GROUPS = ("accel", "gyro", "body")
-_UNITS = dict(PARAMETERS)
 _FLAG_WORDS = ("gated", "downweight", "reject", "outlier")
 _VALUE_KEYS = ("value", "normalised", "residual_sigma", "nis")
 _GATE_KEYS = ("gate", "threshold_nis", "huber_k")
+# matplotlib's tab10 less grey; the baseline gets the grey
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-            (140, 86, 75), (227, 119, 194), (127, 127, 127))
-_TRUTH_COLOUR = (230, 230, 230)
-
-
-def param_path(name: str, flat: str) -> str:
-    """Entity of an estimator's parameter series, e.g. ``/estimators/ekf/accel/dKx``."""
-    group, param = flat.split(".", 1)
-    return f"/estimators/{name}/{group}/{param}"
-
-
-def _error_path(name: str, flat: str) -> str:
-    group, param = flat.split(".", 1)
-    return f"/estimators/{name}/error_sigma/{group}/{param}"
-
-
-def _kind(flat: str) -> str:
-    """Parameter kind for grouping views: scale factor, misalignment, bias, or a body part."""
-    group, p = flat.split(".", 1)
-    if group == "body":
-        return "gyro matrix M_g" if p.startswith("m") else p.split("_")[0]
-    return "scale factor" if p.startswith("dK") else "bias" if p.startswith("b") else \
-        "misalignment"
-
-
-def _kind_rows(group: str) -> list[tuple[str, list[str]]]:
-    """(kind, names) rows of a group in display order, at most three names a row."""
-    names = [n for n in PARAMETER_NAMES if n.startswith(group + ".")]
-    rows = []
-    for kind, it in groupby(names, _kind):
-        members = list(it)
-        rows += [(kind, members[i:i + 3]) for i in range(0, len(members), 3)]
-    return rows
+            (140, 86, 75), (227, 119, 194), (188, 189, 34))
+_BASELINE_COLOUR = (160, 160, 160)
+_TRUTH_COLOUR = (250, 250, 250)
+_GUIDE_COLOUR = (200, 60, 60)
 
 
 def _time_indexes(t_s: Array, segment: np.ndarray | None = None) -> list[rr.TimeColumn]:
@@ -153,6 +142,11 @@ def _quaternions(axis: int, angle_rad: Array) -> Array:
     return q
 
 
+def wrap_deg(a: Array) -> Array:
+    """Angles in deg wrapped to [-180, 180)."""
+    return (np.asarray(a, float) + 180.0) % 360.0 - 180.0
+
+
 class _RigTrack:
     """The commanded gimbal angles, sampled at ``rate_hz`` from the chunks, plus the last
     sample of the stream so the track ends where the stream ends."""
@@ -174,22 +168,23 @@ class _RigTrack:
         self._parts.append(rows[np.diff(bins, prepend=prev) != 0])
         self._last_bin, self._tail = int(bins[-1]), rows[-1]
 
-    def array(self) -> Array:
-        """Rows [t_s, outer_deg, middle_deg, inner_deg], shape (n, 4)."""
+    def array(self, tail: bool = True) -> Array:
+        """Rows [t_s, outer_deg, middle_deg, inner_deg], shape (n, 4); with ``tail`` the last
+        sample seen ends them (a live stream sends the sampled rows only until the end)."""
         if self._tail is None:
             return np.zeros((0, 4))
         rows = np.vstack(self._parts)
-        return rows if rows[-1, 0] == self._tail[0] else np.vstack([rows, self._tail])
+        return rows if not tail or rows[-1, 0] == self._tail[0] else np.vstack([rows, self._tail])
 
 
 @dataclass
 class _Track:
     """An estimator's buffered estimates: one row per segment end (document units)."""
 
-    t_s: list[float]
-    segment: list[int]
-    values: list[Array]
-    sigmas: list[Array]
+    t_s: list[float] = field(default_factory=list)
+    segment: list[int] = field(default_factory=list)
+    values: list[Array] = field(default_factory=list)
+    sigmas: list[Array] = field(default_factory=list)
 
     def put(self, t_s: float, segment: int, cal: Calibration, replace: bool) -> None:
         v, s = cal.values(), cal.sigmas()
@@ -203,13 +198,35 @@ class _Track:
         self.sigmas.append(row[1])
 
 
+class _Sink:
+    """One destination recording (the file's, or the live viewer's) and what it has been sent:
+    rows per buffer (``sent``) and the entities whose style went out (``styled``)."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        self.sent: dict[str, int] = {}
+        self.styled: set[str] = set()
+
+    def style(self, path: str, *styles: Any) -> None:
+        if path not in self.styled:
+            self.styled.add(path)
+            for s in styles:
+                self.rec.log(path, s, static=True)
+
+    def new(self, key: str, total: int) -> slice:
+        """The rows of buffer ``key`` (``total`` long now) not sent yet; marks them sent."""
+        start = self.sent.get(key, 0)
+        self.sent[key] = max(start, total)
+        return slice(start, total)
+
+
 class Observer:
-    """Watches one estimator through the ``run_estimator`` callbacks. It only buffers rows;
-    the owning ``RunLogger`` sends them at ``close()``."""
+    """Watches one estimator through the ``run_estimator`` callbacks. It buffers rows; the
+    owning ``RunLogger`` sends them (live at each segment, to the file at ``close()``)."""
 
     def __init__(self, logger: RunLogger, name: str, colour: tuple[int, int, int]) -> None:
         self.name, self.colour, self._logger = name, colour, logger
-        self._track = _Track([], [], [], [])
+        self._track = _Track()
         self.segments: list[SegmentStats] = []
         self.final: Calibration | None = None
         self._residuals: dict[str, tuple[Array, Array, Array]] = {}
@@ -217,6 +234,11 @@ class Observer:
         self._innovations: dict[str, list[dict[str, float]]] = {}
         self._events: list[tuple[float, int, str, str]] = []
         self._estimated_at = 0  # segments seen at the last intermediate estimate
+
+    @property
+    def logger(self) -> RunLogger:
+        """The logger this observer belongs to."""
+        return self._logger
 
     def on_chunk(self, est: Any, chunk: Chunk) -> None:
         """Called after ``est.update(chunk)``: samples the gimbal angles for the rig view."""
@@ -226,21 +248,25 @@ class Observer:
         if rig.owner is self:
             rig.add(chunk)
 
+    def due(self, segments_seen: int) -> bool:
+        """Whether the estimate after ``segments_seen`` segments is logged: every segment up to
+        ``1 / spacing`` segments, then every ``spacing * n``-th, so that re-solving
+        estimators (batch) cost O(n) rather than O(n^2) over a long stream."""
+        return segments_seen - self._estimated_at >= max(1, int(segments_seen *
+                                                                self._logger.spacing))
+
     def on_segment(self, est: Any, seg: SegmentStats) -> None:
-        """Called for each completed segment: records the estimate so far (without the
-        body-frame unification, which is done once at the end). Past ``1 / spacing`` segments
-        only every ``spacing * n``-th segment is estimated, so that re-solving estimators
-        (batch) cost O(n) rather than O(n^2) over a long stream."""
+        """Called for each completed segment: records the estimate so far when ``due``."""
+        self.record(seg, current_estimate(est) if self.due(len(self.segments) + 1) else None)
+
+    def record(self, seg: SegmentStats, cal: Calibration | None) -> None:
+        """A completed segment and the estimate after it (None: not logged); a live logger
+        sends what is new at once. For callers that compute the estimate themselves."""
         self.segments.append(seg)
-        n = len(self.segments)
-        if n - self._estimated_at < max(1, int(n * self._logger.spacing)):
-            return
-        self._estimated_at = n
-        try:
-            cal = est.estimate(body=False)
-        except CalibrationError:  # an estimator refusing to answer yet: nothing to plot
-            return
-        self._track.put(seg.t_end_s, seg.segment, cal, replace=False)
+        if cal is not None:
+            self._estimated_at = len(self.segments)
+            self._track.put(seg.t_end_s, seg.segment, cal, replace=False)
+        self._logger.segment_done()
 
     def finish(self, est: Any, cal: Calibration) -> None:
         """The final estimate: replaces the last segment's row (same time), and gives the
@@ -315,18 +341,25 @@ class Observer:
         for key, text in _warnings(diag):
             self._events.append((last.t_end_s, last.segment, "WARN", f"{key}: {text}"))
 
+
     # -- sending -----------------------------------------------------------------------------
-    def send(self, rec: rr.RecordingStream, truth: dict[str, float] | None) -> None:
+    def send_track(self, sink: _Sink, truth: dict[str, float] | None) -> None:
+        """The estimate rows ``sink`` has not had yet."""
         tr = self._track
-        if tr.t_s:
-            self._send_track(rec, np.array(tr.t_s), np.array(tr.segment, np.int64),
-                             np.array(tr.values), np.array(tr.sigmas), truth)
-        base = f"/estimators/{self.name}"
+        new = sink.new(f"track/{self.name}", len(tr.t_s))
+        if new.start < new.stop:
+            self._send_track(sink, np.array(tr.t_s[new]), np.array(tr.segment[new], np.int64),
+                             np.array(tr.values[new]), np.array(tr.sigmas[new]), truth)
+
+    def send_final(self, sink: _Sink) -> None:
+        """What the end of the run gives: residuals, innovations, events, directions, the final
+        table and the diagnostics."""
+        rec, base = sink.rec, f"/estimators/{self.name}"
         for sensor, (t, seg, r) in self._residuals.items():
             path = f"{base}/residuals/{sensor}"
             _send_scalars(rec, path, t, seg, r)
-            rec.log(path, rr.SeriesPoints(colors=[self.colour], names=[self.name],
-                                          marker_sizes=[3.0]), static=True)
+            sink.style(path, rr.SeriesPoints(colors=[self.colour], names=[self.name],
+                                             marker_sizes=[3.0]))
         for sensor, rows in self._innovations.items():
             rows = sorted(rows, key=lambda r: r["t"])
             path = f"{base}/innovations/{sensor}"
@@ -336,19 +369,20 @@ class Observer:
             _send_scalars(rec, path, np.array([r["t"] for r in rows]),
                           np.array([r["segment"] for r in rows], np.int64), np.column_stack(cols))
             names = [f"{self.name} {rows[0]['quantity']}", f"{self.name} gate"][:len(cols)]
-            rec.log(path, rr.SeriesPoints(colors=[self.colour, (200, 60, 60)][:len(cols)],
-                                          names=names, marker_sizes=[3.0] * len(cols)),
-                    static=True)
+            sink.style(path, rr.SeriesPoints(colors=[self.colour, _GUIDE_COLOUR][:len(cols)],
+                                             names=names, marker_sizes=[3.0] * len(cols)))
         if self._events:
             ev = sorted(self._events)
             rec.send_columns(f"{base}/events", indexes=_time_indexes(
                 np.array([e[0] for e in ev]), np.array([e[1] for e in ev], np.int64)),
-                columns=rr.TextLog.columns(text=[e[3] for e in ev], level=[e[2] for e in ev]))
+                columns=rr.TextLog.columns(text=[f"{self.name}: {e[3]}" for e in ev],
+                                           level=[e[2] for e in ev]))
         n_seg = max((s.segment for s in self.segments), default=0) + 1
         for what, (ids, d) in self._directions.items():
             rec.log(f"/sphere/{self.name}/{what}",
                     rr.Points3D(d, colors=_segment_colours(ids, n_seg), radii=0.02,
-                                labels=[str(i) for i in ids], show_labels=False), static=True)
+                                labels=[f"{what.replace('_', ' ')} {i}" for i in ids],
+                                show_labels=False), static=True)
         if self.final is not None:
             rec.log(f"{base}/final",
                     rr.TextDocument(format_table(self.final, self._logger.truth)), static=True)
@@ -357,17 +391,19 @@ class Observer:
                 "```json\n" + json.dumps(diag, indent=2) + "\n```",
                 media_type=rr.MediaType.MARKDOWN), static=True)
 
-    def _send_track(self, rec: rr.RecordingStream, t: Array, seg: np.ndarray, V: Array,
-                    S: Array, truth: dict[str, float] | None) -> None:
+    def _send_track(self, sink: _Sink, t: Array, seg: np.ndarray, V: Array, S: Array,
+                    truth: dict[str, float] | None) -> None:
+        rec = sink.rec
         lo, hi = V - SIGMA_BAND * S, V + SIGMA_BAND * S
-        band = (*self.colour, 110)
+        band = (*self.colour, 200)
         names = [self.name, f"{self.name} -3 sigma", f"{self.name} +3 sigma", "truth"]
         colours = [self.colour, band, band, _TRUTH_COLOUR]
-        # one style per series count, built once: converting styles costs more than the data
+        # styles built once per series count: converting styles costs more than the data
         styles = {k: (rr.SeriesLines(colors=colours[:k], names=names[:k],
-                                     widths=[2.0, 1.0, 1.0, 1.0][:k]),
+                                     widths=[2.0, 1.5, 1.5, 1.5][:k]),
                       rr.SeriesPoints(colors=colours[:k], names=names[:k],
                                       marker_sizes=[2.5, 1.0, 1.0, 1.0][:k])) for k in (3, 4)}
+        err_style = styles[3]
         for j, flat in enumerate(PARAMETER_NAMES):
             ok = np.isfinite(V[:, j])
             if not ok.any():
@@ -377,16 +413,20 @@ class Observer:
                                                        if math.isfinite(tv) else [])
             path = param_path(self.name, flat)
             _send_scalars(rec, path, t[ok], seg[ok], np.column_stack(cols))
-            for style in styles[len(cols)]:
-                rec.log(path, style, static=True)
-            if math.isfinite(tv):
-                good = ok & (S[:, j] > 0)
-                if good.any():
-                    epath = _error_path(self.name, flat)
-                    _send_scalars(rec, epath, t[good], seg[good], (V[good, j] - tv) / S[good, j])
-                    rec.log(epath, rr.SeriesLines(colors=[self.colour], names=[
-                        f"{self.name} {flat}"]), static=True)
-
+            sink.style(path, *styles[len(cols)])
+            if not math.isfinite(tv):
+                continue
+            epath = error_path(self.name, flat)
+            _send_scalars(rec, epath, t[ok], seg[ok], np.column_stack(cols[:3]) - tv)
+            sink.style(epath, *err_style)
+            good = ok & (S[:, j] > 0)
+            if good.any():
+                zpath = zscore_path(self.name, flat)
+                _send_scalars(rec, zpath, t[good], seg[good], (V[good, j] - tv) / S[good, j])
+                sink.style(zpath, rr.SeriesLines(colors=[self.colour], widths=[1.5],
+                                                 names=[f"{self.name} {flat}"]),
+                           rr.SeriesPoints(colors=[self.colour], marker_sizes=[2.5],
+                                           names=[f"{self.name} {flat}"]))
 
 def _number(x: Any) -> float | None:
     return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else None
@@ -451,6 +491,8 @@ def _warnings(diag: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, st
     return out
 
 
+
+
 def _write_rrd(path: Path, app_id: str, name: str, blueprint: rrb.Blueprint,
                send: Callable[[rr.RecordingStream], None]) -> None:
     """A recording made by ``send(rec)``, with its default blueprint, written atomically."""
@@ -468,22 +510,59 @@ def _write_rrd(path: Path, app_id: str, name: str, blueprint: rrb.Blueprint,
         f.write(data)
 
 
+def _cell(x: float, fmt: str) -> str:
+    return format(x, fmt) if math.isfinite(x) else "–"
+
+
+def summary_markdown(finals: dict[str, Calibration], truth: Calibration | None) -> str:
+    """Every parameter (rows) of every estimator (columns) as markdown tables: with a truth,
+    error / sigma marked within (✓) or outside (✗) +-3 sigma; then the final value ± sigma."""
+    names = list(finals)
+    vals = {n: c.values() for n, c in finals.items()}
+    sig = {n: c.sigmas() for n, c in finals.items()}
+    tv = truth.values() if truth is not None else None
+    out = []
+    head = "| parameter | unit |" + ("" if tv is None else " truth |")
+    rule = "|:--|:--|" + ("" if tv is None else "--:|")
+    if tv is not None:
+        out += ["### error / σ of the final estimates (✓ within ±3σ, ✗ outside)", "",
+                head + "".join(f" {n} |" for n in names), rule + "--:|" * len(names)]
+        for p in PARAMETER_NAMES:
+            cells = []
+            for n in names:
+                z = (vals[n][p] - tv[p]) / sig[n][p] if sig[n][p] > 0 else math.nan
+                cells.append("–" if not math.isfinite(z) else
+                             f"{z:+.2f} {'✓' if abs(z) <= SIGMA_BAND else '✗'}")
+            out.append(f"| {p} | {UNITS[p]} | {_cell(tv[p], '.6g')} |"
+                       + "".join(f" {c} |" for c in cells))
+        out.append("")
+    out += ["### final value ± σ", "", "| parameter | unit |" + "".join(f" {n} |" for n in names),
+            "|:--|:--|" + "--:|" * len(names)]
+    for p in PARAMETER_NAMES:
+        out.append(f"| {p} | {UNITS[p]} |" + "".join(
+            f" {_cell(vals[n][p], '.6g')} ± {_cell(sig[n][p], '.2g')} |" for n in names))
+    return "\n".join(out) + "\n"
+
+
 class RunLogger:
     """One rerun recording of a calibration run: estimators side by side, the rig, the plan.
 
-    path: the ``.rrd`` to write at ``close()``; meta: the session's sidecar; truth: the true
-    calibration when known (simulations); plan: the session's plan (default: ``meta.plan``
-    when it holds a plan table); spacing: relative spacing of the intermediate estimates
-    (0.05: every segment up to 20 segments, then every 5% of the segments seen; 0: every
-    segment).
+    path: the ``.rrd`` to write at ``close()`` (None: none); meta: the session's sidecar;
+    truth: the true calibration when known (simulations); plan: the session's plan (default:
+    ``meta.plan`` when it holds a plan table); spacing: relative spacing of the intermediate
+    estimates (0.05: every segment up to 20 segments, then every 5% of the segments seen; 0:
+    every segment). connect: a viewer's gRPC URL (``rerun+http://127.0.0.1:9876/proxy``) to
+    stream to while the data flow; spawn: start a viewer and stream to it.
     """
 
-    def __init__(self, path: str | os.PathLike[str], meta: SessionMeta,
+    def __init__(self, path: str | os.PathLike[str] | None, meta: SessionMeta,
                  truth: Calibration | None = None, app_id: str = "sysid",
-                 plan: Plan | None = None, spacing: float = 0.05) -> None:
+                 plan: Plan | None = None, spacing: float = 0.05, connect: str | None = None,
+                 spawn: bool = False) -> None:
         if not 0.0 <= spacing < 1.0:
             raise ValueError(f"spacing must be in [0, 1), got {spacing}")
-        self.path, self.meta, self.truth, self.app_id = Path(path), meta, truth, app_id
+        self.path = Path(path) if path is not None else None
+        self.meta, self.truth, self.app_id = meta, truth, app_id
         self.spacing = spacing
         if plan is None and isinstance(meta.plan, dict) and meta.plan.get("steps"):
             plan = Plan.from_dict(meta.plan, "<session sidecar>")
@@ -491,6 +570,19 @@ class RunLogger:
         self.rig = _RigTrack(RIG_RATE_HZ)
         self.observers: dict[str, Observer] = {}
         self._closed = False
+        self._live: _Sink | None = None
+        if connect is not None or spawn:
+            rec = rr.RecordingStream(app_id)
+            if connect is not None:
+                rec.connect_grpc(connect)
+            else:
+                rec.spawn(connect=True)
+            rec.send_recording_name(self._name())
+            self._live = _Sink(rec)
+            self._send_static(self._live)
+
+    def _name(self) -> str:
+        return self.meta.description or (self.path.stem if self.path else "live session")
 
     def observer(self, name: str) -> Observer:
         """A new observer for the estimator ``name`` (unique; it names entity paths)."""
@@ -499,26 +591,64 @@ class RunLogger:
                              f"blanks, got {name!r}")
         if name in self.observers:
             raise ValueError(f"observer {name!r} already exists")
-        obs = Observer(self, name, _PALETTE[len(self.observers) % len(_PALETTE)])
+        colour = _BASELINE_COLOUR if name == BASELINE else \
+            _PALETTE[sum(n != BASELINE for n in self.observers) % len(_PALETTE)]
+        obs = Observer(self, name, colour)
         self.observers[name] = obs
+        if self._live is not None:
+            self._live.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
         return obs
 
+    def segment_done(self) -> None:
+        """An observer recorded a segment: a live logger sends the rows new since the last one
+        (one batch per entity)."""
+        if self._live is not None:
+            self._send_new(self._live, final=False)
+
     def close(self) -> None:
-        """Send the buffered rows and the default blueprint, then write the ``.rrd``
-        atomically (the file appears complete, or not at all). A second call does nothing."""
+        """Send the rest live, then write the buffered rows and the default blueprint to the
+        ``.rrd`` atomically (the file appears complete, or not at all). A second call does
+        nothing."""
         if self._closed:
             return
-        _write_rrd(self.path, self.app_id, self.meta.description or self.path.stem,
-                   self.blueprint(), self._send)
+        if self._live is not None:
+            live, self._live = self._live, None
+            try:
+                self._send_new(live, final=True)
+                self._send_finals(live)
+                live.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
+                live.rec.flush()
+            finally:
+                live.rec.disconnect()
+        if self.path is not None:
+            _write_rrd(self.path, self.app_id, self._name(), self.blueprint(), self._send)
         self._closed = True
 
+    def blueprint(self) -> rrb.Blueprint:
+        """The default layout (``viz.blueprint``) for the observers so far."""
+        return default_blueprint(list(self.observers), self.truth is not None)
+
     def _send(self, rec: rr.RecordingStream) -> None:
-        self._send_stream(rec)
-        self._send_rig(rec)
-        self._send_sphere(rec)
+        sink = _Sink(rec)
+        self._send_static(sink)
+        self._send_new(sink, final=True)
+        self._send_finals(sink)
+
+    def _send_new(self, sink: _Sink, final: bool) -> None:
+        self._send_stream(sink)
+        self._send_rig(sink, final)
         truth = self.truth.values() if self.truth is not None else None
         for obs in self.observers.values():
-            obs.send(rec, truth)
+            obs.send_track(sink, truth)
+
+    def _send_finals(self, sink: _Sink) -> None:
+        for obs in self.observers.values():
+            obs.send_final(sink)
+        finals = {n: o.final for n, o in self.observers.items() if o.final is not None}
+        if finals:
+            sink.rec.log(SUMMARY_PATH, rr.TextDocument(summary_markdown(finals, self.truth),
+                                                       media_type=rr.MediaType.MARKDOWN),
+                         static=True)
 
     # -- shared entities -------------------------------------------------------------------
     def _segments(self) -> list[SegmentStats]:
@@ -527,10 +657,12 @@ class RunLogger:
             return owner.segments
         return next((o.segments for o in self.observers.values() if o.segments), [])
 
-    def _send_stream(self, rec: rr.RecordingStream) -> None:
-        segs = self._segments()
+    def _send_stream(self, sink: _Sink) -> None:
+        all_segs = self._segments()
+        segs = all_segs[sink.new("segments", len(all_segs))]
         if not segs:
             return
+        rec = sink.rec
         t = np.array([s.t_end_s for s in segs])
         ids = np.array([s.segment for s in segs], np.int64)
         text = [f"segment {s.segment}: {MODE_NAMES[s.mode]}, outer {s.outer_deg:.4g}, middle "
@@ -543,45 +675,62 @@ class RunLogger:
                          columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)))
         _send_scalars(rec, "/stream/rejected_samples", t, ids,
                       np.array([s.rejected_samples for s in segs], float))
-        _send_scalars(rec, "/stream/three_sigma", t[[0, -1]], ids[[0, -1]],
-                      np.array([[-SIGMA_BAND, SIGMA_BAND]] * 2))
-        rec.log("/stream/three_sigma", rr.SeriesLines(colors=[(200, 60, 60)] * 2,
-                                                      names=["-3", "+3"], widths=[1.0, 1.0]),
-                static=True)
+        _send_scalars(rec, GUIDES_PATH, t, ids, np.tile([-SIGMA_BAND, SIGMA_BAND], (len(t), 1)))
+        _send_scalars(rec, ZERO_PATH, t, ids, np.zeros(len(t)))
 
-    def _send_rig(self, rec: rr.RecordingStream) -> None:
+    def _send_static(self, sink: _Sink) -> None:
+        """Styles, the rig's geometry and the sphere of directions (static entities)."""
+        rec = sink.rec
+        sink.style(GUIDES_PATH, rr.SeriesLines(colors=[_GUIDE_COLOUR] * 2, names=["-3", "+3"],
+                                               widths=[1.5, 1.5]))
+        sink.style(ZERO_PATH, rr.SeriesLines(colors=[_TRUTH_COLOUR], names=["truth (0)"],
+                                             widths=[1.5]))
+        sink.style(ANGLES_PATH, rr.SeriesLines(names=["outer gamma", "middle alpha",
+                                                      "inner beta"], widths=[1.5] * 3))
+        self._send_rig_geometry(rec)
+        self._send_sphere(rec)
+
+    def _send_rig_geometry(self, rec: rr.RecordingStream) -> None:
         """Gimbals as nested transforms (docs/method.md chain, ideal turntable): /rig/outer turns
         by Rz(gamma), /rig/outer/middle by Rx(alpha), /rig/outer/middle/inner by Ry(beta);
-        the inner frame is k."""
+        the inner frame is k. Rings and axes are labelled."""
         rec.log("/rig/n", rr.Arrows3D(vectors=np.eye(3) * 1.3, colors=[(200, 80, 80),
-                (80, 200, 80), (80, 80, 200)], labels=["E", "N", "U"]), static=True)
-        for path, axis, radius, colour in (("/rig/outer", 2, 1.0, (90, 140, 220)),
-                                           ("/rig/outer/middle", 0, 0.85, (220, 170, 60)),
-                                           ("/rig/outer/middle/inner", 1, 0.7, (90, 200, 120))):
+                (80, 200, 80), (80, 80, 200)], labels=["E (n)", "N (n)", "U (n)"],
+                show_labels=True), static=True)
+        for path, axis, radius, colour, label in (
+                ("/rig/outer", 2, 1.0, (90, 140, 220), "outer ring, gamma about z"),
+                ("/rig/outer/middle", 0, 0.85, (220, 170, 60), "middle ring, alpha about x"),
+                ("/rig/outer/middle/inner", 1, 0.7, (90, 200, 120), "inner ring, beta about y")):
             rec.log(f"{path}/ring", rr.LineStrips3D([_circle(axis, radius)], colors=[colour],
-                                                   radii=0.01), static=True)
+                                                   radii=0.01, labels=[label], show_labels=True),
+                    static=True)
         k = "/rig/outer/middle/inner"
-        rec.log(f"{k}/imu", rr.Boxes3D(half_sizes=[0.25, 0.2, 0.15], colors=[(180, 180, 180)]),
-                static=True)
+        rec.log(f"{k}/imu", rr.Boxes3D(half_sizes=[0.25, 0.2, 0.15], colors=[(180, 180, 180)],
+                                       labels=["IMU"], show_labels=True), static=True)
         rec.log(f"{k}/axes", rr.Arrows3D(vectors=np.eye(3) * 0.5, labels=["x_k", "y_k", "z_k"],
-                colors=[(255, 90, 90), (90, 255, 90), (90, 90, 255)]), static=True)
-        rows = self.rig.array()
+                colors=[(255, 90, 90), (90, 255, 90), (90, 90, 255)], show_labels=True),
+                static=True)
+
+    def _send_rig(self, sink: _Sink, final: bool) -> None:
+        all_rows = self.rig.array(tail=final)
+        rows = all_rows[sink.new("rig", len(all_rows))]
         if not len(rows):
             return
         t, ang = rows[:, 0], np.deg2rad(rows[:, 1:])
-        for path, axis, col in (("/rig/outer", 2, 0), ("/rig/outer/middle", 0, 1), (k, 1, 2)):
-            rec.send_columns(path, indexes=_time_indexes(t),
-                             columns=rr.Transform3D.columns(quaternion=_quaternions(axis,
-                                                                                    ang[:, col])))
-        _send_scalars(rec, "/stream/angles_deg", t, None, rows[:, 1:])
-        rec.log("/stream/angles_deg", rr.SeriesLines(names=["outer gamma", "middle alpha",
-                                                            "inner beta"]), static=True)
+        for path, axis, col in (("/rig/outer", 2, 0), ("/rig/outer/middle", 0, 1),
+                                ("/rig/outer/middle/inner", 1, 2)):
+            sink.rec.send_columns(path, indexes=_time_indexes(t), columns=rr.Transform3D.columns(
+                quaternion=_quaternions(axis, ang[:, col])))
+        _send_scalars(sink.rec, ANGLES_PATH, t, None, wrap_deg(rows[:, 1:]))
 
     def _send_sphere(self, rec: rr.RecordingStream) -> None:
         """The unit sphere of directions: three great circles, the Table 1 icosahedron
         vertices and the plan's commanded up and outer-axis directions (ideal, in k)."""
         rec.log("/sphere/grid", rr.LineStrips3D([_circle(a, 1.0) for a in range(3)],
                                                 colors=[(90, 90, 90)], radii=0.003), static=True)
+        rec.log("/sphere/axes", rr.Arrows3D(vectors=np.eye(3) * 1.15, labels=["x_b", "y_b", "z_b"],
+                colors=[(255, 90, 90), (90, 255, 90), (90, 90, 255)], show_labels=True),
+                static=True)
         rec.log("/sphere/icosahedron", rr.Points3D(icosahedron_vertices(), radii=0.035,
                                                    colors=[(240, 240, 240)]), static=True)
         if self.plan is None:
@@ -590,54 +739,17 @@ class RunLogger:
         if st:
             up = ideal_up_k(*np.deg2rad([[s.alpha_deg for s in st], [s.beta_deg for s in st],
                                          [s.gamma_deg for s in st]]))
-            rec.log("/sphere/plan/up", rr.Points3D(up, radii=0.05, colors=[(255, 255, 255, 60)]),
+            rec.log("/sphere/plan/up", rr.Points3D(up, radii=0.05, colors=[(255, 255, 255, 60)],
+                                                   labels=[f"up {i}" for i in range(len(up))]),
                     static=True)
         if rt:
             ax = ideal_outer_axis_k(*np.deg2rad([[s.alpha_deg for s in rt],
                                                  [s.beta_deg for s in rt]]))
             ax = ax * np.sign([s.rate_dps for s in rt])[:, None]
             rec.log("/sphere/plan/axis", rr.Points3D(ax, radii=0.05,
-                                                     colors=[(255, 200, 120, 60)]), static=True)
-
-    # -- blueprint ---------------------------------------------------------------------------
-    def blueprint(self) -> rrb.Blueprint:
-        """Tabs of time series (one view per parameter, rows by kind, one tab per sensor;
-        errors over sigma by kind; residuals and events; final tables) beside the rig and the
-        sphere of directions."""
-        names = list(self.observers)
-
-        def group_tab(group: str) -> rrb.Vertical:
-            rows = [rrb.Horizontal(*[rrb.TimeSeriesView(
-                name=flat, origin="/", contents=[param_path(n, flat) for n in names])
-                for flat in flats], name=kind) for kind, flats in _kind_rows(group)]
-            return rrb.Vertical(*rows, name=group)
-
-        tabs: list[Any] = [group_tab(g) for g in GROUPS]
-        if self.truth is not None:
-            views = []
-            for g in GROUPS:
-                for kind, flats in groupby((f for _, fl in _kind_rows(g) for f in fl), _kind):
-                    views.append(rrb.TimeSeriesView(
-                        name=f"{g} {kind}: error / sigma", origin="/",
-                        contents=[_error_path(n, f) for f in flats for n in names]))
-            tabs.append(rrb.Grid(*views, name="error / sigma", grid_columns=3))
-        tabs.append(rrb.Vertical(
-            *[rrb.TimeSeriesView(name=f"{s} residual / sigma", origin="/", contents=[
-                "/stream/three_sigma", *[f"/estimators/{n}/residuals/{s}" for n in names],
-                *[f"/estimators/{n}/innovations/{s}" for n in names]]) for s in ("accel", "gyro")],
-            rrb.TextLogView(name="events", origin="/", contents=[
-                "/stream/segments", *[f"/estimators/{n}/events" for n in names]]),
-            name="residuals"))
-        tabs.append(rrb.Horizontal(*[rrb.TextDocumentView(name=n, origin=f"/estimators/{n}/final")
-                                     for n in names] or [rrb.TextDocumentView(name="final")],
-                                   name="final"))
-        side = rrb.Vertical(
-            rrb.Spatial3DView(name="turntable", origin="/rig"),
-            rrb.Spatial3DView(name="directions (b)", origin="/sphere"),
-            rrb.TimeSeriesView(name="commanded angles (deg)", origin="/stream/angles_deg"),
-            row_shares=[2, 2, 1])
-        return rrb.Blueprint(rrb.Horizontal(rrb.Tabs(*tabs), side, column_shares=[3, 2]),
-                             rrb.TimePanel(timeline="t"), collapse_panels=False)
+                                                     colors=[(255, 200, 120, 60)],
+                                                     labels=[f"axis {i}" for i in range(len(ax))]),
+                    static=True)
 
 
 def log_static_intervals(path: str | os.PathLike[str], t_s: Array, flags: np.ndarray,
@@ -675,95 +787,3 @@ def log_static_intervals(path: str | os.PathLike[str], t_s: Array, flags: np.nda
     _write_rrd(Path(path), app_id, f"static intervals of {Path(path).stem}", bp, send)
 
 
-# -- reading a log back --------------------------------------------------------------------
-def _list_rows(col: pa.Array) -> list[Array]:
-    """Rows of a list<float64> column as numpy arrays."""
-    flat = col.flatten().to_numpy(zero_copy_only=False)
-    offsets = col.offsets.to_numpy()
-    return [flat[offsets[i]:offsets[i + 1]] for i in range(len(col))]
-
-
-def _open_rrd(path: str | os.PathLike[str]) -> tuple[list[Any], bool]:
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
-    try:
-        reader = RrdReader(p)
-        return list(reader.stream().to_chunks()), len(reader.blueprints()) > 0
-    except (RuntimeError, ValueError) as exc:
-        msg = " ".join(str(exc).split())
-        raise ValueError(f"{p}: not a readable rerun log ({msg})") from None
-
-
-def summarize_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """What a log holds: entity paths (with row counts), the range of each timeline (``t`` in
-    s), and each estimator's final logged estimate per flat parameter (value, sigma, truth).
-
-    Raises FileNotFoundError for a missing file and ValueError for one rerun cannot read."""
-    chunks, has_blueprint = _open_rrd(path)
-    rows: dict[str, int] = {}
-    ranges: dict[str, list[float]] = {}
-    last: dict[str, tuple[float, Array]] = {}
-    flat_of = {}
-    for ch in chunks:
-        ep = ch.entity_path
-        if ep.startswith("/__"):
-            continue
-        rows[ep] = rows.get(ep, 0) + ch.num_rows
-        if ch.is_static or ch.num_rows == 0:
-            continue
-        rb = ch.to_record_batch()
-        for tl in ch.timeline_names:
-            col = rb.column(tl)
-            vals = (col.cast(pa.int64()).to_numpy() / 1e9 if pa.types.is_duration(col.type)
-                    else col.cast(pa.int64()).to_numpy().astype(float))
-            lo, hi = ranges.get(tl, [math.inf, -math.inf])
-            ranges[tl] = [min(lo, float(vals.min())), max(hi, float(vals.max()))]
-        parts = ep.strip("/").split("/")
-        if len(parts) == 4 and parts[0] == "estimators" and f"{parts[2]}.{parts[3]}" in _UNITS \
-                and "Scalars:scalars" in rb.schema.names and "t" in rb.schema.names:
-            flat_of[ep] = (parts[1], f"{parts[2]}.{parts[3]}")
-            t = rb.column("t").cast(pa.int64()).to_numpy()
-            i = int(np.argmax(t))
-            if ep not in last or t[i] >= last[ep][0]:
-                last[ep] = (float(t[i]), _list_rows(rb.column("Scalars:scalars"))[i])
-    estimators: dict[str, dict[str, dict[str, float]]] = {}
-    for ep, (name, flat) in flat_of.items():
-        v = last[ep][1]
-        entry = {"value": float(v[0]), "sigma": float((v[2] - v[1]) / (2 * SIGMA_BAND)),
-                 "t_s": last[ep][0] / 1e9}
-        if len(v) > 3:
-            entry["truth"] = float(v[3])
-        estimators.setdefault(name, {})[flat] = entry
-    order = {n: i for i, n in enumerate(PARAMETER_NAMES)}
-    estimators = {n: dict(sorted(p.items(), key=lambda kv: order[kv[0]]))
-                  for n, p in estimators.items()}
-    return {"path": str(path), "entities": dict(sorted(rows.items())),
-            "timelines": {k: tuple(v) for k, v in sorted(ranges.items())},
-            "estimators": estimators, "blueprint": has_blueprint}
-
-
-def format_summary(summary: dict[str, Any]) -> str:
-    """The summary as text: entity tree, time ranges, final estimates per estimator."""
-    lines = [f"rerun log {summary['path']}"
-             + ("" if summary["blueprint"] else " (no blueprint)"),
-             f"entities ({len(summary['entities'])}):"]
-    lines += [f"  {ep}  ({n} rows)" for ep, n in summary["entities"].items()]
-    lines.append("timelines:")
-    for tl, (lo, hi) in summary["timelines"].items():
-        lines.append(f"  {tl}: {lo:.6g} .. {hi:.6g} s" if tl == "t"
-                     else f"  {tl}: {int(lo)} .. {int(hi)}")
-    for name, params in summary["estimators"].items():
-        t_end = max(p["t_s"] for p in params.values())
-        lines.append(f"final estimates: {name} (t = {t_end:.6g} s)")
-        lines.append(f"  {'parameter':<18}{'unit':>6}{'value':>16}{'sigma':>12}{'truth':>16}")
-        for flat, p in params.items():
-            lines.append(f"  {flat:<18}{_UNITS[flat]:>6}{_num(p['value'], 16)}"
-                         f"{_num(p['sigma'], 12)}{_num(p.get('truth', math.nan), 16)}")
-    if not summary["estimators"]:
-        lines.append("no estimator series in this log")
-    return "\n".join(lines)
-
-
-def _num(x: float, width: int) -> str:
-    return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"

@@ -1,0 +1,151 @@
+"""The default layout (rerun blueprint) of a calibration log, and the entity paths it shows.
+
+Made to be read at 1920x1080 without touching it: every time series spans the whole session
+(``t``), no legend sits over the data (series are told apart by the view's name and colour),
+one estimator is in focus (the others are in every view, hidden: one click on the eye in the
+blueprint panel shows them), and the traditional baseline, whose errors are orders of
+magnitude larger, has a tab of its own so that it does not set the other views' scale.
+
+Tabs: ``accel``, ``gyro``, ``body`` (one view per parameter, rows by kind: the error from truth
+with +-3 sigma and a zero line, or the estimate with +-3 sigma when there is no truth);
+``error / sigma`` (one view per kind, with +-3 guides); the baseline's tab; ``residuals``
+(segment residuals over sigma with +-3 guides, and the events); ``summary`` (a table of every
+parameter and estimator); ``turntable`` (the gimbals, the sphere of directions, the commanded
+angles wrapped to +-180 deg).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from itertools import groupby
+from typing import Any
+
+import rerun.blueprint as rrb
+
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS
+
+GROUPS = ("accel", "gyro", "body")
+#: The estimator kept out of the shared views (its errors would set their scale).
+BASELINE = "traditional"
+UNITS = dict(PARAMETERS)
+SUMMARY_PATH = "/summary"
+GUIDES_PATH = "/stream/three_sigma"
+ZERO_PATH = "/stream/zero"
+ANGLES_PATH = "/stream/angles_deg"
+
+
+def param_path(name: str, flat: str) -> str:
+    """Entity of an estimator's parameter series, e.g. ``/estimators/ekf/accel/dKx``:
+    [estimate, -3 sigma, +3 sigma(, truth)]."""
+    group, param = flat.split(".", 1)
+    return f"/estimators/{name}/{group}/{param}"
+
+
+def error_path(name: str, flat: str) -> str:
+    """[error, error - 3 sigma, error + 3 sigma] from truth, e.g. ``/estimators/ekf/error/...``."""
+    group, param = flat.split(".", 1)
+    return f"/estimators/{name}/error/{group}/{param}"
+
+
+def zscore_path(name: str, flat: str) -> str:
+    """(estimate - truth) / sigma."""
+    group, param = flat.split(".", 1)
+    return f"/estimators/{name}/error_sigma/{group}/{param}"
+
+
+def kind(flat: str) -> str:
+    """Parameter kind for grouping views: scale factor, misalignment, bias, or a body part."""
+    group, p = flat.split(".", 1)
+    if group == "body":
+        return "gyro matrix M_g" if p.startswith("m") else p.split("_")[0]
+    return "scale factor" if p.startswith("dK") else "bias" if p.startswith("b") else \
+        "misalignment"
+
+
+def kind_rows(group: str) -> list[tuple[str, list[str]]]:
+    """(kind, names) rows of a group in display order, at most three names a row."""
+    names = [n for n in PARAMETER_NAMES if n.startswith(group + ".")]
+    rows = []
+    for k, it in groupby(names, kind):
+        members = list(it)
+        rows += [(k, members[i:i + 3]) for i in range(0, len(members), 3)]
+    return rows
+
+
+def focus_of(names: Sequence[str]) -> str | None:
+    """The estimator in focus: the first that is not the baseline (else the first)."""
+    return next((n for n in names if n != BASELINE), names[0] if names else None)
+
+
+_WHOLE = rrb.TimeRangeBoundary.infinite()
+
+
+def _series_view(name: str, contents: list[str], hidden: Sequence[str] = (),
+                 legend: bool = False) -> rrb.TimeSeriesView:
+    """A time series over the whole session, without a legend unless ``legend`` (then in the
+    top left corner); ``hidden`` entities are in the view but switched off."""
+    return rrb.TimeSeriesView(
+        name=name, origin="/", contents=contents,
+        overrides={p: rrb.EntityBehavior(visible=False) for p in hidden},
+        plot_legend=rrb.PlotLegend("LeftTop", visible=True) if legend else
+        rrb.PlotLegend(visible=False),
+        time_ranges=rrb.VisibleTimeRange("t", start=_WHOLE, end=_WHOLE),
+        axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=_WHOLE, end=_WHOLE)))
+
+
+def _parameter_view(flat: str, names: Sequence[str], focus: str | None, truth: bool,
+                    title: str) -> rrb.TimeSeriesView:
+    path = error_path if truth else param_path
+    what = "error ±3σ" if truth else "±3σ"
+    contents = [path(n, flat) for n in names] + ([ZERO_PATH] if truth else [])
+    unit = f" [{UNITS[flat]}]" if UNITS[flat] != "1" else ""
+    return _series_view(f"{flat}{unit} {what}" + (f" · {title}" if title else ""), contents,
+                        [path(n, flat) for n in names if n != focus])
+
+
+def default_blueprint(names: Sequence[str], truth: bool) -> rrb.Blueprint:
+    """The layout of a log holding the estimators ``names`` (with a truth or not); see the
+    module notes."""
+    shared = [n for n in names if n != BASELINE]
+    focus = focus_of(shared) if shared else None
+    tabs: list[Any] = []
+
+    for group in GROUPS if shared else ():
+        tabs.append(rrb.Vertical(*[rrb.Horizontal(*[
+            _parameter_view(f, shared, focus, truth, focus or "") for f in flats], name=k)
+            for k, flats in kind_rows(group)], name=group))
+    if truth and shared:
+        views = []
+        for g in GROUPS:
+            for k, flats in groupby((f for _, fl in kind_rows(g) for f in fl), kind):
+                flats = list(flats)
+                paths = [zscore_path(n, f) for f in flats for n in shared]
+                views.append(_series_view(
+                    f"{g} {k}: error / σ · {focus}", [GUIDES_PATH, *paths],
+                    [zscore_path(n, f) for f in flats for n in shared if n != focus]))
+        tabs.append(rrb.Grid(*views, name="error / sigma", grid_columns=3))
+    if BASELINE in names:
+        views = [_parameter_view(f, [BASELINE], BASELINE, truth, "")
+                 for f in PARAMETER_NAMES]
+        tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
+    tabs.append(rrb.Vertical(
+        *[_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
+                       [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in names],
+                        *[f"/estimators/{n}/innovations/{s}" for n in names]])
+          for s in ("accel", "gyro")],
+        rrb.TextLogView(name="events", origin="/", contents=[
+            "/stream/segments", *[f"/estimators/{n}/events" for n in names]]),
+        name="residuals"))
+    tabs.append(rrb.Vertical(rrb.TextDocumentView(name="final estimates of every estimator",
+                                                  origin=SUMMARY_PATH), name="summary"))
+    tabs.append(rrb.Vertical(
+        rrb.Horizontal(rrb.Spatial3DView(name="turntable (ideal gimbals)", origin="/rig"),
+                       rrb.Spatial3DView(name="directions in b (unit sphere)",
+                                         origin="/sphere")),
+        _series_view("commanded angles, wrapped to ±180 deg", [ANGLES_PATH], legend=True),
+        row_shares=[3, 1], name="turntable"))
+    # the blueprint panel stays open (its eyes switch estimators); selection and streams are
+    # folded away to leave the plots the screen
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.BlueprintPanel(state="expanded"),
+                         rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(timeline="t", play_state="following", state="collapsed"))
