@@ -24,7 +24,9 @@ from sysid.model.plans import icosahedron_vertices
 from sysid.model.turntable import Turntable, ideal_up_k
 from sysid.stream.simulate import paper2018_simulator
 from sysid.viz import logger as viz
-from sysid.viz.logger import RunLogger, format_summary, param_path, summarize_rrd
+from sysid.viz.blueprint import param_path
+from sysid.viz.logger import RunLogger
+from sysid.viz.review import format_summary, summarize_rrd
 
 NAME = "norm-exact"
 
@@ -203,8 +205,15 @@ def test_summary_lists_entities_time_range_and_final_estimates(run):
         assert final[n]["sigma"] == pytest.approx(cal.sigmas()[n], rel=1e-9)
         assert final[n]["truth"] == run["truth"].values()[n]
     text = format_summary(s)
-    assert f"final estimates: {NAME}" in text and param_path(NAME, "accel.dKx") in text
-    assert "accel.dKx" in text and "t: 0.01 .. 839.9 s" in text
+    # per estimator the final table and the events, not the entity list
+    t_end = run["result"].segments[-1].t_end_s
+    assert f"{NAME}: final estimates (t = {t_end:.6g} s)" in text and "t: 0.01 .. 839.9 s" in text
+    assert param_path(NAME, "accel.dKx") not in text and "/rig/outer" not in text
+    v, sg, tr = cal.values()["gyro.bz"], cal.sigmas()["gyro.bz"], run["truth"].values()["gyro.bz"]
+    row = next(line for line in text.splitlines() if line.strip().startswith("gyro.bz "))
+    assert row.split()[1:] == ["deg/h", f"{v:.6g}", f"{sg:.3g}", f"{tr:.6g}",
+                               f"{(v - tr) / sg:+.2f}", "ok" if abs((v - tr) / sg) <= 3 else "OUT"]
+    assert "events: none" in text
 
 
 def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
@@ -214,7 +223,7 @@ def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
     assert main(["review", str(run["path"])]) == 0
     out = capsys.readouterr().out
     assert out.startswith("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
-    assert f"final estimates: {NAME}" in out and "/rig/outer/middle/inner" in out
+    assert f"{NAME}: final estimates" in out and "events" in out
 
 
 def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
@@ -229,6 +238,9 @@ def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
     assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
     assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
     assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
+    png = run["path"].parent / "pngs"
+    assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=False, png=str(png))) == 0
+    assert len(calls) == 1 and "wrote 4 figures" in capsys.readouterr().out
 
 
 def test_review_missing_or_unreadable_file(tmp_path, capsys):
@@ -290,10 +302,11 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
         np.testing.assert_array_equal(rows["Scalars:scalars"], values)
         np.testing.assert_allclose(rows["t"], [t_end[k] for k in segments])
     for name, text, segments in (
-            ("norm-exact", ["segment 3 accel: downweighted (residual_sigma 2.7, gate 1.34, "
-                            "weight 0.5)"], [3]),
-            ("norm-linear", ["segment 5 all: rejected_segments",
-                             "segment 20 gyro: gated (nis 40, gate 15.1)"], [5, 20])):
+            ("norm-exact", ["norm-exact: segment 3 accel: downweighted (residual_sigma 2.7, "
+                            "gate 1.34, weight 0.5)"], [3]),
+            ("norm-linear", ["norm-linear: segment 5 all: rejected_segments",
+                             "norm-linear: segment 20 gyro: gated (nis 40, gate 15.1)"],
+             [5, 20])):
         events = log[f"/estimators/{name}/events"]
         assert list(events["TextLog:text"]) == text
         np.testing.assert_allclose(events["t"], [t_end[k] for k in segments])
@@ -310,7 +323,7 @@ def test_close_is_atomic(run, tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(viz.Observer, "send", boom)
+    monkeypatch.setattr(viz.Observer, "send_final", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         logger.close()
     assert path.read_bytes() == b"previous" and os.listdir(tmp_path) == ["keep.rrd"]

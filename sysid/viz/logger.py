@@ -185,12 +185,14 @@ class _Track:
     segment: list[int] = field(default_factory=list)
     values: list[Array] = field(default_factory=list)
     sigmas: list[Array] = field(default_factory=list)
+    replaced: int = 0  # how often the last row was replaced (a live sink sends it again)
 
     def put(self, t_s: float, segment: int, cal: Calibration, replace: bool) -> None:
         v, s = cal.values(), cal.sigmas()
         row = (np.array([v[n] for n in PARAMETER_NAMES]), np.array([s[n] for n in PARAMETER_NAMES]))
         if replace and self.segment and self.segment[-1] == segment:
             self.values[-1], self.sigmas[-1] = row
+            self.replaced += 1
             return
         self.t_s.append(t_s)
         self.segment.append(segment)
@@ -346,7 +348,11 @@ class Observer:
     def send_track(self, sink: _Sink, truth: dict[str, float] | None) -> None:
         """The estimate rows ``sink`` has not had yet."""
         tr = self._track
-        new = sink.new(f"track/{self.name}", len(tr.t_s))
+        key = f"track/{self.name}"
+        if sink.sent.get(key + "/replaced", 0) < tr.replaced:  # the last row sent changed
+            sink.sent[key + "/replaced"] = tr.replaced
+            sink.sent[key] = min(sink.sent.get(key, 0), len(tr.t_s) - 1)
+        new = sink.new(key, len(tr.t_s))
         if new.start < new.stop:
             self._send_track(sink, np.array(tr.t_s[new]), np.array(tr.segment[new], np.int64),
                              np.array(tr.values[new]), np.array(tr.sigmas[new]), truth)

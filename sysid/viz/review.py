@@ -127,7 +127,9 @@ def read_log(path: str | os.PathLike[str]) -> LogContents:
         width = max(len(r) for r in rows)
         R = np.array([np.pad(r, (0, width - len(r)), constant_values=np.nan) for r in rows])
         i = np.argsort(t, kind="stable")
-        out.series.setdefault(name, {})[f"{group}.{param}"] = Series(t[i], R[i])
+        t, R = t[i], R[i]
+        last = np.append(np.diff(t) != 0, True)  # a row sent again at its time replaces it
+        out.series.setdefault(name, {})[f"{group}.{param}"] = Series(t[last], R[last])
     for ev in out.events.values():
         ev.sort(key=lambda e: e[0])
     return out
@@ -184,7 +186,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def _num(x: float, width: int, fmt: str = ".6g") -> str:
-    return f"{x:>{width}{fmt}}" if math.isfinite(x) else f"{'-':>{width}}"
+    return format(x, fmt).rjust(width) if math.isfinite(x) else "-".rjust(width)
 
 
 def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[Path]:
@@ -222,19 +224,28 @@ def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -
         fig, axes = plt.subplots(nrow, ncol, figsize=(5.0 * ncol, 2.6 * nrow), squeeze=False,
                                  sharex=True)
         for ax, flat in zip(axes.flat, flats, strict=False):
-            truth_known = False
-            for n in names:
+            truth_known, span = False, 0.0
+            for k, n in enumerate(names):
                 s = log.series[n].get(flat)
                 if s is None:
                     continue
                 ref = s.truth if math.isfinite(s.truth) else 0.0
                 truth_known |= math.isfinite(s.truth)
                 y = s.value - ref
-                ax.fill_between(s.t_s, y - SIGMA_BAND * s.sigma, y + SIGMA_BAND * s.sigma,
-                                color=colour[n], alpha=0.18, lw=0, step="post")
+                lo, hi = y - SIGMA_BAND * s.sigma, y + SIGMA_BAND * s.sigma
+                if k == 0:  # the estimator in focus gets a filled band, the others its edges
+                    ax.fill_between(s.t_s, lo, hi, color=colour[n], alpha=0.2, lw=0,
+                                    step="post")
+                else:
+                    for edge in (lo, hi):
+                        ax.plot(s.t_s, edge, drawstyle="steps-post", color=colour[n], lw=0.6,
+                                alpha=0.6)
                 ax.plot(s.t_s, y, drawstyle="steps-post", color=colour[n], lw=1.3, label=n)
+                span = max(span, abs(y[-1]) + SIGMA_BAND * s.sigma[-1])
             if truth_known:
                 ax.axhline(0.0, color="k", lw=0.8)
+            if span > 0 and truth_known:  # the end of the run's scale: early bands run off it
+                ax.set_ylim(-2.5 * span, 2.5 * span)
             unit = f" [{UNITS[flat]}]" if UNITS[flat] != "1" else ""
             ax.set_title(f"{flat}{unit}: " + ("error ±3σ" if truth_known else "estimate ±3σ"),
                          fontsize=9)
@@ -247,10 +258,14 @@ def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -
         for ax in axes[-1]:
             ax.set_xlabel("stream time t [s]", fontsize=8)
         handles = [plt.Line2D([], [], color=colour[n], lw=2) for n in names]
-        fig.legend(handles, names, loc="upper center", ncol=len(names), fontsize=9,
-                   frameon=False)
-        fig.suptitle(f"{log.path.name}: {stem} convergence", fontsize=11, y=0.995)
-        fig.tight_layout(rect=(0, 0, 1, 0.97 if nrow > 2 else 0.93))
+        top = 1 - 0.75 / fig.get_figheight()
+        fig.legend(handles, names, loc="lower center", bbox_to_anchor=(0.5, top + 0.1 /
+                   fig.get_figheight()), ncol=len(names), fontsize=9, frameon=False)
+        fig.suptitle(f"{log.path.name}: {stem} convergence ({names[0]} with its ±3σ band, the "
+                     "others their band edges)", fontsize=11, y=0.998)
+        # fixed margins: tight_layout costs seconds per figure of this many axes
+        fig.subplots_adjust(left=0.05, right=0.99, bottom=0.45 / fig.get_figheight(),
+                            top=top, hspace=0.5, wspace=0.22)
         files.append(_save(fig, out / f"{stem}.png"))
         plt.close(fig)
     files.append(_summary_figure(log, out / "summary.png", colour))
@@ -301,3 +316,39 @@ def _save(fig: Any, path: Path) -> Path:
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=80)
     return path
+
+
+def read_blueprint(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
+    """The views of a log's default blueprint by display name: ``kind`` (``TimeSeries``,
+    ``TextDocument``, ...), ``contents`` (entity queries), ``hidden`` (entities switched off),
+    ``legend`` (PlotLegend visible, None when unset), ``time_ranges`` and ``x_range`` (None
+    bounds: the whole timeline). For checking a layout without a viewer."""
+    reader = RrdReader(Path(path))
+    stores = reader.blueprints()
+    if not stores:
+        raise ValueError(f"{path}: no blueprint in this log")
+    comps: dict[str, dict[str, Any]] = {}
+    for ch in reader.stream(store=stores[-1]).to_chunks():
+        rb = ch.to_record_batch()
+        row = comps.setdefault(ch.entity_path, {})
+        for n in rb.schema.names:
+            if ":" in n:
+                vals = [v for v in rb.column(n).to_pylist() if v is not None]
+                if vals:
+                    row[n] = vals[-1]
+    views: dict[str, dict[str, Any]] = {}
+    for ep, row in comps.items():
+        if not (ep.startswith("/view/") and "ViewBlueprint:display_name" in row):
+            continue
+        sub = {p[len(ep):]: c for p, c in comps.items() if p.startswith(ep + "/")}
+        legend = sub.get("/PlotLegend", {}).get("PlotLegend:visible")
+        views[row["ViewBlueprint:display_name"][0]] = {
+            "kind": row["ViewBlueprint:class_identifier"][0],
+            "contents": sub.get("/ViewContents", {}).get("ViewContents:query", []),
+            "hidden": sorted(p.removeprefix("/ViewContents/overrides").removesuffix(
+                "/visualizers") for p, c in sub.items()
+                if c.get("EntityBehavior:visible") == [False]),
+            "legend": None if legend is None else bool(legend[0]),
+            "time_ranges": sub.get("/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges"),
+            "x_range": sub.get("/TimeAxis", {}).get("TimeAxis:view_range")}
+    return views
