@@ -17,7 +17,8 @@ also as a multiple of real time at the session's sample rate:
 
 Then: where the time of a file -> norm-exact calibration goes (read, statistics, solve); the
 iSAM2 per-segment update cost at the start and at the end of a 10x stream; the rerun logging
-overhead; the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
+overhead; the live path (pipe -> estimates and a rerun gRPC stream per segment) as a multiple
+of real time; the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
 (``Plan.repeated``). Each section is a function ``(Bench) -> list[Row]`` listed in
 ``SECTIONS``.
 """
@@ -271,6 +272,62 @@ def logging_overhead(b: Bench) -> list[Row]:
                 value=f"{min(logged) / min(plain):.2f}x", note="same estimator, same chunks")]
 
 
+class _Pipe:
+    """The session file's bytes handed out ``piece`` bytes per ``read1``, as a pipe would."""
+
+    def __init__(self, data: bytes, piece: int = 1 << 16) -> None:
+        self.data, self.pos, self.piece = data, 0, piece
+
+    def read1(self, n: int) -> bytes:
+        out = self.data[self.pos:self.pos + min(n, self.piece)]
+        self.pos += len(out)
+        return out
+
+
+def live_path(b: Bench) -> list[Row]:
+    """The live path of ``sysid calibrate - --estimates F --rerun-connect URL --rrd F``: session
+    CSV bytes through the live reader (64 kB reads), norm-exact with the estimate after every
+    segment (body frame included) to a JSON-lines file and to a rerun gRPC server in this
+    process (one batch per entity per segment), and the .rrd written at the end."""
+    import rerun as rr
+
+    from sysid.estimators.runner import run_estimator
+    from sysid.stream.source import iter_lines
+    from sysid.viz.live import EstimatesWriter, SegmentTap
+    from sysid.viz.logger import RunLogger
+
+    data = b.session_file.read_bytes()
+    server = rr.RecordingStream("sysid-bench-viewer")
+    url = server.serve_grpc(grpc_port=_free_port())
+    times = []
+    for _ in range(b.repeats):
+        t0 = time.perf_counter()
+        logger = RunLogger(b.workdir / "live.rrd", meta=b.meta, connect=url)
+        obs = logger.observer("norm-exact")
+        est = make_estimator("norm-exact", b.meta)
+        with open(b.workdir / "live.jsonl", "w") as f:
+            tap = SegmentTap([EstimatesWriter(f), obs.record])
+            res = run_estimator(est, iter_lines(_Pipe(data), "<pipe>"), on_segment=tap,
+                                on_chunk=obs.on_chunk)
+        obs.finish(est, res.calibration)
+        logger.close()
+        times.append(time.perf_counter() - t0)
+    server.disconnect()
+    duration = b.samples / b.meta.sample_rate_hz
+    return [Row("live path", "pipe -> norm-exact -> estimates + rerun gRPC + .rrd",
+                samples=b.samples, stream_s=min(times)),
+            Row("live path", "session duration / live-path time",
+                value=f"{duration / min(times):,.0f}x", note="target >= 100x")]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def segment_chunks(chunks: list[Chunk]) -> Iterator[Chunk]:
     """The stream re-cut so that each chunk starts where a segment starts (moves stay with the
     segment before them): feeding chunk k completes segment k - 1."""
@@ -304,7 +361,7 @@ def isam2_cost(b: Bench) -> list[Row]:
 
 
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
-                                                logging_overhead, memory]
+                                                logging_overhead, live_path, memory]
 
 
 # -- the table --------------------------------------------------------------------------------

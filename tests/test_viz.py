@@ -26,7 +26,7 @@ from sysid.stream.simulate import paper2018_simulator
 from sysid.viz import logger as viz
 from sysid.viz.blueprint import param_path
 from sysid.viz.logger import RunLogger
-from sysid.viz.review import format_summary, summarize_rrd
+from sysid.viz.review import format_summary, read_blueprint, summarize_rrd
 
 NAME = "norm-exact"
 
@@ -371,3 +371,56 @@ def test_static_interval_log_is_a_compact_step_function(tmp_path):
     assert len(RrdReader(path).blueprints()) == 1
     with pytest.raises(ValueError, match="one length"):
         viz.log_static_intervals(path, t, flags[:-1], intervals)
+
+
+def test_default_layout_read_back_from_the_rrd(run, tmp_path):
+    """The blueprint's settings as the viewer reads them from the file: whole session on x, no
+    legend over the data, error from truth with a zero line, one estimator in focus (the others
+    in the view, hidden), the baseline in views of its own, +-3 guides, a summary document."""
+    whole_t = [{"timeline": "t", "range": {"start": None, "end": None}}]
+    angles = "commanded angles, wrapped to ±180 deg"
+    views = read_blueprint(run["path"])
+    series = {n: v for n, v in views.items() if v["kind"] == "TimeSeries"}
+    assert len(series) == 32 + 10 + 2 + 1  # parameters, error/sigma kinds, residuals, angles
+    for name, v in series.items():
+        assert v["time_ranges"] == whole_t and v["x_range"] == [{"start": None, "end": None}]
+        assert v["legend"] is (name == angles), name
+    bx = views[f"accel.bx [g] error ±3σ · {NAME}"]
+    assert bx["contents"] == [f"/estimators/{NAME}/error/accel/bx", "/stream/zero"]
+    assert bx["hidden"] == []
+    assert views[f"gyro scale factor: error / σ · {NAME}"]["contents"][0] == "/stream/three_sigma"
+    assert views["final estimates of every estimator"]["kind"] == "TextDocument"
+
+    logger = RunLogger(tmp_path / "bp.rrd", meta=run["sim"].meta, truth=run["truth"])
+    for name in ("traditional", "norm-exact", "ekf"):
+        logger.observer(name)
+    logger.close()
+    views = read_blueprint(tmp_path / "bp.rrd")
+    focus = views["gyro.bz [deg/h] error ±3σ · norm-exact"]
+    assert focus["contents"] == ["/estimators/norm-exact/error/gyro/bz",
+                                 "/estimators/ekf/error/gyro/bz", "/stream/zero"]
+    assert focus["hidden"] == ["/estimators/ekf/error/gyro/bz"]
+    assert views["gyro.bz [deg/h] error ±3σ"]["contents"] == [
+        "/estimators/traditional/error/gyro/bz", "/stream/zero"]
+    assert not [v for n, v in views.items() if "traditional" in " ".join(v["contents"])
+                and "±3σ ·" in n]
+
+
+def test_guides_angles_body_rows_and_summary_table(run):
+    log, segs = run["log"], run["result"].segments
+    guides = log["/stream/three_sigma"]
+    np.testing.assert_allclose(guides["t"], [s.t_end_s for s in segs])
+    np.testing.assert_array_equal(guides["Scalars:scalars"], [[-3.0, 3.0]] * len(segs))
+    angles = log["/stream/angles_deg"]["Scalars:scalars"]
+    assert angles.min() >= -180.0 and angles.max() < 180.0 and np.ptp(angles[:, 0]) > 350.0
+    # body parameters: a row per segment end once observable, not one at the end
+    body = log[param_path(NAME, "body.m12")]
+    sensor = log[param_path(NAME, "gyro.bz")]
+    assert len(body["t"]) == len(sensor["t"]) > 5
+    err = log[f"/estimators/{NAME}/error/body/m12"]["Scalars:scalars"]
+    truth = run["truth"].values()["body.m12"]
+    np.testing.assert_allclose(err, body["Scalars:scalars"][:, :3] - truth, rtol=1e-12)
+    table = log["/summary static"]["TextDocument:text"][0][0]
+    z = (run["cal"].values()["gyro.bz"] - run["truth"].values()["gyro.bz"]) / \
+        run["cal"].sigmas()["gyro.bz"]
+    assert f"| gyro.bz | deg/h | -0.02 | {z:+.2f} {'✓' if abs(z) <= 3 else '✗'} |" in table

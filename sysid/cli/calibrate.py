@@ -146,7 +146,7 @@ def _watchers(args: argparse.Namespace, meta, truth):
                            spawn=args.rerun_spawn)
         obs = logger.observer(args.method)
         if sinks or args.rerun_connect or args.rerun_spawn:
-            sinks.append(lambda seg, cal, samples: obs.record(seg, cal))
+            sinks.append(obs.record)
     if not sinks:
         return (obs.on_segment if obs else None), (obs.on_chunk if obs else None), closers, obs
     return SegmentTap(sinks), (obs.on_chunk if obs else None), closers, obs

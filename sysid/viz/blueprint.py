@@ -9,7 +9,7 @@ magnitude larger, has a tab of its own so that it does not set the other views' 
 Tabs: ``accel``, ``gyro``, ``body`` (one view per parameter, rows by kind: the error from truth
 with +-3 sigma and a zero line, or the estimate with +-3 sigma when there is no truth);
 ``error / sigma`` (one view per kind, with +-3 guides); the baseline's tab; ``residuals``
-(segment residuals over sigma with +-3 guides, and the events); ``summary`` (a table of every
+(segment residuals over sigma with +-3 guides, the baseline's left out, and the events); ``summary`` (a table of every
 parameter and estimator); ``turntable`` (the gimbals, the sphere of directions, the commanded
 angles wrapped to +-180 deg).
 """
@@ -130,8 +130,10 @@ def default_blueprint(names: Sequence[str], truth: bool) -> rrb.Blueprint:
         tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
     tabs.append(rrb.Vertical(
         *[_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
-                       [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in names],
-                        *[f"/estimators/{n}/innovations/{s}" for n in names]])
+                       [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in shared],
+                        *[f"/estimators/{n}/innovations/{s}" for n in shared]],
+                       [f"/estimators/{n}/{what}/{s}" for n in shared if n != focus
+                        for what in ("residuals", "innovations")])
           for s in ("accel", "gyro")],
         rrb.TextLogView(name="events", origin="/", contents=[
             "/stream/segments", *[f"/estimators/{n}/events" for n in names]]),

@@ -261,9 +261,10 @@ class Observer:
         """Called for each completed segment: records the estimate so far when ``due``."""
         self.record(seg, current_estimate(est) if self.due(len(self.segments) + 1) else None)
 
-    def record(self, seg: SegmentStats, cal: Calibration | None) -> None:
+    def record(self, seg: SegmentStats, cal: Calibration | None, samples: int = 0) -> None:
         """A completed segment and the estimate after it (None: not logged); a live logger
-        sends what is new at once. For callers that compute the estimate themselves."""
+        sends what is new at once. A ``viz.live`` sink (``samples`` is not needed here), for
+        callers that compute the estimate themselves."""
         self.segments.append(seg)
         if cal is not None:
             self._estimated_at = len(self.segments)
