@@ -27,6 +27,7 @@ from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
+from sysid.model.errors import ConfigError
 from sysid.stream.segments import SegmentStats
 
 UNITS = dict(PARAMETERS)
@@ -51,7 +52,7 @@ def available_methods(methods: Sequence[str] | None = None) -> tuple[list[str], 
             estimator_class(name)
         except (ImportError, AttributeError) as exc:
             if methods is not None:
-                raise ValueError(f"method {name!r} is not available: {exc}") from None
+                raise ConfigError(f"method {name!r} is not available: {exc}") from None
             skipped[name] = f"{type(exc).__name__}: {exc}"
         else:
             ok.append(name)
@@ -175,11 +176,12 @@ class CompareResult:
             block = methods[b * size:(b + 1) * size]
             if b:
                 lines.append("")
-            lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f"{m:>{width}}"
+            # every cell after a space: a cell that fills its width must not touch the next
+            lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f" {m:>{width - 1}}"
                                                                   for m in block))
             for name, cells in table.items():
                 lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
-                    f"{self._cell(cells[m]):>{width}}" for m in block))
+                    f" {self._cell(cells[m]):>{width - 1}}" for m in block))
         lines.append("")
         for method, speed, zs, variant, notes in self._method_lines():
             lines.append(f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "

@@ -1,35 +1,50 @@
 """The ``sysid`` command line: one module per command in ``sysid.cli``, each with
 ``add_parser(sub)`` and ``run(args)``. Command modules import the heavy libraries inside
 ``run`` (or lazily at the top of a module ``run`` needs), so that ``sysid --help`` starts fast.
-Bad input and refusals end in a one-line message and exit status 2."""
+Bad input and refusals (``SysidError``) end in a one-line message and exit status 2; Ctrl-C in
+"interrupted" and status 130; anything else is a bug and ends in its traceback, status 1."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from importlib import import_module
+from typing import Any
 
 EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
 #: Command modules, in the order ``sysid --help`` lists them.
-COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "demo")
+COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "noise",
+            "export", "import_", "demo")
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Shows each option's default, unless its help already speaks of it or there is none."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) \
+                or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from sysid import __version__
 
-    parser = argparse.ArgumentParser(prog="sysid", description="Norm-observation calibration "
+    parser = _Parser(prog="sysid", description="Norm-observation calibration "
                                      "of strapdown IMUs on a three-axis turntable.")
     parser.add_argument("--version", action="version", version=f"sysid {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
         import_module(f"sysid.cli.{name}").add_parser(sub)
     return parser
-
-
-def _known_errors() -> tuple[type[BaseException], ...]:
-    from sysid.model.errors import SysidError
-
-    return (SysidError, ValueError, FileNotFoundError, IsADirectoryError, PermissionError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,13 +53,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_BAD_INPUT
+    from sysid.model.errors import SysidError
+
     try:
         module, func = args.entry.split(":")
         return int(getattr(import_module(module), func)(args))
-    except _known_errors() as exc:
+    except SysidError as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
-        print(f"sysid {args.command}: error: {msg}", file=sys.stderr)
+        print(f"{_fresh_line()}sysid {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"sysid {args.command}: interrupted", file=sys.stderr)
-        return 130
+        print(f"{_fresh_line()}sysid {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _fresh_line() -> str:
+    """A line break when standard error is a terminal, where a progress line may be open."""
+    return "\n" if sys.stderr.isatty() else ""

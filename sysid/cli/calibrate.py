@@ -15,19 +15,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from sysid.estimators import METHODS
 
     p = sub.add_parser("calibrate", help="calibrate a session and write the document")
-    p.add_argument("session", help="NAME.csv (with NAME.json beside it), - (rows on standard "
-                   "input) or tcp://HOST:PORT (rows from a socket); the last two need --sidecar")
-    p.add_argument("--method", default="norm-exact", choices=list(METHODS),
-                   help="estimator (default %(default)s)")
+    p.add_argument("session", help="NAME.csv or NAME.csv.gz (with NAME.json beside it), - "
+                   "(rows on standard input) or tcp://HOST:PORT (rows from a socket); the last "
+                   "two need --sidecar")
+    p.add_argument("--method", default="norm-exact", choices=list(METHODS), metavar="METHOD",
+                   help="estimator: " + ", ".join(METHODS) + " (default %(default)s)")
     p.add_argument("--unification", default="auto",
                    choices=["auto", "table2-linear", "table2-exact", "angle-free"],
-                   help="body-frame unification of the batch methods (default %(default)s)")
-    p.add_argument("--noise", default="auto", choices=["auto", "data", "stated"],
-                   help="noise model: stated in the sidecar, or estimated from the data "
-                   "(default %(default)s)")
+                   help="frame unification (batch methods): auto takes angle-free when the rate "
+                   "runs span three axes, else table2-exact")
+    p.add_argument("--noise", default="auto", metavar="auto|data|stated|FILE",
+                   help="noise model: stated (the sidecar's densities), data (estimated from "
+                   "the segments), auto (stated if the sidecar has them, else data), or a "
+                   "sysid-noise/1 FILE from sysid noise, whose densities replace the sidecar's")
     p.add_argument("--sidecar", default=None, metavar="FILE.json",
                    help="the session's sidecar (default: NAME.json beside NAME.csv; required "
-                   "for - and tcp://); NAME.truth.json beside it is read when present")
+                   "for - and tcp://); FILE.truth.json beside it is read when present")
     p.add_argument("--follow", action="store_true",
                    help="read NAME.csv while it is being written; the stream ends when the file "
                    "has not grown for --idle-s seconds")
@@ -35,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="with --follow: seconds without growth that end the stream "
                    "(default %(default)s)")
     p.add_argument("--out", default=None, help="calibration document (default "
-                   "NAME.<method>.json beside the session or its sidecar)")
+                   "NAME.<method>.json, NAME of the session or of its sidecar)")
     p.add_argument("--estimates", default=None, metavar="FILE.jsonl",
                    help="write the estimate after every completed segment, one JSON line each, "
                    "flushed at once (- for standard output)")
@@ -48,7 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true",
                    help="no progress line (it is shown only when standard error is a terminal)")
     p.add_argument("--chunk-rows", type=int, default=65536,
-                   help="rows per chunk when reading a file (default %(default)s)")
+                   help="rows read per chunk from a file (bounds the memory, not the result; "
+                   "default %(default)s)")
     p.set_defaults(entry="sysid.cli.calibrate:run")
 
 
@@ -63,8 +67,9 @@ def _load_truth(session: Path):
 def run(args: argparse.Namespace) -> int:
     from sysid.estimators import BATCH, make_estimator
     from sysid.estimators.runner import run_estimator
+    from sysid.io.atomic import check_output
     from sysid.io.calibration import format_table
-    from sysid.io.session import read_meta
+    from sysid.io.session import read_meta, read_sidecar, session_base, sidecar_path
     from sysid.model.errors import SessionError
     from sysid.stream.source import is_live, open_live, open_stream, peek
 
@@ -74,20 +79,35 @@ def run(args: argparse.Namespace) -> int:
                            "--sidecar FILE.json")
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
-    # the session's name: the CSV, or for a live source its sidecar (NAME.json -> NAME)
-    name = Path(args.sidecar).with_suffix(".csv") if live else Path(args.session)
-    side = Path(args.sidecar).with_suffix(".csv") if args.sidecar else name
+    # NAME: the session's, or for a live source its sidecar's (NAME.json)
+    base = session_base(args.sidecar if live else args.session)
+    csv_name = base.with_name(base.name + ".csv")
+    out = check_output(Path(args.out) if args.out else
+                       base.with_name(f"{base.name}.{args.method}.json"))
+    if args.rrd:
+        check_output(args.rrd)
+    if args.estimates and args.estimates != "-":
+        check_output(args.estimates)
     if live:  # the writer puts the sidecar down before its first row: read it after that
         chunks = peek(open_live(args.session))
-        meta = read_meta(side)
-    else:
-        meta, chunks = open_stream(args.session, meta=read_meta(side),
-                                   chunk_rows=args.chunk_rows, follow=args.follow,
-                                   idle_s=args.idle_s)
-    opts = {"unification": args.unification, "noise": args.noise}
+        meta = read_sidecar(args.sidecar)
+    else:  # a followed file may not exist yet: its sidecar must
+        meta = read_sidecar(args.sidecar) if args.sidecar else \
+            read_sidecar(sidecar_path(args.session)) if args.follow else read_meta(args.session)
+        meta, chunks = open_stream(args.session, meta=meta, chunk_rows=args.chunk_rows,
+                                   follow=args.follow, idle_s=args.idle_s)
+    noise = args.noise
+    if noise not in ("auto", "data", "stated"):  # a noise document: its densities are stated
+        from sysid.io.exports import read_noise_document
+        from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+
+        ndoc = read_noise_document(noise)
+        meta.extra.update({k: ndoc[k] for k in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY)})
+        noise = "stated"
+    opts = {"unification": args.unification, "noise": noise}
     est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
-                                                {"noise": args.noise}))
-    truth = _load_truth(name)
+                                                {"noise": noise}))
+    truth = _load_truth(csv_name)
     on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
     t0 = time.perf_counter()
     try:
@@ -97,7 +117,6 @@ def run(args: argparse.Namespace) -> int:
             close()
     cal = result.calibration
     cal.diagnostics["session"] = str(args.session)
-    out = Path(args.out) if args.out else name.with_suffix(f".{args.method}.json")
     cal.save(out)
     if obs is not None:
         obs.finish(est, cal)

@@ -12,7 +12,7 @@ import sys
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("review", help="open a rerun log, summarise it, or draw it as PNGs "
                        "without a display")
-    p.add_argument("rrd")
+    p.add_argument("rrd", help="rerun log (.rrd) written by calibrate, compare or demo")
     p.add_argument("--summary", action="store_true",
                    help="print each estimator's final table and events, never open a viewer")
     p.add_argument("--png", metavar="DIR", default=None,

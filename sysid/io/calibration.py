@@ -52,6 +52,24 @@ PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
 SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
 
 
+@dataclass(frozen=True)
+class Convergence:
+    """Did an iterative solver converge? solver: what ran; iterations taken; last_step_sigma:
+    the step still pending when it stopped, in sigmas of the estimate; tolerance_sigma: the
+    step below which it counts as converged. In the document under
+    ``diagnostics["convergence"]`` (a list, ``dataclasses.asdict``)."""
+
+    solver: str
+    converged: bool
+    iterations: int
+    last_step_sigma: float
+    tolerance_sigma: float
+
+    def message(self) -> str:
+        return (f"{self.solver} did not converge in {self.iterations} iterations (pending step "
+                f"{self.last_step_sigma:.2g} sigma, tolerance {self.tolerance_sigma:g})")
+
+
 def _nan3() -> Array:
     return np.full(3, np.nan)
 
@@ -311,7 +329,9 @@ def format_table(cal: Calibration, truth: Calibration | None = None,
 
 
 def _fmt(x: float, width: int) -> str:
-    return f"{x:>{width}.6g}" if math.isfinite(x) else f"{'-':>{width}}"
+    """``x`` right-aligned in ``width`` characters, always after at least one space (a
+    negative number in exponent form fills a column)."""
+    return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
 __all__ = ["CALIBRATION_FORMAT", "Calibration", "PARAMETERS",

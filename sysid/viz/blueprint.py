@@ -9,9 +9,9 @@ magnitude larger, has a tab of its own so that it does not set the other views' 
 Tabs: ``accel``, ``gyro``, ``body`` (one view per parameter, rows by kind: the error from truth
 with +-3 sigma and a zero line, or the estimate with +-3 sigma when there is no truth);
 ``error / sigma`` (one view per kind, with +-3 guides); the baseline's tab; ``residuals``
-(segment residuals over sigma with +-3 guides, the baseline's left out, and the events); ``summary`` (a table of every
-parameter and estimator); ``turntable`` (the gimbals, the sphere of directions, the commanded
-angles wrapped to +-180 deg).
+(segment residuals over sigma with +-3 guides, the baseline's left out, and the events);
+``summary`` (a table of every parameter and estimator); ``turntable`` (the gimbals, the sphere
+of directions, the commanded angles wrapped to +-180 deg).
 """
 
 from __future__ import annotations

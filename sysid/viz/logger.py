@@ -792,5 +792,3 @@ def log_static_intervals(path: str | os.PathLike[str], t_s: Array, flags: np.nda
                                     row_shares=[3, 1]),
                        rrb.TimePanel(timeline="t"))
     _write_rrd(Path(path), app_id, f"static intervals of {Path(path).stem}", bp, send)
-
-

@@ -19,6 +19,7 @@ from rerun.chunk import RrdReader
 
 from sysid.io.atomic import atomic_open
 from sysid.io.calibration import PARAMETER_NAMES
+from sysid.model.errors import InputError
 from sysid.model.frames import Array
 from sysid.viz.blueprint import BASELINE, GROUPS, UNITS, kind_rows
 
@@ -35,13 +36,13 @@ def _list_rows(col: pa.Array) -> list[Array]:
 def _open_rrd(path: str | os.PathLike[str]) -> tuple[list[Any], bool]:
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
+        raise InputError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
     try:
         reader = RrdReader(p)
         return list(reader.stream().to_chunks()), len(reader.blueprints()) > 0
     except (RuntimeError, ValueError) as exc:
         msg = " ".join(str(exc).split())
-        raise ValueError(f"{p}: not a readable rerun log ({msg})") from None
+        raise InputError(f"{p}: not a readable rerun log ({msg})") from None
 
 
 def _seconds(col: pa.Array) -> Array:
@@ -85,8 +86,8 @@ class LogContents:
 
 
 def read_log(path: str | os.PathLike[str]) -> LogContents:
-    """Read a calibration log. Raises FileNotFoundError for a missing file and ValueError for
-    one rerun cannot read."""
+    """Read a calibration log. Raises InputError for a missing file and for one rerun cannot
+    read."""
     chunks, has_blueprint = _open_rrd(path)
     out = LogContents(Path(path), blueprint=has_blueprint)
     parts_of: dict[str, list[tuple[Array, list[Array]]]] = {}
@@ -140,7 +141,7 @@ def summarize_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
     s), each estimator's final logged estimate per flat parameter (value, sigma, truth, t_s)
     and its events.
 
-    Raises FileNotFoundError for a missing file and ValueError for one rerun cannot read."""
+    Raises InputError for a missing file and for one rerun cannot read."""
     log = read_log(path)
     estimators = {}
     for name, params in log.series.items():
