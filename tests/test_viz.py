@@ -389,6 +389,12 @@ def test_default_layout_read_back_from_the_rrd(run, tmp_path):
     bx = views[f"accel.bx [g] error ±3σ · {NAME}"]
     assert bx["contents"] == [f"/estimators/{NAME}/error/accel/bx", "/stream/zero"]
     assert bx["hidden"] == []
+    # scaled to the end of the run: 2.5 x (|final error| + 3 sigma) either side of zero
+    v, sg, t = (d["accel.bx"] for d in (run["cal"].values(), run["cal"].sigmas(),
+                                         run["truth"].values()))
+    np.testing.assert_allclose(bx["y_range"], [[-2.5 * (abs(v - t) + 3 * sg),
+                                                2.5 * (abs(v - t) + 3 * sg)]], rtol=1e-12)
+    assert views[angles]["y_range"] is None
     assert views[f"gyro scale factor: error / σ · {NAME}"]["contents"][0] == "/stream/three_sigma"
     assert views["final estimates of every estimator"]["kind"] == "TextDocument"
 

@@ -16,13 +16,14 @@ of directions, the commanded angles wrapped to +-180 deg).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from itertools import groupby
 from typing import Any
 
 import rerun.blueprint as rrb
 
-from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS
+from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, Calibration
 
 GROUPS = ("accel", "gyro", "body")
 #: The estimator kept out of the shared views (its errors would set their scale).
@@ -32,6 +33,7 @@ SUMMARY_PATH = "/summary"
 GUIDES_PATH = "/stream/three_sigma"
 ZERO_PATH = "/stream/zero"
 ANGLES_PATH = "/stream/angles_deg"
+SIGMA_BAND = 3.0
 
 
 def param_path(name: str, flat: str) -> str:
@@ -81,10 +83,13 @@ _WHOLE = rrb.TimeRangeBoundary.infinite()
 
 
 def _series_view(name: str, contents: list[str], hidden: Sequence[str] = (),
-                 legend: bool = False) -> rrb.TimeSeriesView:
+                 legend: bool = False,
+                 y_range: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
     """A time series over the whole session, without a legend unless ``legend`` (then in the
-    top left corner); ``hidden`` entities are in the view but switched off."""
+    top left corner); ``hidden`` entities are in the view but switched off; ``y_range``: the
+    y axis (None: automatic)."""
     return rrb.TimeSeriesView(
+        axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range),
         name=name, origin="/", contents=contents,
         overrides={p: rrb.EntityBehavior(visible=False) for p in hidden},
         plot_legend=rrb.PlotLegend("LeftTop", visible=True) if legend else
@@ -93,39 +98,76 @@ def _series_view(name: str, contents: list[str], hidden: Sequence[str] = (),
         axis_x=rrb.TimeAxis(view_range=rrb.TimeRange(start=_WHOLE, end=_WHOLE)))
 
 
-def _parameter_view(flat: str, names: Sequence[str], focus: str | None, truth: bool,
+#: The y range of a parameter view: this many times the final |error| + 3 sigma (of the
+#: estimator in focus), so the converged end of the run reads; the first, wide bands of an
+#: estimator that has just become observable run off the view instead of flattening it.
+Y_SPAN = 2.5
+
+
+def _y_range(flat: str, final: Calibration | None,
+             truth: Mapping[str, float] | None) -> tuple[float, float] | None:
+    """The y range of ``flat``'s view from the final estimate (None: rerun's automatic)."""
+    if final is None:
+        return None
+    v, s = final.values()[flat], final.sigmas()[flat]
+    t = truth.get(flat, math.nan) if truth is not None else 0.0
+    if not (math.isfinite(v) and math.isfinite(s) and math.isfinite(t) and s > 0):
+        return None
+    centre, half = (0.0, abs(v - t) + SIGMA_BAND * s) if truth is not None else \
+        (v, SIGMA_BAND * s)
+    return centre - Y_SPAN * half, centre + Y_SPAN * half
+
+
+def _parameter_view(flat: str, names: Sequence[str], focus: str | None,
+                    truth: Mapping[str, float] | None, final: Calibration | None,
                     title: str) -> rrb.TimeSeriesView:
-    path = error_path if truth else param_path
-    what = "error ±3σ" if truth else "±3σ"
-    contents = [path(n, flat) for n in names] + ([ZERO_PATH] if truth else [])
+    path = error_path if truth is not None else param_path
+    what = "error ±3σ" if truth is not None else "±3σ"
+    contents = [path(n, flat) for n in names] + ([ZERO_PATH] if truth is not None else [])
     unit = f" [{UNITS[flat]}]" if UNITS[flat] != "1" else ""
     return _series_view(f"{flat}{unit} {what}" + (f" · {title}" if title else ""), contents,
-                        [path(n, flat) for n in names if n != focus])
+                        [path(n, flat) for n in names if n != focus],
+                        y_range=_y_range(flat, final, truth))
 
 
-def default_blueprint(names: Sequence[str], truth: bool) -> rrb.Blueprint:
-    """The layout of a log holding the estimators ``names`` (with a truth or not); see the
-    module notes."""
+def _z_limit(flats: Sequence[str], final: Calibration | None,
+             truth: Mapping[str, float] | None) -> float | None:
+    """The +- y limit of an error / sigma view: the +-3 guides and the final values in view."""
+    if final is None or truth is None:
+        return None
+    v, s = final.values(), final.sigmas()
+    z = [abs(v[f] - truth[f]) / s[f] for f in flats if s[f] > 0 and math.isfinite(v[f])]
+    return max([SIGMA_BAND + 1.0, *[1.25 * x for x in z if math.isfinite(x)]])
+
+
+def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
+                      finals: Mapping[str, Calibration] | None = None) -> rrb.Blueprint:
+    """The layout of a log holding the estimators ``names``, with the true values (flat names,
+    document units) or None; with ``finals`` (each estimator's final calibration) every
+    parameter view is scaled to the end of the run. See the module notes."""
+    finals = finals or {}
     shared = [n for n in names if n != BASELINE]
     focus = focus_of(shared) if shared else None
     tabs: list[Any] = []
 
     for group in GROUPS if shared else ():
         tabs.append(rrb.Vertical(*[rrb.Horizontal(*[
-            _parameter_view(f, shared, focus, truth, focus or "") for f in flats], name=k)
-            for k, flats in kind_rows(group)], name=group))
-    if truth and shared:
+            _parameter_view(f, shared, focus, truth, finals.get(focus), focus or "")
+            for f in flats], name=k) for k, flats in kind_rows(group)], name=group))
+    if truth is not None and shared:
         views = []
         for g in GROUPS:
             for k, flats in groupby((f for _, fl in kind_rows(g) for f in fl), kind):
                 flats = list(flats)
                 paths = [zscore_path(n, f) for f in flats for n in shared]
+                lim = _z_limit(flats, finals.get(focus), truth)
                 views.append(_series_view(
                     f"{g} {k}: error / σ · {focus}", [GUIDES_PATH, *paths],
-                    [zscore_path(n, f) for f in flats for n in shared if n != focus]))
+                    [zscore_path(n, f) for f in flats for n in shared if n != focus],
+                    y_range=None if lim is None else (-lim, lim)))
         tabs.append(rrb.Grid(*views, name="error / sigma", grid_columns=3))
     if BASELINE in names:
-        views = [_parameter_view(f, [BASELINE], BASELINE, truth, "")
+        views = [_parameter_view(f, [BASELINE], BASELINE, truth, finals.get(BASELINE), "")
                  for f in PARAMETER_NAMES]
         tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
     tabs.append(rrb.Vertical(

@@ -632,8 +632,11 @@ class RunLogger:
         self._closed = True
 
     def blueprint(self) -> rrb.Blueprint:
-        """The default layout (``viz.blueprint``) for the observers so far."""
-        return default_blueprint(list(self.observers), self.truth is not None)
+        """The default layout (``viz.blueprint``) for the observers so far, scaled to their
+        final estimates once they have them."""
+        finals = {n: o.final for n, o in self.observers.items() if o.final is not None}
+        return default_blueprint(list(self.observers),
+                                 self.truth.values() if self.truth is not None else None, finals)
 
     def _send(self, rec: rr.RecordingStream) -> None:
         sink = _Sink(rec)
@@ -672,8 +675,8 @@ class RunLogger:
         rec = sink.rec
         t = np.array([s.t_end_s for s in segs])
         ids = np.array([s.segment for s in segs], np.int64)
-        text = [f"segment {s.segment}: {MODE_NAMES[s.mode]}, outer {s.outer_deg:.4g}, middle "
-                f"{s.middle_deg:.4g}, inner {s.inner_deg:.4g} deg"
+        text = [f"segment {s.segment}: {MODE_NAMES[s.mode]}, outer {wrap_deg(s.outer_deg):.4g}, "
+                f"middle {wrap_deg(s.middle_deg):.4g}, inner {wrap_deg(s.inner_deg):.4g} deg"
                 + (f", {s.rate_dps:.4g} deg/s" if s.mode == RATE else "")
                 + f", {s.n} samples in {s.duration_s:.4g} s"
                 + (f", {s.rejected_samples} rejected" if s.rejected_samples else "")

@@ -323,7 +323,8 @@ def read_blueprint(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     """The views of a log's default blueprint by display name: ``kind`` (``TimeSeries``,
     ``TextDocument``, ...), ``contents`` (entity queries), ``hidden`` (entities switched off),
     ``legend`` (PlotLegend visible, None when unset), ``time_ranges`` and ``x_range`` (None
-    bounds: the whole timeline). For checking a layout without a viewer."""
+    bounds: the whole timeline), ``y_range`` ([[lo, hi]], None: automatic). For checking a
+    layout without a viewer."""
     reader = RrdReader(Path(path))
     stores = reader.blueprints()
     if not stores:
@@ -351,5 +352,6 @@ def read_blueprint(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
                 if c.get("EntityBehavior:visible") == [False]),
             "legend": None if legend is None else bool(legend[0]),
             "time_ranges": sub.get("/VisibleTimeRanges", {}).get("VisibleTimeRanges:ranges"),
-            "x_range": sub.get("/TimeAxis", {}).get("TimeAxis:view_range")}
+            "x_range": sub.get("/TimeAxis", {}).get("TimeAxis:view_range"),
+            "y_range": sub.get("/ScalarAxis", {}).get("ScalarAxis:range")}
     return views
