@@ -26,6 +26,7 @@ from sysid.cli import main
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.io.session import iter_session, read_meta, sidecar_path, write_session
 from sysid.model.errors import SessionError
+from sysid.stream import source
 from sysid.stream.simulate import paper2018_simulator
 from sysid.stream.source import iter_lines, serve_once, write_realtime
 from sysid.viz.live import Progress, estimate_record
@@ -189,7 +190,7 @@ def test_socket_source_chunks_equal_the_file(session):
     np.testing.assert_array_equal(acc, np.concatenate([c.acc for c in ref]))
 
 
-def test_live_sources_refuse_bad_input(session, tmp_path, capsys):
+def test_live_sources_refuse_bad_input(session, tmp_path, capsys, monkeypatch):
     assert main(["calibrate", "-"]) == 2
     assert capsys.readouterr().err == ("sysid calibrate: error: -: a live source carries no "
                                        "sidecar: give it with --sidecar FILE.json\n")
@@ -199,9 +200,13 @@ def test_live_sources_refuse_bad_input(session, tmp_path, capsys):
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
+    monkeypatch.setattr(source, "CONNECT_WAIT_S", 0.3)
+    t0 = time.monotonic()
     assert main(["calibrate", f"tcp://127.0.0.1:{port}", "--sidecar",
                  str(sidecar_path(session))]) == 2
-    assert f"tcp://127.0.0.1:{port}: cannot connect" in capsys.readouterr().err
+    assert 0.3 < time.monotonic() - t0 < 5  # retried, then gave up
+    err = capsys.readouterr().err
+    assert f"tcp://127.0.0.1:{port}: cannot connect: " in err and "(waited 0.3 s)" in err
     with pytest.raises(SessionError, match=r"<stdin>:1: missing column\(s\) t_s"):
         list(iter_lines(_Bytes(b"time,segment\n1,2\n"), "<stdin>"))
     with pytest.raises(SessionError, match="<stdin>: the stream ended before its header line"):

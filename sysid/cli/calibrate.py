@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from sysid.io.calibration import format_table
     from sysid.io.session import read_meta, read_sidecar, session_base, sidecar_path
     from sysid.model.errors import SessionError
-    from sysid.stream.source import is_live, open_live, open_stream, peek
+    from sysid.stream.source import follow_lines, is_live, open_live, open_stream, peek
 
     live = is_live(args.session)
     if live and args.sidecar is None:
@@ -88,14 +88,14 @@ def run(args: argparse.Namespace) -> int:
         check_output(args.rrd)
     if args.estimates and args.estimates != "-":
         check_output(args.estimates)
-    if live:  # the writer puts the sidecar down before its first row: read it after that
-        chunks = peek(open_live(args.session))
-        meta = read_sidecar(args.sidecar)
-    else:  # a followed file may not exist yet: its sidecar must
-        meta = read_sidecar(args.sidecar) if args.sidecar else \
-            read_sidecar(sidecar_path(args.session)) if args.follow else read_meta(args.session)
-        meta, chunks = open_stream(args.session, meta=meta, chunk_rows=args.chunk_rows,
-                                   follow=args.follow, idle_s=args.idle_s)
+    if live or args.follow:  # a writer puts the sidecar down before its first row
+        chunks = peek(open_live(args.session) if live else
+                      follow_lines(args.session, args.idle_s))
+        meta = read_sidecar(args.sidecar or sidecar_path(args.session))
+    else:
+        meta, chunks = open_stream(args.session, meta=read_sidecar(args.sidecar) if
+                                   args.sidecar else read_meta(args.session),
+                                   chunk_rows=args.chunk_rows)
     noise = args.noise
     if noise not in ("auto", "data", "stated"):  # a noise document: its densities are stated
         from sysid.io.exports import read_noise_document

@@ -29,6 +29,8 @@ from sysid.stream.simulate import Simulator
 READ_BYTES = 1 << 20
 _MAX_HEADER_BYTES = 1 << 20
 STDIN = "-"
+#: Seconds a socket source retries a refused connection (the server may start after it).
+CONNECT_WAIT_S = 10.0
 TCP_PREFIX = "tcp://"
 
 
@@ -72,8 +74,7 @@ def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, n
         from sysid.io.session import iter_session, read_meta
 
         if follow:
-            path = Path(source)
-            return (meta or read_meta(path)), iter_lines(_Follow(path, idle_s), str(path))
+            return (meta or read_meta(source)), follow_lines(source, idle_s)
         return (meta or read_meta(source)), iter_session(source, chunk_rows)
     if isinstance(source, Simulator):
         return source.meta, source.chunks(chunk_rows)
@@ -91,12 +92,27 @@ def open_live(spec: str) -> Iterator[Chunk]:
     if spec == STDIN:
         return iter_lines(sys.stdin.buffer, "<stdin>")
     host, port = parse_tcp(spec)
-    try:
-        sock = socket.create_connection((host, port), timeout=30.0)
-    except OSError as e:
-        raise SessionError(f"{spec}: cannot connect: {e.strerror or e}") from None
+    deadline = time.monotonic() + CONNECT_WAIT_S
+    while True:  # the rig (or the simulator) may not be listening yet
+        try:
+            sock = socket.create_connection((host, port), timeout=30.0)
+            break
+        except ConnectionRefusedError as e:
+            if time.monotonic() > deadline:
+                raise SessionError(f"{spec}: cannot connect: {e.strerror or e} (waited "
+                                   f"{CONNECT_WAIT_S:g} s)") from None
+            time.sleep(0.2)
+        except OSError as e:
+            raise SessionError(f"{spec}: cannot connect: {e.strerror or e}") from None
     sock.settimeout(None)  # a rig may pause between plan steps
     return _closing(iter_lines(sock.makefile("rb"), spec), sock.close)
+
+
+def follow_lines(path: str | Path, idle_s: float = 10.0) -> Iterator[Chunk]:
+    """The chunks of a session CSV still being written (``tail -f``), parsed as they arrive;
+    the stream ends once the file has not grown for ``idle_s`` seconds (it need not exist
+    yet when reading starts)."""
+    return iter_lines(_Follow(Path(path), idle_s), str(path))
 
 
 def peek(chunks: Iterator[Chunk]) -> Iterator[Chunk]:
@@ -232,5 +248,5 @@ def _as_chunks(items: Iterable[Chunk | Mapping[str, np.ndarray]]) -> Iterator[Ch
         yield item if isinstance(item, Chunk) else Chunk.from_columns(dict(item))
 
 
-__all__ = ["open_stream", "open_live", "peek", "rechunk", "iter_lines", "write_realtime",
-           "serve_once", "is_live", "parse_tcp"]
+__all__ = ["open_stream", "open_live", "follow_lines", "peek", "rechunk", "iter_lines",
+           "write_realtime", "serve_once", "is_live", "parse_tcp"]
