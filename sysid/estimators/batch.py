@@ -18,7 +18,7 @@ from scipy.stats import f as f_dist
 from sysid.estimators import unify
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.triad import TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, NOISE_WEIGHTS_FINAL, Calibration
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import earth_rate_n, rate_norm
 from sysid.model.errors import CalibrationError
@@ -65,8 +65,9 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
     stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
     on ``noise_dof`` degrees of freedom, chi2 / dof ~ F(dof, noise_dof). Two-sided test at
     ``NOISE_TEST_P`` per tail. In the upper tail the data scatter more than the model says (a
-    drifting bias, unmodelled noise): ``scale`` is the Birge ratio sqrt(chi2 / dof) by which
-    the sigmas are inflated, with a warning; otherwise ``scale`` is 1."""
+    drifting bias, unmodelled noise): a warning, and ``scale`` is the Birge ratio
+    sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
+    whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
     chi2, dof = float(fit.chi2), int(fit.dof)
     out: dict[str, Any] = {"chi2": chi2, "dof": dof, "noise_dof": int(noise_dof),
                            "p_value": None, "consistent": None, "scale": 1.0}
@@ -158,7 +159,7 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
     diag: dict[str, Any] = {
         "segments": {"static": int(np.sum(seg.mode == STATIC)),
                      "rate": int(np.sum(seg.mode == RATE))},
-        "noise": {"source": nm.source,
+        "noise": {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL,
                   "accel_density_mps2_sqrt_s": _density(nm.acc_var, meta, "acc"),
                   "gyro_density_radps_sqrt_s": _density(nm.gyro_var, meta, "gyro")},
     }
@@ -220,7 +221,8 @@ def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: Tria
         own = cal.diagnostics[f"{name}_fit"]
         extra = max(k / own["scale"], 1.0)
         own["scale"] = own["scale"] * extra
-        own.setdefault("warning", check["warning"])
+        if "warning" in check:
+            own.setdefault("warning", check["warning"])
         fit = replace(fit, covariance=fit.covariance * extra**2)
         cal.set_triad_sigma(name, fit.covariance)
         out.append(fit)
@@ -262,11 +264,9 @@ def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
 
 def nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
     """A calibration with every value NaN and the reasons in ``diagnostics['unobservable']``."""
-    nan = TriadModel.__new__(TriadModel)
-    for name in ("scale_factor_error", "misalignment", "bias"):
-        object.__setattr__(nan, name, np.full(3, np.nan))
     diag["unobservable"] = why
-    return Calibration(method, nan, nan, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    return Calibration(method, TriadModel.unknown(), TriadModel.unknown(),
+                       gravity_mps2=meta.gravity_mps2, diagnostics=diag)
 
 
 def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) -> Calibration:

@@ -120,7 +120,7 @@ class Progress:
         text = (f"{step} {rec['mode']:<6} | {samples / elapsed:,.0f} samples/s | {unobs}")
         worst = self._worst(rec)
         if worst is not None:
-            text += f" | worst sigma {worst[0]} {worst[1]:.1f}x bound"
+            text += f" | worst sigma {worst[0]} {worst[1]:.3g}x bound"
         return text
 
     def _worst(self, rec: dict[str, Any]) -> tuple[str, float] | None:
