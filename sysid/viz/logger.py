@@ -662,8 +662,13 @@ class RunLogger:
                 ("/rig/outer", 2, 1.0, (90, 140, 220), "outer ring, gamma about z"),
                 ("/rig/outer/middle", 0, 0.85, (220, 170, 60), "middle ring, alpha about x"),
                 ("/rig/outer/middle/inner", 1, 0.7, (90, 200, 120), "inner ring, beta about y")):
-            rec.log(f"{path}/ring", rr.LineStrips3D([_circle(axis, radius)], colors=[colour],
-                                                   radii=0.01, labels=[label], show_labels=True),
+            ring = _circle(axis, radius)
+            rec.log(f"{path}/ring", rr.LineStrips3D([ring], colors=[colour], radii=0.01),
+                    static=True)
+            # the label on the ring itself (a strip's label sits at its centre, where the
+            # three rings' labels would overlap)
+            rec.log(f"{path}/label", rr.Points3D(ring[[9 + 9 * axis]], colors=[colour],
+                                                 radii=0.03, labels=[label], show_labels=True),
                     static=True)
         k = "/rig/outer/middle/inner"
         rec.log(f"{k}/imu", rr.Boxes3D(half_sizes=[0.25, 0.2, 0.15], colors=[(180, 180, 180)],
