@@ -24,5 +24,17 @@ def run(args: argparse.Namespace) -> int:
     """``sysid compare SESSION [--methods ...] [--rrd LOG] [--out-dir DIR]``."""
     from sysid.analysis.compare import run_compare
 
-    result = run_compare(args.session, args.methods, args.rrd, args.out_dir)
+    result = run_compare(args.session, args.methods, args.out_dir,
+                         observe=rerun_factory(args.rrd) if args.rrd else None)
+    if args.rrd:
+        print(f"wrote {args.rrd}")
     return 0 if any(r.error is None for r in result.runs) else 1
+
+
+def rerun_factory(rrd: str):
+    """The ``ObserverFactory`` of a rerun log at ``rrd`` (one observer per method)."""
+    from functools import partial
+
+    from sysid.viz.logger import RunLogger
+
+    return partial(RunLogger, rrd)
