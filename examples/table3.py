@@ -1,12 +1,12 @@
 """Table 3 of Dong et al. 2018 (SIMU calibration simulation results) with our numbers beside
 the paper's: one run, then a Monte Carlo (default 200 runs) through the Monte Carlo engine,
-every method side by side with the Cramer-Rao bound, the efficiencies and the issue-3 targets.
+every method side by side with the Cramer-Rao bound, the efficiencies and the accuracy checks.
 
     python examples/table3.py                 # 200 runs on 2 local Dask workers, tables in out/
     python examples/table3.py --quick         # 4 runs
     python examples/table3.py --speedup       # also: the same trials on 1 and on 2 workers
 
-Writes ``table3.md`` (all tables and the PASS/FAIL lines), ``table3.png``, ``table3.parquet``
+Writes ``table3.md`` (all tables and the checks), ``table3.png``, ``table3.parquet``
 (every trial) and ``table3.summary.md/.csv`` (every parameter) to ``--out-dir``.
 """
 
@@ -25,6 +25,7 @@ from sysid.analysis.compare import (
     check_crb,
     check_gyro_matrix,
     check_table3,
+    crb_factor,
     format_skipped,
     paper_error,
 )
@@ -72,7 +73,7 @@ def _rms_cell(r: dict) -> str:
 
 def monte_carlo_table(res: MonteCarloResult, s: Summary, point: int = 0) -> str:
     """Per Table 3 row: the paper's errors (one run), the CRB, our RMS error per method."""
-    head = ["parameter", "paper: norm observation |error|", "paper: previous method |error|",
+    head = ["parameter", "paper: norm observation abs. error", "paper: previous method abs. error",
             "CRB", *[f"{m} RMS (/CRB)" for m in res.methods]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, label, real, norm, prev in PAPER_TABLE3:
@@ -181,8 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     write_summary(res, out / "table3.parquet")
     s = res.summary()
     label = f"{args.angle_error_arcsec:g}\" angular-position error, {runs} runs"
-    checks = [check_crb(s, 0, label), check_gyro_matrix(s, 0, res.table, label),
-              check_table3(s, 0, label, res.table)]
+    # tolerances a check can meet at this many runs (wide in --quick, the targets at 200)
+    checks = [check_crb(s, 0, label, factor=crb_factor(runs)),
+              check_gyro_matrix(s, 0, res.table, label),
+              check_table3(s, 0, label, res.table,
+                           factor=crb_factor(runs, len(PAPER_TABLE3), floor=1.0))]
     parts = [f"# Table 3: SIMU calibration simulation results (paper2018 scenario, "
              f"{args.angle_error_arcsec:g}\" angular-position error)",
              "## One run (trial 0 of the Monte Carlo, seed "
@@ -191,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
              "The CRB is the one-sigma Cramer-Rao bound of the norm observation for this plan "
              "and noise; (/CRB) is RMS / CRB.", monte_carlo_table(res, s),
              "## Efficiency (CRB / RMS)^2 of each method", efficiency_table(res, s),
-             "## Targets (issue 3)", "\n".join(c.line() for c in checks)]
+             "## Checks (each fails the run when it fails)", "\n".join(c.line() for c in checks)]
     if skipped:
         parts.append(format_skipped(skipped))
     parts.append(f"{runs} trials x {len(methods)} methods in {res.seconds:.1f} s "
@@ -203,8 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(out / "table3.md", text)
     plot(res, s, out / "table3.png")
     print(text)
+    failed = [c for c in checks if not c.passed]
     print(f"wrote {out / 'table3.md'}, {out / 'table3.png'}, {out / 'table3.parquet'}")
-    return 0
+    if failed:
+        print(f"{len(failed)} check(s) failed: {'; '.join(c.name for c in failed)}",
+              file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

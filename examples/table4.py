@@ -1,6 +1,6 @@
 """Table 4 of Dong et al. 2018 (calibration error vs the turntable's angular-position error,
 1", 1', 10', 1 deg, 10 deg), extended to every parameter and every method, through the Monte
-Carlo engine (a sweep over ``angle_error_arcsec``), with the figure and the issue-3 targets.
+Carlo engine (a sweep over ``angle_error_arcsec``), with the figure and the accuracy checks.
 
     python examples/table4.py                 # 200 runs per point on 2 local Dask workers
     python examples/table4.py --quick         # 3 runs per point
@@ -20,6 +20,7 @@ import numpy as np
 
 from sysid.analysis.compare import (
     GYRO_MATRIX,
+    PAPER_TABLE3,
     PAPER_TABLE4,
     PAPER_TABLE4_ANGLES_ARCSEC,
     Check,
@@ -27,6 +28,7 @@ from sysid.analysis.compare import (
     check_crb,
     check_gyro_matrix,
     check_table3,
+    crb_factor,
     format_skipped,
 )
 from sysid.analysis.montecarlo import (
@@ -162,15 +164,19 @@ def main(argv: list[str] | None = None) -> int:
     res.write(out / "table4.parquet")
     write_summary(res, out / "table4.parquet")
     s = res.summary()
-    checks = [check_crb(s, p, f"{_label(a)}, {runs} runs")
+    # tolerances a check can meet at this many runs (wide in --quick, the targets at 200)
+    factor = crb_factor(runs)
+    checks = [check_crb(s, p, f"{_label(a)}, {runs} runs", factor=factor)
               for p, a in enumerate(args.angles_arcsec) if a <= 36000.0]
-    checks.append(Check("RMS within 1.15x CRB at every angular-position error up to 10 deg",
+    checks.append(Check(f"RMS within {factor:.3g}x CRB at every angular-position error up to "
+                        "10 deg",
                         all(c.passed for c in checks),
                         f"{sum(c.passed for c in checks)}/{len(checks)} points pass"))
     if 60.0 in args.angles_arcsec:
         p = args.angles_arcsec.index(60.0)
         checks += [check_gyro_matrix(s, p, res.table, f"1', {runs} runs"),
-                   check_table3(s, p, f"1', {runs} runs", res.table)]
+                   check_table3(s, p, f"1', {runs} runs", res.table,
+                                factor=crb_factor(runs, len(PAPER_TABLE3), floor=1.0))]
     parts = ["# Table 4: calibration error vs angular-position error (paper2018 scenario)",
              "## The paper's layout (dK_x^a and b_y^g)",
              "The paper prints one run's error (true - estimate); ours: trial 0 in the same sign "
@@ -179,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     for m in res.methods:
         parts += [f"### {m}", method_table(res, s, m)]
     parts += ["## Cramer-Rao bound (one sigma) at each point", crb_table(res),
-              "## Targets (issue 3)", "\n".join(c.line() for c in checks)]
+              "## Checks (each fails the run when it fails)", "\n".join(c.line() for c in checks)]
     if skipped:
         parts.append(format_skipped(skipped))
     parts.append(f"{len(points) * runs} trials x {len(methods)} methods in {res.seconds:.1f} s "
@@ -188,8 +194,12 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(out / "table4.md", text)
     plot(res, s, out / "table4.png")
     print(text)
+    failed = [c for c in checks if not c.passed]
     print(f"wrote {out / 'table4.md'}, {out / 'table4.png'}, {out / 'table4.parquet'}")
-    return 0
+    if failed:
+        print(f"{len(failed)} check(s) failed: {'; '.join(c.name for c in failed)}",
+              file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
-"""Smoke test of every script in examples/ at a tiny size (serial, no Dask cluster): it runs,
-returns 0 and writes its tables and figures."""
+"""Every script in examples/ at a tiny size (serial, no Dask cluster): it runs, returns 0 and
+writes its tables and figures; the Table 3/4 scripts return 1 when one of their checks fails
+(tolerances that a check can meet at that size: ``compare.crb_factor``), so a failed check
+fails the suite."""
 
 from __future__ import annotations
 
@@ -41,8 +43,8 @@ def test_example_runs_and_writes(name: str, tmp_path: Path, capsys):
         assert (tmp_path / f).stat().st_size > 0, f
     out = capsys.readouterr().out
     assert "wrote" in out
-    if name in ("table3", "table4"):
-        assert "PASS " in out or "FAIL " in out  # the issue-3 targets are checked and printed
+    if name in ("table3", "table4"):  # main() returned 0: every check passed at this size
+        assert "PASS " in out and "FAIL " not in out
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)

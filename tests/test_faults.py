@@ -12,6 +12,7 @@ import re
 import numpy as np
 import pytest
 
+from sysid.analysis.detectors import NOISE_MODELS, clean_rates, detection_rates
 from sysid.estimators import make_estimator
 from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.estimators.runner import calibrate_stream, run_estimator
@@ -27,7 +28,13 @@ from sysid.stream.faults import (
     FaultReport,
     counters_to_increments,
 )
-from sysid.stream.guard import StreamGuard
+from sysid.stream.guard import (
+    GAP_FACTOR,
+    SETTLE_SIGMA,
+    SETTLE_SIGMA_RATE,
+    SPIKE_SIGMA,
+    StreamGuard,
+)
 from sysid.stream.segments import segment_stats
 from sysid.stream.simulate import paper2018_simulator
 
@@ -371,8 +378,11 @@ def test_dwell_never_settled_and_unsettled_rate_run_are_refused(clean):
     rows = _rows(whole, 21)
     c.gyro[rows] += _settling(len(rows), [0.0, 3.0, 0.0], 1.0, rng)
     res = _run(meta, c)
-    assert res.faults.refused[6].startswith("dwell not settled: transient over more than half")
-    assert res.faults.refused[21].startswith("rate run not settled: transient over its first")
+    assert re.fullmatch(r"dwell not settled: settle_z [\d.]+ > threshold 6\.5, transient over "
+                        "more than half of it", res.faults.refused[6])
+    assert re.fullmatch(r"rate run not settled: settle_z [\d.]+ > threshold 8, transient over "
+                        r"its first [\d.]+ s \(the head cannot be trimmed without breaking "
+                        r"whole revolutions\)", res.faults.refused[21])
     assert sorted(res.faults.refused) == [6, 21]
     assert_within_3_sigma(res, runs["norm-exact"])
 
@@ -387,7 +397,8 @@ def test_report_formats_and_round_trips(clean):
     rep = guard.report()
     text = rep.format()
     assert text.splitlines()[0] == "stream guard: 1 spike"
-    assert "spike: sample" in text and "segment 1, acc_x): +1000 counts from the median" in text
+    assert "spike: sample" in text and ("segment 1, acc_x): spike_z 1e+03 > threshold 8 (+1000 "
+                                        "counts from the running median, robust sigma 1)") in text
     back = FaultReport.from_dict(rep.to_dict())
     assert back == rep
 
@@ -664,6 +675,48 @@ def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "stream guard: 1 spike\n" in out
     assert re.search(rf"\n  spike: sample {i} \(t {whole.t_s[i]:.6g} s, segment 3, gyro_z\): "
-                     r"\+80\d counts from the median", out)
+                     r"spike_z 80\d > threshold 8 \(\+80\d counts from the running median", out)
     doc = Calibration.load(path.with_suffix(".norm-exact.json")).diagnostics["faults"]
     assert doc["events"]["spike"] == 1 and doc["rejected"] == {"3": 1}
+
+
+# ---------------------------------------------------------------------------------- calibrated
+
+
+@pytest.mark.parametrize("model", list(NOISE_MODELS))
+def test_no_false_alarm_on_clean_sessions_of_every_noise_model(model):
+    """Two clean paper2018 sessions (32 dwells, 28 rate runs) per noise model: no detector
+    alarms, and every statistic stays below its threshold (examples/guard_rates.py measures
+    3,000 segments per model: none alarms). Heavy tails well above the quantisation are the
+    stated exception: the spike test alarms on most segments."""
+    r = clean_rates(model, 2, seed=SEED)
+    assert r.segments == {"static": 32, "rate": 28}
+    heavy = model == "noisy-student-t3"
+    for mode in ("static", "rate"):
+        spikes = r.alarms[mode].pop("spikes")
+        if heavy:
+            assert spikes > 0.5 * r.segments[mode]
+            r.alarms[mode].pop("saturation")  # flat tops among the tail's outliers
+        else:
+            assert spikes == 0
+        assert not any(r.alarms[mode].values()), (mode, r.alarms[mode])
+        v = r.values[mode]
+        settle = SETTLE_SIGMA_RATE if mode == "rate" else SETTLE_SIGMA
+        assert np.nanmax(v["settle_z"]) < settle and np.nanmax(v["gap_steps"]) < GAP_FACTOR
+        assert np.nanmax(v["range_fraction"]) < 1.0
+        assert heavy or np.nanmax(v["spike_z"]) < SPIKE_SIGMA
+
+
+@pytest.mark.parametrize("model", ["white", "noisy"])
+def test_each_injected_fault_kind_is_detected(model):
+    """A 30-count spike, five lost rows, 20 samples at the range, a settling transient of
+    tau 0.5 s: each detected in dwells and rate runs. Not asserted: the transient in a rate
+    run of the noisy sensor (2 counts per sample on a 1-count noise: below the rate-run
+    threshold, which is set high because a rate run cannot be trimmed; guard_rates.py
+    measures its detection rate)."""
+    d = detection_rates(model, 3, seed=SEED)
+    for fault, modes in d.items():
+        for mode, (hit, n) in modes.items():
+            assert n == 3
+            if (model, fault, mode) != ("noisy", "transient", "rate"):
+                assert hit == 3, (fault, mode, hit)

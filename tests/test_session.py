@@ -493,3 +493,45 @@ def test_error_messages_name_file_first(session: Path) -> None:
     with pytest.raises(SessionError) as excinfo:
         read_session(session)
     assert re.match(re.escape(str(session)) + r":5: ", str(excinfo.value))
+
+
+# -- what a new user meets (issue 13 item 7) -----------------------------------------------
+
+
+def test_gzipped_session_reads_directly(session: Path) -> None:
+    import gzip
+
+    gz = session.with_name("z.csv.gz")
+    gz.write_bytes(gzip.compress(session.read_bytes()))
+    session.with_name("z.json").write_bytes(session.with_suffix(".json").read_bytes())
+    meta, chunk = read_session(gz)
+    assert_chunks_identical(chunk, read_session(session)[1])
+    assert_chunks_identical(concat_chunks(iter_session(gz, 7)), chunk)
+    assert sidecar_path(gz) == session.with_name("z.json")
+    damaged = session.with_name("d.csv.gz")
+    damaged.write_bytes(gzip.compress(session.read_bytes())[:-30])
+    session.with_name("d.json").write_bytes(session.with_suffix(".json").read_bytes())
+    with pytest.raises(SessionError, match=r"d\.csv\.gz: damaged gzip file: Compressed file "):
+        read_session(damaged)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["nosuch.csv"], "nosuch.csv: session file not found"),
+    (["."], r".: is a folder, not a session file \(give NAME.csv, with NAME.json beside it\)"),
+    (["SESSION", "--out", "nodir/x.json"], "nodir/x.json: folder nodir does not exist"),
+    (["SESSION", "--rrd", "nodir/x.rrd"], "nodir/x.rrd: folder nodir does not exist"),
+    (["SESSION", "--out", "."], r".: is a folder; give a file name"),
+])
+def test_calibrate_messages_name_the_problem(session: Path, args, message, monkeypatch,
+                                             capsys) -> None:
+    """Each is checked before the work starts (a missing output folder is not found after the
+    whole run, and not named by its temporary file)."""
+    from sysid.cli.app import main
+
+    monkeypatch.chdir(session.parent)
+    args = [str(session) if a == "SESSION" else a for a in args]
+    assert main(["calibrate", *args]) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(f"sysid calibrate: error: {message}.*\n", err), err
+    assert ".tmp" not in err and not list(session.parent.glob("*.json"))[1:]
+

@@ -407,15 +407,28 @@ class Check:
         return f"{'PASS' if self.passed else 'FAIL'} {self.name}: {self.detail}"
 
 
+def crb_factor(runs: int, parameters: int = 18, alpha: float = 1e-3,
+               floor: float = 1.15) -> float:
+    """The measured RMS / true RMS that an unbiased estimator exceeds on any of
+    ``parameters`` parameters with probability at most ``alpha`` over ``runs`` runs
+    (RMS^2 / true RMS^2 is chi-square with ``runs`` degrees of freedom over ``runs``;
+    Bonferroni over the parameters), and at least ``floor`` (1.15: the efficiency target).
+    With the floor: 2.7 at 3 runs, 1.19 at 200."""
+    from scipy.stats import chi2
+
+    return max(floor, math.sqrt(float(chi2.ppf(1.0 - alpha / parameters, runs)) / runs))
+
+
 def check_crb(summary, point: int, label: str, method: str = "norm-exact",
               factor: float = 1.15) -> Check:
-    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters."""
+    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters
+    (``crb_factor`` gives a factor that a check at a given number of runs can meet)."""
     ratios = {n: summary.get(point, method, n)["rms_over_crb"] for n in SENSOR_PARAMETERS}
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
     bad = [n for n, r in ratios.items() if not r <= factor]
-    detail = (f"{method} RMS/CRB <= {factor} for the 18 sensor parameters at {label}: worst "
+    detail = (f"{method} RMS/CRB <= {factor:.3g} for the 18 sensor parameters at {label}: worst "
               f"{worst} {ratios[worst]:.3f}" + (f"; above: {', '.join(bad)}" if bad else ""))
-    return Check(f"RMS within {factor}x CRB ({label})", not bad, detail)
+    return Check(f"RMS within {factor:.3g}x CRB ({label})", not bad, detail)
 
 
 def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: str,
@@ -433,23 +446,31 @@ def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: 
 
 
 def check_table3(summary, point: int, label: str, table: dict[str, np.ndarray],
-                 method: str = "norm-exact") -> Check:
-    """``method``'s RMS error below the paper's Table 3 (norm observation) error for every row.
-    A row that fails says how often one run's |error| was below the paper's, and whether the
-    paper's one-run error is below the CRB (then no unbiased estimator's RMS can reach it)."""
-    worse = []
+                 method: str = "norm-exact", factor: float = 1.0) -> Check:
+    """``method``'s RMS error below ``factor`` x the paper's Table 3 (norm observation) error
+    for every row whose paper error is above the CRB (below it, no unbiased estimator's RMS
+    can reach the paper's one run: such rows are listed, not checked). A row that fails says
+    how often one run's |error| was below the paper's."""
+    worse, unreachable = [], []
     for name, _, real, norm, _ in PAPER_TABLE3:
         row = summary.get(point, method, name)
         rms, paper = row["rms"], paper_error(norm, real)
-        if not rms < paper:
+        if row["crb"] > paper:
+            unreachable.append(name)
+            continue
+        if not rms < factor * paper:
             sel = (table["point"] == point) & (table["method"] == method) & (
                 table["parameter"] == name)
             below = float(np.mean(np.abs(table["error"][sel]) < paper))
-            note = ", under the CRB" if row["crb"] > paper else ""
             worse.append(f"{name} {rms:.2g} vs {paper:.2g} (one run below it in "
-                         f"{below:.0%} of runs{note})")
-    detail = (f"{method} RMS below the paper's Table 3 error on {len(PAPER_TABLE3) - len(worse)}"
-              f"/{len(PAPER_TABLE3)} rows at {label}")
+                         f"{below:.0%} of runs)")
+    checked = len(PAPER_TABLE3) - len(unreachable)
+    times = f"{factor:.2g} x " if factor != 1.0 else ""
+    detail = (f"{method} RMS below {times}the paper's Table 3 error on "
+              f"{checked - len(worse)}/{checked} rows at {label}")
     if worse:
         detail += "; not below: " + ", ".join(worse)
-    return Check(f"below the paper's Table 3 errors ({label})", not worse, detail)
+    if unreachable:
+        detail += (f"; not checked (the paper's one-run error is under the CRB): "
+                   f"{', '.join(unreachable)}")
+    return Check(f"below {times}the paper's Table 3 errors ({label})", not worse, detail)

@@ -30,7 +30,10 @@ _G = normal_gravity_mps2(45 * DEG)
 PAPER_WHITE = (1e-5, 0.01)
 
 #: Noise models: (white noise as (accel g, gyro deg/h) position sigmas, further NoiseSpec
-#: fields in SI). "noisy" has 30x the paper's white noise, above the 1-count quantisation.
+#: fields in SI). "noisy" has 30x the paper's white noise, above the 1-count quantisation;
+#: each drift is about the white noise of a position's mean over one segment (rate-rw: the
+#: level of issue 13 at which the sigmas hold, rate-rw-x10 ten times it); jitter 1% of the
+#: sample interval.
 NOISE_MODELS: dict[str, tuple[tuple[float, float], dict[str, float]]] = {
     "white": (PAPER_WHITE, {}),
     "noisy": ((3e-4, 0.3), {}),
@@ -44,6 +47,8 @@ NOISE_MODELS: dict[str, tuple[tuple[float, float], dict[str, float]]] = {
                                   "accel_temp_coeff_mps2_per_K": 2e-6 * _G,
                                   "gyro_temp_coeff_radps_per_K": 0.02 * DEG_PER_H}),
     "jitter": (PAPER_WHITE, {"sample_jitter_s": 1e-4}),
+    "student-t3": (PAPER_WHITE, {"student_t_dof": 3.0}),
+    #: heavy tails well above the quantisation: the spike test's known limit
     "noisy-student-t3": ((3e-4, 0.3), {"student_t_dof": 3.0}),
 }
 

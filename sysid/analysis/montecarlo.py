@@ -27,7 +27,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -289,7 +289,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             raise ConfigError(f"Dask scheduler {scheduler}: cannot connect ("
                               f"{' '.join(str(exc).split())[:200]}); is one running there "
                               "(`dask scheduler`)?") from None
-        with _quiet_on_interrupt():
+        with _quiet_on_interrupt(client):
             try:
                 yield client
             finally:
@@ -301,7 +301,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     with _sigint_ignored():  # the worker processes inherit the disposition
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0", silence_logs=logging.ERROR)
-    with cluster, Client(cluster) as client, _quiet_on_interrupt():
+    with cluster, Client(cluster) as client, _quiet_on_interrupt(client):
         yield client
 
 
@@ -321,17 +321,26 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, old)
 
 
-@contextmanager
-def _quiet_on_interrupt() -> Iterator[None]:
-    """On Ctrl-C, silence Dask's loggers before the client and cluster close, so the user
-    sees the interruption, not the tracebacks of cancelled tasks and closing comms."""
+def _silence_dask_logs() -> None:
+    """Raise the level of Dask's loggers above CRITICAL (in this process)."""
     import logging
 
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+
+
+@contextmanager
+def _quiet_on_interrupt(client: Any) -> Iterator[None]:
+    """On Ctrl-C, silence Dask's loggers here and in the workers and their nannies before the
+    client and cluster close, so the user sees the interruption, not the tracebacks of
+    cancelled tasks and closing comms."""
     try:
         yield
     except KeyboardInterrupt:
-        for name in ("distributed", "tornado", "asyncio"):
-            logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        _silence_dask_logs()
+        for nanny in (False, True):
+            with suppress(Exception):  # best effort: a worker may be gone already
+                client.run(_silence_dask_logs, nanny=nanny)
         raise
 
 

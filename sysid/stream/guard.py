@@ -22,12 +22,23 @@ time, segment, axis) and handled:
 - ``saturated``: a pulse at or beyond the stated range (sidecar ``accel_range_g``,
   ``gyro_range_dps``), or an outlier repeated at the segment's extreme value (a flat top).
 - ``spike``: a per-sample pulse, normalised to one sample interval, further than
-  ``spike_sigma`` robust sigmas (1.4826 MAD, floored at 1 count, the quantisation step) from
-  the running median of ``spike_window`` samples.
+  ``spike_sigma`` robust sigmas from the running median of ``spike_window`` samples (the
+  statistic ``spike_z``; sigma: 1.4826 MAD of the residuals from that running median,
+  floored at 1 count, the quantisation step).
 - ``unsettled``: a transient at the start of a segment: the cumulative deviation of the head
   from the rest of the segment (a mean for dwells, mean and first harmonic of the outer angle
-  for rate runs) beyond ``settle_sigma`` of its noise. A dwell's unsettled head is trimmed; a
-  rate run cannot lose its head without losing whole revolutions, so it is refused.
+  for rate runs) beyond ``settle_sigma`` (dwells) or ``settle_sigma_rate`` (rate runs) of its
+  noise (the statistic ``settle_z``). A dwell's unsettled head is trimmed; a rate run cannot
+  lose its head without losing whole revolutions, so it is refused.
+
+False alarms: every detector's statistic is recorded per segment (``FaultReport.statistics``)
+and its threshold set from the statistic's distribution on clean simulated sessions, under
+every noise model of ``sysid.analysis.detectors`` (white, 30x white, flicker, rate random
+walk, temperature drift, sample-time jitter, Student-t), dwells and rate runs apart: under
+1e-3 false alarms per segment (``examples/guard_rates.py`` measures them and the detection
+of injected faults). Heavy-tailed noise well above the quantisation step is the exception:
+its own tail is indistinguishable from spikes (raise ``spike_sigma`` for such a sensor). A
+refusal or alarm names the statistic, its value and the threshold.
 - ``refused``: a segment cut short (a rate run that is not a whole number of revolutions by
   its commanded outer angle, or not the plan's count; a dwell under ``min_dwell_fraction`` of
   the plan's, when the sidecar has the plan), a mode that contradicts the plan, a segment id
@@ -71,6 +82,13 @@ from sysid.stream.faults import (
 from sysid.stream.segments import NoiseEstimate
 
 GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
+# Thresholds set from the statistics measured on clean simulated sessions (every noise model
+# of sysid.analysis.detectors, 3,000 segments each; examples/guard_rates.py): the largest
+# 1e-4 quantile over the models of a Gumbel fit to each statistic, rounded up, so that a
+# clean segment raises a false alarm with a probability well under 1e-3.
+SPIKE_SIGMA = 8.0  # robust sigmas; 1e-4 quantiles 1.0-7.0 (jitter), measured max 6.5
+SETTLE_SIGMA = 6.5  # dwells; 1e-4 quantiles 5.2-6.5 (jitter), measured max 4.9
+SETTLE_SIGMA_RATE = 8.0  # rate runs; 1e-4 quantiles 5.7-8.0 (jitter), measured max 5.2
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
 _MAD_SIGMA = 1.4826  # sigma of a normal distribution per median absolute deviation
 _SPAN = 25  # samples per span sum in the white-noise estimate of the settling test
@@ -104,7 +122,9 @@ class StreamGuard:
     """Detects, reports and handles the faults of a stream (module docstring).
 
     meta: the session's sidecar (sample rate, scales, plan, ranges, counter bits);
-    spike_sigma, spike_window: the spike test; settle_sigma: the settling test;
+    spike_sigma, spike_window: the spike test; settle_sigma, settle_sigma_rate: the settling
+    test's thresholds on dwells and on rate runs (defaults: the measured ones, module
+    docstring);
     max_rejected_fraction: above this share of rejected samples a segment is refused;
     max_norm_error: a segment whose mean input norm (accelerometer in a dwell, gyro in a rate
     run) is off the expected one (1 g; the table's rate plus the vertical Earth rate) by more
@@ -116,8 +136,9 @@ class StreamGuard:
     ``get_state()`` / ``from_state()`` checkpoint it (JSON-safe) with the segment it holds.
     """
 
-    def __init__(self, meta: SessionMeta, *, spike_sigma: float = 7.0, spike_window: int = 21,
-                 settle_sigma: float = 6.0, max_rejected_fraction: float = 0.1,
+    def __init__(self, meta: SessionMeta, *, spike_sigma: float = SPIKE_SIGMA,
+                 spike_window: int = 21, settle_sigma: float = SETTLE_SIGMA,
+                 settle_sigma_rate: float = SETTLE_SIGMA_RATE, max_rejected_fraction: float = 0.1,
                  max_norm_error: float = 0.5,
                  min_dwell_fraction: float = 0.5, counter_bits: int | None = None,
                  accel_range_g: float | None = None, gyro_range_dps: float | None = None,
@@ -128,6 +149,7 @@ class StreamGuard:
         self.dt = 1.0 / meta.sample_rate_hz
         self.options = {"spike_sigma": float(spike_sigma), "spike_window": int(spike_window),
                         "settle_sigma": float(settle_sigma),
+                        "settle_sigma_rate": float(settle_sigma_rate),
                         "max_rejected_fraction": float(max_rejected_fraction),
                         "max_norm_error": float(max_norm_error),
                         "min_dwell_fraction": float(min_dwell_fraction),
@@ -205,7 +227,9 @@ class StreamGuard:
     def from_state(cls, meta: SessionMeta, state: dict[str, Any]) -> StreamGuard:
         o = state["options"]
         g = cls(meta, spike_sigma=o["spike_sigma"], spike_window=o["spike_window"],
-                settle_sigma=o["settle_sigma"], max_rejected_fraction=o["max_rejected_fraction"],
+                settle_sigma=o["settle_sigma"],
+                settle_sigma_rate=o.get("settle_sigma_rate", SETTLE_SIGMA_RATE),
+                max_rejected_fraction=o["max_rejected_fraction"],
                 max_norm_error=o["max_norm_error"],
                 min_dwell_fraction=o["min_dwell_fraction"], counter_bits=state["counter_bits"],
                 accel_range_g=state["ranges"][0], gyro_range_dps=state["ranges"][1],
@@ -363,7 +387,7 @@ class StreamGuard:
         head, settled, z_last = self._unsettled_head(seg_id, c, pulses, w)
         if head or not settled:
             t_head = float(dt[:head].sum())
-            thr = self.options["settle_sigma"]
+            thr = self._settle_threshold(mode)
             z0 = self._report.statistics[seg_id]["settle_z"]
             score = f"settle_z {z0:.3g} > threshold {thr:.3g}"
             if mode == RATE:
@@ -489,10 +513,13 @@ class StreamGuard:
             z_max = float(z.max())
             if start == 0:
                 stats["settle_z"] = z_max
-            if z_max <= self.options["settle_sigma"]:
+            if z_max <= self._settle_threshold(int(c.mode[0])):
                 return start, True, z_max
             start += int(np.argmax(z)) + 1
         return start, False, z_max
+
+    def _settle_threshold(self, mode: int) -> float:
+        return self.options["settle_sigma_rate" if mode == RATE else "settle_sigma"]
 
     def _check_length(self, step: dict[str, Any] | None, mode: int, c: Chunk,
                       dt: Array) -> str | None:
@@ -595,4 +622,5 @@ def _impute(pulses: Array, bad: np.ndarray, w: Array) -> Array:
     return out
 
 
-__all__ = ["GAP_FACTOR", "StreamGuard", "settle_z"]
+__all__ = ["GAP_FACTOR", "SETTLE_SIGMA", "SETTLE_SIGMA_RATE", "SPIKE_SIGMA", "StreamGuard",
+           "settle_z"]

@@ -1,0 +1,103 @@
+"""The stream guard's detectors measured: false alarms per segment on clean simulated sessions
+for every noise model, and the detection rate of each injected fault.
+
+    python examples/guard_rates.py              # 100 sessions per noise model (3,000 segments)
+    python examples/guard_rates.py --quick      # 5 sessions per noise model
+
+Each session is the paper's (16 dwells of 10 s, 14 rate runs of 36 s); the noise models and
+the injected faults are those of ``sysid.analysis.detectors``. A false alarm is a clean
+segment on which a detector reports a fault; "max" is the largest statistic seen beside its
+threshold. With zero alarms in N segments the rate is below 3/N (95%). Writes
+``guard_rates.md`` to ``--out-dir``. About 0.6 s per session per noise model, 0.4 s per
+injected fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sysid.analysis.detectors import (
+    DETECTOR_KINDS,
+    DETECTOR_STATISTIC,
+    FAULTS,
+    NOISE_MODELS,
+    clean_rates,
+    detection_rates,
+)
+from sysid.io.atomic import atomic_write_text
+from sysid.stream.guard import GAP_FACTOR, SETTLE_SIGMA, SETTLE_SIGMA_RATE, SPIKE_SIGMA
+
+THRESHOLDS = {("gaps", "static"): GAP_FACTOR, ("gaps", "rate"): GAP_FACTOR,
+              ("spikes", "static"): SPIKE_SIGMA, ("spikes", "rate"): SPIKE_SIGMA,
+              ("saturation", "static"): 1.0, ("saturation", "rate"): 1.0,
+              ("settling", "static"): SETTLE_SIGMA, ("settling", "rate"): SETTLE_SIGMA_RATE}
+
+
+def false_alarm_table(sessions: int, seed: int) -> str:
+    head = ["noise model", "mode", "segments",
+            *(f"{d} ({DETECTOR_STATISTIC[d]}) alarms, max / threshold" for d in DETECTOR_KINDS),
+            "refused"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for model in NOISE_MODELS:
+        r = clean_rates(model, sessions, seed)
+        for mode in ("static", "rate"):
+            cells = [model, mode, str(r.segments[mode])]
+            for det in DETECTOR_KINDS:
+                n = r.alarms[mode][det]
+                top = np.nanmax(r.values[mode][DETECTOR_STATISTIC[det]])
+                cells.append(f"{n} ({n / r.segments[mode]:.1e}), "
+                             f"{top:.3g} / {THRESHOLDS[det, mode]:g}")
+            cells.append(str(r.alarms[mode]["refused"]))
+            lines.append("| " + " | ".join(cells) + " |")
+        print(f"  {model}: done", file=sys.stderr, flush=True)
+    return "\n".join(lines)
+
+
+def detection_table(models: list[str], sessions: int, seed: int) -> str:
+    head = ["noise model", *(f"{f} in a {m}" for f in FAULTS for m in ("dwell", "rate run"))]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for model in models:
+        d = detection_rates(model, sessions, seed)
+        cells = [model] + [f"{d[f][m][0]}/{d[f][m][1]}" for f in FAULTS
+                           for m in ("static", "rate")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sessions", type=int, default=None,
+                        help="clean sessions per noise model (default 100; 5 with --quick)")
+    parser.add_argument("--faults", type=int, default=None,
+                        help="sessions with injected faults per noise model (default 50; 3 "
+                        "with --quick)")
+    parser.add_argument("--quick", action="store_true", help="a small, fast version")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--out-dir", default="out", help="where the table goes (default out)")
+    args = parser.parse_args(argv)
+    sessions = args.sessions or (5 if args.quick else 100)
+    faults = args.faults or (3 if args.quick else 50)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    inject = "; ".join(f"{k}: {' '.join(v[0].__doc__.split())}" for k, v in FAULTS.items())
+    text = "\n\n".join([
+        "# Stream guard: false alarms on clean data, detection of injected faults",
+        f"## False alarms per segment ({sessions} clean sessions per noise model)",
+        false_alarm_table(sessions, args.seed),
+        f"## Detection (detected / injected, {faults} sessions per noise model)",
+        f"Injected: {inject}",
+        detection_table(["white", "noisy", "rate-rw-x10", "jitter"], faults, args.seed + 1)])
+    text += "\n"
+    atomic_write_text(out / "guard_rates.md", text)
+    print(text)
+    print(f"wrote {out / 'guard_rates.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""Errors a user meets on the command line: one line and exit 2 for a refusal or bad input
+(``SysidError``), "interrupted" and 130 for Ctrl-C, a traceback and 1 for a bug."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sysid.cli.app import main
+from sysid.model.errors import ConfigError, SysidError
+
+
+def test_sysid_error_is_not_a_value_error_but_a_bad_setting_is_both():
+    assert not issubclass(SysidError, ValueError)
+    assert issubclass(ConfigError, SysidError) and issubclass(ConfigError, ValueError)
+
+
+def test_a_bug_is_a_traceback_not_a_message(monkeypatch):
+    def broken(args):
+        raise ValueError("zip() argument 2 is shorter than argument 1")
+
+    monkeypatch.setattr("sysid.cli.plan.run", broken)
+    with pytest.raises(ValueError, match="zip"):
+        main(["plan", "list"])
+
+
+def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path: Path, monkeypatch, capsys):
+    monkeypatch.setattr("sysid.analysis.montecarlo.CONNECT_TIMEOUT_S", 1.0)
+    t0 = time.perf_counter()
+    assert main(["montecarlo", "--scheduler", "tcp://127.0.0.1:1", "--runs", "1",
+                 "--out", str(tmp_path / "m.parquet")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sysid montecarlo: error: Dask scheduler tcp://127.0.0.1:1: cannot "
+                          "connect (Timed out trying to connect") and err.count("\n") == 1
+    assert time.perf_counter() - t0 < 20
+
+
+def test_montecarlo_output_folder_is_checked_first(tmp_path: Path, capsys):
+    assert main(["montecarlo", "--runs", "1", "--workers", "0",
+                 "--out", str(tmp_path / "no" / "m.parquet")]) == 2
+    assert capsys.readouterr().err == (f"sysid montecarlo: error: {tmp_path}/no/m.parquet: "
+                                       f"folder {tmp_path}/no does not exist (create it first)\n")
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(stat[1]) == pid:
+            out.append(int(d))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the workers through /proc")
+def test_ctrl_c_in_montecarlo_is_one_clean_line(tmp_path: Path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while a local Dask
+    cluster runs trials: "interrupted", no traceback of Dask or of its workers."""
+    p = subprocess.Popen([sys.executable, "-m", "sysid", "montecarlo", "--runs", "40",
+                          "--workers", "1", "--out", str(tmp_path / "m.parquet")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        t0 = time.time()
+        while len(_children(p.pid)) < 2 and time.time() - t0 < 120:  # the worker is up
+            time.sleep(0.2)
+        time.sleep(3.0)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert err.splitlines()[-1] == "sysid montecarlo: interrupted"
+    assert "Traceback" not in err and "Error" not in err, err
