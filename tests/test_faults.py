@@ -147,10 +147,11 @@ def test_gap_with_the_increments_carried_is_kept_and_reported(clean, segment):
     assert max(abs(x) for x in z.values()) < 0.05  # the same sums over the same time
 
 
-def test_gap_with_the_increments_lost_is_caught_by_the_spike_test(clean):
+@pytest.mark.parametrize("where", [400, -1])  # inside the dwell; its last sample (found by
+def test_gap_with_the_increments_lost_is_caught_by_the_spike_test(clean, where):  # the fuzz)
     meta, whole, runs = clean
     rows = _rows(whole, 5)
-    i = rows[400]
+    i = rows[where] - (2 if where == -1 else 0)
     keep = np.ones(len(whole), bool)
     keep[i:i + 2] = False  # rows lost with their pulses: the next one covers 3 intervals
     c = whole[keep]

@@ -19,12 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, event, given, settings
 from hypothesis import strategies as st
 
 from sysid.cli import main
 from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_estimator
+from sysid.io.calibration import SENSOR_PARAMETERS, Calibration
 from sysid.io.session import read_meta, read_session, sidecar_path, write_session
 from sysid.model.chunk import COLUMNS, MODE_NAMES, Chunk
 from sysid.model.errors import CalibrationError, SessionError
@@ -347,20 +348,48 @@ def _assert_cli_error(code: int, err: str) -> None:
     assert re.fullmatch(r"sysid calibrate: error: [^\n]+\n", err), err
 
 
-@settings(FUZZ, max_examples=400)
+@pytest.fixture(scope="module")
+def cli_base(tmp_path_factory) -> Base:
+    """A whole session that calibrates, small: the paper's plan with 1 s dwells and rate runs
+    at 180 deg/s, sampled at 20 Hz (1,924 rows), and its clean calibration."""
+    plan = load_plan("paper2018").scaled(dwell_s=1.0)
+    plan = Plan("tiny", tuple(Step(**{**vars(s), "rate_dps": 180.0}) if s.mode == "rate"
+                              else s for s in plan.steps))
+    sim = paper2018_simulator(np.random.default_rng(0), plan=plan, sample_rate_hz=20.0,
+                              slew_rate_dps=180.0, slew_accel_dps2=360.0, settle_s=0.1)
+    path = tmp_path_factory.mktemp("cli") / "s.csv"
+    write_session(path, sim.meta, sim.chunks())
+    clean = run_estimator(make_estimator("norm-exact", sim.meta), sim.chunks()).calibration
+    return Base((path, path.read_bytes(), sidecar_path(path).read_bytes(), clean))
+
+
+@settings(FUZZ, max_examples=150)
 @given(data=st.data())
-def test_cli_on_damaged_files_exits_2_with_one_line(base, data, capsys):
-    """The small session is good but too short to calibrate: every case, damaged or not,
-    ends in exit 2 with one line on stderr."""
-    path, good, side = base
+def test_cli_on_damaged_files_exits_2_with_one_line_or_calibrates(cli_base, data, capsys):
+    """A session that calibrates, damaged (its CSV or its sidecar): exit 2 with one line on
+    stderr and no document, or exit 0 (a harmless edit, such as an extra sidecar key) with a
+    document whose sensor parameters are within 5 sigma of the undamaged session's."""
+    path, good, side, clean = cli_base
+    out = path.with_suffix(".cal.json")
+    out.unlink(missing_ok=True)
     if data.draw(st.booleans()):
         path.write_bytes(data.draw(csv_edits(good)))
         sidecar_path(path).write_bytes(side)
     else:
         path.write_bytes(good)
         sidecar_path(path).write_bytes(data.draw(sidecar_edits(side)))
-    _assert_cli_error(*_cli(path, capsys))
-    assert not path.with_suffix(".cal.json").exists()
+    code, err = _cli(path, capsys)
+    if code == 0:
+        event("calibrated")
+        cal = Calibration.load(out)
+        v, s, ref = cal.values(), cal.sigmas(), clean.values()
+        z = {p: (v[p] - ref[p]) / s[p] for p in SENSOR_PARAMETERS}
+        worst = max(z, key=lambda p: abs(z[p]))
+        assert abs(z[worst]) < 5.0, (worst, z[worst])
+        return
+    event("exit 2")
+    _assert_cli_error(code, err)
+    assert not out.exists()
 
 
 def test_cli_on_missing_and_odd_paths(tmp_path, capsys):
@@ -403,11 +432,18 @@ def test_cli_through_a_subprocess(tmp_path, case):
 # ---------------------------------------------------------------------------------- streams
 
 
+def _calibrate_short(meta, chunks):
+    # the cheap unification: the stream is on trial here, not the solver
+    return run_estimator(make_estimator("norm-exact", meta, unification="table2-linear"),
+                         chunks)
+
+
 @pytest.fixture(scope="module")
 def stream() -> Base:
-    """(meta, whole stream) of a short session at 50 Hz."""
+    """(meta, whole stream, its clean calibration) of a short session at 50 Hz."""
     sim = paper2018_simulator(np.random.default_rng(2), plan=_short_plan(), sample_rate_hz=50.0)
-    return Base((sim.meta, sim.run()))
+    whole = sim.run()
+    return Base((sim.meta, whole, _calibrate_short(sim.meta, [whole]).calibration))
 
 
 def _short_plan() -> Plan:
@@ -423,8 +459,11 @@ def _short_plan() -> Plan:
 def test_hostile_streams_end_in_a_result_or_a_reason(stream, data):
     """Chunks from an API source (no file validation in between): NaN and inf, huge values,
     times repeated or going back, unknown mode codes, odd segment ids. The run ends in a
-    calibration, or a SessionError / CalibrationError saying why; nothing else escapes."""
-    meta, whole = stream
+    SessionError / CalibrationError saying why, or in a calibration whose every sensor
+    parameter is within 5 of its sigmas of the clean stream's (the guard drops or refuses what
+    it cannot use, so the rest is a subset of the clean data: the difference has a variance
+    of at most the result's); nothing else escapes."""
+    meta, whole, clean = stream
     c = Chunk(**{k: np.array(v, copy=True) for k, v in vars(whole).items()})
     n = len(c)
     for _ in range(data.draw(st.integers(1, 6))):
@@ -448,11 +487,15 @@ def test_hostile_streams_end_in_a_result_or_a_reason(stream, data):
         k = data.draw(st.integers(0, len(chunks) - 1))
         chunks.insert(k, chunks[max(k - 1, 0)])
     try:
-        # the cheap unification: the stream is on trial here, not the solver
-        res = run_estimator(make_estimator("norm-exact", meta, unification="table2-linear"),
-                            chunks)
+        res = _calibrate_short(meta, chunks)
     except (SessionError, CalibrationError) as exc:
         assert re.fullmatch(ONE_LINE, str(exc)) and str(exc), str(exc)
+        event(f"refused: {type(exc).__name__}")
         return
-    values = res.calibration.values()
+    event("calibrated")
+    values, sigmas = res.calibration.values(), res.calibration.sigmas()
+    ref = clean.values()
     assert all(math.isfinite(v) for v in values.values())
+    z = {p: (values[p] - ref[p]) / sigmas[p] for p in SENSOR_PARAMETERS}
+    worst = max(z, key=lambda p: abs(z[p]))
+    assert abs(z[worst]) < 5.0, (worst, z[worst], res.faults.summary())

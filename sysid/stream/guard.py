@@ -443,7 +443,8 @@ class StreamGuard:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
             p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        local = median_filter(p, size=(self.options["spike_window"], 1), mode="nearest")
+        # mirrored at the ends: an outlier in the first or last sample is not its own median
+        local = median_filter(p, size=(self.options["spike_window"], 1), mode="mirror")
         dev = p - local
         # the running median's residuals: a rate run's rotating gravity does not widen sigma
         sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(dev), axis=0), 1.0)
