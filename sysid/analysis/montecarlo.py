@@ -280,7 +280,11 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     process, which closes them, with Dask's shutdown logs silenced."""
     import logging
 
-    from distributed import Client, LocalCluster
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:  # the extra is not installed
+        raise ConfigError("Monte Carlo on Dask needs the distributed extra: pip install "
+                         "'sysid[distributed]' (or run serially with --workers 0)") from None
 
     if scheduler:
         try:
