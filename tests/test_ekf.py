@@ -318,6 +318,10 @@ def test_constructor_checks(short):
         EkfEstimator(meta, noise="loud")
     with pytest.raises(ValueError, match="gate_probability must be in"):
         EkfEstimator(meta, gate_probability=0.0)
+    with pytest.raises(ValueError, match="process_noise must be finite and >= 0"):
+        EkfEstimator(meta, process_noise=-1.0)
+    opts = EkfEstimator(meta, process_noise=1e-14).estimate(body=False).diagnostics["options"]
+    assert opts["process_noise"] == [1e-14] * 18 and opts["fast"] is True
     quiet = dataclasses.replace(meta, extra={})
     with pytest.raises(CalibrationError, match="states no noise densities"):
         EkfEstimator(quiet, noise="stated")

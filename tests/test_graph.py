@@ -406,3 +406,22 @@ def test_unobservable_parts_are_nan_with_the_reason(session, cls):
     assert np.all(np.isnan(cal.gyro.to_vector()))
     with pytest.raises(CalibrationError, match="gyro"):
         cal = stream(cls(meta), [whole[:cut]]).estimate(partial=False)
+
+
+def test_options_are_typed_validated_and_old_checkpoints_load(session):
+    meta, chunks, _ = session
+    with pytest.raises(ValueError, match="window must be >= 1, got 0"):
+        G.IncrementalGraphEstimator(meta, window=0)
+    with pytest.raises(ValueError, match="huber_k must be positive, got -1"):
+        G.GraphEstimator(meta, huber_k=-1.0)
+    est = G.IncrementalGraphEstimator(meta, robust=True, tol=1e-5)
+    assert (est.options.window, est.options.huber_k) == (2 * G.MIN_POSITIONS, G.HUBER_K)
+    cal = stream(est, chunks[:6]).estimate(body=False)
+    doc = json.loads(json.dumps(cal.to_document()))
+    assert doc["diagnostics"]["graph"]["options"]["tol"] == 1e-5
+    state = json.loads(json.dumps(est.get_state()))
+    opts = state.pop("options")  # the flat layout checkpoints had before typed options
+    state.update({k: opts[k] for k in ("noise", "huber_k", "window", "tol", "max_steps")},
+                 prior=opts["prior"])
+    back = restore_estimator(state)
+    assert back.options.to_dict() == est.options.to_dict()

@@ -87,7 +87,7 @@ Body frame
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -247,6 +247,46 @@ def _k_to_triad(K: Array, P: Array, scale: float) -> tuple[Array, Array]:
     return p, D.T @ D / (2 * n)
 
 
+@dataclass(frozen=True)
+class EkfOptions:
+    """The EKF's options (``EkfEstimator``'s arguments but ``trace``, a run-time switch),
+    validated; in its checkpoints and, with ``to_dict``, in ``diagnostics["options"]``.
+    process_noise: K-space variance per segment, one per state (18)."""
+
+    noise: str = "auto"
+    unification: str = "auto"
+    prior: ImuPrior = field(default_factory=ImuPrior)
+    process_noise: tuple[float, ...] = (0.0,) * 18
+    gate_probability: float = GATE_PROBABILITY
+    gate_after: int = MIN_POSITIONS
+    fast: bool = True
+    block_samples: int = 100
+
+    def __post_init__(self) -> None:
+        if self.noise not in NOISE_SOURCES:
+            raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {self.noise!r}")
+        if self.unification not in UNIFICATIONS:
+            raise ValueError(f"unification must be one of {UNIFICATIONS}, got "
+                             f"{self.unification!r}")
+        if not 0.0 < self.gate_probability <= 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
+        if self.gate_after < 0:
+            raise ValueError(f"gate_after must be >= 0, got {self.gate_after}")
+        q = np.asarray(self.process_noise, float)
+        if q.shape != (18,) or not np.all(np.isfinite(q)) or np.any(q < 0):
+            raise ValueError("process_noise must be finite and >= 0 (one value or 18)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
+        return {**asdict(self), "process_noise": list(self.process_noise),
+                "prior": self.prior.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EkfOptions:
+        return cls(**{**d, "prior": ImuPrior.from_dict(d["prior"]),
+                      "process_noise": tuple(d["process_noise"])})
+
+
 class EkfEstimator(SegmentStreamMixin):
     """The EKF of the norm observation on the paper's K-vectors (module docstring).
 
@@ -264,27 +304,19 @@ class EkfEstimator(SegmentStreamMixin):
                  prior: ImuPrior | None = None, process_noise: float | ArrayLike = 0.0,
                  gate_probability: float = GATE_PROBABILITY, gate_after: int = MIN_POSITIONS,
                  fast: bool = True, trace: bool = False, block_samples: int = 100) -> None:
-        if noise not in NOISE_SOURCES:
-            raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {noise!r}")
-        if unification not in UNIFICATIONS:
-            raise ValueError(f"unification must be one of {UNIFICATIONS}, got {unification!r}")
+        q = np.broadcast_to(np.asarray(process_noise, float), (18,))
+        self.options = opts = EkfOptions(noise, unification, prior or ImuPrior(),
+                                         tuple(map(float, q)), float(gate_probability),
+                                         int(gate_after), bool(fast), int(block_samples))
         if noise == "stated":
             noise_for([], meta, "stated")  # refuses now if the sidecar states no densities
-        if not 0.0 < gate_probability <= 1.0:
-            raise ValueError(f"gate_probability must be in (0, 1], got {gate_probability}")
-        if gate_after < 0:
-            raise ValueError(f"gate_after must be >= 0, got {gate_after}")
-        q = np.broadcast_to(np.asarray(process_noise, float), (18,)).copy()
-        if not np.all(np.isfinite(q)) or np.any(q < 0):
-            raise ValueError("process_noise must be finite and >= 0")
         self._init_stream(meta, block_samples)
-        self.noise, self.unification = noise, unification
-        self.prior = prior or ImuPrior()
-        self.process_noise = q
-        self.gate_probability, self.gate_after = float(gate_probability), int(gate_after)
+        self.noise, self.unification, self.prior = opts.noise, opts.unification, opts.prior
+        self.process_noise = np.array(opts.process_noise)
+        self.gate_probability, self.gate_after = opts.gate_probability, opts.gate_after
         self.gate_nis = float(chi2_dist.ppf(gate_probability, 1)) if gate_probability < 1 \
             else math.inf
-        self.fast, self.trace = bool(fast), bool(trace)
+        self.fast, self.trace = opts.fast, bool(trace)
         self._filter = _Filter()
         self._reset()
         self.last_trace: Array | None = None
@@ -649,6 +681,7 @@ class EkfEstimator(SegmentStreamMixin):
                        "updates": used, "pending_segments": self._pending,
                        "process_noise": self.process_noise.tolist()},
             "provisional": prov,
+            "options": self.options.to_dict(),
             "gated": {"count": len(self._gated),
                       "samples": int(sum(g["samples"] for g in self._gated)),
                       "probability": self.gate_probability, "threshold_nis": self.gate_nis,
@@ -667,12 +700,7 @@ class EkfEstimator(SegmentStreamMixin):
 
         return {
             "estimator": "ekf", "method": "ekf", "meta": meta_to_dict(self.meta),
-            "options": {"noise": self.noise, "unification": self.unification,
-                        "prior": self.prior.to_dict(),
-                        "process_noise": self.process_noise.tolist(),
-                        "gate_probability": self.gate_probability, "gate_after": self.gate_after,
-                        "fast": self.fast, "trace": self.trace,
-                        "block_samples": self._acc.block_samples},
+            "options": self.options.to_dict(), "trace": self.trace,
             "filter": {"x": self._state.x.tolist(), "P": self._state.P.tolist(),
                        "gyro_r0": self._state.r0, "used": dict(self._used),
                        "gated": [dict(g) for g in self._gated], "pending": self._pending,
@@ -685,8 +713,11 @@ class EkfEstimator(SegmentStreamMixin):
         from sysid.io.session import meta_from_dict
 
         opts = dict(state["options"])
-        opts["prior"] = ImuPrior.from_dict(opts["prior"])
-        est = cls(meta_from_dict(state["meta"], "<state>"), **opts)
+        trace = opts.pop("trace", state.get("trace", False))  # older checkpoints: in options
+        o = EkfOptions.from_dict(opts)
+        est = cls(meta_from_dict(state["meta"], "<state>"), o.noise, o.unification, o.prior,
+                  o.process_noise, o.gate_probability, o.gate_after, o.fast, trace,
+                  o.block_samples)
         est._restore_stream(state)
         f = state["filter"]
         est._state = _State(np.asarray(f["x"], float), np.asarray(f["P"], float), f["gyro_r0"])

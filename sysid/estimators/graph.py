@@ -638,12 +638,52 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
 
 # -- streaming estimators ------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class GraphOptions:
+    """Options of the factor-graph estimators, validated; in their checkpoints and, with
+    ``to_dict``, in ``diagnostics["graph"]["options"]``. huber_k: Huber threshold of the norm
+    factors (None: least squares); joint: one graph for triads and unification (batch only);
+    window, tol, max_steps: the incremental graph's live factors, iSAM2 tolerance (key units)
+    and Gauss-Newton re-updates per segment (window None: 1, or 2 x 9 with the robust loss)."""
+
+    noise: str = "auto"
+    huber_k: float | None = None
+    joint: bool = False
+    prior: ImuPrior = field(default_factory=ImuPrior)
+    window: int | None = None
+    tol: float = 1e-4
+    max_steps: int = 5
+    block_samples: int = 100
+
+    def __post_init__(self) -> None:
+        if self.huber_k is not None and not self.huber_k > 0:
+            raise ValueError(f"huber_k must be positive, got {self.huber_k}")
+        if self.window is None:
+            object.__setattr__(self, "window", 1 if self.huber_k is None else 2 * MIN_POSITIONS)
+        if self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
+        return {**asdict(self), "prior": self.prior.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GraphOptions:
+        return cls(**{**d, "prior": ImuPrior.from_dict(d["prior"])})
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> GraphOptions:
+        """From a checkpoint, also one written before the options were typed (flat keys)."""
+        if "options" in state:
+            return cls.from_dict(state["options"])
+        keys = ("noise", "huber_k", "joint", "window", "tol", "max_steps")
+        return cls(**{k: state[k] for k in keys if k in state},
+                   prior=ImuPrior.from_dict(state["prior"]),
+                   block_samples=state["accumulator"]["block_samples"])
+
+
 def _huber(robust: bool, huber_k: float | None) -> float | None:
-    if huber_k is not None:
-        if huber_k <= 0:
-            raise ValueError(f"huber_k must be positive, got {huber_k}")
-        return float(huber_k)
-    return HUBER_K if robust else None
+    return float(huber_k) if huber_k is not None else HUBER_K if robust else None
 
 
 class GraphEstimator(SegmentStreamMixin):
@@ -655,32 +695,34 @@ class GraphEstimator(SegmentStreamMixin):
     def __init__(self, meta: SessionMeta, noise: str = "auto", robust: bool = False,
                  huber_k: float | None = None, joint: bool = False,
                  prior: ImuPrior | None = None, block_samples: int = 100) -> None:
-        self.noise, self.huber_k, self.joint = noise, _huber(robust, huber_k), bool(joint)
-        self.prior = prior or ImuPrior()
+        self.options = GraphOptions(noise, _huber(robust, huber_k), bool(joint),
+                                    prior or ImuPrior(), block_samples=block_samples)
+        self.noise, self.huber_k, self.joint = noise, self.options.huber_k, self.options.joint
+        self.prior = self.options.prior
         self._init_stream(meta, block_samples)
 
     def _on_segment(self, seg: SegmentStats) -> None:
         pass  # the graph is built from the stored statistics on demand
 
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
-        return calibrate_graph(self._segments, self.meta, self.noise, self.huber_k, self.joint,
-                               self.prior, body, partial, self.name)
+        cal = calibrate_graph(self._segments, self.meta, self.noise, self.huber_k, self.joint,
+                              self.prior, body, partial, self.name)
+        cal.diagnostics["graph"]["options"] = self.options.to_dict()
+        return cal
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict
 
-        return {"estimator": "graph", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "joint": self.joint, "prior": self.prior.to_dict(),
+        return {"estimator": "graph", "method": self.name, "options": self.options.to_dict(),
                 "meta": meta_to_dict(self.meta), **self._stream_state()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> GraphEstimator:
         from sysid.io.session import meta_from_dict
 
-        est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
-                  huber_k=state["huber_k"], joint=state["joint"],
-                  prior=ImuPrior.from_dict(state["prior"]),
-                  block_samples=state["accumulator"]["block_samples"])
+        o = GraphOptions.from_state(state)
+        est = cls(meta_from_dict(state["meta"], "<state>"), o.noise, huber_k=o.huber_k,
+                  joint=o.joint, prior=o.prior, block_samples=o.block_samples)
         est._restore_stream(state)
         return est
 
@@ -766,13 +808,11 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
                  huber_k: float | None = None, prior: ImuPrior | None = None,
                  window: int | None = None, tol: float = 1e-4, max_steps: int = 5,
                  block_samples: int = 100) -> None:
-        self.noise, self.huber_k = noise, _huber(robust, huber_k)
-        if window is None:
-            window = 1 if self.huber_k is None else 2 * MIN_POSITIONS
-        if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
-        self.prior = prior or ImuPrior()
-        self.window, self.tol, self.max_steps = window, tol, max_steps
+        self.options = o = GraphOptions(noise, _huber(robust, huber_k), False,
+                                        prior or ImuPrior(), window, tol, max_steps,
+                                        block_samples)
+        self.noise, self.huber_k, self.prior = o.noise, o.huber_k, o.prior
+        self.window, self.tol, self.max_steps = int(o.window or 1), o.tol, o.max_steps
         self._init_stream(meta, block_samples)
         self._pending: list[int] = []
         self._pool: dict[int, SegmentStats] = {}
@@ -911,6 +951,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         self._converge(SENSORS, ESTIMATE_STEPS)
         nm, reason = _noise_or_reason(list(self._pool.values()), self.meta, self.noise)
         diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
+                                          "options": self.options.to_dict(),
                                           "huber_k": self.huber_k, "window": self.window,
                                           "live_factors": {s: len(t.live) for s, t in
                                                            self._tracks.items()},
@@ -999,10 +1040,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
 
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
-        return {"estimator": "graph-incremental", "method": self.name, "noise": self.noise,
-                "huber_k": self.huber_k, "prior": self.prior.to_dict(),
-                "window": self.window, "tol": self.tol,
-                "max_steps": self.max_steps, "meta": meta_to_dict(self.meta),
+        return {"estimator": "graph-incremental", "method": self.name,
+                "options": self.options.to_dict(), "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
                 "pending": list(self._pending), "final_weights": self._final_weights,
                 "pool": {str(k): v.to_dict() for k, v in self._pool.items()},
@@ -1013,11 +1052,10 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         """Rebuild the iSAM2 graph (summary priors and live factors) at the saved estimate."""
         from sysid.io.session import meta_from_dict
 
-        est = cls(meta_from_dict(state["meta"], "<state>"), state["noise"],
-                  huber_k=state["huber_k"], prior=ImuPrior.from_dict(state["prior"]),
-                  window=state["window"], tol=state["tol"],
-                  max_steps=state["max_steps"],
-                  block_samples=state["accumulator"]["block_samples"])
+        o = GraphOptions.from_state(state)
+        est = cls(meta_from_dict(state["meta"], "<state>"), o.noise, huber_k=o.huber_k,
+                  prior=o.prior, window=o.window, tol=o.tol, max_steps=o.max_steps,
+                  block_samples=o.block_samples)
         est._restore_stream(state)
         est._pending = [int(p) for p in state["pending"]]
         est._pool = {int(k): SegmentStats.from_dict(v) for k, v in state["pool"].items()}
