@@ -632,12 +632,13 @@ class EkfEstimator(SegmentStreamMixin):
         cov[:, bad] = np.nan
         return p, cov
 
-    def _applied(self, noise: NoiseEstimate) -> SegmentArrays:
-        """The completed segments the filter has applied (not gated, not waiting), as arrays."""
+    def _applied(self, noise: NoiseEstimate) -> SegmentArrays | None:
+        """The completed segments the filter has applied (not gated, not waiting), as arrays;
+        None before any."""
         gated = {g["index"] for g in self._gated}
         segs = [s for i, s in enumerate(self._segments[:len(self._segments) - self._pending])
                 if i not in gated]
-        return SegmentArrays.from_stats(segs, self.meta, noise)
+        return SegmentArrays.from_stats(segs, self.meta, noise) if segs else None
 
     def _fit_check(self, sensor: str, seg: SegmentArrays) -> dict[str, Any]:
         """Chi-square of the applied segments' weighted residuals at the committed K."""
