@@ -122,6 +122,12 @@ def test_refuses_non_convergence(paper_session):
     with pytest.raises(CalibrationError, match="did not converge in 1 iterations"):
         fit_norm_exact(x, np.full(len(x), sim.meta.gravity_mps2), np.full_like(x, 1e-10),
                        max_iter=1)
+    cal = calibrate_segments(segs, sim.meta)
+    conv = cal.diagnostics["convergence"]
+    assert [c["solver"] for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
+                                           "gyro norm-exact: Gauss-Newton"]
+    assert all(c["converged"] and c["last_step_sigma"] < c["tolerance_sigma"] == 1e-6
+               and 1 <= c["iterations"] <= 5 for c in conv), conv
 
 
 def test_partial_estimate_says_what_is_unobservable():

@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, replace
 from types import SimpleNamespace
 from typing import Any, Protocol
 
@@ -179,6 +179,8 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         return nan_calibration(method, meta, diag, unobservable)
     diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
     diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
+    diag["convergence"] = [{**asdict(f.convergence), "solver": f"{what} {f.convergence.solver}"}
+                           for what, f in (("accelerometer", fa), ("gyro", fg)) if f.convergence]
     fa, fg = _scaled(fa, diag["accel_fit"]), _scaled(fg, diag["gyro_fit"])
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
                       diagnostics=diag)

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.estimators.lsq import propagate
+from sysid.io.calibration import Convergence
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 from sysid.model.observation import information, jacobians, residual_variance
@@ -26,7 +27,8 @@ MIN_POSITIONS = 9
 @dataclass
 class TriadFit:
     """A fitted triad: model, covariance of its 9-vector (models.TRIAD_PARAMS order), and the
-    fit's statistics (chi2 of the normalised residuals, their degrees of freedom)."""
+    fit's statistics (chi2 of the normalised residuals, their degrees of freedom); for an
+    iterative fit its ``Convergence`` record."""
 
     model: TriadModel
     covariance: Array
@@ -34,6 +36,7 @@ class TriadFit:
     chi2: float
     dof: int
     iterations: int = 0
+    convergence: Convergence | None = None
 
     @property
     def sigma(self) -> Array:
@@ -144,7 +147,8 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
     cov = np.linalg.inv((J * w[:, None]).T @ J)
     res = _normalised_residuals(p, x, r0, var_x)
     return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9,
-                    iterations)
+                    iterations, Convergence("norm-exact: Gauss-Newton", True, iterations, worst,
+                                            tol))
 
 
 def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike,
