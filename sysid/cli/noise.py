@@ -63,7 +63,7 @@ def read_imu(args: argparse.Namespace):
         return bag.t_s, bag.acc, bag.gyro, Path(args.bag)
     if not args.log:
         raise SessionError("no input: give an accelerometer LOG (with --gyro) or --bag")
-    from sysid.fieldlogs.logs import read_logs
+    from sysid.io.logs import read_logs
 
     acc, gyr = read_logs(args.log, args.gyro)
     return acc.t_s, acc.values, None if gyr is None else gyr.values, acc.path
