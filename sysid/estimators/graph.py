@@ -658,10 +658,12 @@ class GraphOptions:
     def __post_init__(self) -> None:
         if self.huber_k is not None and not self.huber_k > 0:
             raise ValueError(f"huber_k must be positive, got {self.huber_k}")
-        if self.window is None:
-            object.__setattr__(self, "window", 1 if self.huber_k is None else 2 * MIN_POSITIONS)
-        if self.window < 1:
-            raise ValueError(f"window must be >= 1, got {self.window}")
+        window = self.window
+        if window is None:
+            window = 1 if self.huber_k is None else 2 * MIN_POSITIONS
+            object.__setattr__(self, "window", window)
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
@@ -1061,7 +1063,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         est._pool = {int(k): SegmentStats.from_dict(v) for k, v in state["pool"].items()}
         est._final_weights = bool(state.get("final_weights", False))
         nm = est._noise()
-        graph, values, order = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        order: list[tuple[str, int | None, float | None]] = []
         for s in SENSORS:
             tr = est._tracks[s] = _Track.from_dict(KEYS[s], state["tracks"][s])
             if s not in state["estimate"]:
@@ -1107,7 +1110,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         positions = [i for i, seg in enumerate(self._segments) if seg.mode in (STATIC, RATE)]
         self._pending = []
         self._reset()
-        graph, values, order = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        order: list[tuple[str, int | None, float | None]] = []
         for pos in positions:
             sensor, x, _, var = self._observation(pos, nm)
             if sensor not in z:
