@@ -59,6 +59,7 @@ re-updates while the step exceeds ``tol`` key units (iSAM2 takes one step per up
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -1042,12 +1043,17 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
 
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
-        return {"estimator": "graph-incremental", "method": self.name,
+        state = {"estimator": "graph-incremental", "method": self.name,
                 "options": self.options.to_dict(), "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
                 "pending": list(self._pending), "final_weights": self._final_weights,
                 "pool": {str(k): v.to_dict() for k, v in self._pool.items()},
                 **self._stream_state()}
+        # re-base this iSAM2 at the saved estimate as from_state does, so that the run and a
+        # run resumed from the checkpoint continue bit for bit alike (iSAM2 keeps its own
+        # linearisation points, which a checkpoint does not hold)
+        self._rebuild(json.loads(json.dumps(state)))
+        return state
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> IncrementalGraphEstimator:
@@ -1062,21 +1068,26 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         est._pending = [int(p) for p in state["pending"]]
         est._pool = {int(k): SegmentStats.from_dict(v) for k, v in state["pool"].items()}
         est._final_weights = bool(state.get("final_weights", False))
-        nm = est._noise()
+        est._rebuild(state)
+        return est
+
+    def _rebuild(self, state: dict[str, Any]) -> None:
+        """A fresh iSAM2 holding a checkpoint's summaries and live factors at its estimate."""
+        self._new_isam()
+        nm = self._noise()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         order: list[tuple[str, int | None, float | None]] = []
         for s in SENSORS:
-            tr = est._tracks[s] = _Track.from_dict(KEYS[s], state["tracks"][s])
+            tr = self._tracks[s] = _Track.from_dict(KEYS[s], state["tracks"][s])
             if s not in state["estimate"]:
                 continue
             values.insert(KEYS[s], np.asarray(state["estimate"][s], float))
             graph.add(tr.summary)
             order.append((s, None, None))
             for pos, sigma in state["tracks"][s]["live"]:
-                graph.add(est._factor(pos, sigma, nm))
+                graph.add(self._factor(pos, sigma, nm))
                 order.append((s, pos, sigma))
-        est._insert(graph, values, order)
-        return est
+        self._insert(graph, values, order)
 
     def _insert(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                 order: list[tuple[str, int | None, float | None]]) -> None:
