@@ -58,3 +58,24 @@ def test_block_samples_validation():
         SegmentAccumulator(100.0, block_samples=1)
     assert len(concat_chunks([paper2018_simulator(np.random.default_rng(0),
                                                   plan="table2").run()])) > 0
+
+
+def test_one_shared_pass_gives_every_method_the_streaming_result(paper_session):
+    """``segment_pass`` once + ``run_on_segments`` per method == ``run_estimator`` per method
+    (guard and segment statistics computed once instead of once per method)."""
+    from sysid.estimators import METHODS, make_estimator
+    from sysid.estimators.runner import run_estimator, run_on_segments, segment_pass
+    from sysid.io.calibration import PARAMETER_NAMES
+
+    sim, _ = paper_session
+    chunks = list(sim.chunks())
+    shared = segment_pass(sim.meta, chunks)
+    assert shared.samples == sum(len(c) for c in chunks)
+    for method in METHODS:
+        a = run_estimator(make_estimator(method, sim.meta), chunks, final=False).calibration
+        b = run_on_segments(make_estimator(method, sim.meta), shared, final=False).calibration
+        va, vb, sa, sb = a.values(), b.values(), a.sigmas(), b.sigmas()
+        for n in PARAMETER_NAMES:
+            assert vb[n] == pytest.approx(va[n], rel=1e-9, abs=1e-15, nan_ok=True), (method, n)
+            assert sb[n] == pytest.approx(sa[n], rel=1e-9, abs=1e-15, nan_ok=True), (method, n)
+        assert b.diagnostics["faults"] == a.diagnostics["faults"]

@@ -5,9 +5,10 @@ half-width of the uniform angular-position error, noise levels and dwell/revolut
 Trial ``i`` of sweep point ``p`` draws everything from ``numpy.random.default_rng([seed, p,
 i])``, so any trial can be re-run from ``(seed, p, i)`` alone and the result does not depend on
 where or in which order the trials ran. A trial simulates one session and runs every method on
-the same chunks (``pipeline.run_estimator``), recording per method and flat parameter the
-estimate, its sigma, the truth, the error (estimate - truth), the normalised error, the NEES of
-the 18 sensor parameters and the estimator's time.
+one pass over its stream (``runner.segment_pass``: the guard and the segment statistics,
+computed once and fed to each method by ``runner.run_on_segments``), recording per method and
+flat parameter the estimate, its sigma, the truth, the error (estimate - truth), the normalised
+error, the NEES of the 18 sensor parameters, the estimator's time and the shared pass's time.
 
 Results: one row per (point, trial, method, parameter), written to one Parquet file (atomic);
 ``summarise`` gives per (point, method, parameter) the RMS error, the bias (mean error), the
@@ -37,7 +38,7 @@ from scipy.stats import chi2
 
 from sysid.analysis.compare import available_methods, format_skipped
 from sysid.estimators import make_estimator
-from sysid.estimators.runner import run_estimator
+from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.model.errors import SysidError
@@ -169,7 +170,8 @@ def run_trial(spec: TrialSpec) -> Columns:
     """Simulate the trial's session and run every method on it. One row per (method,
     parameter); a method that fails leaves NaN and its message in ``status``."""
     sim = spec.scenario.simulator(spec.rng())
-    chunks = list(sim.chunks())  # the rng is consumed once; every method sees the same data
+    # one pass (guard and segment statistics) serves every method: the same data for all
+    shared = segment_pass(sim.meta, sim.chunks())
     truth = _truth_of(sim)
     tv = truth.values()
     n = len(PARAMETER_NAMES)
@@ -178,7 +180,7 @@ def run_trial(spec: TrialSpec) -> Columns:
         est = make_estimator(method, sim.meta)
         t0 = time.perf_counter()
         try:
-            res = run_estimator(est, chunks, final=False)
+            res = run_on_segments(est, shared, final=False)
         except Exception as exc:  # one bad trial must not end a long sweep: record it
             cal, seconds = None, time.perf_counter() - t0
             status, variant = f"failed: {type(exc).__name__}: {exc}", ""
@@ -200,7 +202,8 @@ def run_trial(spec: TrialSpec) -> Columns:
             "method": np.full(n, method, object), "parameter": np.array(PARAMETER_NAMES, object),
             "estimate": estimate, "sigma": sigma, "truth": true, "error": err, "normalised": z,
             "nees": np.full(n, nees(cal, truth) if cal is not None else math.nan),
-            "time_s": np.full(n, seconds), "status": np.full(n, status, object),
+            "time_s": np.full(n, seconds), "pass_s": np.full(n, shared.seconds),
+            "status": np.full(n, status, object),
             "variant": np.full(n, variant, object)})
     out = concat_columns(parts)
     rows = len(out["method"])
@@ -444,7 +447,7 @@ def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str
     return times
 
 
-TIMING_COLUMNS = ("time_s",)
+TIMING_COLUMNS = ("time_s", "pass_s")
 
 
 def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS) -> bool:

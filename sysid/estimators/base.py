@@ -74,6 +74,14 @@ class SegmentStreamMixin:
             self._on_segment(seg)
         return done
 
+    def update_segment(self, seg: SegmentStats) -> None:
+        """Feed one completed segment's statistics (from a shared pass over the stream,
+        ``runner.segment_pass``) instead of its samples: the update ``update()`` applies when
+        the segment completes."""
+        self._segments.append(seg)
+        self.samples_seen += seg.n
+        self._on_segment(seg)
+
     def _on_segment(self, seg: SegmentStats) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 

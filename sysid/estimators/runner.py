@@ -16,7 +16,7 @@ from sysid.io.calibration import Calibration
 from sysid.model.chunk import MOVE, Chunk, SessionMeta
 from sysid.model.errors import CalibrationError
 from sysid.stream.guard import FaultReport, StreamGuard, check_calibration, check_segments, enforce
-from sysid.stream.segments import SegmentStats
+from sysid.stream.segments import SegmentAccumulator, SegmentStats
 
 SegmentCallback = Callable[[Any, SegmentStats], None]
 ChunkCallback = Callable[[Any, Chunk], None]
@@ -70,7 +70,12 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
             seg.rejected_samples = g.rejected_samples(seg.segment)
         if on_segment is not None:
             on_segment(est, seg)
-    note = g.report().note() if g is not None else ""
+    return _conclude(est, g.report() if g is not None else None, final, t0)
+
+
+def _conclude(est: Any, report: FaultReport | None, final: bool, t0: float) -> RunResult:
+    """The estimate at the end of the stream, refused or flagged as ``run_estimator`` says."""
+    note = report.note() if report is not None else ""
     if not est.segments:
         raise CalibrationError(f"the stream holds no static dwell or rate run{note}")
     try:
@@ -92,11 +97,62 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
                         note)
         if flags:
             cal.diagnostics["plausibility"] = [str(p) for p in flags]
-    if g is not None:
-        cal.diagnostics["faults"] = g.report().to_dict(max_faults=20)
+    if report is not None:
+        cal.diagnostics["faults"] = report.to_dict(max_faults=20)
     cal.diagnostics.setdefault("timing", {})["estimate_s"] = seconds
-    return RunResult(cal, est, seconds, est.samples_seen, list(est.segments),
-                     g.report() if g is not None else None)
+    return RunResult(cal, est, seconds, est.samples_seen, list(est.segments), report)
+
+
+@dataclass
+class SessionPass:
+    """One pass over a session's stream, shared by every method run on it: the completed
+    segments' statistics (rejected samples counted), the guard's report (None without a
+    guard), the number of samples and the time the pass took (s)."""
+
+    segments: list[SegmentStats]
+    faults: FaultReport | None
+    samples: int
+    seconds: float
+
+
+def segment_pass(meta: SessionMeta, chunks: Iterable[Chunk], guard: StreamGuard | bool = True,
+                 on_chunk: Callable[[Chunk], None] | None = None,
+                 block_samples: int = 100) -> SessionPass:
+    """The guard and the segment statistics of a stream, computed once (what
+    ``run_estimator`` computes per estimator); ``on_chunk`` sees every chunk that passed."""
+    t0 = time.perf_counter()
+    g = StreamGuard(meta) if guard is True else (guard or None)
+    if g is not None:
+        chunks = g.filter(chunks)
+    acc = SegmentAccumulator(meta.sample_rate_hz, block_samples)
+    segments: list[SegmentStats] = []
+    samples = 0
+    for chunk in chunks:
+        samples += len(chunk)
+        segments += acc.update(chunk)
+        if on_chunk is not None:
+            on_chunk(chunk)
+    segments += acc.finish()
+    if g is not None:
+        for seg in segments:
+            seg.rejected_samples = g.rejected_samples(seg.segment)
+    return SessionPass(segments, g.report() if g is not None else None, samples,
+                       time.perf_counter() - t0)
+
+
+def run_on_segments(est: Any, shared: SessionPass, on_segment: SegmentCallback | None = None,
+                    final: bool = True) -> RunResult:
+    """``run_estimator`` on a shared pass: the segments go to ``est.update_segment`` one by one
+    (``on_segment`` sees the estimator after each), then the same final estimate and checks.
+    Same result as streaming the samples through ``est``; the time excludes the pass."""
+    t0 = time.perf_counter()
+    for seg in shared.segments:
+        est.update_segment(seg)
+        if on_segment is not None:
+            on_segment(est, seg)
+    res = _conclude(est, shared.faults, final, t0)
+    res.samples = shared.samples
+    return res
 
 
 def _segment_pieces(chunk: Chunk, prev_key: int | None) -> tuple[list[Chunk], int | None]:

@@ -359,18 +359,22 @@ def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
     masks = table2_dwells(seg)
     A, vA, nA = _means(seg.acc, seg.acc_var, masks, "four Table 2 dwells")
     alpha, beta = _angles(seg, masks)
-    x = np.concatenate([accel.model.to_vector(), A.reshape(-1)])
     cov_x = block_diag(accel.covariance,
                        np.diag(vA.reshape(-1)) + turntable_covariance(A, alpha, beta, nA, ts))
     s_f = np.sqrt(vA.reshape(-1)) / gravity
 
-    def res(q: Array, xx: Array) -> Array:
-        f = TriadModel.from_vector(xx[:9]).compensate(xx[9:].reshape(4, 3)) / gravity
-        return (f - _attitude(q[:3], q[3:5])).reshape(-1) / s_f
+    y, Jy_p, Ti = compensation_jacobians(accel.model, A)
+    f = (y / gravity).reshape(-1)
 
-    q = gauss_newton(res, np.zeros(5), x)
-    D, cov = _implicit(res, q, x, cov_x)
-    return q[:3], q[3:5], cov, D[:, :9]
+    def res(q: Array, _: Any) -> Array:
+        return (f - _attitude(q[:3], q[3:5]).reshape(-1)) / s_f
+
+    q = gauss_newton(res, np.zeros(5), None)
+    Jq = numeric_jacobian(lambda qq: res(qq, None), q)
+    # d res / d [accel p, dwell means]: the compensation's analytic Jacobians
+    Jx = np.hstack([Jy_p.reshape(12, 9), block_diag(*[Ti] * 4)]) / gravity / s_f[:, None]
+    D = -np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx)
+    return q[:3], q[3:5], D @ cov_x @ D.T, D[:, :9]
 
 
 def angle_free_axes_ok(seg: SegmentArrays) -> bool:
