@@ -1,11 +1,13 @@
 """``sysid compare``: every method on one session, side by side.
 
-Each method streams the session from its file (so memory stays bounded whatever its length);
-its time is the estimator's own (updates and the final estimate), the file reading is timed
-apart. Where the truth is known (``NAME.truth.json``) every estimate gets its error
-(estimate - truth) and its normalised error (error / the method's own sigma). Outputs: a
-terminal table, a markdown and a CSV table, and a PNG figure of the estimates (or errors) with
-their one-sigma error bars; with ``rrd``, one rerun log with one observer per method.
+The session is streamed from its file once (so memory stays bounded whatever its length): one
+pass computes the guard and the segment statistics, which every method then consumes
+(``runner.segment_pass``, ``runner.run_on_segments``); a method's time is the estimator's own
+(its segment updates and the final estimate), the file reading is timed apart. Where the truth
+is known (``NAME.truth.json``) every estimate gets its error (estimate - truth) and its
+normalised error (error / the method's own sigma). Outputs: a terminal table, a markdown and a
+CSV table, and a PNG figure of the estimates (or errors) with their one-sigma error bars; with
+``rrd``, one rerun log with one observer per method.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from sysid.estimators import METHODS, estimator_class, make_estimator
-from sysid.estimators.runner import run_estimator
+from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
@@ -305,8 +307,22 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
         logger = RunLogger(rrd, meta=meta, truth=truth)
     runs = []
     try:
-        for method in names:
-            runs.append(_run_one(method, session, meta, logger))
+        observers = {m: logger.observer(m) for m in names} if logger is not None else {}
+        chunks = _TimedChunks(iter_session(session))
+        t0 = time.perf_counter()
+
+        def on_chunk(chunk: Chunk) -> None:  # the observers' rig view (no estimator needed)
+            for obs in observers.values():
+                obs.on_chunk(None, chunk)
+
+        try:  # one pass (reading, guard, segment statistics) serves every method
+            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
+        except METHOD_FAILURES as exc:
+            failed = f"{type(exc).__name__}: {exc}"
+            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, failed)
+                    for m in names]
+        else:
+            runs = [_run_one(m, shared, meta, observers.get(m), chunks.seconds) for m in names]
     finally:
         if logger is not None:
             logger.close()
@@ -328,22 +344,19 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     return result
 
 
-def _run_one(method: str, session: Path, meta, logger) -> MethodRun:
-    obs = logger.observer(method) if logger is not None else None
-    chunks = _TimedChunks(iter_session(session))
+def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
+    """``method`` on the shared pass; its time is the estimator's own (the pass is shared)."""
     est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
-        res = run_estimator(est, chunks, on_segment=obs.on_segment if obs else None,
-                            on_chunk=obs.on_chunk if obs else None, final=False)
+        res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
+                              final=False)
     except METHOD_FAILURES as exc:
-        total = time.perf_counter() - t0
-        return MethodRun(method, None, total - chunks.seconds, chunks.seconds,
-                         getattr(est, "samples_seen", 0), f"{type(exc).__name__}: {exc}")
+        return MethodRun(method, None, time.perf_counter() - t0, read_seconds,
+                         shared.samples, f"{type(exc).__name__}: {exc}")
     if obs is not None:
         obs.finish(est, res.calibration)
-    return MethodRun(method, res.calibration, res.seconds - chunks.seconds, chunks.seconds,
-                     res.samples)
+    return MethodRun(method, res.calibration, res.seconds, read_seconds, res.samples)
 
 
 # -- the paper's printed results and the issue-3 targets ---------------------------------------
