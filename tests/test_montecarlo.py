@@ -213,3 +213,35 @@ def test_the_sweep_help_names_every_sweep():
     from sysid.cli import montecarlo as cli
 
     assert cli.SWEEPS == montecarlo.SWEEPS
+
+
+def _crb_table(scale: float, runs: int = 200, raised: int = 0) -> tuple[dict, list]:
+    """Errors of every sensor parameter ``scale`` x a unit CRB, ``raised`` trials raised."""
+    rng = np.random.default_rng(5)
+    n = runs * len(SENSOR_PARAMETERS)
+    err = rng.standard_normal(n) * scale
+    status = np.full(n, "ok", object)
+    trial = np.repeat(np.arange(runs), len(SENSOR_PARAMETERS))
+    err[trial < raised] = math.nan
+    status[trial < raised] = "failed: LinAlgError: singular"
+    table = {"point": np.zeros(n, np.int32), "trial": trial.astype(np.int32),
+             "method": np.full(n, "norm-exact", object),
+             "parameter": np.tile(np.array(SENSOR_PARAMETERS, object), runs),
+             "error": err, "sigma": np.ones(n), "normalised": err, "nees": np.full(n, 18.0),
+             "time_s": np.zeros(n), "status": status}
+    return table, [dict.fromkeys(SENSOR_PARAMETERS, 1.0)]
+
+
+def test_efficiency_check_is_two_sided_and_refuses_raised_trials():
+    from sysid.analysis.compare import check_crb
+
+    assert check_crb(summarise(*_crb_table(1.0)), 0, "x").passed
+    assert not check_crb(summarise(*_crb_table(1.3)), 0, "x").passed  # above the bound
+    low = check_crb(summarise(*_crb_table(0.8)), 0, "x")  # below the bound: impossible
+    assert not low.passed and "outside" in low.detail
+    table, bounds = _crb_table(1.0, raised=2)
+    s = summarise(table, bounds)
+    assert s.get(0, "norm-exact", "accel.dKx")["raised"] == 2
+    assert s.get(0, "norm-exact", "accel.dKx")["n"] == 198
+    c = check_crb(s, 0, "x")
+    assert not c.passed and "2 trial(s) raised" in c.detail

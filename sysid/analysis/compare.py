@@ -421,14 +421,26 @@ class Check:
 
 
 def check_crb(summary, point: int, label: str, method: str = "norm-exact",
-              factor: float = 1.15) -> Check:
-    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters."""
-    ratios = {n: summary.get(point, method, n)["rms_over_crb"] for n in SENSOR_PARAMETERS}
+              factor: float = 1.15, p_low: float = 1e-3) -> Check:
+    """``method``'s RMS error within the CRB's band for all 18 sensor parameters: at most
+    ``factor`` x the CRB, and no lower than an efficient estimator's RMS over n runs goes but
+    with probability ``p_low`` (``sqrt(chi2_n(p_low) / n)`` x the CRB): an RMS below the bound
+    means a wrong bound or a wrong error. Fails when any trial of ``method`` raised."""
+    from scipy.stats import chi2
+
+    rows = {n: summary.get(point, method, n) for n in SENSOR_PARAMETERS}
+    ratios = {n: r["rms_over_crb"] for n, r in rows.items()}
+    raised = max(r.get("raised", 0) for r in rows.values())
+    runs = min(r["n"] for r in rows.values())
+    low = float(np.sqrt(chi2.ppf(p_low, runs) / runs)) if runs else math.inf
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
-    bad = [n for n, r in ratios.items() if not r <= factor]
-    detail = (f"{method} RMS/CRB <= {factor} for the 18 sensor parameters at {label}: worst "
-              f"{worst} {ratios[worst]:.3f}" + (f"; above: {', '.join(bad)}" if bad else ""))
-    return Check(f"RMS within {factor}x CRB ({label})", not bad, detail)
+    bad = [n for n, r in ratios.items() if not low <= r <= factor]
+    detail = (f"{method} RMS/CRB in [{low:.3f}, {factor}] for the 18 sensor parameters at "
+              f"{label}: worst {worst} {ratios[worst]:.3f}, lowest "
+              f"{min(ratios.values()):.3f}" + (f"; outside: {', '.join(bad)}" if bad else "")
+              + (f"; {raised} trial(s) raised" if raised else ""))
+    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not raised,
+                 detail)
 
 
 def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: str,

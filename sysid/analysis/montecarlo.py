@@ -471,7 +471,8 @@ def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS)
 
 @dataclass
 class Summary:
-    """``rows``: per (point, method, parameter): n, failed, rms, bias, std, sigma_rms (RMS of
+    """``rows``: per (point, method, parameter): n, failed (NaN errors: raised or unobservable),
+    raised (trials whose method raised: they fail every check), rms, bias, std, sigma_rms (RMS of
     the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
     time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
     mean of n chi-square(18) draws), consistent."""
@@ -494,7 +495,8 @@ class Summary:
 
 def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) -> Summary:
     """Statistics of a trial table (see ``Summary``). Errors that are NaN (a failed trial or an
-    unobservable parameter) are left out and counted in ``failed``."""
+    unobservable parameter) are left out of the statistics and counted in ``failed``; trials
+    that raised are also counted in ``raised``, so that a check can refuse them."""
     rows, nees_rows = [], []
     points = np.unique(table["point"])
     methods = list(dict.fromkeys(table["method"].tolist()))
@@ -520,7 +522,9 @@ def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) 
                 sf = sig[np.isfinite(sig)]
                 rows.append({
                     "point": int(p), "method": m, "parameter": name, "unit": UNITS.get(name, ""),
-                    "n": n, "failed": int((~ok).sum()), "rms": rms,
+                    "n": n, "failed": int((~ok).sum()),
+                    "raised": int(np.sum(np.char.startswith(
+                        table["status"][sel][k].astype(str), "failed"))), "rms": rms,
                     "bias": float(np.mean(e)) if n else math.nan,
                     "std": float(np.std(e, ddof=1)) if n > 1 else math.nan,
                     "sigma_rms": float(np.sqrt(np.mean(sf**2))) if len(sf) else math.nan,
