@@ -88,10 +88,14 @@ def test_bounds_scale_with_the_noise_and_match_the_documented_figures():
     b = simulator_bounds(sim)
     assert b["accel.dKx"] == pytest.approx(7.1e-6, rel=0.1)
     assert b["accel.bx"] == pytest.approx(5.0e-6, rel=0.1)
+    # without quantisation (1/6 count^2 per sum, which does not scale) the bound is linear
     c = sim.config
-    loud = paper2018_simulator(np.random.default_rng(0), noise=type(c.noise)(
-        3 * c.noise.accel_density, 3 * c.noise.gyro_density))
-    b3 = simulator_bounds(loud)
-    # quantisation (1/6 count^2 per sum) does not scale with the density: within 1%
-    for name in ("accel.dKx", "gyro.dKx", "gyro.bz"):
-        assert b3[name] / b[name] == pytest.approx(3.0, rel=0.01), name
+    b1, b3 = (simulator_bounds(paper2018_simulator(
+        np.random.default_rng(0), quantise=False, noise=type(c.noise)(
+            k * c.noise.accel_density, k * c.noise.gyro_density))) for k in (1, 3))
+    for name in ("accel.dKx", "accel.zy", "gyro.dKx", "gyro.bz"):
+        assert b3[name] / b1[name] == pytest.approx(3.0, rel=1e-9), name
+    # with it, the accelerometer's (a 10 s sum: 1.1 counts of noise, 0.41 of quantisation) less
+    assert 2.7 < simulator_bounds(paper2018_simulator(np.random.default_rng(0), noise=type(
+        c.noise)(3 * c.noise.accel_density, 3 * c.noise.gyro_density)))["accel.dKx"] \
+        / b["accel.dKx"] < 2.95
