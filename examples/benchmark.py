@@ -18,8 +18,9 @@ also as a multiple of real time at the session's sample rate:
 Then: where the time of a file -> norm-exact calibration goes (read, statistics, solve); the
 iSAM2 per-segment update cost at the start and at the end of a 10x stream; the rerun logging
 overhead; the fast path's peak memory (tracemalloc) as the stream grows 1x -> 10x
-(``Plan.repeated``). Each section is a function ``(Bench) -> list[Row]`` listed in
-``SECTIONS``.
+(``Plan.repeated``); one Monte Carlo trial of every method (simulation, the shared pass, each
+method) and what a 1,000-trial sweep costs on 2 workers. Each section is a function
+``(Bench) -> list[Row]`` listed in ``SECTIONS``.
 """
 
 from __future__ import annotations
@@ -303,8 +304,42 @@ def isam2_cost(b: Bench) -> list[Row]:
                 note="must stay below 2")]
 
 
+def montecarlo_trial(b: Bench) -> list[Row]:
+    """One Monte Carlo trial of every method on the plan's session, serial, as
+    ``montecarlo.run_trial`` runs it: simulate, one shared pass (guard and segment statistics),
+    each method on the shared segments. Median over ``max(3, repeats)`` trials after a warm-up,
+    wall and CPU time; the cost of a 1,000-trial sweep on 2 workers follows."""
+    from sysid.analysis.compare import available_methods
+    from sysid.analysis.montecarlo import Scenario, TrialSpec, run_trial
+
+    methods = tuple(available_methods(None)[0])
+    sc = Scenario(plan=b.plan)
+    run_trial(TrialSpec(0, 0, 999, sc, methods))  # imports, caches
+    wall, cpu, parts = [], [], []
+    for i in range(max(3, b.repeats)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        table = run_trial(TrialSpec(0, 0, i, sc, methods))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        first = table["parameter"] == table["parameter"][0]
+        parts.append({"simulation + shared pass": float(table["pass_s"][0])}
+                     | dict(zip(table["method"][first], table["time_s"][first], strict=True)))
+    t = float(np.median(wall))
+    rows = [Row("Monte Carlo trial", f"{len(methods)} methods, serial, wall", b.samples,
+                value=f"{t:.3f} s", note="target <= 0.25 s"),
+            Row("Monte Carlo trial", "the same, CPU", value=f"{np.median(cpu):.3f} s"),
+            Row("Monte Carlo trial", "1,000-trial sweep on 2 workers",
+                value=f"{1000 * t / 2 / 60:.1f} min", note="1,000 x wall / 2")]
+    for name in parts[0]:
+        rows.append(Row("Monte Carlo trial", f"  of which {name}",
+                        value=f"{np.median([p[name] for p in parts]) * 1e3:.1f} ms",
+                        note="wall" if name == "simulation + shared pass" else
+                        "wall, its segments and final estimate"))
+    return rows
+
+
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
-                                                logging_overhead, memory]
+                                                logging_overhead, memory, montecarlo_trial]
 
 
 # -- the table --------------------------------------------------------------------------------
