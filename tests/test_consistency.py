@@ -158,3 +158,41 @@ def test_a_strongly_drifting_bias_is_flagged_and_scaled():
     z = np.array([e / s for e, s, _ in runs])
     gyro = np.sqrt(np.mean(z[:, GROUPS["gyro"]] ** 2))
     assert 0.6 <= gyro <= 1.6  # 2.8 without the scaling
+
+
+def test_the_document_says_what_theta4_is_and_which_turntable_sigmas_it_carries():
+    _, _, stated = trial(0, "white")
+    _, _, silent = trial(0, "white-unstated")
+    for d in (stated, silent):
+        u = d["unification"]
+        assert "true zero" in u["definition"] and "C_b_k = expm(-[theta4 x])" in u["definition"]
+        assert u["turntable"]["zero_sigma_rad"] == pytest.approx(5 * ARCSEC)
+        assert u["turntable"]["source"]["zero"].startswith("default: 5 arcsec")
+    assert stated["unification"]["turntable"]["source"]["angle"] == "stated"
+    est = silent["unification"]["turntable"]
+    assert est["source"]["angle"].startswith("estimated from the static dwells")
+    # the simulator's 1' uniform errors: sigma 1'/sqrt(3) = 1.68e-4 rad, 27 dof (+-14%)
+    assert est["angle_sigma_rad"] == pytest.approx(ARCMIN / np.sqrt(3), rel=0.45)
+
+
+def test_angle_errors_act_about_the_middle_and_inner_axes_only():
+    """At the Table 2 dwells 'up' lies along z_k or y_k (the inner axis): an error about the
+    middle (x_k) and inner axes cannot turn it about z_k, so theta4_z owes nothing to them."""
+    from sysid.estimators import unify
+    from sysid.estimators.batch import _fit_triads, noise_for
+    from sysid.stream.segments import SegmentArrays
+
+    rng = np.random.default_rng(1)
+    sim = Simulator(load_plan("paper2018"), paper2018_truth(),
+                    Turntable(TurntableErrors(angle_error_rad=ARCMIN)),
+                    paper2018_config(sample_rate_hz=RATE_HZ), rng)
+    segs = segment_stats(sim.chunks(), RATE_HZ)
+    seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta))
+    fa, _ = _fit_triads(seg, sim.meta, "norm-exact")
+    g = sim.meta.gravity_mps2
+    none = unify.TurntableSigma(0.0, 0.0, 0.0)
+    angle = unify.TurntableSigma(1e-4, 0.0, 0.0)
+    s0 = np.sqrt(np.diag(unify.solve_attitude(seg, fa, g, none)[2]))
+    s1 = np.sqrt(np.diag(unify.solve_attitude(seg, fa, g, angle)[2]))
+    assert s1[2] == pytest.approx(s0[2], rel=0.01)  # theta4_z: noise only (+0.14%)
+    assert np.all(s1[[0, 1, 3, 4]] > 20 * s0[[0, 1, 3, 4]])  # theta4_x, _y, the tilt

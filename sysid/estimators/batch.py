@@ -253,7 +253,8 @@ def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
         cal.sigma[f"body.lambda4_{a}"] = float(sl[i])
     cal.sigma["body.tilt_x0"], cal.sigma["body.tilt_y0"] = float(st[3]), float(st[4])
     cal.covariance["C_d_b_rotvec"] = u.cov_C_d_b
-    cal.diagnostics["unification"] = {"variant": u.variant, **u.diagnostics}
+    cal.diagnostics["unification"] = {"variant": u.variant, "definition": unify.DEFINITION,
+                                      **u.diagnostics}
     if u.lever_arm_b_m is not None:
         cal.diagnostics["unification"]["lever_arm_b_m"] = u.lever_arm_b_m.tolist()
 

@@ -54,6 +54,13 @@ _TOL = np.deg2rad(0.01)
 _T2_ALPHA = np.deg2rad([0.0, 90.0, 0.0, 90.0])
 _T2_GAMMA = np.deg2rad([0.0, 0.0, 180.0, 180.0])
 
+#: what theta4, lambda4 and the tilt are relative to (written into every calibration document)
+DEFINITION = ("theta4, lambda4: rotation vectors of C_b_k = expm(-[theta4 x]) and C_d_k = "
+              "expm(-[lambda4 x]), k the fixture frame of the turntable chain (inner gimbal) with "
+              "every gimbal at its true zero: x_k middle axis, y_k inner axis, z_k outer axis "
+              "(docs/method.md); the turntable's zero-position and perpendicularity errors are "
+              "absorbed by them and carried in their sigmas. tilt_x0, tilt_y0: the outer axis's "
+              "tilt from the local vertical, C_n_o = Rx(tilt_x0) Ry(tilt_y0)")
 #: sidecar keys of the turntable's geometric error sigmas (rad), beside
 #: ``turntable_angle_sigma_rad`` (the random angular-position error, per position and axis)
 ZERO_SIGMA_KEY = "turntable_zero_sigma_rad"
