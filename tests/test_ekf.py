@@ -83,9 +83,10 @@ def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
     cal = paper_ekf.estimate()
     z = (values(cal, SENSOR_PARAMETERS) - values(ref, SENSOR_PARAMETERS)) / sigmas(
         ref, SENSOR_PARAMETERS)
-    assert np.all(np.abs(z) < 0.5), dict(zip(SENSOR_PARAMETERS, z.round(3), strict=True))
+    # measured: 0.0066 sigma and 0.70% on sigma (stated densities); about 3x that
+    assert np.all(np.abs(z) < 0.02), dict(zip(SENSOR_PARAMETERS, z.round(4), strict=True))
     ratio = sigmas(cal, SENSOR_PARAMETERS) / sigmas(ref, SENSOR_PARAMETERS)
-    assert np.all(np.abs(ratio - 1) < 0.10), dict(zip(SENSOR_PARAMETERS, ratio, strict=True))
+    assert np.all(np.abs(ratio - 1) < 0.021), dict(zip(SENSOR_PARAMETERS, ratio, strict=True))
     assert cal.method == "ekf" and "unobservable" not in cal.diagnostics
     assert np.all(np.isfinite(values(cal)))  # body frame filled by the batch unification
     assert cal.diagnostics["unification"]["source"] == "batch unification on the EKF triads"
@@ -100,13 +101,37 @@ def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
             ref.diagnostics[f"{sensor}_fit"]["chi2"], rel=0.01)
 
 
+def test_with_noise_from_the_data_the_final_estimate_is_norm_exacts(unstated):
+    """Issue 13 item 5: no densities in the sidecar (noise from the data), random truth. The
+    provisional weights differ (up to 1 sigma before); finish() re-weights every update with
+    the final noise. Measured over the three sessions: 0.028 sigma and 0.8% on sigma."""
+    meta, chunks, ref = unstated
+    est = EkfEstimator(meta)
+    for c in chunks:
+        est.update(c)
+    assert est.estimate(body=False).diagnostics["noise"]["weights"].startswith("provisional")
+    est.finish()
+    cal = est.estimate()
+    names = [n for n in PARAMETER_NAMES if "tilt" not in n and np.isfinite(ref.sigmas()[n])]
+    z = (values(cal, names) - values(ref, names)) / sigmas(ref, names)
+    assert np.all(np.abs(z) < 0.08), dict(zip(names, z.round(3), strict=True))
+    ratio = sigmas(cal, names) / sigmas(ref, names)
+    assert np.all(np.abs(ratio - 1) < 0.025), dict(zip(names, ratio.round(4), strict=True))
+    assert cal.diagnostics["noise"]["source"] == "data"
+    assert cal.diagnostics["noise"]["weights"].startswith("final")
+    back = restore_estimator(json.loads(json.dumps(est.get_state())))
+    np.testing.assert_array_equal(values(back.estimate()), values(cal))
+
+
 def test_filterpy_reference_path_is_identical_to_the_fast_path(paper, paper_ekf):
     meta, whole, _ = paper
     ref = run(EkfEstimator(meta, fast=False), whole)
     for a, b in zip(paper_ekf.state_vector(), ref.state_vector(), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
     np.testing.assert_allclose(values(paper_ekf.estimate()), values(ref.estimate()), rtol=1e-12)
-    assert "filterpy" in ref.estimate(body=False).diagnostics["filter"]["path"]
+    path = ref.estimate(body=False).diagnostics["filter"]["path"]
+    assert path.startswith("filterpy ExtendedKalmanFilter (committed") and "one update per" in path
+    assert "numpy, vectorised" in paper_ekf.estimate(body=False).diagnostics["filter"]["path"]
 
 
 def test_monte_carlo_nees_inside_the_chi2_bounds():
@@ -208,10 +233,13 @@ def test_outlier_dwell_is_gated_and_both_paths_agree(paper):
     gated = cal.diagnostics["gated"]
     n10 = next(s.n for s in segs if s.segment == 10)
     assert gated["count"] == 1 and gated["samples"] == n10
-    (g,) = gated["segments"]
-    assert g["segment"] == 10 and g["sensor"] == "accel" and g["nis"] > gated["threshold_nis"]
+    (g,) = cal.diagnostics["rejections"]
+    assert (g["segment"], g["sensor"], g["status"], g["quantity"]) == (10, "accel", "gated",
+                                                                       "nis")
+    assert g["value"] > g["gate"] == gated["threshold_nis"] and g["samples"] == n10
     assert gated["threshold_nis"] == pytest.approx(chi2.ppf(0.9999, 1))
     assert cal_ref.diagnostics["gated"] == gated
+    assert cal_ref.diagnostics["rejections"] == cal.diagnostics["rejections"]
     np.testing.assert_allclose(values(cal), values(cal_ref), rtol=1e-12)
     # what is left agrees with norm-exact on the clean segments without the outlier
     clean = calibrate_segments([s for s in segs if s.segment != 10], meta)
