@@ -323,10 +323,11 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
     The compensated specific force f_i of dwell i is fitted with theta4 and the tilt (first
     order about a noise-weighted fit) under the covariance ``N_i + s^2 A_i`` (noise plus the
     middle- and inner-axis rotations, ``A_i = sum_a (f x a)(f x a)^T``); s^2 solves
-    chi^2(s^2) = 3n - 5 (0 when the noise alone explains the residuals)."""
+    chi^2(s^2) = 3n - 5 - 9 (the radial components are the residuals of the triad's own fit to
+    the same dwells, 9 parameters; 0 when the noise alone explains the residuals)."""
     st = seg.select(seg.mode == STATIC)
     n = len(st)
-    if n < 3:
+    if n < 8:
         raise CalibrationError("frame unification: too few static dwells to estimate the "
                                "turntable's angular scatter; state turntable_angle_sigma_rad")
     Ti = np.linalg.inv(accel.model.T)
@@ -342,7 +343,7 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
     Jq = numeric_jacobian(lambda qq: res(qq, None), q) * s_n[:, None]
     A = np.array([(lambda J: J.T @ J)(np.cross(f[i], chain_axes_k(st.alpha[i], st.beta[i])[:2]))
                   for i in range(n)])
-    dof = 3 * n - 5
+    dof = 3 * n - 5 - 9  # the norms (radial components) already fitted the triad's 9
 
     def excess(s2: float) -> float:
         W = np.linalg.inv(N + s2 * A)
