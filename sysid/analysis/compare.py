@@ -1,12 +1,14 @@
 """``sysid compare``: every method on one session, side by side.
 
-Each method streams the session from its file (so memory stays bounded whatever its length);
-its time is the estimator's own (updates and the final estimate), the file reading is timed
-apart. Where the truth is known (``NAME.truth.json``) every estimate gets its error
-(estimate - truth) and its normalised error (error / the method's own sigma). Outputs: a
-terminal table, a markdown and a CSV table, and a PNG figure (error / sigma per method with +-3
-guides, with a truth; else the estimates with one-sigma bars); with an ``ObserverFactory``
-(the CLI passes a rerun logger's), one observer per method.
+The session is streamed from its file once (so memory stays bounded whatever its length): one
+pass computes the guard and the segment statistics, which every method then consumes
+(``runner.segment_pass``, ``runner.run_on_segments``); a method's time is the estimator's own
+(its segment updates and the final estimate), the file reading is timed apart. Where the truth
+is known (``NAME.truth.json``) every estimate gets its error (estimate - truth) and its
+normalised error (error / the method's own sigma). Outputs: a terminal table, a markdown and a
+CSV table, and a PNG figure (error / sigma per method with +-3 guides, with a truth; else the
+estimates with one-sigma bars); with an ``ObserverFactory`` (the CLI passes a rerun logger's),
+one observer per method.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from sysid.estimators import METHODS, estimator_class, make_estimator
-from sysid.estimators.runner import run_estimator
+from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
@@ -352,8 +354,22 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     logger = observe(meta, truth) if observe is not None else None
     runs = []
     try:
-        for method in names:
-            runs.append(_run_one(method, session, meta, logger))
+        observers = {m: logger.observer(m) for m in names} if logger is not None else {}
+        chunks = _TimedChunks(iter_session(session))
+        t0 = time.perf_counter()
+
+        def on_chunk(chunk: Chunk) -> None:  # the observers' rig view (no estimator needed)
+            for obs in observers.values():
+                obs.on_chunk(None, chunk)
+
+        try:  # one pass (reading, guard, segment statistics) serves every method
+            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
+        except METHOD_FAILURES as exc:
+            failed = f"{type(exc).__name__}: {exc}"
+            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, failed)
+                    for m in names]
+        else:
+            runs = [_run_one(m, shared, meta, observers.get(m), chunks.seconds) for m in names]
     finally:
         if logger is not None:
             logger.close()
@@ -373,23 +389,19 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     return result
 
 
-def _run_one(method: str, session: Path, meta: SessionMeta,
-             logger: RunRecorder | None) -> MethodRun:
-    obs = logger.observer(method) if logger is not None else None
-    chunks = _TimedChunks(iter_session(session))
+def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
+    """``method`` on the shared pass; its time is the estimator's own (the pass is shared)."""
     est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
-        res = run_estimator(est, chunks, on_segment=obs.on_segment if obs else None,
-                            on_chunk=obs.on_chunk if obs else None, final=False)
+        res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
+                              final=False)
     except METHOD_FAILURES as exc:
-        total = time.perf_counter() - t0
-        return MethodRun(method, None, total - chunks.seconds, chunks.seconds,
-                         getattr(est, "samples_seen", 0), f"{type(exc).__name__}: {exc}")
+        return MethodRun(method, None, time.perf_counter() - t0, read_seconds,
+                         shared.samples, f"{type(exc).__name__}: {exc}")
     if obs is not None:
         obs.finish(est, res.calibration)
-    return MethodRun(method, res.calibration, res.seconds - chunks.seconds, chunks.seconds,
-                     res.samples)
+    return MethodRun(method, res.calibration, res.seconds, read_seconds, res.samples)
 
 
 # -- the paper's printed results and the issue-3 targets ---------------------------------------
@@ -466,15 +478,26 @@ def crb_factor(runs: int, parameters: int = 18, alpha: float = 1e-3,
 
 
 def check_crb(summary, point: int, label: str, method: str = "norm-exact",
-              factor: float = 1.15) -> Check:
-    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters
-    (``crb_factor`` gives a factor that a check at a given number of runs can meet)."""
-    ratios = {n: summary.get(point, method, n)["rms_over_crb"] for n in SENSOR_PARAMETERS}
+              factor: float = 1.15, p_low: float = 1e-3) -> Check:
+    """``method``'s RMS error within the CRB's band for all 18 sensor parameters: at most
+    ``factor`` x the CRB, and no lower than an efficient estimator's RMS over n runs goes but
+    with probability ``p_low`` (``sqrt(chi2_n(p_low) / n)`` x the CRB): an RMS below the bound
+    means a wrong bound or a wrong error. Fails when any trial of ``method`` raised."""
+    from scipy.stats import chi2
+
+    rows = {n: summary.get(point, method, n) for n in SENSOR_PARAMETERS}
+    ratios = {n: r["rms_over_crb"] for n, r in rows.items()}
+    raised = max(r.get("raised", 0) for r in rows.values())
+    runs = min(r["n"] for r in rows.values())
+    low = float(np.sqrt(chi2.ppf(p_low, runs) / runs)) if runs else math.inf
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
-    bad = [n for n, r in ratios.items() if not r <= factor]
-    detail = (f"{method} RMS/CRB <= {factor:.3g} for the 18 sensor parameters at {label}: worst "
-              f"{worst} {ratios[worst]:.3f}" + (f"; above: {', '.join(bad)}" if bad else ""))
-    return Check(f"RMS within {factor:.3g}x CRB ({label})", not bad, detail)
+    bad = [n for n, r in ratios.items() if not low <= r <= factor]
+    detail = (f"{method} RMS/CRB in [{low:.3f}, {factor}] for the 18 sensor parameters at "
+              f"{label}: worst {worst} {ratios[worst]:.3f}, lowest "
+              f"{min(ratios.values()):.3f}" + (f"; outside: {', '.join(bad)}" if bad else "")
+              + (f"; {raised} trial(s) raised" if raised else ""))
+    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not raised,
+                 detail)
 
 
 def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: str,

@@ -55,6 +55,13 @@ _TOL = np.deg2rad(0.01)
 _T2_ALPHA = np.deg2rad([0.0, 90.0, 0.0, 90.0])
 _T2_GAMMA = np.deg2rad([0.0, 0.0, 180.0, 180.0])
 
+#: what theta4, lambda4 and the tilt are relative to (written into every calibration document)
+DEFINITION = ("theta4, lambda4: rotation vectors of C_b_k = expm(-[theta4 x]) and C_d_k = "
+              "expm(-[lambda4 x]), k the fixture frame of the turntable chain (inner gimbal) with "
+              "every gimbal at its true zero: x_k middle axis, y_k inner axis, z_k outer axis "
+              "(docs/method.md); the turntable's zero-position and perpendicularity errors are "
+              "absorbed by them and carried in their sigmas. tilt_x0, tilt_y0: the outer axis's "
+              "tilt from the local vertical, C_n_o = Rx(tilt_x0) Ry(tilt_y0)")
 #: sidecar keys of the turntable's geometric error sigmas (rad), beside
 #: ``turntable_angle_sigma_rad`` (the random angular-position error, per position and axis)
 ZERO_SIGMA_KEY = "turntable_zero_sigma_rad"
@@ -316,10 +323,11 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
     The compensated specific force f_i of dwell i is fitted with theta4 and the tilt (first
     order about a noise-weighted fit) under the covariance ``N_i + s^2 A_i`` (noise plus the
     middle- and inner-axis rotations, ``A_i = sum_a (f x a)(f x a)^T``); s^2 solves
-    chi^2(s^2) = 3n - 5 (0 when the noise alone explains the residuals)."""
+    chi^2(s^2) = 3n - 5 - 9 (the radial components are the residuals of the triad's own fit to
+    the same dwells, 9 parameters; 0 when the noise alone explains the residuals)."""
     st = seg.select(seg.mode == STATIC)
     n = len(st)
-    if n < 3:
+    if n < 8:
         raise CalibrationError("frame unification: too few static dwells to estimate the "
                                "turntable's angular scatter; state turntable_angle_sigma_rad")
     Ti = np.linalg.inv(accel.model.T)
@@ -335,7 +343,7 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
     Jq = numeric_jacobian(lambda qq: res(qq, None), q) * s_n[:, None]
     A = np.array([(lambda J: J.T @ J)(np.cross(f[i], chain_axes_k(st.alpha[i], st.beta[i])[:2]))
                   for i in range(n)])
-    dof = 3 * n - 5
+    dof = 3 * n - 5 - 9  # the norms (radial components) already fitted the triad's 9
 
     def excess(s2: float) -> float:
         W = np.linalg.inv(N + s2 * A)
@@ -360,18 +368,22 @@ def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
     masks = table2_dwells(seg)
     A, vA, nA = _means(seg.acc, seg.acc_var, masks, "four Table 2 dwells")
     alpha, beta = _angles(seg, masks)
-    x = np.concatenate([accel.model.to_vector(), A.reshape(-1)])
     cov_x = block_diag(accel.covariance,
                        np.diag(vA.reshape(-1)) + turntable_covariance(A, alpha, beta, nA, ts))
     s_f = np.sqrt(vA.reshape(-1)) / gravity
 
-    def res(q: Array, xx: Array) -> Array:
-        f = TriadModel.from_vector(xx[:9]).compensate(xx[9:].reshape(4, 3)) / gravity
-        return (f - _attitude(q[:3], q[3:5])).reshape(-1) / s_f
+    y, Jy_p, Ti = compensation(accel.model.to_vector(), A)
+    f = (y / gravity).reshape(-1)
 
-    q = gauss_newton(res, np.zeros(5), x)
-    D, cov = _implicit(res, q, x, cov_x)
-    return q[:3], q[3:5], cov, D[:, :9]
+    def res(q: Array, _: Any) -> Array:
+        return (f - _attitude(q[:3], q[3:5]).reshape(-1)) / s_f
+
+    q = gauss_newton(res, np.zeros(5), None)
+    Jq = numeric_jacobian(lambda qq: res(qq, None), q)
+    # d res / d [accel p, dwell means]: the compensation's analytic Jacobians
+    Jx = np.hstack([Jy_p.reshape(12, 9), block_diag(*[Ti] * 4)]) / gravity / s_f[:, None]
+    D = -np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx)
+    return q[:3], q[3:5], D @ cov_x @ D.T, D[:, :9]
 
 
 def angle_free_axes_ok(seg: SegmentArrays) -> bool:
