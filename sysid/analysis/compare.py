@@ -1,11 +1,14 @@
 """``sysid compare``: every method on one session, side by side.
 
-Each method streams the session from its file (so memory stays bounded whatever its length);
-its time is the estimator's own (updates and the final estimate), the file reading is timed
-apart. Where the truth is known (``NAME.truth.json``) every estimate gets its error
-(estimate - truth) and its normalised error (error / the method's own sigma). Outputs: a
-terminal table, a markdown and a CSV table, and a PNG figure of the estimates (or errors) with
-their one-sigma error bars; with ``rrd``, one rerun log with one observer per method.
+The session is streamed from its file once (so memory stays bounded whatever its length): one
+pass computes the guard and the segment statistics, which every method then consumes
+(``runner.segment_pass``, ``runner.run_on_segments``); a method's time is the estimator's own
+(its segment updates and the final estimate), the file reading is timed apart. Where the truth
+is known (``NAME.truth.json``) every estimate gets its error (estimate - truth) and its
+normalised error (error / the method's own sigma). Outputs: a terminal table, a markdown and a
+CSV table, and a PNG figure (error / sigma per method with +-3 guides, with a truth; else the
+estimates with one-sigma bars); with an ``ObserverFactory`` (the CLI passes a rerun logger's),
+one observer per method.
 """
 
 from __future__ import annotations
@@ -13,21 +16,26 @@ from __future__ import annotations
 import csv
 import math
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
 from sysid.estimators import METHODS, estimator_class, make_estimator
-from sysid.estimators.runner import run_estimator
+from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
-from sysid.model.chunk import Chunk
+from sysid.model.chunk import Chunk, SessionMeta
 from sysid.model.errors import ConfigError
+from sysid.stream.segments import SegmentStats
 
 UNITS = dict(PARAMETERS)
+#: The baseline method, whose errors do not set the figure's scale.
+BASELINE = "traditional"
+SIGMA_GUIDE = 3.0
 #: exceptions a method may end in without stopping the comparison (the message is shown)
 METHOD_FAILURES = (ValueError, ArithmeticError, RuntimeError)
 
@@ -220,8 +228,10 @@ class CompareResult:
                 w.writerow({k: (f"{v:.17g}" if isinstance(v, float) else v) for k, v in r.items()})
 
     def plot(self, path: Path) -> None:
-        """One panel per parameter: each method's estimate (error, with a truth) and its
-        one-sigma bar."""
+        """One panel per parameter. With a truth: each method's error / its own sigma, with
+        +-3 guides, on a scale set by the methods other than the baseline (``traditional``,
+        whose errors are many sigma): a point beyond the scale sits on the edge as a triangle
+        with its value written beside it. Without a truth: the estimates with one-sigma bars."""
         import matplotlib
 
         matplotlib.use("Agg")
@@ -233,15 +243,33 @@ class CompareResult:
         nrow = math.ceil(len(table) / ncol)
         fig, axes = plt.subplots(nrow, ncol, figsize=(2.4 * ncol, 2.1 * nrow), squeeze=False)
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-        key = "error" if self.truth is not None else "value"
+        truth = self.truth is not None
         for ax, (name, cells) in zip(axes.flat, table.items(), strict=False):
-            for i, m in enumerate(methods):
-                y, s = cells[m][key], cells[m]["sigma"]
-                if math.isfinite(y):
-                    ax.errorbar([i], [y], yerr=[s] if math.isfinite(s) else None, fmt="o",
-                                color=colors[i % len(colors)], capsize=3, ms=4)
-            if self.truth is not None:
+            if truth:
+                z = {m: cells[m]["normalised"] for m in methods}
+                core = [abs(v) for m, v in z.items() if m != BASELINE and math.isfinite(v)]
+                lim = 1.15 * max([SIGMA_GUIDE + 1.0, *core])
+                for g in (-SIGMA_GUIDE, SIGMA_GUIDE):
+                    ax.axhline(g, color="tab:red", lw=0.8, ls="--")
                 ax.axhline(0.0, color="0.6", lw=0.8)
+                for i, m in enumerate(methods):
+                    if not math.isfinite(z[m]):
+                        continue
+                    c = colors[i % len(colors)]
+                    if abs(z[m]) <= lim:
+                        ax.plot([i], [z[m]], "o", color=c, ms=4)
+                    else:
+                        edge = math.copysign(0.93 * lim, z[m])
+                        ax.plot([i], [edge], "^" if z[m] > 0 else "v", color=c, ms=6)
+                        ax.annotate(f"{z[m]:+.0f}", (i, edge), xytext=(4, 0),
+                                    textcoords="offset points", fontsize=6, va="center")
+                ax.set_ylim(-lim, lim)
+            else:
+                for i, m in enumerate(methods):
+                    y, s = cells[m]["value"], cells[m]["sigma"]
+                    if math.isfinite(y):
+                        ax.errorbar([i], [y], yerr=[s] if math.isfinite(s) else None, fmt="o",
+                                    color=colors[i % len(colors)], capsize=3, ms=4)
             ax.set_title(f"{name} [{UNITS[name]}]", fontsize=8)
             ax.set_xticks(range(len(methods)))
             ax.set_xticklabels([])
@@ -253,8 +281,9 @@ class CompareResult:
         handles = [plt.Line2D([], [], marker="o", ls="", color=colors[i % len(colors)])
                    for i in range(len(methods))]
         fig.legend(handles, methods, loc="lower center", ncol=len(methods), fontsize=9)
-        what = "error (estimate - truth)" if self.truth is not None else "estimate"
-        fig.suptitle(f"{self.session.name}: {what} with one-sigma bars", fontsize=10)
+        what = ("error / sigma (each method's own sigma), ±3 guides; a triangle: beyond the "
+                "scale, value beside it" if truth else "estimate with one-sigma bars")
+        fig.suptitle(f"{self.session.name}: {what}", fontsize=10)
         fig.tight_layout(rect=(0, 0.04, 1, 0.97))
         with atomic_open(path, "wb") as f:
             fig.savefig(f, format="png", dpi=90)
@@ -288,26 +317,59 @@ class _TimedChunks:
             yield chunk
 
 
+class RunObserver(Protocol):
+    """Watches one method's run (``runner.run_estimator`` callbacks, then the final estimate)."""
+
+    def on_chunk(self, est: Any, chunk: Chunk) -> None: ...
+    def on_segment(self, est: Any, seg: SegmentStats) -> None: ...
+    def finish(self, est: Any, cal: Calibration) -> None: ...
+
+
+class RunRecorder(Protocol):
+    """What an ``ObserverFactory`` returns: one observer per method, closed at the end (a rerun
+    ``viz.logger.RunLogger`` is one)."""
+
+    def observer(self, name: str) -> RunObserver: ...
+    def close(self) -> None: ...
+
+
+#: Builds the recorder of a comparison from the session's meta and truth (None when unknown),
+#: e.g. ``functools.partial(RunLogger, "log.rrd")``: the caller (CLI, demo) picks it, so this
+#: module never imports the layers above it.
+ObserverFactory = Callable[[SessionMeta, Calibration | None], RunRecorder]
+
+
 def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
-                rrd: str | Path | None = None, out_dir: str | Path | None = None,
-                echo: bool = True) -> CompareResult:
+                out_dir: str | Path | None = None, echo: bool = True,
+                observe: ObserverFactory | None = None) -> CompareResult:
     """Run every method (default: every importable method) on the session ``session_csv``,
     print the table (``echo``), and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
-    ``out_dir`` (default: beside the session) and, with ``rrd``, a rerun log."""
+    ``out_dir`` (default: beside the session); with ``observe``, every method's run is watched
+    by an observer of the recorder it builds (closed at the end, also on failure)."""
     session = Path(session_csv)
     meta = read_meta(session)
     names, skipped = available_methods(methods)
     tp = truth_path(session)
     truth = Calibration.load(tp) if tp.is_file() else None
-    logger = None
-    if rrd is not None:
-        from sysid.viz.logger import RunLogger
-
-        logger = RunLogger(rrd, meta=meta, truth=truth)
+    logger = observe(meta, truth) if observe is not None else None
     runs = []
     try:
-        for method in names:
-            runs.append(_run_one(method, session, meta, logger))
+        observers = {m: logger.observer(m) for m in names} if logger is not None else {}
+        chunks = _TimedChunks(iter_session(session))
+        t0 = time.perf_counter()
+
+        def on_chunk(chunk: Chunk) -> None:  # the observers' rig view (no estimator needed)
+            for obs in observers.values():
+                obs.on_chunk(None, chunk)
+
+        try:  # one pass (reading, guard, segment statistics) serves every method
+            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
+        except METHOD_FAILURES as exc:
+            failed = f"{type(exc).__name__}: {exc}"
+            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, failed)
+                    for m in names]
+        else:
+            runs = [_run_one(m, shared, meta, observers.get(m), chunks.seconds) for m in names]
     finally:
         if logger is not None:
             logger.close()
@@ -321,30 +383,25 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     atomic_write_text(result.files["markdown"], result.markdown())
     result.write_csv(result.files["csv"])
     result.plot(result.files["figure"])
-    if rrd is not None:
-        result.files["rrd"] = Path(rrd)
     if echo:
         print(result.format())
         print("wrote " + ", ".join(str(p) for p in result.files.values()))
     return result
 
 
-def _run_one(method: str, session: Path, meta, logger) -> MethodRun:
-    obs = logger.observer(method) if logger is not None else None
-    chunks = _TimedChunks(iter_session(session))
+def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
+    """``method`` on the shared pass; its time is the estimator's own (the pass is shared)."""
     est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
-        res = run_estimator(est, chunks, on_segment=obs.on_segment if obs else None,
-                            on_chunk=obs.on_chunk if obs else None, final=False)
+        res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
+                              final=False)
     except METHOD_FAILURES as exc:
-        total = time.perf_counter() - t0
-        return MethodRun(method, None, total - chunks.seconds, chunks.seconds,
-                         getattr(est, "samples_seen", 0), f"{type(exc).__name__}: {exc}")
+        return MethodRun(method, None, time.perf_counter() - t0, read_seconds,
+                         shared.samples, f"{type(exc).__name__}: {exc}")
     if obs is not None:
         obs.finish(est, res.calibration)
-    return MethodRun(method, res.calibration, res.seconds - chunks.seconds, chunks.seconds,
-                     res.samples)
+    return MethodRun(method, res.calibration, res.seconds, read_seconds, res.samples)
 
 
 # -- the paper's printed results and the issue-3 targets ---------------------------------------
@@ -408,15 +465,39 @@ class Check:
         return f"{'PASS' if self.passed else 'FAIL'} {self.name}: {self.detail}"
 
 
+def crb_factor(runs: int, parameters: int = 18, alpha: float = 1e-3,
+               floor: float = 1.15) -> float:
+    """The measured RMS / true RMS that an unbiased estimator exceeds on any of
+    ``parameters`` parameters with probability at most ``alpha`` over ``runs`` runs
+    (RMS^2 / true RMS^2 is chi-square with ``runs`` degrees of freedom over ``runs``;
+    Bonferroni over the parameters), and at least ``floor`` (1.15: the efficiency target).
+    With the floor: 2.7 at 3 runs, 1.19 at 200."""
+    from scipy.stats import chi2
+
+    return max(floor, math.sqrt(float(chi2.ppf(1.0 - alpha / parameters, runs)) / runs))
+
+
 def check_crb(summary, point: int, label: str, method: str = "norm-exact",
-              factor: float = 1.15) -> Check:
-    """``method``'s RMS error within ``factor`` x the CRB for all 18 sensor parameters."""
-    ratios = {n: summary.get(point, method, n)["rms_over_crb"] for n in SENSOR_PARAMETERS}
+              factor: float = 1.15, p_low: float = 1e-3) -> Check:
+    """``method``'s RMS error within the CRB's band for all 18 sensor parameters: at most
+    ``factor`` x the CRB, and no lower than an efficient estimator's RMS over n runs goes but
+    with probability ``p_low`` (``sqrt(chi2_n(p_low) / n)`` x the CRB): an RMS below the bound
+    means a wrong bound or a wrong error. Fails when any trial of ``method`` raised."""
+    from scipy.stats import chi2
+
+    rows = {n: summary.get(point, method, n) for n in SENSOR_PARAMETERS}
+    ratios = {n: r["rms_over_crb"] for n, r in rows.items()}
+    raised = max(r.get("raised", 0) for r in rows.values())
+    runs = min(r["n"] for r in rows.values())
+    low = float(np.sqrt(chi2.ppf(p_low, runs) / runs)) if runs else math.inf
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
-    bad = [n for n, r in ratios.items() if not r <= factor]
-    detail = (f"{method} RMS/CRB <= {factor} for the 18 sensor parameters at {label}: worst "
-              f"{worst} {ratios[worst]:.3f}" + (f"; above: {', '.join(bad)}" if bad else ""))
-    return Check(f"RMS within {factor}x CRB ({label})", not bad, detail)
+    bad = [n for n, r in ratios.items() if not low <= r <= factor]
+    detail = (f"{method} RMS/CRB in [{low:.3f}, {factor}] for the 18 sensor parameters at "
+              f"{label}: worst {worst} {ratios[worst]:.3f}, lowest "
+              f"{min(ratios.values()):.3f}" + (f"; outside: {', '.join(bad)}" if bad else "")
+              + (f"; {raised} trial(s) raised" if raised else ""))
+    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not raised,
+                 detail)
 
 
 def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: str,
@@ -434,23 +515,31 @@ def check_gyro_matrix(summary, point: int, table: dict[str, np.ndarray], label: 
 
 
 def check_table3(summary, point: int, label: str, table: dict[str, np.ndarray],
-                 method: str = "norm-exact") -> Check:
-    """``method``'s RMS error below the paper's Table 3 (norm observation) error for every row.
-    A row that fails says how often one run's |error| was below the paper's, and whether the
-    paper's one-run error is below the CRB (then no unbiased estimator's RMS can reach it)."""
-    worse = []
+                 method: str = "norm-exact", factor: float = 1.0) -> Check:
+    """``method``'s RMS error below ``factor`` x the paper's Table 3 (norm observation) error
+    for every row whose paper error is above the CRB (below it, no unbiased estimator's RMS
+    can reach the paper's one run: such rows are listed, not checked). A row that fails says
+    how often one run's |error| was below the paper's."""
+    worse, unreachable = [], []
     for name, _, real, norm, _ in PAPER_TABLE3:
         row = summary.get(point, method, name)
         rms, paper = row["rms"], paper_error(norm, real)
-        if not rms < paper:
+        if row["crb"] > paper:
+            unreachable.append(name)
+            continue
+        if not rms < factor * paper:
             sel = (table["point"] == point) & (table["method"] == method) & (
                 table["parameter"] == name)
             below = float(np.mean(np.abs(table["error"][sel]) < paper))
-            note = ", under the CRB" if row["crb"] > paper else ""
             worse.append(f"{name} {rms:.2g} vs {paper:.2g} (one run below it in "
-                         f"{below:.0%} of runs{note})")
-    detail = (f"{method} RMS below the paper's Table 3 error on {len(PAPER_TABLE3) - len(worse)}"
-              f"/{len(PAPER_TABLE3)} rows at {label}")
+                         f"{below:.0%} of runs)")
+    checked = len(PAPER_TABLE3) - len(unreachable)
+    times = f"{factor:.2g} x " if factor != 1.0 else ""
+    detail = (f"{method} RMS below {times}the paper's Table 3 error on "
+              f"{checked - len(worse)}/{checked} rows at {label}")
     if worse:
         detail += "; not below: " + ", ".join(worse)
-    return Check(f"below the paper's Table 3 errors ({label})", not worse, detail)
+    if unreachable:
+        detail += (f"; not checked (the paper's one-run error is under the CRB): "
+                   f"{', '.join(unreachable)}")
+    return Check(f"below {times}the paper's Table 3 errors ({label})", not worse, detail)

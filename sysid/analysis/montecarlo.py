@@ -5,9 +5,10 @@ half-width of the uniform angular-position error, noise levels and dwell/revolut
 Trial ``i`` of sweep point ``p`` draws everything from ``numpy.random.default_rng([seed, p,
 i])``, so any trial can be re-run from ``(seed, p, i)`` alone and the result does not depend on
 where or in which order the trials ran. A trial simulates one session and runs every method on
-the same chunks (``pipeline.run_estimator``), recording per method and flat parameter the
-estimate, its sigma, the truth, the error (estimate - truth), the normalised error, the NEES of
-the 18 sensor parameters and the estimator's time.
+one pass over its stream (``runner.segment_pass``: the guard and the segment statistics,
+computed once and fed to each method by ``runner.run_on_segments``), recording per method and
+flat parameter the estimate, its sigma, the truth, the error (estimate - truth), the normalised
+error, the NEES of the 18 sensor parameters, the estimator's time and the shared pass's time.
 
 Results: one row per (point, trial, method, parameter), written to one Parquet file (atomic);
 ``summarise`` gives per (point, method, parameter) the RMS error, the bias (mean error), the
@@ -27,7 +28,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from scipy.stats import chi2
 
 from sysid.analysis.compare import available_methods, format_skipped
 from sysid.estimators import make_estimator
-from sysid.estimators.runner import run_estimator
+from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.model.errors import ConfigError, InputError
@@ -169,7 +170,8 @@ def run_trial(spec: TrialSpec) -> Columns:
     """Simulate the trial's session and run every method on it. One row per (method,
     parameter); a method that fails leaves NaN and its message in ``status``."""
     sim = spec.scenario.simulator(spec.rng())
-    chunks = list(sim.chunks())  # the rng is consumed once; every method sees the same data
+    # one pass (guard and segment statistics) serves every method: the same data for all
+    shared = segment_pass(sim.meta, sim.chunks())
     truth = _truth_of(sim)
     tv = truth.values()
     n = len(PARAMETER_NAMES)
@@ -178,7 +180,7 @@ def run_trial(spec: TrialSpec) -> Columns:
         est = make_estimator(method, sim.meta)
         t0 = time.perf_counter()
         try:
-            res = run_estimator(est, chunks, final=False)
+            res = run_on_segments(est, shared, final=False)
         except Exception as exc:  # one bad trial must not end a long sweep: record it
             cal, seconds = None, time.perf_counter() - t0
             status, variant = f"failed: {type(exc).__name__}: {exc}", ""
@@ -200,7 +202,8 @@ def run_trial(spec: TrialSpec) -> Columns:
             "method": np.full(n, method, object), "parameter": np.array(PARAMETER_NAMES, object),
             "estimate": estimate, "sigma": sigma, "truth": true, "error": err, "normalised": z,
             "nees": np.full(n, nees(cal, truth) if cal is not None else math.nan),
-            "time_s": np.full(n, seconds), "status": np.full(n, status, object),
+            "time_s": np.full(n, seconds), "pass_s": np.full(n, shared.seconds),
+            "status": np.full(n, status, object),
             "variant": np.full(n, variant, object)})
     out = concat_columns(parts)
     rows = len(out["method"])
@@ -293,7 +296,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             raise ConfigError(f"Dask scheduler {scheduler}: cannot connect ("
                               f"{' '.join(str(exc).split())[:200]}); is one running there "
                               "(`dask scheduler`)?") from None
-        with _quiet_on_interrupt():
+        with _quiet_on_interrupt(client):
             try:
                 yield client
             finally:
@@ -305,7 +308,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
     with _sigint_ignored():  # the worker processes inherit the disposition
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0", silence_logs=logging.ERROR)
-    with cluster, Client(cluster) as client, _quiet_on_interrupt():
+    with cluster, Client(cluster) as client, _quiet_on_interrupt(client):
         yield client
 
 
@@ -325,17 +328,26 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, old)
 
 
-@contextmanager
-def _quiet_on_interrupt() -> Iterator[None]:
-    """On Ctrl-C, silence Dask's loggers before the client and cluster close, so the user
-    sees the interruption, not the tracebacks of cancelled tasks and closing comms."""
+def _silence_dask_logs() -> None:
+    """Raise the level of Dask's loggers above CRITICAL (in this process)."""
     import logging
 
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+
+
+@contextmanager
+def _quiet_on_interrupt(client: Any) -> Iterator[None]:
+    """On Ctrl-C, silence Dask's loggers here and in the workers and their nannies before the
+    client and cluster close, so the user sees the interruption, not the tracebacks of
+    cancelled tasks and closing comms."""
     try:
         yield
     except KeyboardInterrupt:
-        for name in ("distributed", "tornado", "asyncio"):
-            logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+        _silence_dask_logs()
+        for nanny in (False, True):
+            with suppress(Exception):  # best effort: a worker may be gone already
+                client.run(_silence_dask_logs, nanny=nanny)
         raise
 
 
@@ -487,7 +499,7 @@ def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str
     return times
 
 
-TIMING_COLUMNS = ("time_s",)
+TIMING_COLUMNS = ("time_s", "pass_s")
 
 
 def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS) -> bool:
@@ -511,7 +523,8 @@ def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS)
 
 @dataclass
 class Summary:
-    """``rows``: per (point, method, parameter): n, failed, rms, bias, std, sigma_rms (RMS of
+    """``rows``: per (point, method, parameter): n, failed (NaN errors: raised or unobservable),
+    raised (trials whose method raised: they fail every check), rms, bias, std, sigma_rms (RMS of
     the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
     time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
     mean of n chi-square(18) draws), consistent."""
@@ -534,7 +547,8 @@ class Summary:
 
 def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) -> Summary:
     """Statistics of a trial table (see ``Summary``). Errors that are NaN (a failed trial or an
-    unobservable parameter) are left out and counted in ``failed``."""
+    unobservable parameter) are left out of the statistics and counted in ``failed``; trials
+    that raised are also counted in ``raised``, so that a check can refuse them."""
     rows, nees_rows = [], []
     points = np.unique(table["point"])
     methods = list(dict.fromkeys(table["method"].tolist()))
@@ -560,7 +574,9 @@ def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) 
                 sf = sig[np.isfinite(sig)]
                 rows.append({
                     "point": int(p), "method": m, "parameter": name, "unit": UNITS.get(name, ""),
-                    "n": n, "failed": int((~ok).sum()), "rms": rms,
+                    "n": n, "failed": int((~ok).sum()),
+                    "raised": int(np.sum(np.char.startswith(
+                        table["status"][sel][k].astype(str), "failed"))), "rms": rms,
                     "bias": float(np.mean(e)) if n else math.nan,
                     "std": float(np.std(e, ddof=1)) if n > 1 else math.nan,
                     "sigma_rms": float(np.sqrt(np.mean(sf**2))) if len(sf) else math.nan,

@@ -14,8 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log",
                        description="Calibrate an accelerometer and a gyro from an unlabelled "
                        "log: hand-placed static poses, Ferraris turns, or turntable runs. "
-                       + UNITS_HELP,
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       + UNITS_HELP)
     p.add_argument("--accel", default=None, help="accelerometer log (t x y z per line), or "
                    "one CSV with named columns for both sensors; .gz is read directly (or "
                    "use --bag)")
@@ -26,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
     p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg: sets the "
-                   "default gravity and the Earth rate in the gyro model")
+                   "default gravity and the Earth rate in the gyro model (default: 45)")
     p.add_argument("--rest-s", type=float, default=None, help="noise reference: the first "
                    "REST_S seconds, which must be at rest (default: the quietest windows)")
     p.add_argument("--window-s", type=float, default=None, help="detector window, s "
@@ -38,10 +37,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "the quiet and the moving windows, 4 to 20)")
     p.add_argument("--fix", action="append", default=None, metavar="NAME=VALUE",
                    help="hold a parameter (repeatable), e.g. accel.misalignment=0, "
-                   "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01")
+                   "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01 (default: "
+                   "nothing fixed)")
     p.add_argument("--out", default=None, help="calibration document (default: beside the "
                    "accelerometer log, NAME.cal.json)")
-    p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals")
+    p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals "
+                   "(default: none)")
     p.set_defaults(entry="sysid.cli.logs:run")
 
 

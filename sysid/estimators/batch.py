@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, replace
 from types import SimpleNamespace
 from typing import Any, Protocol
 
@@ -180,6 +180,8 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         return nan_calibration(method, meta, diag, unobservable)
     diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
     diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
+    diag["convergence"] = [{**asdict(f.convergence), "solver": f"{what} {f.convergence.solver}"}
+                           for what, f in (("accelerometer", fa), ("gyro", fg)) if f.convergence]
     fa, fg = _scaled(fa, diag["accel_fit"]), _scaled(fg, diag["gyro_fit"])
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
                       diagnostics=diag)
@@ -243,7 +245,8 @@ def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
         cal.sigma[f"body.lambda4_{a}"] = float(sl[i])
     cal.sigma["body.tilt_x0"], cal.sigma["body.tilt_y0"] = float(st[3]), float(st[4])
     cal.covariance["C_d_b_rotvec"] = u.cov_C_d_b
-    cal.diagnostics["unification"] = {"variant": u.variant, **u.diagnostics}
+    cal.diagnostics["unification"] = {"variant": u.variant, "definition": unify.DEFINITION,
+                                      **u.diagnostics}
     if u.lever_arm_b_m is not None:
         cal.diagnostics["unification"]["lever_arm_b_m"] = u.lever_arm_b_m.tolist()
 

@@ -130,12 +130,18 @@ def _open_data(path: Path) -> IO[bytes]:
 def read_meta(csv_path: PathLike) -> SessionMeta:
     """Read and validate the sidecar of the session ``csv_path`` (``NAME.csv``); the session
     file itself must exist."""
-    side = sidecar_path(check_session_path(csv_path))
+    return read_sidecar(sidecar_path(check_session_path(csv_path)), Path(csv_path).name)
+
+
+def read_sidecar(side: PathLike, beside: str | None = None) -> SessionMeta:
+    """Read and validate the sidecar file ``side`` itself (a live session's, which has no file
+    beside it; ``beside`` names the session file for the message when it is missing)."""
+    side = Path(side)
     try:
         raw = side.read_bytes()
     except FileNotFoundError:
-        raise SessionError(f"{side}: sidecar not found (needed beside {Path(csv_path).name})"
-                           ) from None
+        raise SessionError(f"{side}: sidecar not found"
+                           + (f" (needed beside {beside})" if beside else "")) from None
     except OSError as e:
         raise SessionError(f"{side}: cannot read the sidecar: {e.strerror}") from None
     try:
@@ -299,6 +305,14 @@ def _read_header(path: Path) -> list[str]:
             line = f.readline(_MAX_LINE_BYTES + 1)
     except (OSError, EOFError, zlib.error) as e:
         raise _read_error(path, e) from None
+    return header_names(path, line)
+
+
+def header_names(path: PathLike, line: bytes) -> list[str]:
+    """Column names of the header ``line`` (raw bytes with its line break) of the session
+    ``path`` (a file name, or a label such as ``<stdin>`` for messages), validated: every
+    column of COLUMNS present, none twice."""
+    path = Path(path)
     if len(line) > _MAX_LINE_BYTES:
         raise SessionError(f"{path}:1: line longer than {_MAX_LINE_BYTES} bytes")
     text = _decode(path, 1, line.rstrip(b"\r\n")).removeprefix("\ufeff")
@@ -329,8 +343,6 @@ def _decode(path: Path, line: int, raw: bytes) -> str:
 
 def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
     """Parse the data lines block by block into validated Chunks (one per Arrow batch)."""
-    # Unknown columns get unique placeholder names, so that duplicates among them are harmless.
-    arrow_names = [n if n in COLUMNS else f"\0extra{i}" for i, n in enumerate(names)]
     rows = 0
     prev_t = -math.inf
     try:
@@ -352,13 +364,10 @@ def _read_blocks(path: Path, names: list[str]) -> Iterator[Chunk]:
                         raise SessionError(f"{path}:{rows + 2}: line longer than "
                                            f"{_MAX_LINE_BYTES} bytes")
                     continue
-                table = _parse_block(path, block, arrow_names, names, rows + 2, prev_t)
-                for batch in table.to_batches():
-                    if batch.num_rows:
-                        chunk = _batch_to_chunk(path, batch, rows + 2, prev_t)
-                        rows += len(chunk)
-                        prev_t = float(chunk.t_s[-1])
-                        yield chunk
+                for chunk in parse_lines(path, block, names, rows + 2, prev_t):
+                    rows += len(chunk)
+                    prev_t = float(chunk.t_s[-1])
+                    yield chunk
     except (OSError, EOFError, zlib.error) as e:
         raise _read_error(path, e) from None
 
@@ -368,6 +377,24 @@ def _read_error(path: Path, e: OSError | EOFError | zlib.error) -> SessionError:
     if isinstance(e, gzip.BadGzipFile | EOFError | zlib.error):
         return SessionError(f"{path}: damaged gzip file: {e}")
     return SessionError(f"{path}: cannot read: {getattr(e, 'strerror', None) or e}")
+
+
+def parse_lines(path: PathLike, block: bytes, names: list[str], first_line: int,
+                prev_t: float) -> Iterator[Chunk]:
+    """Validated Chunks of ``block``, whole data lines (each ending in a line break) of the
+    session ``path`` whose header held ``names``; the first line of the block is file line
+    ``first_line`` and its time must follow ``prev_t``. Raises ``SessionError`` naming the
+    first bad line. Live sources (``stream.source``) parse what arrives with it."""
+    path = Path(path)
+    # Unknown columns get unique placeholder names, so that duplicates among them are harmless.
+    arrow_names = [n if n in COLUMNS else f"\0extra{i}" for i, n in enumerate(names)]
+    table = _parse_block(path, block, arrow_names, names, first_line, prev_t)
+    for batch in table.to_batches():
+        if batch.num_rows:
+            chunk = _batch_to_chunk(path, batch, first_line, prev_t)
+            first_line += len(chunk)
+            prev_t = float(chunk.t_s[-1])
+            yield chunk
 
 
 def _parse_block(path: Path, block: bytes, arrow_names: list[str], names: list[str],
@@ -579,9 +606,7 @@ class SessionWriter:
             raise SessionError(f"{self.path}: cannot write sample {k} (line {k + 2}): {msg}")
         if not len(chunk):
             return
-        columns["segment"] = columns["segment"].astype(np.int64)
-        columns["mode"] = pc.take(_MODE_VALUE_SET, pa.array(columns["mode"]))
-        self._writer.write_batch(pa.record_batch([columns[c] for c in COLUMNS], schema=_SCHEMA))
+        self._writer.write_batch(_record_batch(columns))
         self._rows += len(chunk)
         self._prev_t = float(chunk.t_s[-1])
 
@@ -612,6 +637,23 @@ def write_session(csv_path: PathLike, meta: SessionMeta, chunks: Iterable[Chunk]
     with SessionWriter(csv_path, meta, truth) as writer:
         for chunk in chunks:
             writer.write(chunk)
+
+
+def csv_lines(chunk: Chunk, header: bool = False) -> bytes:
+    """The session CSV lines of ``chunk`` exactly as ``SessionWriter`` writes them (with the
+    header line first when ``header``), for live writers (``sysid simulate --realtime``)."""
+    sink = pa.BufferOutputStream()
+    if len(chunk):
+        columns = _chunk_columns(Path("<chunk>"), chunk, 0)
+        pacsv.write_csv(_record_batch(columns), sink, write_options=_WRITE_OPTIONS)
+    return (_HEADER if header else b"") + sink.getvalue().to_pybytes()
+
+
+def _record_batch(columns: dict[str, np.ndarray]) -> pa.RecordBatch:
+    """The Arrow batch of checked columns, in file order with mode names."""
+    columns = {**columns, "segment": columns["segment"].astype(np.int64),
+               "mode": pc.take(_MODE_VALUE_SET, pa.array(columns["mode"]))}
+    return pa.record_batch([columns[c] for c in COLUMNS], schema=_SCHEMA)
 
 
 def _chunk_columns(path: Path, chunk: Chunk, first: int) -> dict[str, np.ndarray]:
