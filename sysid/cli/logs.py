@@ -16,12 +16,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "log: hand-placed static poses, Ferraris turns, or turntable runs. "
                        + UNITS_HELP)
     p.add_argument("--accel", default=None, help="accelerometer log (t x y z per line), or "
-                   "one CSV with named columns for both sensors; .gz is read directly (or "
-                   "use --bag)")
+                   "one CSV with named columns for both sensors; .gz is read directly (default: "
+                   "none, then --bag is needed)")
     add_input_arguments(p)
     p.add_argument("--noise", default=None, metavar="FILE", help="sysid-noise/1 document "
                    "(sysid noise): its Allan figures go into the calibration's "
-                   "diagnostics.allan_noise, where sysid export finds them")
+                   "diagnostics.allan_noise, where sysid export finds them (default: none)")
     p.add_argument("--gravity", type=float, default=None, help="local gravity, m/s^2 "
                    "(default: WGS-84 normal gravity at --latitude)")
     p.add_argument("--latitude", type=float, default=45.0, help="site latitude, deg: sets the "
@@ -49,12 +49,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def add_input_arguments(p: argparse.ArgumentParser) -> None:
     """The reader options calibrate-log and noise share: the gyro log, one-file columns,
     rate, units, and a ROS bag instead of text logs."""
-    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps")
+    p.add_argument("--gyro", default=None, help="gyro log (t x y z) with the same time stamps "
+                   "(default: none, accelerometer only)")
     p.add_argument("--columns", default=None, help="the one-file log's columns in order, "
                    "e.g. index,gx,gy,gz,ax,ay,az (names: t index ax ay az gx gy gz, - to "
                    "skip); default: recognised from the header")
     p.add_argument("--rate-hz", type=float, default=None, help="sample rate, Hz, for a log "
-                   "with no time column (overrides the fitted rate of a rebuilt clock)")
+                   "with no time column (overrides the fitted rate of a rebuilt clock; default: "
+                   "from the stamps)")
     p.add_argument("--accel-unit", default="m/s^2", choices=("m/s^2", "g", "counts"),
                    help="unit of the accelerometer values")
     p.add_argument("--gyro-unit", default="rad/s", choices=("rad/s", "deg/s", "counts"),
@@ -62,7 +64,7 @@ def add_input_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--counts", action="store_true", help="both logs hold raw counts (same as "
                    "--accel-unit counts --gyro-unit counts)")
     p.add_argument("--bag", default=None, help="ROS 1 .bag or ROS 2 bag folder (sqlite3 or "
-                   "MCAP) with sensor_msgs/Imu messages, instead of text logs")
+                   "MCAP) with sensor_msgs/Imu messages, instead of text logs (default: none)")
     p.add_argument("--topic", default=None, help="the bag's Imu topic (default: its only one)")
     p.add_argument("--stamp", default="header", choices=("header", "receive"),
                    help="bag time: the messages' header stamps or the recorder's receive "

@@ -17,7 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_input_arguments(p)
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
-                   "store the figures in its diagnostics.allan_noise")
+                   "store the figures in its diagnostics.allan_noise (default: none, the "
+                   "samples as read)")
     p.add_argument("--span", default="auto", help="samples to analyse: auto (the longest "
                    "static interval the detector finds: the initial rest of a log that starts "
                    "with one), all, or T0:T1 in s from the first sample")
