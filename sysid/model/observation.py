@@ -25,10 +25,22 @@ from numpy.typing import ArrayLike
 from sysid.model.frames import Array
 from sysid.model.sensors import (
     MISALIGNMENT_INDEX,
-    TriadModel,
     k_vector_rows,
     k_vector_to_ellipsoid,
 )
+
+
+def _inverse_T(p: Array) -> tuple[Array, Array]:
+    """T^-1 (3, 3) and b (3,) of a triad vector p (9,), the lower-triangular inverse written
+    out (this runs inside every factor evaluation: no model object, no general inverse)."""
+    if p.shape != (9,):
+        raise ValueError(f"a triad parameter vector has 9 elements, got shape {p.shape}")
+    a, b_, c = 1.0 + p[0:3]
+    d, e, f = p[3:6]
+    Ti = np.array([[1.0 / a, 0.0, 0.0],
+                   [-d / (a * b_), 1.0 / b_, 0.0],
+                   [(d * f - b_ * e) / (a * b_ * c), -f / (b_ * c), 1.0 / c]])
+    return Ti, p[6:9]
 
 
 def compensation(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
@@ -40,9 +52,8 @@ def compensation(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
     """
     x = np.asarray(x, float)
     X = np.atleast_2d(x)
-    model = TriadModel.from_vector(np.asarray(p, float))
-    Ti = np.linalg.inv(model.T)
-    y = (X - model.bias) @ Ti.T
+    Ti, b = _inverse_T(np.asarray(p, float))
+    y = (X - b) @ Ti.T
     D = np.empty((X.shape[0], 3, 9))
     for i in range(3):
         D[:, :, i] = -Ti[None, :, i] * y[:, i, None]
