@@ -6,14 +6,15 @@ the session is flagged and scaled, not silently trusted.
 Each session draws its own truth (around the paper's), its turntable's zero, perpendicularity
 and tilt errors (normal, 5 arcsec: the uncertainty the unification carries by default) and its
 1' angular-position errors. 20 Hz sampling with the paper's densities: the same statistics as
-100 Hz at a fifth of the simulation cost. The fastest path: segment statistics straight into
+100 Hz at a fifth of the simulation cost. Noise models (``noise_model``, the simulator's
+``NoiseSpec``): white, white without stated densities or angular scatter, and marked slow,
+Student-t, flicker, sample-time jitter and a bias random walk (mild and ten times that).
+The fastest path: segment statistics straight into
 ``calibrate_segments`` (norm-exact, angle-free unification).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -21,17 +22,13 @@ import pytest
 
 from sysid.estimators.batch import calibrate_segments
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
-from sysid.model.chunk import (
-    ACCEL_NOISE_KEY,
-    GYRO_NOISE_KEY,
-    TURNTABLE_ANGLE_SIGMA_KEY,
-    Chunk,
-    SessionMeta,
-)
+from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY
+from sysid.model.earth import normal_gravity_mps2
 from sysid.model.plans import load_plan
 from sysid.model.sensors import ImuModel, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors
-from sysid.model.units import ARCMIN, ARCSEC, DEG_PER_H
+from sysid.model.units import ARCMIN, ARCSEC, DEG, DEG_PER_H
+from sysid.stream.noise import NoiseSpec
 from sysid.stream.segments import segment_stats
 from sysid.stream.simulate import Simulator, paper2018_config, paper2018_truth
 
@@ -41,26 +38,6 @@ RATE_HZ = 20.0
 MILD_GYRO_RW, MILD_ACCEL_RW_G = 1.6e-4 * DEG_PER_H, 1.6e-7
 GROUPS = {"accel": slice(0, 9), "gyro": slice(9, 18), "theta4": slice(18, 21),
           "lambda4": slice(21, 24), "tilt": slice(24, 26), "body m_ij": slice(26, 32)}
-
-
-def drifting(chunks: Iterator[Chunk], meta: SessionMeta, rng: np.random.Generator,
-             gyro_rw: float, accel_rw_g: float) -> Iterator[Chunk]:
-    """Add a bias random walk, continuous across segments, to every sample's pulses (re-quantised
-    with a carried fraction, as a counter would)."""
-    dt = 1.0 / meta.sample_rate_hz
-    k_g = meta.scale.gyro_pulses_per_arcsec / ARCSEC * dt  # pulses per (rad/s) per sample
-    k_a = meta.scale.accel_pps_per_g * dt  # pulses per g per sample
-    bias, carry = np.zeros(6), np.zeros(6)
-    step = np.concatenate([np.broadcast_to(gyro_rw * k_g, 3),
-                           np.broadcast_to(accel_rw_g * k_a, 3)]) * np.sqrt(dt)
-    for c in chunks:
-        walk = bias + np.cumsum(rng.standard_normal((len(c), 6)) * step, axis=0)
-        bias = walk[-1]
-        total = carry + np.cumsum(walk, axis=0)
-        q = np.floor(total)
-        carry = total[-1] - q[-1]
-        d = np.diff(q, axis=0, prepend=np.zeros((1, 6)))
-        yield replace(c, gyro=c.gyro + d[:, :3], acc=c.acc + d[:, 3:])
 
 
 def _truth(rng: np.random.Generator) -> ImuModel:
@@ -75,22 +52,32 @@ def _truth(rng: np.random.Generator) -> ImuModel:
                     rng.normal(0, 10 * ARCMIN, 3), rng.normal(0, 10 * ARCMIN, 3))
 
 
+def noise_model(model: str) -> NoiseSpec:
+    """The paper's white noise (1e-5 g, 0.01 deg/h per position) plus the model's extra."""
+    g = normal_gravity_mps2(45 * DEG)
+    k = {"drift": 1.0, "drift-10x": 10.0}.get(model, 0.0)
+    extra = {"student-t": {"student_t_dof": 4.0},
+             "jitter": {"sample_jitter_s": 2e-6},
+             "flicker": {"gyro_bias_instability_radps": 1e-3 * DEG_PER_H,
+                         "accel_bias_instability_mps2": 1e-6 * g}}.get(model, {})
+    if k:
+        extra = {"gyro_bias_rw_radps_per_sqrt_s": k * MILD_GYRO_RW,
+                 "accel_bias_rw_mps2_per_sqrt_s": k * MILD_ACCEL_RW_G * g}
+    return NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, g, **extra)
+
+
 def trial(i: int, model: str, seed: int = 2026) -> tuple[np.ndarray, np.ndarray, dict]:
     """(error, sigma) of the 32 parameters in document units and the diagnostics, session i."""
     rng = np.random.default_rng([seed, i])
     geometry = rng.normal(0.0, 5 * ARCSEC, 6)  # tilt_x0, tilt_y0, perp_mo, perp_mi, zeros
     sim = Simulator(load_plan("paper2018"), _truth(rng),
                     Turntable(TurntableErrors(*geometry, angle_error_rad=ARCMIN)),
-                    paper2018_config(sample_rate_hz=RATE_HZ), rng)
+                    paper2018_config(sample_rate_hz=RATE_HZ, noise=noise_model(model)), rng)
     meta = sim.meta
-    chunks = sim.chunks()
     if model == "white-unstated":  # noise and angular scatter estimated from the data
         for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY):
             del meta.extra[key]
-    elif model.startswith("drift"):
-        k = 10.0 if model == "drift-10x" else 1.0
-        chunks = drifting(chunks, meta, rng, k * MILD_GYRO_RW, k * MILD_ACCEL_RW_G)
-    cal = calibrate_segments(segment_stats(chunks, RATE_HZ), meta)
+    cal = calibrate_segments(segment_stats(sim.chunks(), RATE_HZ), meta)
     e = sim.turntable.errors
     truth = Calibration.from_truth(sim.truth, meta.gravity_mps2, (e.tilt_x0, e.tilt_y0)).values()
     v, s = cal.values(), cal.sigmas()
@@ -120,16 +107,22 @@ def test_every_reported_sigma_is_right_under_white_noise(model):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("model", ["student-t", "flicker", "jitter"])
+def test_every_reported_sigma_is_right_under_heavier_noise(model):
+    """Student-t white noise (4 dof, same RMS); gyro bias instability 1e-3 deg/h and
+    accelerometer 1e-6 g (flicker over 1-1000 s); 2 us RMS sample-time jitter."""
+    z = normalised(model)
+    assert np.all(np.isfinite(z))
+    assert _out_of_band(z) == {}
+
+
+@pytest.mark.slow
 def test_every_reported_sigma_is_right_under_a_mild_drifting_bias():
-    """Known limit: the gyro biases come out about 1.27 (measured, 200 runs). The rate runs
-    come late in the session, so their mean bias is the walk's value then, which no white-noise
-    sigma carries, and at this level no noise-model test can see it."""
+    """A bias random walk of 1.6e-4 deg/h/sqrt(s) and 1.6e-7 g/sqrt(s): below what the noise
+    model tests can see, and harmless to the sigmas."""
     z = normalised("drift")
     assert np.all(np.isfinite(z))
-    biases = {"gyro.bx", "gyro.by", "gyro.bz"}
-    assert set(_out_of_band(z)) <= biases
-    rms = np.sqrt(np.mean(z**2, axis=0))
-    assert all(rms[PARAMETER_NAMES.index(p)] < 1.45 for p in biases)
+    assert _out_of_band(z) == {}
 
 
 def test_theta4_unbiased_when_the_turntable_geometry_is_drawn():
