@@ -26,7 +26,9 @@ from sysid.model.plans import icosahedron_vertices
 from sysid.model.turntable import Turntable, ideal_up_k
 from sysid.stream.simulate import paper2018_simulator
 from sysid.viz import logger as viz
-from sysid.viz.logger import RunLogger, format_summary, param_path, summarize_rrd
+from sysid.viz.blueprint import param_path
+from sysid.viz.logger import RunLogger
+from sysid.viz.review import format_summary, read_blueprint, summarize_rrd
 
 NAME = "norm-exact"
 
@@ -205,8 +207,15 @@ def test_summary_lists_entities_time_range_and_final_estimates(run):
         assert final[n]["sigma"] == pytest.approx(cal.sigmas()[n], rel=1e-9)
         assert final[n]["truth"] == run["truth"].values()[n]
     text = format_summary(s)
-    assert f"final estimates: {NAME}" in text and param_path(NAME, "accel.dKx") in text
-    assert "accel.dKx" in text and "t: 0.01 .. 839.9 s" in text
+    # per estimator the final table and the events, not the entity list
+    t_end = run["result"].segments[-1].t_end_s
+    assert f"{NAME}: final estimates (t = {t_end:.6g} s)" in text and "t: 0.01 .. 839.9 s" in text
+    assert param_path(NAME, "accel.dKx") not in text and "/rig/outer" not in text
+    v, sg, tr = cal.values()["gyro.bz"], cal.sigmas()["gyro.bz"], run["truth"].values()["gyro.bz"]
+    row = next(line for line in text.splitlines() if line.strip().startswith("gyro.bz "))
+    assert row.split()[1:] == ["deg/h", f"{v:.6g}", f"{sg:.3g}", f"{tr:.6g}",
+                               f"{(v - tr) / sg:+.2f}", "ok" if abs((v - tr) / sg) <= 3 else "OUT"]
+    assert "events: none" in text
 
 
 def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
@@ -216,7 +225,7 @@ def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
     assert main(["review", str(run["path"])]) == 0
     out = capsys.readouterr().out
     assert out.startswith("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
-    assert f"final estimates: {NAME}" in out and "/rig/outer/middle/inner" in out
+    assert f"{NAME}: final estimates" in out and "events" in out
 
 
 def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
@@ -231,6 +240,9 @@ def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
     assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
     assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
     assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
+    png = run["path"].parent / "pngs"
+    assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=False, png=str(png))) == 0
+    assert len(calls) == 1 and "wrote 4 figures" in capsys.readouterr().out
 
 
 def test_review_missing_or_unreadable_file(tmp_path, capsys):
@@ -288,9 +300,9 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
         np.testing.assert_array_equal(rows["Scalars:scalars"], values)
         np.testing.assert_allclose(rows["t"], [t_end[k] for k in segments])
     for name, text, segments in (
-            ("norm-exact", ["segment 3 accel: downweighted (residual_sigma 2.7, gate 1.34, "
-                            "weight 0.5)"], [3]),
-            ("norm-linear", ["segment 20 gyro: gated (nis 40, gate 15.1)"], [20])):
+            ("norm-exact", ["norm-exact: segment 3 accel: downweighted (residual_sigma 2.7, "
+                            "gate 1.34, weight 0.5)"], [3]),
+            ("norm-linear", ["norm-linear: segment 20 gyro: gated (nis 40, gate 15.1)"], [20])):
         events = log[f"/estimators/{name}/events"]
         assert list(events["TextLog:text"]) == text
         np.testing.assert_allclose(events["t"], [t_end[k] for k in segments])
@@ -307,7 +319,7 @@ def test_close_is_atomic(run, tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(viz.Observer, "send", boom)
+    monkeypatch.setattr(viz.Observer, "send_final", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         logger.close()
     assert path.read_bytes() == b"previous" and os.listdir(tmp_path) == ["keep.rrd"]
@@ -355,3 +367,62 @@ def test_static_interval_log_is_a_compact_step_function(tmp_path):
     assert len(RrdReader(path).blueprints()) == 1
     with pytest.raises(ValueError, match="one length"):
         viz.log_static_intervals(path, t, flags[:-1], intervals)
+
+
+def test_default_layout_read_back_from_the_rrd(run, tmp_path):
+    """The blueprint's settings as the viewer reads them from the file: whole session on x, no
+    legend over the data, error from truth with a zero line, one estimator in focus (the others
+    in the view, hidden), the baseline in views of its own, +-3 guides, a summary document."""
+    whole_t = [{"timeline": "t", "range": {"start": None, "end": None}}]
+    angles = "commanded angles, wrapped to ±180 deg"
+    views = read_blueprint(run["path"])
+    series = {n: v for n, v in views.items() if v["kind"] == "TimeSeries"}
+    assert len(series) == 32 + 10 + 2 + 1  # parameters, error/sigma kinds, residuals, angles
+    for name, v in series.items():
+        assert v["time_ranges"] == whole_t and v["x_range"] == [{"start": None, "end": None}]
+        assert v["legend"] is (name == angles), name
+    bx = views[f"accel.bx [g] error ±3σ · {NAME}"]
+    assert bx["contents"] == [f"/estimators/{NAME}/error/accel/bx", "/stream/zero"]
+    assert bx["hidden"] == []
+    # scaled to the end of the run: 2.5 x (|final error| + 3 sigma) either side of zero
+    v, sg, t = (d["accel.bx"] for d in (run["cal"].values(), run["cal"].sigmas(),
+                                         run["truth"].values()))
+    np.testing.assert_allclose(bx["y_range"], [[-2.5 * (abs(v - t) + 3 * sg),
+                                                2.5 * (abs(v - t) + 3 * sg)]], rtol=1e-12)
+    assert views[angles]["y_range"] is None
+    assert views[f"gyro scale factor: error / σ · {NAME}"]["contents"][0] == "/stream/three_sigma"
+    assert views["final estimates of every estimator"]["kind"] == "TextDocument"
+
+    logger = RunLogger(tmp_path / "bp.rrd", meta=run["sim"].meta, truth=run["truth"])
+    for name in ("traditional", "norm-exact", "ekf"):
+        logger.observer(name)
+    logger.close()
+    views = read_blueprint(tmp_path / "bp.rrd")
+    focus = views["gyro.bz [deg/h] error ±3σ · norm-exact"]
+    assert focus["contents"] == ["/estimators/norm-exact/error/gyro/bz",
+                                 "/estimators/ekf/error/gyro/bz", "/stream/zero"]
+    assert focus["hidden"] == ["/estimators/ekf/error/gyro/bz"]
+    assert views["gyro.bz [deg/h] error ±3σ"]["contents"] == [
+        "/estimators/traditional/error/gyro/bz", "/stream/zero"]
+    assert not [v for n, v in views.items() if "traditional" in " ".join(v["contents"])
+                and "±3σ ·" in n]
+
+
+def test_guides_angles_body_rows_and_summary_table(run):
+    log, segs = run["log"], run["result"].segments
+    guides = log["/stream/three_sigma"]
+    np.testing.assert_allclose(guides["t"], [s.t_end_s for s in segs])
+    np.testing.assert_array_equal(guides["Scalars:scalars"], [[-3.0, 3.0]] * len(segs))
+    angles = log["/stream/angles_deg"]["Scalars:scalars"]
+    assert angles.min() >= -180.0 and angles.max() < 180.0 and np.ptp(angles[:, 0]) > 350.0
+    # body parameters: a row per segment end once observable, not one at the end
+    body = log[param_path(NAME, "body.m12")]
+    sensor = log[param_path(NAME, "gyro.bz")]
+    assert len(body["t"]) == len(sensor["t"]) > 5
+    err = log[f"/estimators/{NAME}/error/body/m12"]["Scalars:scalars"]
+    truth = run["truth"].values()["body.m12"]
+    np.testing.assert_allclose(err, body["Scalars:scalars"][:, :3] - truth, rtol=1e-12)
+    table = log["/summary static"]["TextDocument:text"][0][0]
+    z = (run["cal"].values()["gyro.bz"] - run["truth"].values()["gyro.bz"]) / \
+        run["cal"].sigmas()["gyro.bz"]
+    assert f"| gyro.bz | deg/h | -0.02 | {z:+.2f} {'✓' if abs(z) <= 3 else '✗'} |" in table
