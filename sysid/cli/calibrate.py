@@ -79,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
                            "--sidecar FILE.json")
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
+    if not (live or args.follow):  # the session and its sidecar read before outputs are named
+        file_meta = read_sidecar(args.sidecar) if args.sidecar else read_meta(args.session)
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
     base = session_base(args.sidecar if live else args.session)
     csv_name = base.with_name(base.name + ".csv")
@@ -93,9 +95,7 @@ def run(args: argparse.Namespace) -> int:
                       follow_lines(args.session, args.idle_s))
         meta = read_sidecar(args.sidecar or sidecar_path(args.session))
     else:
-        meta, chunks = open_stream(args.session, meta=read_sidecar(args.sidecar) if
-                                   args.sidecar else read_meta(args.session),
-                                   chunk_rows=args.chunk_rows)
+        meta, chunks = open_stream(args.session, meta=file_meta, chunk_rows=args.chunk_rows)
     noise = args.noise
     if noise not in ("auto", "data", "stated"):  # a noise document: its densities are stated
         from sysid.io.exports import read_noise_document
