@@ -69,7 +69,13 @@ def run(args: argparse.Namespace) -> int:
     from sysid.estimators.runner import run_estimator
     from sysid.io.atomic import check_output
     from sysid.io.calibration import format_table
-    from sysid.io.session import read_meta, read_sidecar, session_base, sidecar_path
+    from sysid.io.session import (
+        check_session_path,
+        read_meta,
+        read_sidecar,
+        session_base,
+        sidecar_path,
+    )
     from sysid.model.errors import SessionError
     from sysid.stream.source import follow_lines, is_live, open_live, open_stream, peek
 
@@ -80,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
+    if not (live or args.follow):
+        check_session_path(args.session)  # a folder or a missing file, said before its NAME
     base = session_base(args.sidecar if live else args.session)
     csv_name = base.with_name(base.name + ".csv")
     out = check_output(Path(args.out) if args.out else
