@@ -85,11 +85,10 @@ def run(args: argparse.Namespace) -> int:
                            "--sidecar FILE.json")
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
-    if not (live or args.follow):  # the session and its sidecar read before outputs are named
+    if not (live or args.follow):  # a folder, a missing file or sidecar: said before its NAME
+        check_session_path(args.session)
         file_meta = read_sidecar(args.sidecar) if args.sidecar else read_meta(args.session)
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
-    if not (live or args.follow):
-        check_session_path(args.session)  # a folder or a missing file, said before its NAME
     base = session_base(args.sidecar if live else args.session)
     csv_name = base.with_name(base.name + ".csv")
     out = check_output(Path(args.out) if args.out else
