@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypedDict
 
 import numpy as np
 
@@ -38,6 +38,20 @@ BASELINE = "traditional"
 SIGMA_GUIDE = 3.0
 #: exceptions a method may end in without stopping the comparison (the message is shown)
 METHOD_FAILURES = (ValueError, ArithmeticError, RuntimeError)
+
+
+class ResultRow(TypedDict):
+    """One long-format row of ``CompareResult.rows`` (document units; nan where unknown)."""
+
+    method: str
+    parameter: str
+    unit: str
+    value: float
+    sigma: float
+    truth: float
+    error: float
+    normalised: float
+    seconds: float
 
 
 def available_methods(methods: Sequence[str] | None = None) -> tuple[list[str], dict[str, str]]:
@@ -103,11 +117,11 @@ class CompareResult:
     skipped: dict[str, str] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
 
-    def rows(self) -> list[dict[str, object]]:
+    def rows(self) -> list[ResultRow]:
         """Long-format rows: method, parameter, unit, value, sigma, truth, error, normalised,
         seconds (document units)."""
         t = self.truth.values() if self.truth is not None else None
-        out = []
+        out: list[ResultRow] = []
         for run in self.runs:
             v = run.calibration.values() if run.calibration else {}
             s = run.calibration.sigmas() if run.calibration else {}
@@ -121,7 +135,7 @@ class CompareResult:
                             "seconds": run.seconds})
         return out
 
-    def _cell(self, row: dict[str, object]) -> str:
+    def _cell(self, row: ResultRow) -> str:
         if self.truth is not None:
             err, z = row["error"], row["normalised"]
             if not math.isfinite(err):
@@ -134,8 +148,8 @@ class CompareResult:
             return "-"
         return f"{value:.6g}" + (f" ± {sigma:.1e}" if math.isfinite(sigma) else "")
 
-    def _by_parameter(self) -> dict[str, dict[str, dict[str, object]]]:
-        table: dict[str, dict[str, dict[str, object]]] = {n: {} for n in PARAMETER_NAMES}
+    def _by_parameter(self) -> dict[str, dict[str, ResultRow]]:
+        table: dict[str, dict[str, ResultRow]] = {n: {} for n in PARAMETER_NAMES}
         for row in self.rows():
             table[row["parameter"]][row["method"]] = row
         return table
