@@ -217,7 +217,7 @@ class SegmentAccumulator:
         starts = np.flatnonzero(np.diff(key, prepend=key[0] - 1))
         ends = np.append(starts[1:], n)
         done: list[SegmentStats] = []
-        for a, b in zip(starts, ends, strict=True):
+        for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
             seg_id = int(key[a])
             if self._open is not None and self._open.segment != seg_id:
                 done.append(self._close())
@@ -255,6 +255,7 @@ class SegmentAccumulator:
 
     def _add(self, part: Chunk, dt: Array) -> None:
         seg = self._open
+        assert seg is not None, "_add is called only with a segment open"
         seg.n += int(len(part))
         seg.duration_s += float(dt.sum())
         seg.t_end_s = float(part.t_s[-1])
@@ -293,6 +294,7 @@ class SegmentAccumulator:
 
     def _close(self) -> SegmentStats:
         seg = self._open
+        assert seg is not None, "_close is called only with a segment open"
         self._open = None
         k = 3 if seg.mode == RATE else 1
         dof = self._nblocks - k
