@@ -280,23 +280,25 @@ class StreamGuard:
             steps = np.diff(t, prepend=self._last_t)
         else:
             steps = np.concatenate(([self.dt], np.diff(t)))
-        for i in np.flatnonzero(steps > GAP_FACTOR * self.dt):
+        for i in np.flatnonzero(steps > GAP_FACTOR * self.dt).tolist():
             missing = int(round(steps[i] / self.dt)) - 1
-            seg = -1 if chunk.mode[i] == MOVE else int(chunk.segment[i])
-            self._report.add(Fault("gap", int(index[i]), float(t[i]), seg, None, missing,
+            seg_id = -1 if chunk.mode[i] == MOVE else int(chunk.segment[i])
+            self._report.add(Fault("gap", int(index[i]), float(t[i]), seg_id, None, missing,
                                    f"{steps[i]:.6g} s since the previous sample: about "
                                    f"{missing} sample(s) missing"))
         self._last_t = float(t[-1])
         return chunk, index
 
     def _decode(self, chunk: Chunk, index: np.ndarray) -> Chunk:
-        first = self.decoder.previous is None
-        inc, wraps = self.decoder.decode(np.hstack([chunk.acc, chunk.gyro]))
+        decoder = self.decoder
+        assert decoder is not None, "_decode is called only with a counter decoder"
+        first = decoder.previous is None
+        inc, wraps = decoder.decode(np.hstack([chunk.acc, chunk.gyro]))
         seg = np.where(chunk.mode == MOVE, -1, chunk.segment)
         for i, j in np.argwhere(wraps):
             self._report.add(Fault("counter_wrap", int(index[i]), float(chunk.t_s[i]),
                                    int(seg[i]), AXES[j], 1,
-                                   f"{self.decoder.bits}-bit counter wrapped"))
+                                   f"{decoder.bits}-bit counter wrapped"))
         out = Chunk(**{**vars(chunk), "acc": inc[:, :3], "gyro": inc[:, 3:]})
         if first:  # the first reading is only the reference of the increments
             self._report.notes.append(f"counters: sample {int(index[0])} is the reference "
@@ -337,6 +339,7 @@ class StreamGuard:
             return []
         c = concat_chunks([p for p, _ in self._buf])
         index = np.concatenate([i for _, i in self._buf])
+        assert self._buf_id is not None, "a filled buffer has its segment id"
         seg_id, prev_t = int(self._buf_id), self._buf_prev_t
         self._buf, self._buf_id = [], None
         self._prev_t = float(c.t_s[-1])
@@ -464,7 +467,7 @@ class StreamGuard:
         g_sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(g_dev), axis=0), 1.0)
         top = cand | ((np.abs(g_dev) > thr * g_sigma) & usable)
         flat = np.zeros_like(cand)
-        for j in np.flatnonzero(top.any(axis=0)):
+        for j in np.flatnonzero(top.any(axis=0)).tolist():
             col, cj = pulses[:, j], top[:, j]
             for v in (col[cj].max(), col[cj].min()):
                 hit = cj & (col == v)
@@ -485,7 +488,7 @@ class StreamGuard:
                                                 "(repeated extreme value)"),
             ("spike", spike, peak))
         for kind, mask, what in details:
-            for j in np.flatnonzero(mask.any(axis=0)):
+            for j in np.flatnonzero(mask.any(axis=0)).tolist():
                 for a, m in _runs(mask[:, j]):
                     self._report.add(Fault(kind, int(index[a]), float(c.t_s[a]), seg_id,
                                            AXES[j], m, what(j, a, m)))
