@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -21,6 +22,10 @@ from numpy.typing import ArrayLike
 from sysid.io.logs import ImuLog, repair_clock, to_si_accel, to_si_gyro
 from sysid.model.errors import SessionError
 from sysid.model.frames import Array
+
+if TYPE_CHECKING:
+    from rosbags import rosbag1, rosbag2
+    from rosbags.typesys.stores.ros2_humble import sensor_msgs__msg__Imu
 
 IMU_TYPES = ("sensor_msgs/msg/Imu", "sensor_msgs/Imu")
 STAMPS = ("header", "receive")
@@ -77,22 +82,25 @@ def read_bag(path: str | Path, topic: str | None = None, stamp: str = "header") 
                 others = sorted({f"{c.topic} ({c.msgtype})" for c in reader.connections})
                 raise SessionError(f"{p}: no sensor_msgs/Imu topic {topic!r}; the bag has "
                                    f"{', '.join(others) or 'no topics'}")
-            rows, frame = [], ""
+            rows: list[tuple[int, float, float, float, float, float, float]] = []
+            frame = ""
             for conn, t_ns, raw in reader.messages(connections=conns):
-                m = reader.deserialize(raw, conn.msgtype)
+                # a ROS 1 bag's classes come from its own message definitions, so no
+                # isinstance: every sensor_msgs/Imu has the fields of the Humble one
+                m = cast("sensor_msgs__msg__Imu", reader.deserialize(raw, conn.msgtype))
                 if not rows:
                     frame = m.header.frame_id
-                ns = t_ns if stamp == "receive" else \
+                msg_ns = t_ns if stamp == "receive" else \
                     m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
                 a, w = m.linear_acceleration, m.angular_velocity
-                rows.append((ns, a.x, a.y, a.z, w.x, w.y, w.z))
+                rows.append((msg_ns, a.x, a.y, a.z, w.x, w.y, w.z))
     except AnyReaderError as exc:
         raise SessionError(f"{p}: cannot read the bag: {exc}") from None
     if not rows:
         raise SessionError(f"{p}: topic {topic}: no messages")
     ns = np.array([r[0] for r in rows], np.int64)
     v = np.array([r[1:] for r in rows], float)
-    t = ns * 1e-9
+    t = ns.astype(np.float64) * 1e-9
     if not np.all(np.isfinite(v)):
         i = int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])
         raise SessionError(f"{p}: topic {topic}: message {i + 1}: a value is not finite")
@@ -152,6 +160,7 @@ def write_bag(path: str | Path, t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike,
     msgtype = "sensor_msgs/msg/Imu"
     unknown = np.zeros(9)
     unknown[0] = -1.0
+    writer: rosbag1.Writer | rosbag2.Writer
     if ros == 1:
         from rosbags.rosbag1 import Writer as Writer1
 
