@@ -117,7 +117,9 @@ class Calibration:
     theta4: Array = field(default_factory=_nan3)
     lambda4: Array = field(default_factory=_nan3)
     outer_tilt_rad: Array = field(default_factory=lambda: np.full(2, np.nan))
-    gyro_matrix: Array | None = None
+    # None (the default) asks __post_init__ to derive it, so it is an Array on every instance;
+    # a dataclass field cannot say "Optional in __init__, never None after"
+    gyro_matrix: Array = None  # type: ignore[assignment]
     gravity_mps2: float = 9.80665
     sigma: dict[str, float] = field(default_factory=dict)
     covariance: dict[str, Array] = field(default_factory=dict)

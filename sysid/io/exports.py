@@ -93,7 +93,8 @@ class RawModel:
         """f_b (m/s^2) and w_b (rad/s) from raw outputs, each shape (n, 3)."""
         f_b = np.linalg.solve(self.A, (np.asarray(raw_acc, float) - self.a0).T).T
         w_b = np.linalg.solve(self.G, (np.asarray(raw_gyro, float) - self.g0 - f_b @ self.S.T).T).T
-        return f_b, w_b
+        # solve is stubbed as floating[Any]; float64 in, float64 out (asarray does not copy)
+        return np.asarray(f_b, np.float64), np.asarray(w_b, np.float64)
 
     def measure(self, f_b: ArrayLike, w_b: ArrayLike) -> tuple[Array, Array]:
         """Raw outputs of f_b and w_b, each (n, 3) (the forward model)."""
