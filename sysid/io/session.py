@@ -43,6 +43,7 @@ from sysid.model.chunk import (
     concat_chunks,
 )
 from sysid.model.errors import ConfigError, SessionError
+from sysid.model.frames import Array
 from sysid.model.sensors import PulseScale
 
 PathLike = str | os.PathLike[str]
@@ -248,7 +249,8 @@ def _number(d: dict[str, Any], key: str, source: str, low: float, high: float,
     return x
 
 
-def _positive_vec3(d: dict[str, Any], key: str, source: str, unit: str) -> list[float]:
+def _positive_vec3(d: dict[str, Any], key: str, source: str, unit: str) -> Array:
+    """The 3 positive numbers of ``d[key]``, shape (3,)."""
     v = d[key]
     if not (isinstance(v, list) and len(v) == 3 and all(map(_is_number, v))):
         raise SessionError(f"{source}: malformed key {key!r}: must be an array of 3 numbers, "
@@ -257,7 +259,7 @@ def _positive_vec3(d: dict[str, Any], key: str, source: str, unit: str) -> list[
     if not all(0.0 < e < math.inf for e in x):
         raise SessionError(f"{source}: key {key!r}: unit out of range: {x!r} not in "
                            f"(0, inf) {unit}")
-    return x
+    return np.array(x)
 
 
 # ---------------------------------------------------------------------------------- reading
@@ -459,11 +461,17 @@ def _first_problem(arrays: dict[str, np.ndarray], prev_t: float,
             flag((a < 0) | (a >= len(MODE_NAMES)),
                  lambda i: f"unknown mode {mode_text(i)} (expected {', '.join(MODE_NAMES)})")
             continue
-        flag(~np.isfinite(a),
-             lambda i, a=a, n=name: f"column {n!r}: value {a[i].item()!r} is not finite")
+
+        def not_finite(i: int, a: np.ndarray = a, n: str = name) -> str:
+            return f"column {n!r}: value {a[i].item()!r} is not finite"
+
+        def not_integer(i: int, a: np.ndarray = a) -> str:
+            return f"column 'segment': not an integer: {a[i].item()!r}"
+
+        flag(~np.isfinite(a), not_finite)
         if name == "segment" and a.dtype.kind == "f":
             flag(np.isfinite(a) & ((a != np.trunc(a)) | (np.abs(a) > _MAX_EXACT_INT)),
-                 lambda i, a=a: f"column 'segment': not an integer: {a[i].item()!r}")
+                 not_integer)
     t = arrays["t_s"]
     if len(t):
         before = np.concatenate(([prev_t], t[:-1]))

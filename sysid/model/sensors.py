@@ -91,8 +91,8 @@ class TriadModel:
         T = np.asarray(T, dtype=float)
         if T.shape != (3, 3) or np.any(np.triu(T, 1) != 0.0):
             raise ValueError("T must be a lower-triangular 3x3 matrix")
-        mis = [T[i, j] for i, j in MISALIGNMENT_INDEX]
-        return cls(np.diag(T) - 1.0, mis, bias)
+        mis = np.array([T[i, j] for i, j in MISALIGNMENT_INDEX])
+        return cls(np.diag(T) - 1.0, mis, np.asarray(bias, float))
 
     def apply(self, u: ArrayLike) -> Array:
         """Output ``N = T u + b`` for inputs u, shape (..., 3)."""
@@ -100,7 +100,9 @@ class TriadModel:
 
     def compensate(self, N: ArrayLike) -> Array:
         """Input ``u = T^-1 (N - b)`` from outputs N, shape (..., 3)."""
-        return np.linalg.solve(self.T, (np.asarray(N, float) - self.bias).T).T
+        # solve is stubbed as floating[Any]; float64 in, float64 out (asarray does not copy)
+        return np.asarray(np.linalg.solve(self.T, (np.asarray(N, float) - self.bias).T).T,
+                          np.float64)
 
     def to_k_vector(self, r0: float) -> Array:
         """The paper's K1..K9 (eqs 7, 11) for outputs normalised by the norm r0, exactly.
