@@ -158,7 +158,7 @@ class Simulator:
         """True sample boundaries over ``duration`` from the last one, s, shape (n+1,); their
         nominal times (the stamps) are kept for ``_chunk``."""
         n = max(int(round(duration / self.dt)), 0)
-        self._nominal = self._t + self.dt * np.arange(n + 1)
+        self._nominal = self._t + self.dt * np.arange(n + 1, dtype=np.float64)
         return self._noise.boundaries(self._nominal)
 
     def _sensor(self, int_f_k: Array, int_w_k: Array, tb: Array) -> tuple[Array, Array]:
@@ -275,7 +275,7 @@ def paper2018_truth() -> ImuModel:
     body-frame matrix M_g has Table 3's diagonal 1 + dK and off-diagonals m12 ... m32."""
     from sysid.model.frames import log_so3, lower_times_rotation
 
-    accel = TriadModel([0.002, 0.008, 0.006], [1e-4, 1e-4, 1e-4],
+    accel = TriadModel(np.array([0.002, 0.008, 0.006]), np.array([1e-4, 1e-4, 1e-4]),
                        np.array([0.0008, -0.001, -0.0032]) * normal_gravity_mps2(45 * DEG))
     theta4 = np.array([12.0, 2.0, -5.0]) * ARCMIN
     M = np.array([[1.002, 0.0001, 0.0001], [0.0002, 0.9985, 0.0001], [-0.0006, 0.0005, 0.9985]])
