@@ -11,13 +11,14 @@ writing side, ``write_realtime``, paces a stream at wall-clock speed for demos a
 
 from __future__ import annotations
 
+import io
 import itertools
 import math
 import socket
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import BinaryIO, Protocol, cast
 
 import numpy as np
 
@@ -90,7 +91,8 @@ def open_live(spec: str) -> Iterator[Chunk]:
     import sys
 
     if spec == STDIN:
-        return iter_lines(sys.stdin.buffer, "<stdin>")
+        # typeshed says BinaryIO; the object is an io.BufferedReader, which has read1
+        return iter_lines(cast(io.BufferedReader, sys.stdin.buffer), "<stdin>")
     host, port = parse_tcp(spec)
     deadline = time.monotonic() + CONNECT_WAIT_S
     while True:  # the rig (or the simulator) may not be listening yet
@@ -202,7 +204,7 @@ def write_realtime(chunks: Iterable[Chunk], write: Callable[[bytes], object],
 
     if not speed > 0:
         raise ValueError(f"speed must be > 0, got {speed}")
-    start = t0 = None
+    start, t0 = 0.0, None  # both set at the first row
     rows = 0
     for chunk in chunks:
         if not len(chunk):
