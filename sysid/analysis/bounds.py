@@ -27,7 +27,9 @@ def triad_bounds(seg: SegmentArrays, truth: ImuModel) -> tuple[Array, Array]:
     st, rt = seg.mode == STATIC, seg.mode == RATE
     info_a = information(truth.accel.to_vector(), seg.acc[st], seg.acc_var[st])
     info_g = information(truth.gyro.to_vector(), seg.gyro[rt], seg.gyro_var[rt])
-    return np.linalg.inv(info_a), np.linalg.inv(info_g)
+    # inv is stubbed as floating[Any]; float64 in, float64 out (asarray does not copy)
+    return np.asarray(np.linalg.inv(info_a), np.float64), np.asarray(np.linalg.inv(info_g),
+                                                                      np.float64)
 
 
 def simulator_bounds(sim: Simulator, seed: int = 0) -> dict[str, float]:

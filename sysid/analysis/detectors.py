@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypedDict, Unpack
 
 import numpy as np
 
@@ -75,7 +76,22 @@ def clean_session(model: str, rng: np.random.Generator) -> tuple[SessionMeta, Ch
     return meta, sim.run()
 
 
-def guard_report(meta: SessionMeta, chunk: Chunk, **options: float) -> FaultReport:
+class GuardOptions(TypedDict, total=False):
+    """The ``StreamGuard`` settings a rate study may change (its keyword arguments)."""
+
+    spike_sigma: float
+    spike_window: int
+    settle_sigma: float
+    settle_sigma_rate: float
+    max_rejected_fraction: float
+    max_norm_error: float
+    min_dwell_fraction: float
+    counter_bits: int | None
+    accel_range_g: float | None
+    gyro_range_dps: float | None
+
+
+def guard_report(meta: SessionMeta, chunk: Chunk, **options: Unpack[GuardOptions]) -> FaultReport:
     guard = StreamGuard(meta, max_records=10**6, **options)
     for _ in guard.filter([chunk]):
         pass
@@ -110,7 +126,8 @@ class CleanRates:
                 sum(self.segments[m] for m in modes))
 
 
-def clean_rates(model: str, sessions: int, seed: int, **options: float) -> CleanRates:
+def clean_rates(model: str, sessions: int, seed: int,
+                **options: Unpack[GuardOptions]) -> CleanRates:
     """The guard's alarms and statistics over ``sessions`` clean sessions of ``model``."""
     out = CleanRates()
     for rng in np.random.default_rng(seed).spawn(sessions):
@@ -174,7 +191,7 @@ FAULTS: dict[str, tuple[Injector, tuple[str, ...]]] = {
 }
 
 
-def detection_rates(model: str, sessions: int, seed: int, **options: float
+def detection_rates(model: str, sessions: int, seed: int, **options: Unpack[GuardOptions]
                     ) -> dict[str, dict[str, tuple[int, int]]]:
     """fault -> mode -> (detected, injected): one fault per session per kind, into a random
     dwell and a random rate run."""

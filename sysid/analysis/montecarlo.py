@@ -93,7 +93,9 @@ class Scenario:
     def with_setting(self, name: str, value: float) -> Scenario:
         if name not in SWEEPS:
             raise ConfigError(f"cannot sweep {name!r}; choose from {', '.join(SWEEPS)}")
-        return replace(self, **{name: int(value) if name == "revolutions" else float(value)})
+        # the field is named at run time, so its value type is checked here, not by mypy
+        change: dict[str, Any] = {name: int(value) if name == "revolutions" else float(value)}
+        return replace(self, **change)
 
     def to_dict(self) -> dict[str, Any]:
         plan = self.plan if isinstance(self.plan, str) else self.plan.to_dict()
@@ -446,9 +448,9 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
     batches = [specs[i:i + size] for i in range(0, len(specs), size)]
     bar = Progress(len(specs), enabled=progress)
     t0 = time.perf_counter()
+    parts: list[Columns] = []
     if client is None:
         bounds = [point_bounds(sc, bound_draws) for sc in points]
-        parts = []
         for b in batches:
             parts.append(run_batch(b))
             bar.update(len(b))
@@ -458,11 +460,12 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
         bound_futs = client.map(point_bounds, list(points), draws=bound_draws, pure=False)
         futs = client.map(run_batch, batches, pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
-        parts = [None] * len(batches)
+        done: dict[int, Columns] = {}
         for fut in as_completed(futs):
             i = index[fut.key]
-            parts[i] = fut.result()
+            done[i] = fut.result()
             bar.update(len(batches[i]))
+        parts = [done[i] for i in range(len(batches))]
         bounds = client.gather(bound_futs)
     seconds = time.perf_counter() - t0
     table = concat_columns(parts)

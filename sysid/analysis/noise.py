@@ -272,7 +272,7 @@ def identify_noise(acc: ArrayLike, gyro: ArrayLike | None, rate_hz: float,
                                   for c in x.T])
 
     report = NoiseReport(sensor(a, units[0]), None if g is None else sensor(g, units[1]),
-                         float(rate_hz), tuple(map(float, span_s)), len(a), source, si)
+                         float(rate_hz), (float(span_s[0]), float(span_s[1])), len(a), source, si)
     for name, s in (("accel", report.accel), ("gyro", report.gyro)):
         if s is not None and not all(ax.resolved["K"] for ax in s.axes):
             report.notes.append(f"{name}: random walk K not resolved on every axis (rest of "
