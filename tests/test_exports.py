@@ -90,6 +90,17 @@ def test_raw_model_is_calibration_apply(si_cal: Calibration, counts_model: RawMo
     f, w = cal.apply(ra * dt, rg * dt, dt, PulseScale(Da * G, Dg * ARCSEC))
     f2, w2 = RawModel.from_document(doc).compensate(ra, rg)
     assert _rel(f2, f) < 1e-12 and _rel(w2, w) < 1e-12
+    # with the gyro's g-sensitivity: Calibration.apply removes S f_b as the raw model does
+    doc = counts_model.to_document()
+    cal = Calibration.from_document(doc)
+    assert cal.gyro_g_sensitivity is not None
+    back = Calibration.from_document(cal.to_document()).gyro_g_sensitivity
+    assert back is not None and np.array_equal(back, cal.gyro_g_sensitivity)
+    f_true, w_true, ra, rg = _samples(counts_model)
+    f, w = cal.apply(ra * dt, rg * dt, dt, PulseScale(Da * G, Dg * ARCSEC))
+    assert _rel(f, f_true) < 1e-12 and _rel(w, w_true) < 1e-12
+    cal.gyro_g_sensitivity = None  # ignoring it is visibly wrong (S f is 0.5 counts per m/s^2)
+    assert _rel(cal.apply(ra * dt, rg * dt, dt, PulseScale(Da * G, Dg * ARCSEC))[1], w) > 1e-4
 
 
 def _same(a: RawModel, b: RawModel, tol: float = 1e-12) -> None:

@@ -122,6 +122,9 @@ class Calibration:
     sigma: dict[str, float] = field(default_factory=dict)
     covariance: dict[str, Array] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    #: the gyro's g-sensitivity S, rad/s per m/s^2, shape (3, 3): N_g = M_g w_b + S f_b + b_g
+    #: (fitted from unlabelled logs; None where the method does not model it)
+    gyro_g_sensitivity: Array | None = None
 
     def __post_init__(self) -> None:
         self.theta4 = np.asarray(self.theta4, float)
@@ -192,7 +195,10 @@ class Calibration:
         if not np.all(np.isfinite(self.gyro_matrix)):
             raise ValueError(f"calibration {self.method!r} has no body-frame gyro matrix")
         f_b = self.accel.compensate(N_a)
-        w_b = np.linalg.solve(self.gyro_matrix, (N_g - self.gyro.bias).T).T
+        N_g = N_g - self.gyro.bias
+        if self.gyro_g_sensitivity is not None:
+            N_g = N_g - f_b @ self.gyro_g_sensitivity.T
+        w_b = np.linalg.solve(self.gyro_matrix, N_g.T).T
         return f_b, w_b
 
     # -- document --------------------------------------------------------------------------
@@ -226,6 +232,9 @@ class Calibration:
         doc["model"] = ("N_a = T_a f_b + b_a, N_g = T_g w_d + b_g = M_g w_b + b_g; T lower "
                         "triangular [[1+dKx,0,0],[yx,1+dKy,0],[zx,zy,1+dKz]]; M_g = T_g C_d_b; "
                         "C_b_k = expm(-[theta4 x]), C_d_k = expm(-[lambda4 x])")
+        if self.gyro_g_sensitivity is not None:
+            doc["gyro"]["g_sensitivity_radps_per_mps2"] = self.gyro_g_sensitivity.tolist()
+            doc["model"] += "; with the gyro's g-sensitivity S: N_g = M_g w_b + S f_b + b_g"
         if self.covariance:
             doc["covariance_si"] = {k: np.asarray(c).tolist() for k, c in self.covariance.items()}
         if self.diagnostics:
@@ -257,6 +266,9 @@ class Calibration:
                       _vals(body["lambda4_rad"]), _vals(body["outer_tilt_rad"]),
                       np.array([[_val(x) for x in row] for row in body["gyro_matrix"]]), g,
                       diagnostics=doc.get("diagnostics", {}))
+            S = doc["gyro"].get("g_sensitivity_radps_per_mps2")
+            if S is not None:
+                cal.gyro_g_sensitivity = np.array(S, float).reshape(3, 3)
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationFormatError(f"{source}: malformed calibration document: "
                                          f"{type(exc).__name__}: {exc}") from None
