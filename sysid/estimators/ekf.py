@@ -88,10 +88,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2 as chi2_dist
 
 from sysid.estimators.base import SegmentStreamMixin
@@ -149,7 +149,7 @@ class _Running:
     segment: int
     mode: int
     rate_dps: float
-    n: Array
+    n: NDArray[np.int_]
     duration_s: Array
     acc_sum: Array
     gyro_sum: Array
@@ -159,6 +159,13 @@ class _Running:
         return replace(self, n=self.n[rows], duration_s=self.duration_s[rows],
                        acc_sum=self.acc_sum[rows], gyro_sum=self.gyro_sum[rows],
                        quantised=quantised)
+
+
+def _as_stats(seg: SegmentStats | _Running) -> SegmentStats:
+    """seg for SegmentStats' and NoiseEstimate's formulas: they are elementwise in the fields,
+    so a _Running (fields as arrays) gives every running value at once; the stream module types
+    them for one SegmentStats, hence the cast."""
+    return cast(SegmentStats, seg)
 
 
 def _hx(x: Array, H: Array) -> Array:
@@ -451,15 +458,18 @@ class EkfEstimator(SegmentStreamMixin):
         """The norm observations of seg's (running) means: the state ready for them (gyro
         block initialised, process noise added), the block, rows H (m, 9) and R (m,)."""
         sensor = _sensor(seg.mode)
+        stats = _as_stats(seg)
+        scale: float
         if sensor == "gyro":
             st = self._with_gyro(st, seg.rate_dps, seg.segment)
+            assert st.r0 is not None  # _with_gyro sets the rate norm
             scale = st.r0
-            N, var = SegmentStats.gyro_mean_radps(seg, self.meta), noise.gyro_mean_var(seg,
-                                                                                     self.meta)
+            N, var = SegmentStats.gyro_mean_radps(stats, self.meta), noise.gyro_mean_var(
+                stats, self.meta)
         else:
             scale = self.meta.gravity_mps2
-            N, var = SegmentStats.acc_mean_mps2(seg, self.meta), noise.acc_mean_var(seg,
-                                                                                   self.meta)
+            N, var = SegmentStats.acc_mean_mps2(stats, self.meta), noise.acc_mean_var(
+                stats, self.meta)
         if np.any(self.process_noise):
             q = self.process_noise.copy()
             if st.r0 is None:
@@ -549,7 +559,7 @@ class EkfEstimator(SegmentStreamMixin):
         if sensor == "gyro" and st.r0 is None:
             tp = self.prior.gyro
             return tp.mean.to_vector(), tp.covariance
-        scale = self.meta.gravity_mps2 if sensor == "accel" else st.r0
+        scale = self.meta.gravity_mps2 if st.r0 is None or sensor == "accel" else st.r0
         key = st.x[blk].tobytes() + st.P[blk, blk].tobytes()
         if self._mapped.get(sensor, (None,))[0] != key:
             self._mapped[sensor] = (key, *_k_to_triad(st.x[blk], st.P[blk, blk], scale))
@@ -644,7 +654,7 @@ class EkfEstimator(SegmentStreamMixin):
         """Chi-square of the applied segments' weighted residuals at the committed K."""
         st, blk = self._state, BLOCKS[sensor]
         mask = seg.mode == (STATIC if sensor == "accel" else RATE)
-        scale = self.meta.gravity_mps2 if sensor == "accel" else st.r0
+        scale = self.meta.gravity_mps2 if st.r0 is None or sensor == "accel" else st.r0
         if scale is None or not mask.any():
             return {"chi2": None, "dof": 0, "p_value": None, "consistent": None}
         N, var = (seg.acc, seg.acc_var) if sensor == "accel" else (seg.gyro, seg.gyro_var)

@@ -67,6 +67,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import block_diag
 
 from sysid.estimators import unify
@@ -170,8 +171,9 @@ def attitude_error(pa: Array, v: Array, acc: Array, alpha: float, gamma: float,
 
 def _output_covariance(pairs: list[tuple[Array, Array]]) -> Array:
     """First-order covariance of a residual from independent output means: ``sum H V H^T`` over
-    (H = d residual / d mean, per-axis variances V)."""
-    return sum(H @ np.diag(var) @ H.T for H, var in pairs)
+    (H = d residual / d mean, per-axis variances V); pairs is not empty."""
+    rows = pairs[0][0].shape[0]
+    return sum((H @ np.diag(var) @ H.T for H, var in pairs), np.zeros((rows, rows)))
 
 
 # -- factors -------------------------------------------------------------------------------
@@ -228,7 +230,7 @@ def datasheet_prior(prior: TriadPrior, sensor: str) -> tuple[Array, Array]:
     return prior.mean.to_vector() / unit, np.diag((unit / prior.sigma_vector) ** 2)
 
 
-def huber_weight(r: Array, k: float | None) -> Array:
+def huber_weight(r: ArrayLike, k: float | None) -> Array:
     """IRLS weight of whitened residuals under Huber's loss (1 inside +-k)."""
     r = np.abs(np.asarray(r, float))
     return np.ones_like(r) if k is None else np.minimum(1.0, k / np.maximum(r, 1e-300))
@@ -548,9 +550,10 @@ def _finish(cal: Calibration, why: dict[str, str], partial: bool) -> Calibration
 
 
 def _noise_or_reason(segments: list[SegmentStats], meta: SessionMeta,
-                     source: str) -> tuple[NoiseEstimate | None, str | None]:
+                     source: str) -> tuple[NoiseEstimate | None, str]:
+    """The noise estimate, or None and why not (the reason is "" when there is one)."""
     try:
-        return noise_for(segments, meta, source), None
+        return noise_for(segments, meta, source), ""
     except CalibrationError as exc:
         return None, str(exc)
 
@@ -1085,6 +1088,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             graph.add(tr.summary)
             order.append((s, None, None))
             for pos, sigma in state["tracks"][s]["live"]:
+                # a live factor was made under a noise estimate of the (restored) pool
+                assert nm is not None
                 graph.add(self._factor(pos, sigma, nm))
                 order.append((s, pos, sigma))
         self._insert(graph, values, order)

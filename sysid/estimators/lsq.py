@@ -5,6 +5,7 @@ propagation (explicit and implicit)."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -12,6 +13,7 @@ from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 
 Residual = Callable[[Array, Array], Array]
+X = TypeVar("X")  # the fixed data a residual is evaluated at (an array, or None)
 
 
 def _as_cov(cov_x: Array) -> Array:
@@ -32,7 +34,7 @@ def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float 
     return np.column_stack(cols)
 
 
-def gauss_newton(res: Residual, q0: Array, x: Array | None, max_iter: int = 100,
+def gauss_newton(res: Callable[[Array, X], Array], q0: Array, x: X, max_iter: int = 100,
                  tol: float = 1e-13, sigma_tol: float = 1e-3,
                  what: str = "Gauss-Newton") -> Array:
     """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian. Iterates until
@@ -89,13 +91,13 @@ def implicit_covariance_blocks(res: Callable[[Array, Array, Array], Array], q: A
     Js = numeric_jacobian(lambda ss: res(q, ss, blocks), shared,
                           np.sqrt(np.clip(np.diag(cov_shared), 0, None)) * 1e-2 + 1e-15)
     step = np.sqrt(var_blocks) * 1e-2 + 1e-15
-    Jb = []
+    Jb_cols: list[Array] = []
     for j in range(m):
         e = np.zeros_like(blocks)
         e[:, j] = step[:, j]
         diff = res(q, shared, blocks + e) - res(q, shared, blocks - e)
-        Jb.append(diff / (2 * step[:, j:j + 1]))
-    Jb = np.stack(Jb, axis=2)  # (n, r, m)
+        Jb_cols.append(diff / (2 * step[:, j:j + 1]))
+    Jb = np.stack(Jb_cols, axis=2)  # (n, r, m)
     H_inv = np.linalg.inv(Jq.T @ Jq)
     A_s = -H_inv @ Jq.T @ Js
     cov = A_s @ cov_shared @ A_s.T

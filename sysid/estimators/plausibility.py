@@ -52,8 +52,9 @@ def check_segments(segments: list[SegmentStats], meta: SessionMeta,
     turn that axis through at least half its full input. (When they do not, the plan is at
     fault, and the estimator's observability check says which parameters it leaves out.)"""
     def angles(segs: list[SegmentStats]) -> tuple[Array, Array, Array]:
-        return tuple(np.deg2rad([getattr(s, k) for s in segs])
-                     for k in ("middle_deg", "inner_deg", "outer_deg"))
+        middle, inner, outer = (np.deg2rad([getattr(s, k) for s in segs])
+                                for k in ("middle_deg", "inner_deg", "outer_deg"))
+        return middle, inner, outer
 
     out: list[Problem] = []
     static = [s for s in segments if s.mode == STATIC and s.duration_s > 0]
@@ -76,7 +77,7 @@ def check_segments(segments: list[SegmentStats], meta: SessionMeta,
         for i in np.flatnonzero((spread < min_spread * full) & (expected > 0.5 * full)):
             seen = ("reads zero" if np.all(means[:, i] == 0.0) else
                     f"hardly changes (spread {spread[i] * k:.3g} {unit})")
-            out.append(Problem("refuse", _axis_parameters(sensor, i),
+            out.append(Problem("refuse", _axis_parameters(sensor, int(i)),
                                f"{sensor} {'xyz'[i]} {seen} over the {len(segs)} {what}, "
                                f"which turn it through {expected[i] * k:.3g} {unit}: a dead "
                                "or stuck channel"))

@@ -144,7 +144,7 @@ def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int 
                                "noise)")
     _, J, _ = jacobians(p, x)
     w = 1.0 / residual_variance(p, x, var_x)
-    cov = np.linalg.inv((J * w[:, None]).T @ J)
+    cov = np.asarray(np.linalg.inv((J * w[:, None]).T @ J), np.float64)  # stubs: floating
     res = _normalised_residuals(p, x, r0, var_x)
     return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9,
                     iterations, Convergence("norm-exact: Gauss-Newton", True, iterations, worst,

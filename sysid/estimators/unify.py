@@ -221,7 +221,7 @@ def _implicit(res, q: Array, x: Array, cov_x: Array) -> tuple[Array, Array]:
     the covariance of q."""
     Jq = numeric_jacobian(lambda qq: res(qq, x), q)
     Jx = numeric_jacobian(lambda xx: res(q, xx), x, _steps(x, cov_x))
-    D = -np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx)
+    D = np.asarray(-np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx), np.float64)  # stubs: floating
     return D, D @ cov_x @ D.T
 
 
@@ -382,7 +382,7 @@ def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
     Jq = numeric_jacobian(lambda qq: res(qq, None), q)
     # d res / d [accel p, dwell means]: the compensation's analytic Jacobians
     Jx = np.hstack([Jy_p.reshape(12, 9), block_diag(*[Ti] * 4)]) / gravity / s_f[:, None]
-    D = -np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx)
+    D = np.asarray(-np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx), np.float64)  # stubs: floating
     return q[:3], q[3:5], D @ cov_x @ D.T, D[:, :9]
 
 
