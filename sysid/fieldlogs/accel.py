@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sysid.estimators.triad import exact_initial
 from sysid.fieldlogs.detect import StaticInterval
@@ -126,7 +127,7 @@ def check_unit(norm_mps2: float, gravity_mps2: float, unit: str = "m/s^2") -> No
 
 
 def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_iter: int = 50,
-              tol: float = 1e-10) -> tuple[Array, Array, Array, int]:
+              tol: float = 1e-10) -> tuple[Array, Array, NDArray[np.int_], int]:
     """Maximum-likelihood triad (9,) with the ``fixed`` entries held: Gauss-Newton on the
     norm residual weighted by its first-order variance. Returns p, the covariance of the free
     entries (inf where the information is singular), the free indices and the iterations."""
@@ -135,8 +136,8 @@ def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_ite
         p = exact_initial(x, np.full(len(x), g)).to_vector()
     except (CalibrationError, np.linalg.LinAlgError):
         p = np.zeros(9)
-    for i, v in fixed.items():
-        p[i] = v
+    for i, value in fixed.items():
+        p[i] = value
     for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
         h, J, _ = jacobians(p, x)
         w = 1.0 / residual_variance(p, x, var_x)
@@ -150,7 +151,7 @@ def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_ite
     w = 1.0 / residual_variance(p, x, var_x)
     info = (J[:, free] * w[:, None]).T @ J[:, free]
     try:
-        cov = np.linalg.inv(info)
+        cov = np.asarray(np.linalg.inv(info), np.float64)  # stubs: floating
         if np.any(np.diag(cov) < 0) or np.linalg.cond(info) > 1e14:
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
@@ -200,8 +201,8 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
         p, cov_free, free, iters = _fit_norm(x, gravity_mps2, var_x, fixed)
     except (ValueError, np.linalg.LinAlgError):  # diverged: name what the poses leave open
         p0 = np.zeros(9)
-        for i, v in fixed.items():
-            p0[i] = v
+        for i, value in fixed.items():
+            p0[i] = value
         free = np.array([i for i in range(9) if i not in fixed])
         _, J, _ = jacobians(p0, x)
         w = 1.0 / residual_variance(p0, x, var_x)

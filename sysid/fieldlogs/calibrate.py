@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sysid.fieldlogs.accel import calibrate_accel
+from sysid.fieldlogs.accel import SensorResult, calibrate_accel
 from sysid.fieldlogs.detect import StaticConfig, detect_static
 from sysid.fieldlogs.document import LogCalibration, make_calibration
 from sysid.fieldlogs.gyro import calibrate_gyro
+from sysid.fieldlogs.motions import Motion
 from sysid.fieldlogs.params import fixed_indices
 from sysid.io.logs import GAP_FACTOR, ImuLog
 from sysid.model.earth import normal_gravity_mps2
@@ -53,7 +54,8 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
     intervals = det.intervals
     accel, afit = calibrate_accel(a, intervals, gravity, counts, fixed_indices(fixes, "accel"),
                                   units[0])
-    gyr, motions = None, []
+    gyr: SensorResult | None = None
+    motions: list[Motion] = []
     if g is not None:
         dt = np.diff(t)
         gaps = np.concatenate(([False], dt > GAP_FACTOR * float(np.median(dt))))

@@ -174,7 +174,9 @@ def detect_static(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
     t = np.asarray(t_s, float)
     fs = 1.0 / float(np.median(np.diff(t)))
     cfg = config.resolve(fs)
-    w = max(int(round(cfg.window_s * fs)), 5)
+    window_s, margin_s, min_static_s = cfg.window_s, cfg.margin_s, cfg.min_static_s
+    assert window_s is not None and margin_s is not None and min_static_s is not None  # resolved
+    w = max(int(round(window_s * fs)), 5)
     signals = [np.asarray(x, float) for x in ([acc] if gyro is None else [acc, gyro])]
     if cfg.rest_s is not None:
         ref = t <= t[0] + cfg.rest_s
@@ -205,7 +207,7 @@ def detect_static(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
                              cfg.rate_fraction * np.percentile(dev.max(axis=1), 99.9))
             still &= np.all(dev <= tol, axis=1)
     edges = np.diff(np.concatenate(([0], still.astype(np.int8), [0])))
-    margin = int(round(cfg.margin_s * fs))
+    margin = int(round(margin_s * fs))
     dt = sample_intervals(t)
     out = []
     for lo, hi in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
@@ -213,7 +215,7 @@ def detect_static(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         if hi - lo < 2:
             continue
         iv = StaticInterval(int(lo), int(hi), float(t[lo] - dt[lo]), float(t[hi - 1]))
-        if iv.duration_s >= cfg.min_static_s:
+        if iv.duration_s >= min_static_s:
             out.append(iv)
     if cfg.rest_s is not None:
         half_rest = cfg.rest_s / 2

@@ -106,8 +106,8 @@ class LogCalibration:
                     k = self.calibration.gravity_mps2 / DEG / (m.scale if self.counts
                                                                 else np.ones(3))
                     Gs = np.array(res.stats["g_sensitivity_sigma_per_mps2"])
-                    for i, a in enumerate("xyz"):
-                        row(f"gyro {a} g-sens (deg/s)/g", np.array(G[i]) * k[i], Gs[i] * k[i],
+                    for i, axis in enumerate("xyz"):
+                        row(f"gyro {axis} g-sens (deg/s)/g", np.array(G[i]) * k[i], Gs[i] * k[i],
                             ".3e")
         a = self.accel.stats
         lines.append(f"accel: {a['positions']} positions, norm residual RMS "

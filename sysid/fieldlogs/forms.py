@@ -105,7 +105,8 @@ class CountsTriad:
 
     def compensate(self, c: ArrayLike) -> Array:
         """Inputs u (SI) from counts c, shape (..., 3)."""
-        return np.linalg.solve(self.matrix, (np.asarray(c, float) - self.bias).T).T
+        u = np.linalg.solve(self.matrix, (np.asarray(c, float) - self.bias).T).T
+        return np.asarray(u, np.float64)  # stubs: floating
 
     def triad(self) -> TriadModel:
         """The toolkit's triad of ``N = D^-1 c``: T = I + L, bias D^-1 b_c (SI)."""

@@ -129,7 +129,7 @@ def _unpack(q: Array) -> tuple[Array, Array, Array, float]:
 def _rates(prob: _GyroProblem, q: Array) -> tuple[Array, Array]:
     """Compensated rates w = M^-1 (x - b - G f) (n_flat, 3) and N = M^-1."""
     M, b, G, _ = _unpack(q)
-    N = np.linalg.inv(M)
+    N = np.asarray(np.linalg.inv(M), np.float64)  # stubs: floating
     return (prob.X - b - prob.F @ G.T) @ N.T, N
 
 
@@ -445,8 +445,8 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     prob.turns = np.array([mo.turns for mo in motions])
     fit = _GyroFit(prob, accel.p)
     q = np.zeros(_Q_SIZE)
-    for i, v in fixed.items():
-        q[i] = v
+    for i, value in fixed.items():
+        q[i] = value
     q[9:12] = prob.means[0] - q[12:21].reshape(3, 3) @ fit.static_force(None)[0]
     free = np.array([i for i in range(_HEADING) if i not in fixed])
     fit.reweight(q)
@@ -510,7 +510,7 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
              "turn_residual_rms_deg": float(np.sqrt(np.mean(turn_res**2))) if len(turn_res)
              else None, **check, "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
              "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
-             "g_sensitivity": not all(i in fixed and fixed[i] == 0 for i in _Q_G),
+             "g_sensitivity": not all(int(i) in fixed and fixed[int(i)] == 0 for i in _Q_G),
              "free_parameters": len(free)}
     per_motion = []
     k_turn = {int(i): float(r) for i, r in zip(fit.turn, turn_res, strict=True)}
