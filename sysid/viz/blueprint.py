@@ -148,19 +148,20 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
     finals = finals or {}
     shared = [n for n in names if n != BASELINE]
     focus = focus_of(shared) if shared else None
+    focus_final = finals.get(focus) if focus is not None else None
     tabs: list[Any] = []
 
     for group in GROUPS if shared else ():
         tabs.append(rrb.Vertical(*[rrb.Horizontal(*[
-            _parameter_view(f, shared, focus, truth, finals.get(focus), focus or "")
+            _parameter_view(f, shared, focus, truth, focus_final, focus or "")
             for f in flats], name=k) for k, flats in kind_rows(group)], name=group))
     if truth is not None and shared:
         views = []
         for g in GROUPS:
-            for k, flats in groupby((f for _, fl in kind_rows(g) for f in fl), kind):
-                flats = list(flats)
+            for k, of_kind in groupby((f for _, fl in kind_rows(g) for f in fl), kind):
+                flats = list(of_kind)
                 paths = [zscore_path(n, f) for f in flats for n in shared]
-                lim = _z_limit(flats, finals.get(focus), truth)
+                lim = _z_limit(flats, focus_final, truth)
                 views.append(_series_view(
                     f"{g} {k}: error / σ · {focus}", [GUIDES_PATH, *paths],
                     [zscore_path(n, f) for f in flats for n in shared if n != focus],

@@ -52,11 +52,12 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from numpy.typing import ArrayLike
 
 from sysid.estimators.batch import noise_for
 from sysid.io.atomic import atomic_open
@@ -115,9 +116,9 @@ def _segment_colours(ids: np.ndarray, count: int) -> np.ndarray:
                      for h in hues], np.uint8).reshape(-1, 3)
 
 
-def _unit(v: Array) -> Array:
-    v = np.atleast_2d(np.asarray(v, float))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+def _unit(v: ArrayLike) -> Array:
+    u = np.atleast_2d(np.asarray(v, np.float64))
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
 
 
 def _circle(normal_axis: int, radius: float, n: int = 73) -> Array:
@@ -135,8 +136,12 @@ def _quaternions(axis: int, angle_rad: Array) -> Array:
     return q
 
 
-def wrap_deg(a: Array) -> Array:
-    """Angles in deg wrapped to [-180, 180)."""
+@overload
+def wrap_deg(a: float) -> float: ...
+@overload
+def wrap_deg(a: Array) -> Array: ...
+def wrap_deg(a: float | Array) -> float | Array:
+    """Angles in deg wrapped to [-180, 180) (a float for a float)."""
     return (np.asarray(a, float) + 180.0) % 360.0 - 180.0
 
 
@@ -313,7 +318,8 @@ class Observer:
         if rate and np.all(np.isfinite(cal.gyro.to_vector())):
             N = np.array([s.gyro_mean_radps(meta) for s in rate])
             M = cal.gyro_matrix
-            w = (np.linalg.solve(M, (N - cal.gyro.bias).T).T if np.all(np.isfinite(M))
+            w = (np.linalg.solve(M, (N - cal.gyro.bias).T).T
+                 if M is not None and np.all(np.isfinite(M))
                  else cal.gyro.compensate(N))
             self._directions["rate"] = (np.array([s.segment for s in rate]), _unit(w))
 
@@ -455,7 +461,7 @@ def _write_rrd(path: Path, app_id: str, name: str, blueprint: rrb.Blueprint,
                send: Callable[[rr.RecordingStream], None]) -> None:
     """A recording made by ``send(rec)``, with its default blueprint, written atomically."""
     rec = rr.RecordingStream(app_id)
-    stream = rec.binary_stream()
+    stream = rr.binary_stream(rec)  # the method is this function (typed without self)
     try:
         rec.send_recording_name(name)
         rec.send_blueprint(blueprint, make_active=True, make_default=True)

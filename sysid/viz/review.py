@@ -143,7 +143,7 @@ def summarize_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
 
     Raises InputError for a missing file and for one rerun cannot read."""
     log = read_log(path)
-    estimators = {}
+    estimators: dict[str, dict[str, dict[str, float]]] = {}  # name -> flat -> entry
     for name, params in log.series.items():
         estimators[name] = {}
         for flat, s in params.items():
