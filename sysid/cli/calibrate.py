@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -150,9 +151,10 @@ def _watchers(args: argparse.Namespace, meta, truth):
     """The run's callbacks from the options: (on_segment, on_chunk, closers, rerun observer).
     With only ``--rrd`` the observer thins its estimates on long streams; with anything live
     the estimate after every segment is computed once and goes to every sink."""
-    from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, plan_bounds
+    from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, Sink, plan_bounds
 
-    sinks, closers = [], []
+    sinks: list[Sink] = []
+    closers: list[Callable[[], None]] = []
     if args.estimates:
         f = sys.stdout if args.estimates == "-" else open(args.estimates, "w")  # noqa: SIM115
         if f is not sys.stdout:

@@ -167,10 +167,10 @@ def _realtime(args: argparse.Namespace, sim, truth) -> int:
             sys.stdout = None  # else the interpreter flushes the broken pipe again at exit
             raise SessionError("standard output: the reader closed the stream") from None
     elif live:
-        conn, write = serve_once(*parse_tcp(args.out), on_listening=lambda url: print(
+        conn, send = serve_once(*parse_tcp(args.out), on_listening=lambda url: print(
             f"listening on {url}", file=sys.stderr, flush=True))
         with conn:
-            rows = write_realtime(sim.chunks(), write, args.speed)
+            rows = write_realtime(sim.chunks(), send, args.speed)
     else:
         with open(args.out, "wb") as f:
             def write(data: bytes) -> None:
