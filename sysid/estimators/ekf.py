@@ -556,10 +556,13 @@ class EkfEstimator(SegmentStreamMixin):
         """The sensor's triad vector and covariance; the last mapping of each block is kept
         (a segment update leaves the other sensor's block as it was)."""
         blk = BLOCKS[sensor]
-        if sensor == "gyro" and st.r0 is None:
+        if sensor == "accel":
+            scale = self.meta.gravity_mps2
+        elif st.r0 is None:  # no rate run yet: the gyro block is not initialised
             tp = self.prior.gyro
             return tp.mean.to_vector(), tp.covariance
-        scale = self.meta.gravity_mps2 if st.r0 is None or sensor == "accel" else st.r0
+        else:
+            scale = st.r0
         key = st.x[blk].tobytes() + st.P[blk, blk].tobytes()
         if self._mapped.get(sensor, (None,))[0] != key:
             self._mapped[sensor] = (key, *_k_to_triad(st.x[blk], st.P[blk, blk], scale))
@@ -654,7 +657,7 @@ class EkfEstimator(SegmentStreamMixin):
         """Chi-square of the applied segments' weighted residuals at the committed K."""
         st, blk = self._state, BLOCKS[sensor]
         mask = seg.mode == (STATIC if sensor == "accel" else RATE)
-        scale = self.meta.gravity_mps2 if st.r0 is None or sensor == "accel" else st.r0
+        scale = self.meta.gravity_mps2 if sensor == "accel" else st.r0
         if scale is None or not mask.any():
             return {"chi2": None, "dof": 0, "p_value": None, "consistent": None}
         N, var = (seg.acc, seg.acc_var) if sensor == "accel" else (seg.gyro, seg.gyro_var)
