@@ -252,3 +252,10 @@ def test_cli_export_import(tmp_path, counts_model: RawModel, capsys) -> None:
     cal.write_text(json.dumps(doc))
     assert main(["export", str(cal), "--format", "kalibr"]) == 2
     assert "no noise figures" in capsys.readouterr().err
+
+
+def test_the_cli_offers_every_format() -> None:
+    from sysid.cli.export import SUFFIXES
+    from sysid.io.exports import FORMATS
+
+    assert tuple(SUFFIXES) == FORMATS

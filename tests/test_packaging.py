@@ -55,3 +55,13 @@ def test_the_cli_lists_and_shows_plans_from_the_wheel(wheel, tmp_path):
     assert names == sorted(p.stem for p in (ROOT / "plans").glob("*.toml"))
     shown = _from_wheel(wheel, tmp_path, "-m", "sysid", "plan", "show", "paper2018")
     assert shown.returncode == 0 and shown.stdout.startswith("plan paper2018: 30 steps")
+
+
+def test_building_the_cli_imports_no_heavy_library():
+    """`sysid --help` and every command's parser: no numpy, gtsam, rerun, dask or pyarrow."""
+    code = ("import sys; from sysid.cli.app import build_parser; build_parser(); "
+            "print(sorted(m for m in ('numpy', 'scipy', 'gtsam', 'rerun', 'dask', 'pyarrow') "
+            "if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert run.stdout.strip() == "[]"

@@ -6,18 +6,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-#: Default output name per format, after the document's stem.
+#: Default output name per format, after the document's stem. Its keys are the formats the
+#: parser offers (a test checks they are ``sysid.io.exports.FORMATS``): building the parser
+#: must not import numpy.
 SUFFIXES = {"kalibr": ".kalibr.yaml", "openvins": ".openvins.yaml", "imutk": "",
             "imucal": ".imucal.json"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from sysid.io.exports import FORMATS
-
     p = sub.add_parser("export", help="write a calibration for Kalibr, OpenVINS, IMU-TK or "
                        "imucal")
     p.add_argument("calibration", help="sysid-calibration/1 document (CAL.json)")
-    p.add_argument("--format", required=True, choices=FORMATS, help="the target tool")
+    p.add_argument("--format", required=True, choices=list(SUFFIXES), help="the target tool")
     p.add_argument("--out", default=None, help="output file (imutk: the prefix of "
                    "PREFIX_acc.calib and PREFIX_gyro.calib); default beside CAL.json")
     p.add_argument("--raw", default="auto", choices=["auto", "si", "counts"],
