@@ -105,30 +105,24 @@ def check_calibration(cal: Any, meta: SessionMeta, max_scale_error: float = 0.2,
         sidecar_key(meta, ACCEL_RANGE_KEY) or 1.0)
     g_range = gyro_range_dps if gyro_range_dps is not None else (
         sidecar_key(meta, GYRO_RANGE_KEY) or max_rate_dps)
+    def beyond(names: list[str], limit: float, k: float, what: str, why: str) -> None:
+        off = [n for n in names if abs(v[n]) > limit]
+        if off:
+            vals = ", ".join(f"{v[n] * k:+.3g}" for n in off)
+            out.append(Problem("refuse", tuple(off), f"{what} {vals}{why}"))
+
     for sensor, key in (("accel", "accel_scale_pps_per_g"),
                         ("gyro", "gyro_scale_pulses_per_arcsec")):
-        names = [f"{sensor}.dK{a}" for a in "xyz"]
-        off = [n for n in names if abs(v[n]) > max_scale_error]
-        if off:
-            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"scale-factor error {vals} beyond "
-                               f"+-{max_scale_error:g}: is the sidecar's {key} right?"))
-        names = [f"{sensor}.{k}" for k in ("yx", "zx", "zy")]
-        off = [n for n in names if abs(v[n]) > max_misalignment_rad]
-        if off:
-            vals = ", ".join(f"{v[n]:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"misalignment {vals} rad beyond "
-                               f"+-{max_misalignment_rad:g} rad"))
+        beyond([f"{sensor}.dK{a}" for a in "xyz"], max_scale_error, 1.0, "scale-factor error",
+               f" beyond +-{max_scale_error:g}: is the sidecar's {key} right?")
+        beyond([f"{sensor}.{k}" for k in ("yx", "zx", "zy")], max_misalignment_rad, 1.0,
+               "misalignment", f" rad beyond +-{max_misalignment_rad:g} rad")
     checks = [("accel", a_range, 1.0, "g")]
     if g_range is not None:
         checks.append(("gyro", g_range * 3600.0, 1.0 / 3600.0, "deg/s"))  # deg/h in values
     for sensor, limit, k, unit in checks:
-        names = [f"{sensor}.b{a}" for a in "xyz"]
-        off = [n for n in names if abs(v[n]) > limit]
-        if off:
-            vals = ", ".join(f"{v[n] * k:+.3g}" for n in off)
-            out.append(Problem("refuse", tuple(off), f"bias {vals} {unit} beyond the sensor's "
-                               f"range {limit * k:g} {unit}"))
+        beyond([f"{sensor}.b{a}" for a in "xyz"], limit, k, "bias",
+               f" {unit} beyond the sensor's range {limit * k:g} {unit}")
     return out
 
 
