@@ -59,6 +59,9 @@ DETECTOR_KINDS = {"gaps": ("gap",), "spikes": ("spike",), "saturation": ("satura
 #: The statistic behind each detector (``FaultReport.statistics``).
 DETECTOR_STATISTIC = {"gaps": "gap_steps", "spikes": "spike_z", "saturation": "range_fraction",
                       "settling": "settle_z"}
+#: What ``CleanRates`` keeps per segment: each statistic, and the spike test's threshold
+#: (which follows the measured tail, ``sysid.stream.guard.spike_threshold``).
+RECORDED = (*DETECTOR_STATISTICS, "spike_threshold")
 #: Stated ranges for the sessions (so that the saturation test runs): 2 g and 50 deg/s.
 RANGES = {ACCEL_RANGE_KEY: 2.0, "gyro_range_dps": 50.0}
 
@@ -115,8 +118,8 @@ class CleanRates:
             for det, which in DETECTOR_KINDS.items():
                 alarms[det] += bool(kinds & set(which))
             alarms["refused"] += seg in report.refused
-            values = self.values.setdefault(mode, {s: [] for s in DETECTOR_STATISTICS})
-            for s in DETECTOR_STATISTICS:
+            values = self.values.setdefault(mode, {s: [] for s in RECORDED})
+            for s in RECORDED:
                 values[s].append(report.statistics.get(seg, {}).get(s, np.nan))
 
     def rate(self, detector: str, mode: str | None = None) -> tuple[int, int]:

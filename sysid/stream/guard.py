@@ -61,7 +61,8 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import median_filter
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy import special
 
 from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
 from sysid.model.earth import rate_norm
@@ -87,6 +88,13 @@ GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
 # 1e-4 quantile over the models of a Gumbel fit to each statistic, rounded up, so that a
 # clean segment raises a false alarm with a probability well under 1e-3.
 SPIKE_SIGMA = 8.0  # robust sigmas; 1e-4 quantiles 1.0-7.0 (jitter), measured max 6.5
+# The spike threshold follows the measured tail (``spike_threshold``): per triad, the counts
+# of |residual| beyond each of TAIL_LEVELS robust sigmas, pooled over the segments so far.
+SPIKE_FALSE_ALARM = 1e-3  # per segment, both triads: the budget of the tail-fitted threshold
+TAIL_LEVELS = 2.0 ** np.arange(11)  # robust sigmas: 1, 2, 4, ..., 1024
+TAIL_MIN_COUNT = 3  # exceedances a level needs to enter the tail fit
+HEAVY_FACTOR = 10.0  # a tail is heavy where it holds this many times a normal one's count
+TAIL_ALPHA_MIN = 2.0  # the heaviest (power-law) tail taken for noise: finite variance
 SETTLE_SIGMA = 6.5  # dwells; 1e-4 quantiles 5.2-6.5 (jitter), measured max 4.9
 SETTLE_SIGMA_RATE = 8.0  # rate runs; 1e-4 quantiles 5.7-8.0 (jitter), measured max 5.2
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
@@ -170,6 +178,10 @@ class StreamGuard:
         self._white_var = (np.zeros(6) if stated is None else np.concatenate(
             [(v := NoiseEstimate.from_densities(*stated, meta)).acc_var, v.gyro_var]))
         self._steps = _plan_steps(meta.plan)
+        # the spike test's pooled tail counts per triad (spike_threshold)
+        self._tail_seen = np.zeros(2)
+        self._tail_beyond = np.zeros((2, len(TAIL_LEVELS)))
+        self._tail_normal = np.zeros((2, len(TAIL_LEVELS)))
         self._report = FaultReport(max_records=int(max_records))
         self._seen = 0  # input samples so far
         self._last_t: float | None = None  # time of the last accepted sample
@@ -219,6 +231,8 @@ class StreamGuard:
             "buffer_prev_t": self._buf_prev_t, "prev_t": self._prev_t,
             "buffer": None if buf is None else {k: np.asarray(v).tolist()
                                                 for k, v in buf.to_columns().items()},
+            "tail_seen": self._tail_seen.tolist(), "tail_beyond": self._tail_beyond.tolist(),
+            "tail_normal": self._tail_normal.tolist(),
             "buffer_index": np.concatenate([i for _, i in self._buf]).tolist()
             if self._buf else [],
         }
@@ -241,6 +255,10 @@ class StreamGuard:
         g._closed = set(state["closed"])
         g._buf_id, g._buf_prev_t = state["buffer_id"], state["buffer_prev_t"]
         g._prev_t = state["prev_t"]
+        if "tail_seen" in state:
+            g._tail_seen = np.asarray(state["tail_seen"], float)
+            g._tail_beyond = np.asarray(state["tail_beyond"], float)
+            g._tail_normal = np.asarray(state["tail_normal"], float)
         if state["buffer"] is not None:
             cols = {k: np.asarray(v) for k, v in state["buffer"].items()}
             g._buf = [(Chunk.from_columns(cols), np.asarray(state["buffer_index"], np.int64))]
@@ -446,20 +464,22 @@ class StreamGuard:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
             p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        # mirrored at the ends: an outlier in the first or last sample is not its own median
-        local = median_filter(p, size=(self.options["spike_window"], 1), mode="mirror")
-        dev = p - local
+        dev = p - _running_median(p, self.options["spike_window"])
         # the running median's residuals: a rate run's rotating gravity does not widen sigma
-        sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(dev), axis=0), 1.0)
+        raw = _MAD_SIGMA * np.median(np.abs(dev), axis=0)
+        sigma = np.maximum(raw, 1.0)
         z = np.abs(dev) / sigma
         stated = finite & (np.abs(p) >= self._limit - 1.0)
         usable = finite & ~stated
+        thr = np.repeat([self._tail_threshold(t, z[:, k], usable[:, k], raw[k], sigma[k])
+                         for t, k in ((0, slice(0, 3)), (1, slice(3, 6)))], 3)
         stats = self._report.statistics.setdefault(seg_id, {})
-        stats["spike_z"] = float(np.max(z, where=usable, initial=0.0))
+        worst = int(np.argmax(np.max(z / thr, axis=0, where=usable, initial=0.0)))
+        stats["spike_z"] = float(np.max(z[:, worst], where=usable[:, worst], initial=0.0))
+        stats["spike_threshold"] = float(thr[worst])
         stats["range_fraction"] = (float(np.max(np.abs(p) / self._limit, where=finite,
                                                 initial=0.0))
                                    if np.isfinite(self._limit).any() else math.nan)
-        thr = self.options["spike_sigma"]
         cand = (z > thr) & usable
         # a flat top (clipped at one value) longer than half the window moves the running
         # median with it: its candidates are the outliers from the segment's median
@@ -477,8 +497,8 @@ class StreamGuard:
 
         def peak(j: int, a: int, m: int) -> str:
             k = a + int(np.argmax(z[a:a + m, j]))
-            return (f"spike_z {z[k, j]:.3g} > threshold {thr:.3g} ({dev[k, j]:+.6g} counts "
-                    f"from the running median, robust sigma {sigma[j]:.3g})")
+            return (f"spike_z {z[k, j]:.3g} > threshold {thr[j]:.3g} ({dev[k, j]:+.6g} "
+                    f"counts from the running median, robust sigma {sigma[j]:.3g})")
 
         details = (
             ("nonfinite", nonfinite, lambda j, a, m: "pulse not finite"),
@@ -493,6 +513,23 @@ class StreamGuard:
                     self._report.add(Fault(kind, int(index[a]), float(c.t_s[a]), seg_id,
                                            AXES[j], m, what(j, a, m)))
         return nonfinite | stated | flat | spike
+
+    def _tail_threshold(self, triad: int, z: Array, usable: np.ndarray, raw: Array,
+                        sigma: Array) -> float:
+        """The spike threshold of one triad (0 accelerometer, 1 gyro) for this segment, robust
+        sigmas: its residuals ``z`` (n, 3) (where ``usable``) join the pooled tail counts, and
+        so does what a normal noise of the unfloored robust sigmas ``raw`` (3,) would put
+        beyond each level of ``sigma`` (3,); ``spike_threshold`` reads the threshold."""
+        self._tail_seen[triad] += usable.sum()
+        # bin i holds TAIL_LEVELS[i - 1] < z <= TAIL_LEVELS[i]; beyond level i: bins above i
+        bins = np.bincount(np.searchsorted(TAIL_LEVELS, z[usable]), minlength=len(TAIL_LEVELS) + 1)
+        self._tail_beyond[triad] += np.cumsum(bins[::-1])[::-1][1:]
+        with np.errstate(divide="ignore"):  # a sigma of 0 (quantised): no normal tail
+            scale = np.outer(sigma / (raw * math.sqrt(2.0)), TAIL_LEVELS)
+        self._tail_normal[triad] += usable.sum(axis=0) @ special.erfc(scale)
+        return spike_threshold(int(self._tail_seen[triad]), self._tail_beyond[triad],
+                               self._tail_normal[triad], max(int(usable.sum()), 1),
+                               self.options["spike_sigma"])
 
     def _unsettled_head(self, seg_id: int, c: Chunk, pulses: Array,
                         w: Array) -> tuple[int, bool, float]:
@@ -547,6 +584,54 @@ class StreamGuard:
             if planned is not None and duration < self.options["min_dwell_fraction"] * planned:
                 return f"dwell cut short: {duration:.4g} s of the plan's {planned:.4g} s"
         return None
+
+
+def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
+                    floor: float) -> float:
+    """The spike test's threshold for one triad, robust sigmas.
+
+    seen: residuals z = |pulse - running median| / sigma pooled so far (this segment's
+    included); beyond: how many of them exceed each of ``TAIL_LEVELS``, shape (11,); normal:
+    how many a normal noise of each axis's unfloored robust sigma would put there, (11,);
+    samples: this segment's residuals (its samples times three axes); floor: the threshold
+    for a tail no heavier than normal (``spike_sigma``).
+
+    The noise's tail is the first run of levels L (at least ``TAIL_MIN_COUNT`` between each
+    and 2L) whose count falls by at least 2^``TAIL_ALPHA_MIN`` from the level below: spikes,
+    however many, form a plateau (as many beyond 2L as beyond L) that ends the run. The tail is heavy
+    when on some level of the run the count is ``HEAVY_FACTOR`` times the normal one. Its
+    survival function is then a power law from the run's top level L: P(z > x) = P(z > L)
+    (x / L)^-alpha, alpha = log2 of the counts beyond L / 2 and L, each moved two Poisson
+    sigmas toward the heavier tail, and at least ``TAIL_ALPHA_MIN`` (which it is when the
+    run has under three levels: the slope next to the body, and quantisation, is too steep). The threshold x has
+    P(z > x) = SPIKE_FALSE_ALARM / (2 samples), half the segment's false-alarm budget per
+    triad; never below ``floor``.
+    """
+    within = beyond - np.append(beyond[1:], 0.0)  # between each level and the next
+    decays = (within[1:] >= TAIL_MIN_COUNT) & (beyond[:-1] >= 2.0**TAIL_ALPHA_MIN * beyond[1:])
+    if not decays.any():
+        return floor
+    first = int(np.argmax(decays)) + 1
+    top = first + int(np.argmin(np.append(decays[first - 1:], False))) - 1
+    run = slice(first, top + 1)
+    if not np.any(beyond[run] >= HEAVY_FACTOR * normal[run]):
+        return floor
+    upper = beyond[top] + 2.0 * math.sqrt(beyond[top])
+    alpha = TAIL_ALPHA_MIN  # the run's first level borders the body: its slope is too steep
+    if top - 1 > first:
+        lower = beyond[top - 1] - 2.0 * math.sqrt(beyond[top - 1])
+        alpha = max(alpha, math.log2(lower / upper))
+    p = SPIKE_FALSE_ALARM / (2.0 * samples)
+    return max(floor, float(TAIL_LEVELS[top]) * (upper / seen / p) ** (1.0 / alpha))
+
+
+def _running_median(p: Array, window: int) -> Array:
+    """Running median of each column of p (n, k) over ``window`` (odd) samples, mirrored at
+    the ends so that an outlier in the first or last sample is not its own median (scipy's
+    ``median_filter(mode="mirror")``, at half its cost)."""
+    h = window // 2
+    padded = np.pad(p.T, ((0, 0), (h, h)), mode="reflect")  # (k, n + 2h)
+    return np.partition(sliding_window_view(padded, window, axis=1), h, axis=-1)[..., h].T
 
 
 def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
@@ -626,5 +711,5 @@ def _impute(pulses: Array, bad: np.ndarray, w: Array) -> Array:
     return out
 
 
-__all__ = ["GAP_FACTOR", "SETTLE_SIGMA", "SETTLE_SIGMA_RATE", "SPIKE_SIGMA", "StreamGuard",
-           "settle_z"]
+__all__ = ["GAP_FACTOR", "SETTLE_SIGMA", "SETTLE_SIGMA_RATE", "SPIKE_FALSE_ALARM", "SPIKE_SIGMA",
+           "StreamGuard", "settle_z", "spike_threshold"]
