@@ -20,7 +20,7 @@ import numpy as np
 
 from sysid.model.chunk import MOVE, RATE, Chunk, SessionMeta
 from sysid.model.earth import normal_gravity_mps2
-from sysid.model.units import DEG, DEG_PER_H
+from sysid.model.units import ARCSEC, DEG, DEG_PER_H
 from sysid.stream.faults import ACCEL_RANGE_KEY, DETECTOR_STATISTICS, FaultReport
 from sysid.stream.guard import StreamGuard
 from sysid.stream.noise import NoiseSpec
@@ -215,5 +215,90 @@ def detection_rates(model: str, sessions: int, seed: int, **options: Unpack[Guar
     return out
 
 
-__all__ = ["DETECTOR_KINDS", "DETECTOR_STATISTIC", "FAULTS", "NOISE_MODELS", "CleanRates",
-           "clean_rates", "clean_session", "detection_rates", "guard_report", "noise_spec"]
+# -- detection against fault size ---------------------------------------------------------
+
+#: (chunk, a segment's rows, rng, size, each axis's per-sample noise in counts (6,)): in place
+SizedInjector = Callable[[Chunk, np.ndarray, np.random.Generator, float, np.ndarray], None]
+
+
+def _sized_spike(c: Chunk, rows: np.ndarray, rng: np.random.Generator, size: float,
+                 sigma: np.ndarray) -> None:
+    """One sample of one random axis off by ``size`` counts (either sign)."""
+    i, j = rng.choice(rows[30:-30]), rng.integers(6)
+    (c.acc if j < 3 else c.gyro)[i, j % 3] += size * rng.choice([-1.0, 1.0])
+
+
+def per_sample_sigma(meta: SessionMeta, noise: NoiseSpec) -> np.ndarray:
+    """Each axis's per-sample noise, counts, shape (6,): the white noise and the 1/12 count^2
+    of the carried quantisation fraction."""
+    dt = 1.0 / meta.sample_rate_hz
+    acc = noise.accel_density * np.sqrt(dt) * np.asarray(meta.scale.accel_pps_per_g) / _G
+    gyro = noise.gyro_density * np.sqrt(dt) * np.asarray(meta.scale.gyro_pulses_per_arcsec) \
+        / ARCSEC
+    return np.sqrt(np.concatenate([acc, gyro]) ** 2 + 1.0 / 12.0)
+
+
+def _sized_transient(c: Chunk, rows: np.ndarray, rng: np.random.Generator, size: float,
+                     sigma: np.ndarray) -> None:
+    """A settling transient at the segment's head on one random axis: exponential, tau 0.5 s,
+    of amplitude ``size`` times that axis's per-sample noise (``per_sample_sigma``)."""
+    j = rng.integers(6)
+    amp = size * sigma[j]
+    t = np.arange(len(rows)) * 0.01  # s, at the sessions' 100 Hz
+    extra = amp * rng.choice([-1.0, 1.0]) * np.exp(-t / 0.5)
+    carried = np.diff(np.floor(rng.uniform() + np.cumsum(extra)), prepend=0.0)
+    (c.acc if j < 3 else c.gyro)[rows, j % 3] += carried
+
+
+#: Sized fault -> (injector, the fault kinds that count as detecting it, the modes it goes into).
+SIZED_FAULTS: dict[str, tuple[SizedInjector, tuple[str, ...], tuple[str, ...]]] = {
+    "spike": (_sized_spike, ("spike",), ("static", "rate")),
+    "transient": (_sized_transient, ("unsettled",), ("rate",)),
+}
+
+
+def detection_by_size(model: str, fault: str, sizes: list[float], sessions: int, seed: int,
+                      **options: Unpack[GuardOptions]) -> dict[float, dict[str, tuple[int, int]]]:
+    """size -> mode -> (detected, injected) of a sized fault (``SIZED_FAULTS``: a spike in
+    counts, a transient in multiples of the per-sample noise): one fault into every segment of
+    the fault's modes of each clean session (the segments' detections are independent but
+    for the spike test's tail counts, which the spikes join)."""
+    inject, kinds, modes = SIZED_FAULTS[fault]
+    out = {s: {m: (0, 0) for m in modes} for s in sizes}
+    for rng in np.random.default_rng(seed).spawn(sessions):
+        meta, clean = clean_session(model, rng)
+        sigma = per_sample_sigma(meta, noise_spec(model))
+        for size in sizes:
+            c = Chunk(**{k: np.array(v, copy=True) for k, v in vars(clean).items()})
+            segs = {}
+            for seg in np.unique(c.segment[c.mode != MOVE]).tolist():
+                rows = np.flatnonzero((c.segment == seg) & (c.mode != MOVE))
+                mode = "rate" if c.mode[rows[0]] == RATE else "static"
+                if mode in modes:
+                    inject(c, rows, rng, size, sigma)
+                    segs[seg] = mode
+            report = guard_report(meta, c, **options)
+            hit = {f.segment for f in report.faults if f.kind in kinds}
+            for seg, mode in segs.items():
+                d, n = out[size][mode]
+                out[size][mode] = (d + (seg in hit), n + 1)
+    return out
+
+
+def smallest_detected(rates: dict[float, dict[str, tuple[int, int]]], mode: str,
+                      share: float = 0.99) -> float:
+    """The smallest size detected in at least ``share`` of the injections in ``mode`` with
+    every larger size detected as often; NaN when none is."""
+    best = np.nan
+    for size in sorted(rates, reverse=True):
+        d, n = rates[size][mode]
+        if n == 0 or d < share * n:
+            break
+        best = size
+    return best
+
+
+__all__ = ["DETECTOR_KINDS", "DETECTOR_STATISTIC", "FAULTS", "NOISE_MODELS", "RECORDED",
+           "SIZED_FAULTS", "CleanRates", "clean_rates", "clean_session", "detection_by_size",
+           "detection_rates", "guard_report", "noise_spec", "per_sample_sigma",
+           "smallest_detected"]

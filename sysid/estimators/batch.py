@@ -26,7 +26,13 @@ from sysid.model.frames import Array, log_so3, lower_times_rotation
 from sysid.model.sensors import TriadModel, gyro_matrix_jacobians
 from sysid.model.turntable import Turntable, ideal_outer_axis_k, ideal_up_k
 from sysid.model.units import ARCSEC
-from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats, estimate_noise
+from sysid.stream.segments import (
+    NoiseEstimate,
+    SegmentArrays,
+    SegmentStats,
+    estimate_jitter,
+    estimate_noise,
+)
 
 BATCH_METHODS = ("norm-exact", "norm-linear", "traditional")
 UNIFICATIONS = ("auto", *unify.VARIANTS)
@@ -42,9 +48,10 @@ def noise_for(segments: list[SegmentStats], meta: SessionMeta,
     stated = meta.stated_noise
     if source == "stated" and stated is None:
         raise CalibrationError("noise 'stated': the sidecar states no noise densities")
+    jitter = estimate_jitter(segments)  # never stated: estimated whichever the source
     if stated is not None and source in ("auto", "stated"):
-        return NoiseEstimate.from_densities(*stated, meta)
-    noise = estimate_noise(segments)
+        return replace(NoiseEstimate.from_densities(*stated, meta), jitter_var_s2=jitter)
+    noise = estimate_noise(segments, jitter)
     if noise.acc_dof == 0 or noise.gyro_dof == 0:
         raise CalibrationError("noise: segments too short to estimate the noise from the data")
     return noise

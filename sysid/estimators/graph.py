@@ -870,6 +870,9 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         p.acc_rss = p.acc_rss + seg.acc_rss
         p.gyro_rss = p.gyro_rss + seg.gyro_rss
         p.quant_rss += seg.quant_rss
+        p.jitter_sums = p.jitter_sums + seg.jitter_sums
+        p.acc_endpoint_r2 = p.acc_endpoint_r2 + seg.acc_endpoint_r2
+        p.gyro_endpoint_r2 = p.gyro_endpoint_r2 + seg.gyro_endpoint_r2
 
     def _observation(self, pos: int, nm: NoiseEstimate) -> tuple[str, Array, float, Array]:
         arr = SegmentArrays.from_stats([self._segments[pos]], self.meta, nm)

@@ -33,7 +33,11 @@ class SegmentStats:
 
     acc_rss, gyro_rss: residual sums of squares of the block sums after the harmonic fit,
     counts^2, shape (3,); block_dof: blocks minus regressors (0 when too short to tell);
-    quant_rss: the part of each RSS that quantisation alone is expected to give, counts^2.
+    quant_rss: the part of each RSS that quantisation alone is expected to give, counts^2;
+    jitter_sums: the sample-time jitter regression's sums (``jitter_sums``) over the axes at
+    a constant rate (all in a dwell, the gyros in a rate run), additive over segments, (5,);
+    acc_endpoint_r2, gyro_endpoint_r2: the part of each RSS per unit of jitter variance,
+    counts^2/s^2, (3,): tr((I - H)(2I - L - L^T)) R^2, R the axis's mean rate (counts/s).
     """
 
     segment: int
@@ -55,6 +59,9 @@ class SegmentStats:
     block_dof: int = 0
     quant_rss: float = 0.0
     rejected_samples: int = 0
+    jitter_sums: Array = field(default_factory=lambda: np.zeros(5))
+    acc_endpoint_r2: Array = field(default_factory=lambda: np.zeros(3))
+    gyro_endpoint_r2: Array = field(default_factory=lambda: np.zeros(3))
 
     def acc_mean_mps2(self, meta: SessionMeta) -> Array:
         """Mean accelerometer output N_a over the segment, m/s^2, shape (3,)."""
@@ -74,8 +81,9 @@ class SegmentStats:
     @classmethod
     def from_dict(cls, d: dict) -> SegmentStats:
         d = dict(d)
-        for k in ("acc_sum", "gyro_sum", "acc_rss", "gyro_rss"):
-            d[k] = np.asarray(d[k], float)
+        for k, size in (("acc_sum", 3), ("gyro_sum", 3), ("acc_rss", 3), ("gyro_rss", 3),
+                        ("jitter_sums", 5), ("acc_endpoint_r2", 3), ("gyro_endpoint_r2", 3)):
+            d[k] = np.asarray(d.get(k, np.zeros(size)), float)
         return cls(**d)
 
 
@@ -85,7 +93,8 @@ class NoiseEstimate:
 
     acc_var, gyro_var: shape (3,); *_dof: degrees of freedom behind each (0 when stated);
     source: ``data`` (pooled within-segment scatter) or ``stated`` (densities given by the
-    session's sidecar or the user).
+    session's sidecar or the user); jitter_var_s2: the variance of each sample boundary's time
+    error, s^2 (``estimate_jitter``; 0: none), which adds endpoint noise to every sum.
     """
 
     acc_var: Array
@@ -93,6 +102,7 @@ class NoiseEstimate:
     acc_dof: int
     gyro_dof: int
     source: str = "data"
+    jitter_var_s2: float = 0.0
 
     @classmethod
     def from_densities(cls, accel_density: float, gyro_density: float,
@@ -105,9 +115,18 @@ class NoiseEstimate:
                    (gyro_density * np.sqrt(dt) * k_g) ** 2, 0, 0, "stated")
 
     def sum_variance(self, seg: SegmentStats, sensor: str) -> Array:
-        """Variance of a segment's pulse sum, counts^2, shape (3,)."""
+        """Variance of a segment's pulse sum, counts^2, shape (3,): n white samples, the
+        quantisation's two end fractions, and the jitter of its two end times.
+
+        The jitter moves the sum by R (e_end - e_start), R the segment's mean rate vector
+        (counts/s): an error along R, of variance 2 |R|^2 jitter_var_s2, the same on every
+        axis here. Along R (what a norm observes) that is exact; the solvers take the axes
+        as independent, and a per-axis 2 R_j^2 would give the norm too little (up to 3x)."""
         var = self.acc_var if sensor == "acc" else self.gyro_var
-        return seg.n * var + (QUANT_VAR if seg.quantised else 0.0)
+        total = seg.acc_sum if sensor == "acc" else seg.gyro_sum
+        rate2 = np.sum(np.square(total), axis=-1, keepdims=True) / np.square(seg.duration_s)
+        return (seg.n * var + (QUANT_VAR if seg.quantised else 0.0)
+                + 2.0 * self.jitter_var_s2 * rate2)
 
     def acc_mean_var(self, seg: SegmentStats, meta: SessionMeta) -> Array:
         """Variance of the segment-mean accelerometer output, (m/s^2)^2, shape (3,)."""
@@ -120,26 +139,54 @@ class NoiseEstimate:
         return self.sum_variance(seg, "gyro") * k**2
 
 
-def estimate_noise(segments: list[SegmentStats]) -> NoiseEstimate:
+def estimate_noise(segments: list[SegmentStats], jitter_var_s2: float = 0.0) -> NoiseEstimate:
     """Pool the block scatter: accelerometer noise from dwells, gyro noise from rate runs.
 
-    ``E[RSS] = dof m s^2 + quant_rss``, so ``s^2 = (RSS - quant_rss) / (dof m)`` (floored at 0).
+    ``E[RSS] = dof m s^2 + quant_rss + jitter_var_s2 endpoint_r2``, so ``s^2`` is the rest
+    over ``dof m`` (floored at 0).
     """
 
-    def pooled(segs: list[SegmentStats], attr: str) -> tuple[Array, int]:
+    def pooled(segs: list[SegmentStats], sensor: str) -> tuple[Array, int]:
         segs = [s for s in segs if s.block_dof > 0]
         if not segs:
             return np.full(3, np.nan), 0
         dof = sum(s.block_dof for s in segs)
-        white = sum(getattr(s, attr) - s.quant_rss for s in segs)
+        white = sum(getattr(s, f"{sensor}_rss") - s.quant_rss
+                    - jitter_var_s2 * getattr(s, f"{sensor}_endpoint_r2") for s in segs)
         m = segs[0].block_samples
         return np.maximum(white / dof / m, 0.0), dof
 
     static = [s for s in segments if s.mode != RATE]
     rate = [s for s in segments if s.mode == RATE]
-    acc_var, acc_dof = pooled(static, "acc_rss")
-    gyro_var, gyro_dof = pooled(rate or static, "gyro_rss")
-    return NoiseEstimate(acc_var, gyro_var, acc_dof, gyro_dof)
+    acc_var, acc_dof = pooled(static, "acc")
+    gyro_var, gyro_dof = pooled(rate or static, "gyro")
+    return NoiseEstimate(acc_var, gyro_var, acc_dof, gyro_dof, jitter_var_s2=jitter_var_s2)
+
+
+def jitter_sums(lag1: Array, rate: Array) -> Array:
+    """One segment's sums for ``estimate_jitter``, shape (5,): over its axes, the count and the
+    sums of R^2, R^4, y and y R^2, with y = -lag1 (lag1: each axis's lag-one autocovariance of
+    the per-sample pulses, counts^2; rate R: its mean rate, counts/s; both shape (k,))."""
+    y, r2 = -lag1, rate**2
+    return np.array([len(y), r2.sum(), (r2**2).sum(), y.sum(), (y * r2).sum()])
+
+
+def estimate_jitter(segments: list[SegmentStats]) -> float:
+    """The sample-time jitter's variance, s^2, from the pulses' lag-one autocovariance.
+
+    A boundary time error e_k moves the pulses R e_k from one sample to the next (R: the
+    axis's rate, counts/s), so the lag-one autocovariance is -R^2 var(e) plus what the
+    quantisation gives (-1/12 count^2 for independent end fractions; less regular at low
+    noise, and not related to R). The slope of -lag1 on R^2 over every axis of every segment
+    (least squares with an intercept) is var(e), floored at 0: dwells give the accelerometer
+    axes the spread of gravity's components, rate runs the gyros that of the table's rate.
+    """
+    n, sx, sxx, sy, sxy = np.sum([s.jitter_sums for s in segments], axis=0) \
+        if segments else np.zeros(5)
+    det = n * sxx - sx**2
+    if n < 3 or det <= 0.0:
+        return 0.0
+    return max(float((n * sxy - sx * sy) / det), 0.0)
 
 
 @dataclass
@@ -175,6 +222,9 @@ class SegmentAccumulator:
         self._lag = np.zeros((3, 3))
         self._prev_w: Array | None = None
         self._nblocks = 0
+        self._head = np.zeros((0, 6))  # the open segment's last three samples
+        self._diffs = np.zeros((2, 6))  # sums of squared second and third differences
+        self._ndiffs = np.zeros(2)
 
     # -- state ------------------------------------------------------------------------------
     def get_state(self) -> dict:
@@ -184,7 +234,8 @@ class SegmentAccumulator:
             "open": None if self._open is None else self._open.to_dict(),
             "block": self._block.tolist(), "gram": self._gram.tolist(),
             "cross": self._cross.tolist(), "sq": self._sq.tolist(), "nblocks": self._nblocks,
-            "lag": self._lag.tolist(),
+            "lag": self._lag.tolist(), "head": self._head.tolist(),
+            "diffs": self._diffs.tolist(), "ndiffs": self._ndiffs.tolist(),
             "prev_w": None if self._prev_w is None else self._prev_w.tolist(),
         }
 
@@ -201,6 +252,10 @@ class SegmentAccumulator:
         acc._nblocks = int(state["nblocks"])
         acc._lag = np.asarray(state["lag"], float)
         acc._prev_w = None if state["prev_w"] is None else np.asarray(state["prev_w"], float)
+        if "head" in state:
+            acc._head = np.asarray(state["head"], float).reshape(-1, 6)
+            acc._diffs = np.asarray(state["diffs"], float)
+            acc._ndiffs = np.asarray(state["ndiffs"], float)
         return acc
 
     # -- streaming --------------------------------------------------------------------------
@@ -252,6 +307,9 @@ class SegmentAccumulator:
         self._lag = np.zeros((3, 3))
         self._prev_w = None
         self._nblocks = 0
+        self._head = np.zeros((0, 6))
+        self._diffs = np.zeros((2, 6))
+        self._ndiffs = np.zeros(2)
 
     def _add(self, part: Chunk, dt: Array) -> None:
         seg = self._open
@@ -263,6 +321,12 @@ class SegmentAccumulator:
         seg.gyro_sum = seg.gyro_sum + part.gyro.sum(axis=0)
         pulses = np.hstack([part.acc, part.gyro])
         seg.quantised = seg.quantised and bool(np.all(pulses == np.round(pulses)))
+        x = np.vstack([self._head, pulses])
+        for i, order in enumerate((2, 3)):  # the differences that end in this part
+            d = np.diff(x, order, axis=0)[-len(pulses):]
+            self._diffs[i] += (d**2).sum(axis=0)
+            self._ndiffs[i] += len(d)
+        self._head = x[-3:]
         phi = np.deg2rad(part.outer_deg)
         rows = np.column_stack([np.ones(len(part)), np.cos(phi), np.sin(phi), pulses])
         m = self.block_samples
@@ -303,10 +367,22 @@ class SegmentAccumulator:
             rss = self._sq - np.einsum("ij,ij->j", C, np.linalg.solve(G, C))
             seg.acc_rss, seg.gyro_rss = np.maximum(rss[:3], 0.0), np.maximum(rss[3:], 0.0)
             seg.block_dof = dof
-            if seg.quantised:  # tr(S_q) - tr(G^-1 W^T S_q W), S_q = (2I - L - L^T) / 12
-                P = self._lag[:k, :k]
-                seg.quant_rss = float(self._nblocks * QUANT_VAR
-                                      - (2 * k - np.trace(np.linalg.solve(G, P + P.T))) / 12)
+            rate = np.concatenate([seg.acc_sum, seg.gyro_sum]) / seg.duration_s
+            if self._ndiffs[1] > 0:
+                # gamma0 and gamma1 of a noise that is MA(1) at most (white, end fractions,
+                # jitter): E d2^2 = 6 g0 - 8 g1, E d3^2 = 20 g0 - 30 g1; a slow signal hardly
+                # enters the differences, but a rate run's accelerometers (gravity rotating)
+                # do not see one rate, so they are left out
+                m2, m3 = self._diffs / self._ndiffs[:, None]
+                axes = slice(3, 6) if seg.mode == RATE else slice(0, 6)
+                seg.jitter_sums = jitter_sums((m2 - 0.3 * m3)[axes], rate[axes])
+            # tr((I - H) S) for block errors a_end - a_start of unit variance each:
+            # S = 2I - L - L^T, tr(S) - tr(G^-1 W^T S W)
+            P = self._lag[:k, :k]
+            trace = float(2 * self._nblocks - 2 * k + np.trace(np.linalg.solve(G, P + P.T)))
+            seg.acc_endpoint_r2, seg.gyro_endpoint_r2 = trace * rate[:3] ** 2, trace * rate[3:] ** 2
+            if seg.quantised:  # end fractions of variance 1/12
+                seg.quant_rss = trace / 12.0
         return seg
 
 
