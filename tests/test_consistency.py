@@ -8,7 +8,8 @@ and tilt errors (normal, 5 arcsec: the uncertainty the unification carries by de
 1' angular-position errors. 20 Hz sampling with the paper's densities: the same statistics as
 100 Hz at a fifth of the simulation cost. Noise models (``noise_model``, the simulator's
 ``NoiseSpec``): white, white without stated densities or angular scatter, and marked slow,
-Student-t, flicker, sample-time jitter and a bias random walk (mild and ten times that).
+Student-t, flicker, sample-time jitter (2 and 100 us) and a bias random walk (mild and ten
+times that).
 The fastest path: segment statistics straight into
 ``calibrate_segments`` (norm-exact, angle-free unification).
 """
@@ -58,6 +59,7 @@ def noise_model(model: str) -> NoiseSpec:
     k = {"drift": 1.0, "drift-10x": 10.0}.get(model, 0.0)
     extra = {"student-t": {"student_t_dof": 4.0},
              "jitter": {"sample_jitter_s": 2e-6},
+             "jitter-1e-4": {"sample_jitter_s": 1e-4},
              "flicker": {"gyro_bias_instability_radps": 1e-3 * DEG_PER_H,
                          "accel_bias_instability_mps2": 1e-6 * g}}.get(model, {})
     if k:
@@ -107,10 +109,12 @@ def test_every_reported_sigma_is_right_under_white_noise(model):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("model", ["student-t", "flicker", "jitter"])
+@pytest.mark.parametrize("model", ["student-t", "flicker", "jitter", "jitter-1e-4"])
 def test_every_reported_sigma_is_right_under_heavier_noise(model):
     """Student-t white noise (4 dof, same RMS); gyro bias instability 1e-3 deg/h and
-    accelerometer 1e-6 g (flicker over 1-1000 s); 2 us RMS sample-time jitter."""
+    accelerometer 1e-6 g (flicker over 1-1000 s); 2 us and 100 us RMS sample-time jitter
+    (estimated from the pulses, ``estimate_jitter``: without it the gyro's RMS error/sigma
+    at 100 us was 1.50, up to 2.12 for one parameter, and 1.35 already at 10 us)."""
     z = normalised(model)
     assert np.all(np.isfinite(z))
     assert _out_of_band(z) == {}

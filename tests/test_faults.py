@@ -688,24 +688,46 @@ def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
 def test_no_false_alarm_on_clean_sessions_of_every_noise_model(model):
     """Two clean paper2018 sessions (32 dwells, 28 rate runs) per noise model: no detector
     alarms, and every statistic stays below its threshold (examples/guard_rates.py measures
-    3,000 segments per model: none alarms). Heavy tails well above the quantisation are the
-    stated exception: the spike test alarms on most segments."""
+    3,000 segments per model). The spike threshold follows the measured tail: SPIKE_SIGMA for
+    every model but heavy tails well above the quantisation (noisy-student-t3), where the
+    tail fit raises it to hundreds of robust sigmas (medians measured here: 239 over the
+    dwells, 380 over the rate runs; it alarmed on 68% of the dwells at 8)."""
     r = clean_rates(model, 2, seed=SEED)
     assert r.segments == {"static": 32, "rate": 28}
-    heavy = model == "noisy-student-t3"
+    measured = {"static": 239.0, "rate": 380.0}
     for mode in ("static", "rate"):
-        spikes = r.alarms[mode].pop("spikes")
-        if heavy:
-            assert spikes > 0.5 * r.segments[mode]
-            r.alarms[mode].pop("saturation")  # flat tops among the tail's outliers
-        else:
-            assert spikes == 0
         assert not any(r.alarms[mode].values()), (mode, r.alarms[mode])
         v = r.values[mode]
         settle = SETTLE_SIGMA_RATE if mode == "rate" else SETTLE_SIGMA
         assert np.nanmax(v["settle_z"]) < settle and np.nanmax(v["gap_steps"]) < GAP_FACTOR
         assert np.nanmax(v["range_fraction"]) < 1.0
-        assert heavy or np.nanmax(v["spike_z"]) < SPIKE_SIGMA
+        thr = np.array(v["spike_threshold"])
+        assert np.max(np.array(v["spike_z"]) / thr) < 1.0
+        if model == "noisy-student-t3":
+            assert measured[mode] / 3 <= np.median(thr) <= 3 * measured[mode]
+        else:
+            assert np.all(thr == SPIKE_SIGMA)
+
+
+def test_the_spike_threshold_follows_the_tail():
+    """spike_threshold on exceedance counts: a normal tail and a plateau of spikes keep the
+    floor; a Student-t-like tail (counts falling 8-10x per octave) gives the power-law
+    extrapolation to half the 1e-3 budget per triad."""
+    from sysid.stream.guard import spike_threshold
+
+    seen, n = 200_000, 3000
+    normal = seen * np.array([math.erfc(x / math.sqrt(2)) for x in 2.0 ** np.arange(11)])
+    assert spike_threshold(seen, np.round(normal), normal, n, 8.0) == 8.0
+    spikes = np.array([20, 20, 20, 20, 20, 20, 20, 19, 15, 8, 2], float)  # 20, up to 2000
+    assert spike_threshold(seen, np.round(normal) + spikes, normal, n, 8.0) == 8.0
+    quantised = np.array([3000, 20, 20, 20, 20, 20, 20, 19, 15, 8, 2], float)  # sigma 0
+    assert spike_threshold(seen, quantised, np.zeros(11), n, 8.0) == 8.0
+    tail = np.array([30000, 8000, 1000, 110, 12, 1, 0, 0, 0, 0, 0], float)
+    upper = 12 + 2 * math.sqrt(12)  # beyond 16 sigmas; alpha from 110 and 12, both moved
+    alpha = math.log2((110 - 2 * math.sqrt(110)) / upper)
+    want = 16 * (upper / seen / (1e-3 / (2 * n))) ** (1 / alpha)
+    assert spike_threshold(seen, tail, np.zeros(11), n, 8.0) == pytest.approx(want)
+    assert 2.2 < alpha < 2.3 and 200 < want < 300
 
 
 @pytest.mark.parametrize("model", ["white", "noisy"])

@@ -79,3 +79,33 @@ def test_one_shared_pass_gives_every_method_the_streaming_result(paper_session):
             assert vb[n] == pytest.approx(va[n], rel=1e-9, abs=1e-15, nan_ok=True), (method, n)
             assert sb[n] == pytest.approx(sa[n], rel=1e-9, abs=1e-15, nan_ok=True), (method, n)
         assert b.diagnostics["faults"] == a.diagnostics["faults"]
+
+
+@pytest.mark.parametrize("jitter_s", [0.0, 1e-5, 1e-4])
+def test_sample_time_jitter_is_estimated_from_the_pulses(jitter_s):
+    """The slope of -lag1 on R^2 (estimate_jitter) recovers the simulator's jitter (measured
+    over eight sessions at 20 and 100 Hz: within 1-19% at 1e-5 s, 0-4% at 1e-4 s) and reads
+    under 2e-5 s without one (measured up to 7.8e-6 s: the scatter of quantisation)."""
+    from sysid.stream.noise import NoiseSpec
+    from sysid.stream.segments import estimate_jitter
+
+    fs = 20.0
+    noise = NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, 9.8, sample_jitter_s=jitter_s)
+    sim = paper2018_simulator(np.random.default_rng(4), sample_rate_hz=fs, noise=noise)
+    got = np.sqrt(estimate_jitter(segment_stats(sim.chunks(), fs)))
+    if jitter_s:
+        assert got == pytest.approx(jitter_s, rel=0.3 if jitter_s < 1e-4 else 0.1)
+    else:
+        assert got < 2e-5
+
+
+def test_jitter_adds_endpoint_variance_along_the_rate():
+    """2 |R|^2 var(e) on every axis of a sum (R: the mean rate vector, counts/s)."""
+    from sysid.stream.segments import SegmentStats
+
+    seg = SegmentStats(0, 1, n=100, duration_s=2.0, acc_sum=np.array([30.0, 40.0, 0.0]),
+                       gyro_sum=np.zeros(3))
+    nm = NoiseEstimate(np.full(3, 0.5), np.zeros(3), 10, 10, jitter_var_s2=1e-4)
+    np.testing.assert_allclose(nm.sum_variance(seg, "acc"),
+                               100 * 0.5 + 1 / 6 + 2 * 1e-4 * 25.0**2)
+    np.testing.assert_allclose(nm.sum_variance(seg, "gyro"), 1 / 6)
