@@ -252,7 +252,8 @@ def _sized_transient(c: Chunk, rows: np.ndarray, rng: np.random.Generator, size:
 
 #: Sized fault -> (injector, the fault kinds that count as detecting it, the modes it goes into).
 SIZED_FAULTS: dict[str, tuple[SizedInjector, tuple[str, ...], tuple[str, ...]]] = {
-    "spike": (_sized_spike, ("spike",), ("static", "rate")),
+    # a spike beyond the stated range is rejected as saturated: detected all the same
+    "spike": (_sized_spike, ("spike", "saturated"), ("static", "rate")),
     "transient": (_sized_transient, ("unsettled",), ("rate",)),
 }
 

@@ -21,10 +21,15 @@ time, segment, axis) and handled:
   (``counters_to_increments``); each wrap is reported, none is an error.
 - ``saturated``: a pulse at or beyond the stated range (sidecar ``accel_range_g``,
   ``gyro_range_dps``), or an outlier repeated at the segment's extreme value (a flat top).
-- ``spike``: a per-sample pulse, normalised to one sample interval, further than
-  ``spike_sigma`` robust sigmas from the running median of ``spike_window`` samples (the
-  statistic ``spike_z``; sigma: 1.4826 MAD of the residuals from that running median,
-  floored at 1 count, the quantisation step).
+- ``spike``: a per-sample pulse, normalised to one sample interval, further than the
+  spike threshold (in robust sigmas) from the running median of ``spike_window`` samples
+  (the statistic ``spike_z``; sigma: 1.4826 MAD of the residuals from that running median,
+  floored at 1 count, the quantisation step). The threshold follows the noise's measured
+  tail (``spike_threshold``, recorded per segment as ``spike_threshold``): per triad, the
+  residuals beyond 1, 2, 4, ..., 1024 sigmas are counted over the segments seen so far (this
+  one included); a tail no heavier than a normal one keeps ``spike_sigma``, a heavier one
+  (Student-t noise well above the quantisation step) gets a power-law fit and the threshold
+  at which a segment of its length alarms with probability 1e-3.
 - ``unsettled``: a transient at the start of a segment: the cumulative deviation of the head
   from the rest of the segment (a mean for dwells, mean and first harmonic of the outer angle
   for rate runs) beyond ``settle_sigma`` (dwells) or ``settle_sigma_rate`` (rate runs) of its
@@ -34,11 +39,10 @@ time, segment, axis) and handled:
 False alarms: every detector's statistic is recorded per segment (``FaultReport.statistics``)
 and its threshold set from the statistic's distribution on clean simulated sessions, under
 every noise model of ``sysid.analysis.detectors`` (white, 30x white, flicker, rate random
-walk, temperature drift, sample-time jitter, Student-t), dwells and rate runs apart: under
-1e-3 false alarms per segment (``examples/guard_rates.py`` measures them and the detection
-of injected faults). Heavy-tailed noise well above the quantisation step is the exception:
-its own tail is indistinguishable from spikes (raise ``spike_sigma`` for such a sensor). A
-refusal or alarm names the statistic, its value and the threshold.
+walk, temperature drift, sample-time jitter, Student-t, Student-t on the 30x sensor), dwells
+and rate runs apart: under 1e-3 false alarms per segment (``examples/guard_rates.py``
+measures them and the detection of injected faults). A refusal or alarm names the
+statistic, its value and the threshold.
 - ``refused``: a segment cut short (a rate run that is not a whole number of revolutions by
   its commanded outer angle, or not the plan's count; a dwell under ``min_dwell_fraction`` of
   the plan's, when the sidecar has the plan), a mode that contradicts the plan, a segment id
@@ -464,7 +468,7 @@ class StreamGuard:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
             p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        dev = p - _running_median(p, self.options["spike_window"])
+        dev = p - _running_median(p, int(self.options["spike_window"]))
         # the running median's residuals: a rate run's rotating gravity does not widen sigma
         raw = _MAD_SIGMA * np.median(np.abs(dev), axis=0)
         sigma = np.maximum(raw, 1.0)
@@ -598,14 +602,14 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
 
     The noise's tail is the first run of levels L (at least ``TAIL_MIN_COUNT`` between each
     and 2L) whose count falls by at least 2^``TAIL_ALPHA_MIN`` from the level below: spikes,
-    however many, form a plateau (as many beyond 2L as beyond L) that ends the run. The tail is heavy
-    when on some level of the run the count is ``HEAVY_FACTOR`` times the normal one. Its
-    survival function is then a power law from the run's top level L: P(z > x) = P(z > L)
-    (x / L)^-alpha, alpha = log2 of the counts beyond L / 2 and L, each moved two Poisson
-    sigmas toward the heavier tail, and at least ``TAIL_ALPHA_MIN`` (which it is when the
-    run has under three levels: the slope next to the body, and quantisation, is too steep). The threshold x has
-    P(z > x) = SPIKE_FALSE_ALARM / (2 samples), half the segment's false-alarm budget per
-    triad; never below ``floor``.
+    however many, form a plateau (as many beyond 2L as beyond L) that ends the run. The tail
+    is heavy when on some level of the run the count is ``HEAVY_FACTOR`` times the normal
+    one. Its survival function is then a power law from the run's top level L: P(z > x) =
+    P(z > L) (x / L)^-alpha, alpha = log2 of the counts beyond L / 2 and L, each moved two
+    Poisson sigmas toward the heavier tail, and at least ``TAIL_ALPHA_MIN`` (which it is when
+    the run has under three levels: next to the body, and to quantisation, the slope is too
+    steep). The threshold x has P(z > x) = SPIKE_FALSE_ALARM / (2 samples), half the
+    segment's false-alarm budget per triad; never below ``floor``.
     """
     within = beyond - np.append(beyond[1:], 0.0)  # between each level and the next
     decays = (within[1:] >= TAIL_MIN_COUNT) & (beyond[:-1] >= 2.0**TAIL_ALPHA_MIN * beyond[1:])
