@@ -65,8 +65,8 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from scipy import special
+from scipy.ndimage import median_filter
 
 from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
 from sysid.model.earth import rate_norm
@@ -631,11 +631,10 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
 
 def _running_median(p: Array, window: int) -> Array:
     """Running median of each column of p (n, k) over ``window`` (odd) samples, mirrored at
-    the ends so that an outlier in the first or last sample is not its own median (scipy's
-    ``median_filter(mode="mirror")``, at half its cost)."""
-    h = window // 2
-    padded = np.pad(p.T, ((0, 0), (h, h)), mode="reflect")  # (k, n + 2h)
-    return np.partition(sliding_window_view(padded, window, axis=1), h, axis=-1)[..., h].T
+    the ends so that an outlier in the first or last sample is not its own median. Filtered
+    along contiguous rows (p transposed): a quarter faster than down the columns."""
+    rows = np.ascontiguousarray(p.T)
+    return median_filter(rows, size=(1, window), mode="mirror").T
 
 
 def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:

@@ -322,9 +322,10 @@ class SegmentAccumulator:
         pulses = np.hstack([part.acc, part.gyro])
         seg.quantised = seg.quantised and bool(np.all(pulses == np.round(pulses)))
         x = np.vstack([self._head, pulses])
-        for i, order in enumerate((2, 3)):  # the differences that end in this part
-            d = np.diff(x, order, axis=0)[-len(pulses):]
-            self._diffs[i] += (d**2).sum(axis=0)
+        d2 = np.diff(x, 2, axis=0)
+        for i, d in enumerate((d2, np.diff(d2, axis=0))):  # those that end in this part
+            d = d[-len(pulses):]
+            self._diffs[i] += np.einsum("ij,ij->j", d, d)
             self._ndiffs[i] += len(d)
         self._head = x[-3:]
         phi = np.deg2rad(part.outer_deg)
