@@ -3,6 +3,7 @@ for every noise model, and the detection rate of each injected fault.
 
     python examples/guard_rates.py              # 100 sessions per noise model (3,000 segments)
     python examples/guard_rates.py --quick      # 5 sessions per noise model
+    python examples/guard_rates.py --tables spikes transients   # detection against size
 
 Each session is the paper's (16 dwells of 10 s, 14 rate runs of 36 s); the noise models and
 the injected faults are those of ``sysid.analysis.detectors``. A false alarm is a clean
@@ -80,7 +81,8 @@ def detection_table(models: list[str], sessions: int, seed: int) -> str:
 
 
 SPIKE_COUNTS = [6, 8, 10, 12, 16, 24, 32, 48, 64, 96, 128, 256, 512, 1024]
-TRANSIENT_SIGMAS = [2, 3, 4, 6, 8, 12, 16, 24, 32]
+TRANSIENT_SIGMAS = [1, 1.5, 2, 3, 4, 6, 8, 12, 16]
+TABLES = ("false-alarms", "faults", "spikes", "transients")
 
 
 def sized_table(fault: str, sizes: list[float], models: list[str], sessions: int,
@@ -109,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sized", type=int, default=None,
                         help="sessions per noise model for detection against size (default 5; "
                         "1 with --quick)")
+    parser.add_argument("--tables", nargs="+", choices=TABLES, default=list(TABLES),
+                        help="which tables (default all: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="a small, fast version")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--out-dir", default="out", help="where the table goes (default out)")
@@ -119,18 +123,26 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     inject = "; ".join(f"{k}: {' '.join(v[0].__doc__.split())}" for k, v in FAULTS.items())
-    text = "\n\n".join([
-        "# Stream guard: false alarms on clean data, detection of injected faults",
-        f"## False alarms per segment ({sessions} clean sessions per noise model)",
-        false_alarm_table(sessions, args.seed),
-        f"## Detection (detected / injected, {faults} sessions per noise model)",
-        f"Injected: {inject}",
-        detection_table(["white", "noisy", "rate-rw-x10", "jitter"], faults, args.seed + 1),
-        f"## Spikes by size, counts (detected / injected, {sized} sessions per noise model)",
-        sized_table("spike", SPIKE_COUNTS, list(NOISE_MODELS), sized, args.seed + 2),
-        "## Rate-run transients by amplitude, per-sample noise sigmas (detected / injected, "
-        f"{sized} sessions per noise model)",
-        sized_table("transient", TRANSIENT_SIGMAS, list(NOISE_MODELS), sized, args.seed + 3)])
+    parts = {
+        "false-alarms": lambda: [
+            f"## False alarms per segment ({sessions} clean sessions per noise model)",
+            false_alarm_table(sessions, args.seed)],
+        "faults": lambda: [
+            f"## Detection (detected / injected, {faults} sessions per noise model)",
+            f"Injected: {inject}",
+            detection_table(["white", "noisy", "rate-rw-x10", "jitter"], faults,
+                            args.seed + 1)],
+        "spikes": lambda: [
+            f"## Spikes by size, counts (detected / injected, {sized} sessions per noise model)",
+            sized_table("spike", SPIKE_COUNTS, list(NOISE_MODELS), sized, args.seed + 2)],
+        "transients": lambda: [
+            "## Rate-run transients by amplitude, per-sample noise sigmas (detected / "
+            f"injected, {sized} sessions per noise model)",
+            sized_table("transient", TRANSIENT_SIGMAS, list(NOISE_MODELS), sized,
+                        args.seed + 3)],
+    }
+    text = "\n\n".join(["# Stream guard: false alarms on clean data, detection of injected "
+                         "faults", *(x for t in args.tables for x in parts[t]())])
     text += "\n"
     atomic_write_text(out / "guard_rates.md", text)
     print(text)

@@ -96,9 +96,10 @@ SPIKE_SIGMA = 8.0  # robust sigmas; 1e-4 quantiles 1.0-7.0 (jitter), measured ma
 # of |residual| beyond each of TAIL_LEVELS robust sigmas, pooled over the segments so far.
 SPIKE_FALSE_ALARM = 1e-3  # per segment, both triads: the budget of the tail-fitted threshold
 TAIL_LEVELS = 2.0 ** np.arange(11)  # robust sigmas: 1, 2, 4, ..., 1024
-TAIL_MIN_COUNT = 3  # exceedances a level needs to enter the tail fit
+TAIL_MIN_COUNT = 2  # exceedances a level needs to enter the tail fit
 HEAVY_FACTOR = 10.0  # a tail is heavy where it holds this many times a normal one's count
 TAIL_ALPHA_MIN = 2.0  # the heaviest (power-law) tail taken for noise: finite variance
+TAIL_ALPHA_LIGHT = 8.0  # a tail falling faster than 2^8 per octave is light (normal-like)
 SETTLE_SIGMA = 6.5  # dwells; 1e-4 quantiles 5.2-6.5 (jitter), measured max 4.9
 SETTLE_SIGMA_RATE = 8.0  # rate runs; 1e-4 quantiles 5.7-8.0 (jitter), measured max 5.2
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
@@ -600,11 +601,15 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
     samples: this segment's residuals (its samples times three axes); floor: the threshold
     for a tail no heavier than normal (``spike_sigma``).
 
-    The noise's tail is the first run of levels L (at least ``TAIL_MIN_COUNT`` between each
-    and 2L) whose count falls by at least 2^``TAIL_ALPHA_MIN`` from the level below: spikes,
+    The noise's tail is the run of levels L from 2 or 4 sigmas up (``TAIL_MIN_COUNT``
+    or more between each and 2L) whose count falls by at least 2^``TAIL_ALPHA_MIN`` from the
+    level below: spikes,
     however many, form a plateau (as many beyond 2L as beyond L) that ends the run. The tail
-    is heavy when on some level of the run the count is ``HEAVY_FACTOR`` times the normal
-    one. Its survival function is then a power law from the run's top level L: P(z > x) =
+    is heavy when on some level of the run the count is ``HEAVY_FACTOR`` times the normal one
+    (a quantised axis, of sigma 0, has none) and the run has two levels or more, or goes on
+    past its one level L (a residual between 2L and 4L: a light tail stops there, and a lone
+    spike is further out), or falls into L by less than 2^``TAIL_ALPHA_LIGHT``.
+    Its survival function is then a power law from the run's top level L: P(z > x) =
     P(z > L) (x / L)^-alpha, alpha = log2 of the counts beyond L / 2 and L, each moved two
     Poisson sigmas toward the heavier tail, and at least ``TAIL_ALPHA_MIN`` (which it is when
     the run has under three levels: next to the body, and to quantisation, the slope is too
@@ -613,12 +618,15 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
     """
     within = beyond - np.append(beyond[1:], 0.0)  # between each level and the next
     decays = (within[1:] >= TAIL_MIN_COUNT) & (beyond[:-1] >= 2.0**TAIL_ALPHA_MIN * beyond[1:])
-    if not decays.any():
-        return floor
-    first = int(np.argmax(decays)) + 1
+    if not decays[:2].any():  # a tail starts at the body (2 or 4 sigmas); far out, a few
+        return floor  # spikes of spread sizes can look like one
+    first = 1 if decays[0] else 2
     top = first + int(np.argmin(np.append(decays[first - 1:], False))) - 1
     run = slice(first, top + 1)
-    if not np.any(beyond[run] >= HEAVY_FACTOR * normal[run]):
+    past = within[top + 1] if top + 1 < len(within) else 0.0
+    steep = beyond[top - 1] >= 2.0**TAIL_ALPHA_LIGHT * beyond[top]
+    if (top == first and past < 1.0 and steep) or not np.any(
+            beyond[run] >= HEAVY_FACTOR * normal[run]):
         return floor
     upper = beyond[top] + 2.0 * math.sqrt(beyond[top])
     alpha = TAIL_ALPHA_MIN  # the run's first level borders the body: its slope is too steep
