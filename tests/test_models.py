@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sysid.model.frames import flip_lower_cholesky, lower_times_rotation, skew, wahba
+from sysid.model.frames import (
+    exp_so3_many,
+    flip_lower_cholesky,
+    log_so3_many,
+    lower_times_rotation,
+    skew,
+    wahba,
+)
 from sysid.model.sensors import ImuModel, TriadModel, TriadPrior, k_vector_rows, mounting_dcm
 from sysid.stream.simulate import paper2018_truth
 
@@ -81,6 +88,21 @@ def test_paper_truth_has_table3_gyro_matrix():
     M = paper2018_truth().gyro_matrix
     expected = np.array([[1.002, 1e-4, 1e-4], [2e-4, 0.9985, 1e-4], [-6e-4, 5e-4, 0.9985]])
     np.testing.assert_allclose(M, expected, atol=1e-15)
+
+
+def test_vectorised_exp_and_log_match_the_matrix_exponential():
+    """The simulator's numpy exp/log of many rotations, from 1e-12 rad (the series branch)
+    to 2.9 rad, against scipy's matrix exponential; above 3 rad the log refuses."""
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    phi = axes * np.geomspace(1e-12, 2.9, 40)[:, None]
+    C = exp_so3_many(phi)
+    for p, c in zip(phi, C, strict=True):
+        np.testing.assert_allclose(c, expm(skew(p)), rtol=0, atol=2e-15)
+    np.testing.assert_allclose(log_so3_many(C), phi, rtol=1e-12, atol=1e-20)
+    with pytest.raises(ValueError, match="above 3 rad"):
+        log_so3_many(exp_so3_many(np.array([[0.0, 0.0, 3.1]])))
 
 
 def test_wahba_recovers_rotation():

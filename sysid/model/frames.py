@@ -50,6 +50,40 @@ def log_so3(C: ArrayLike) -> Array:
     return Rotation.from_matrix(np.asarray(C, dtype=float)).as_rotvec()
 
 
+def exp_so3_many(phi: ArrayLike) -> Array:
+    """``exp_so3`` of many rotation vectors, shape (n, 3) -> (n, 3, 3), in numpy (Rodrigues;
+    the series below 1e-4 rad keeps it exact to rounding). For the simulator's per-sample
+    increments, where scipy's per-call overhead dominated."""
+    phi = np.asarray(phi, dtype=float)
+    th2 = np.einsum("ni,ni->n", phi, phi)
+    small = th2 < 1e-8
+    th = np.sqrt(th2)
+    safe = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, th2))
+    K = np.zeros(phi.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = phi[..., 2], -phi[..., 1], phi[..., 0]
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def log_so3_many(C: ArrayLike) -> Array:
+    """``log_so3`` of many rotations whose angles are below about 3 rad, shape (n, 3, 3) ->
+    (n, 3); angle from atan2(|sin|, cos), so it stays exact for small angles. Nearer pi
+    (the axis is then ill-conditioned from the skew part) use ``log_so3``."""
+    C = np.asarray(C, dtype=float)
+    v = 0.5 * np.stack([C[:, 2, 1] - C[:, 1, 2], C[:, 0, 2] - C[:, 2, 0],
+                        C[:, 1, 0] - C[:, 0, 1]], axis=-1)  # sin(theta) * axis
+    s = np.linalg.norm(v, axis=-1)
+    c = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - 1.0)
+    th = np.arctan2(s, c)
+    if np.any(th > 3.0):
+        raise ValueError("log_so3_many: a rotation angle above 3 rad; use log_so3")
+    small = s < 1e-8
+    k = np.where(small, 1.0 + th**2 / 6.0, th / np.where(small, 1.0, s))
+    return v * k[:, None]
+
+
 def wahba(v_a: ArrayLike, v_b: ArrayLike, weights: ArrayLike | None = None) -> Array:
     """Exact least-squares rotation ``C_a_b`` minimising ``sum w |v_a - C_a_b v_b|^2`` (SVD).
 

@@ -16,7 +16,6 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sysid.model.chunk import (
     ACCEL_NOISE_KEY,
@@ -31,7 +30,7 @@ from sysid.model.chunk import (
     rechunk,
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
-from sysid.model.frames import Array
+from sysid.model.frames import Array, exp_so3_many, log_so3_many
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
@@ -201,17 +200,19 @@ class Simulator:
         C_n_o = tt.C_n_o
         g_o = C_n_o.T @ np.array([0.0, 0.0, self.g])
         we_o = C_n_o.T @ self.w_ie_n
+        # integrals over each sample of Rz(gamma(t))^T v, v = g_o, we_o: shape (n, 3)
         if w == 0.0:
-            Iz = np.repeat(_stack_rot(2, angles[0]).T[None], len(dt), axis=0) * dt[:, None, None]
-        else:  # closed-form integral of Rz(gamma(t))^T over each sample
+            Rz_T = _stack_rot(2, angles[0]).T
+            rot_g, rot_w = np.outer(dt, Rz_T @ g_o), np.outer(dt, Rz_T @ we_o)
+        else:  # closed form: the cos and sin integrals of gamma(t) = gamma0 + w t
             gam = angles[0] + w * (tb - tb[0])
             sc, ss = np.diff(np.sin(gam)) / w, -np.diff(np.cos(gam)) / w
-            Iz = np.zeros((len(dt), 3, 3))
-            Iz[:, 0, 0] = Iz[:, 1, 1] = sc
-            Iz[:, 0, 1], Iz[:, 1, 0] = ss, -ss
-            Iz[:, 2, 2] = dt
-        int_f = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, g_o)
-        int_w = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, we_o)
+
+            def rotated(v: Array) -> Array:
+                return np.column_stack([sc * v[0] + ss * v[1], sc * v[1] - ss * v[0], dt * v[2]])
+
+            rot_g, rot_w = rotated(g_o), rotated(we_o)
+        int_f, int_w = rot_g @ C_o_k, rot_w @ C_o_k  # rows: C_o_k^T applied
         if w != 0.0:
             u_k = C_o_k.T[:, 2]
             int_w = int_w + np.outer(dt, w * u_k)
@@ -253,15 +254,14 @@ class Simulator:
         """Samples of a move through boundary angles ``cmd`` (gamma, alpha, beta), (n+1, 3)."""
         dt = np.diff(tb)
         C = self.turntable.C_n_k(cmd[:, 0], cmd[:, 1], cmd[:, 2], err[:, 0], err[:, 1])
-        dC = np.einsum("nji,njk->nik", C[:-1], C[1:])  # C_k_n(t0) C_n_k(t1)
-        rotvec = Rotation.from_matrix(dC).as_rotvec()  # k-frame increment of the turntable
-        mid = (Rotation.from_matrix(C[:-1]) * Rotation.from_rotvec(rotvec / 2)).as_matrix()
-        C_k_n_mid = np.swapaxes(mid, -1, -2)
-        int_w = rotvec + np.einsum("nij,j->ni", C_k_n_mid, self.w_ie_n) * dt[:, None]
+        C_k_n0 = np.swapaxes(C[:-1], -1, -2)
+        rotvec = log_so3_many(C_k_n0 @ C[1:])  # k-frame increment of the turntable
+        C_k_n_mid = np.swapaxes(exp_so3_many(rotvec / 2), -1, -2) @ C_k_n0
+        int_w = rotvec + (C_k_n_mid @ self.w_ie_n) * dt[:, None]
         w_k = rotvec / dt[:, None]
         wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
         lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
-        up = np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g]))
+        up = self.g * C_k_n_mid[:, :, 2]  # C_k_n (0, 0, g)
         int_f = (up + lever) * dt[:, None]
         acc, gyr = self._sensor(int_f, int_w, tb)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
