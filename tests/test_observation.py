@@ -121,3 +121,23 @@ def test_gyro_matrix_jacobians_match_central_differences(seed):
     num_phi = numeric_jacobian(lambda f: (TriadModel.from_vector(p).T @ exp_so3(f) @ C)
                                .reshape(-1), np.zeros(3), 1e-6)
     _assert_close(dphi.reshape(9, 3), num_phi, "dM/dphi")
+
+
+def test_norm_linear_covariance_matches_central_differences():
+    """norm-linear's analytic dK/dx (the normal equations of eqs 7/11 differentiated) gives the
+    covariance that central differences through the whole fit give."""
+    from sysid.estimators.lsq import propagate
+    from sysid.estimators.triad import algebraic_k, fit_norm_linear
+
+    rng = np.random.default_rng(11)
+    tri = TriadModel(np.array([2e-3, 8e-3, -6e-3]), np.array([1e-4, 2e-4, -1e-4]),
+                     np.array([0.01, -0.02, 0.03]))
+    u = rng.normal(size=(14, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    r0 = np.full(14, 9.8)
+    x = tri.apply(9.8 * u) + rng.normal(size=(14, 3)) * 1e-4
+    var = rng.uniform(0.5, 2.0, size=(14, 3)) * 1e-8
+    fit = fit_norm_linear(x, r0, var)
+    ref = propagate(lambda xx: TriadModel.from_k_vector_paper(algebraic_k(xx, r0), 9.8)
+                    .to_vector(), x, var)
+    np.testing.assert_allclose(fit.covariance, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())

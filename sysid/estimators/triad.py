@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sysid.estimators.lsq import propagate
+from sysid.estimators.lsq import numeric_jacobian
 from sysid.io.calibration import Convergence
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
-from sysid.model.observation import information, jacobians, residual_variance
+from sysid.model.observation import information, jacobians, k_jacobians, residual_variance
 from sysid.model.sensors import TRIAD_PARAMS, TriadModel, k_vector_rows
 
 MIN_POSITIONS = 9
@@ -76,6 +76,29 @@ def algebraic_k(x: ArrayLike, r0: ArrayLike, weights: ArrayLike | None = None) -
     return K
 
 
+# d rows(x) / dx_c of ``k_vector_rows``: the nine regressors' derivatives in x, y and z are
+# linear in x: _ROW_SLOPE[c] @ [x, y, z, 1]
+_ROW_SLOPE = np.array([
+    [[2, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, -2, 0, 0], [0, 0, -2, 0], [0, 0, 0, 0],
+     [0, 0, 0, -2], [0, 0, 0, 0], [0, 0, 0, 0]],
+    [[0, 0, 0, 0], [0, 2, 0, 0], [0, 0, 0, 0], [-2, 0, 0, 0], [0, 0, 0, 0], [0, 0, -2, 0],
+     [0, 0, 0, 0], [0, 0, 0, -2], [0, 0, 0, 0]],
+    [[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 2, 0], [0, 0, 0, 0], [-2, 0, 0, 0], [0, -2, 0, 0],
+     [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, -2]]], float)
+
+
+def _algebraic_k_jacobian(K: Array, x: Array, r0: Array) -> Array:
+    """dK/dx of the unweighted ``algebraic_k`` at its solution K, shape (9, 3n) over the
+    flattened x (n, 3). From the normal equations A^T (A K - 1) = 0 with A = rows(x / r0):
+    ``dK = -(A^T A)^-1 (dA^T r + A^T dA K)``, ``dA K`` being ``k_jacobians``' x-gradient."""
+    xn = x / r0[:, None]
+    r, A, grad = k_jacobians(K, xn)  # residual (n,), rows (n, 9), d(rows K)/dxn (n, 3)
+    dA = np.einsum("cij,nj->nci", _ROW_SLOPE, np.column_stack([xn, np.ones(len(xn))]))
+    rhs = dA * r[:, None, None] + A[:, None, :] * grad[:, :, None]  # (n, 3, 9)
+    rhs /= r0[:, None, None]  # d/dx = d/dxn / r0
+    return -np.linalg.solve(A.T @ A, rhs.reshape(-1, 9).T)
+
+
 def fit_norm_linear(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike) -> TriadFit:
     """The paper as printed: eqs 7/8 (11/12) by unweighted least squares, then the first-order
     recovery formulas. The covariance propagates the noise through both steps."""
@@ -85,10 +108,10 @@ def fit_norm_linear(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike) -> TriadFit:
     K = algebraic_k(x, r0)
     model = TriadModel.from_k_vector_paper(K, rn)
 
-    def solve(xx: Array) -> Array:
-        return TriadModel.from_k_vector_paper(algebraic_k(xx, r0), rn).to_vector()
-
-    cov = propagate(solve, x, var_x)
+    # dp/dx = dp/dK dK/dx; dp/dK of the recovery formulas by differences (nine scalars)
+    J_p_K = numeric_jacobian(lambda k: TriadModel.from_k_vector_paper(k, rn).to_vector(), K)
+    J = J_p_K @ _algebraic_k_jacobian(K, x, r0)
+    cov = (J * var_x.reshape(-1)) @ J.T
     res = _normalised_residuals(model.to_vector(), x, r0, var_x)
     return TriadFit(model, cov, res, float(res @ res), len(x) - 9)
 

@@ -29,6 +29,10 @@ from sysid.model.sensors import (
     k_vector_to_ellipsoid,
 )
 
+# (i, j) of the dK and misalignment parameters in T: p[0:3] diagonal, p[3:6] MISALIGNMENT_INDEX
+_ROW_I = np.array([0, 1, 2] + [i for i, _ in MISALIGNMENT_INDEX])
+_COL_J = np.array([0, 1, 2] + [j for _, j in MISALIGNMENT_INDEX])
+
 
 def _inverse_T(p: Array) -> tuple[Array, Array]:
     """T^-1 (3, 3) and b (3,) of a triad vector p (9,), the lower-triangular inverse written
@@ -51,17 +55,12 @@ def compensation(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
     dy/dp (3, 9), dy/dx (3, 3). With ``dT/dT_ij = E_ij``: ``dy/dT_ij = -T^-1 E_ij y``.
     """
     x = np.asarray(x, float)
-    X = np.atleast_2d(x)
     Ti, b = _inverse_T(np.asarray(p, float))
-    y = (X - b) @ Ti.T
-    D = np.empty((X.shape[0], 3, 9))
-    for i in range(3):
-        D[:, :, i] = -Ti[None, :, i] * y[:, i, None]
-    for k, (i, j) in enumerate(MISALIGNMENT_INDEX):
-        D[:, :, 3 + k] = -Ti[None, :, i] * y[:, j, None]
-    D[:, :, 6:] = -Ti[None]
-    if x.ndim == 1:
-        return y[0], D[0], Ti
+    y = (x - b) @ Ti.T
+    # dy/dT_ij = -T^-1[:, i] y_j for the 3 diagonal and 3 misalignment (i, j): one product
+    D = np.empty(x.shape[:-1] + (3, 9))
+    D[..., :6] = -Ti[:, _ROW_I] * y[..., None, _COL_J]
+    D[..., 6:] = -Ti
     return y, D, Ti
 
 
