@@ -90,13 +90,26 @@ class Simulator:
 
     def __init__(self, plan: Plan, truth: ImuModel, turntable: Turntable, config: SimConfig,
                  rng: np.random.Generator) -> None:
-        self.plan, self.truth, self.turntable, self.config = plan, truth, turntable, config
+        self.plan, self.turntable, self.config = plan, turntable, config
+        self.truth = truth
         self.rng = rng
         self.g = config.gravity
         self.lat = config.latitude_deg * DEG
         self.w_ie_n = earth_rate_n(self.lat)
         self.lever_k = np.asarray(config.lever_arm_k_m, float)
         self.dt = 1.0 / config.sample_rate_hz
+
+    @property
+    def truth(self) -> ImuModel:
+        """The SIMU model simulated (settable: the output matrices follow)."""
+        return self._truth
+
+    @truth.setter
+    def truth(self, truth: ImuModel) -> None:
+        self._truth = truth
+        # output = input_k @ A + b with A = (T_a C_b_k)^T, (T_g C_d_k)^T: made once, not per piece
+        self._A_acc = (truth.accel.T @ truth.C_b_k).T
+        self._A_gyro = (truth.gyro.T @ truth.C_d_k).T
 
     @property
     def meta(self) -> SessionMeta:
@@ -165,8 +178,8 @@ class Simulator:
         over the sample intervals with boundaries tb (s, shape (n+1,))."""
         tr, c = self.truth, self.config
         dt = np.diff(tb)
-        acc = int_f_k @ (tr.accel.T @ tr.C_b_k).T + np.outer(dt, tr.accel.bias)
-        gyr = int_w_k @ (tr.gyro.T @ tr.C_d_k).T + np.outer(dt, tr.gyro.bias)
+        acc = int_f_k @ self._A_acc + np.outer(dt, tr.accel.bias)
+        gyr = int_w_k @ self._A_gyro + np.outer(dt, tr.gyro.bias)
         acc = acc + self._noise.acc.increments(tb, self.dt)
         gyr = gyr + self._noise.gyro.increments(tb, self.dt)
         acc = acc * c.scale.accel_pulses_per_mps2_s(self.g)
