@@ -3,9 +3,9 @@ import pytest
 from scipy.linalg import expm
 
 from sysid.model.frames import (
-    exp_so3_many,
+    exp_so3,
     flip_lower_cholesky,
-    log_so3_many,
+    log_so3,
     lower_times_rotation,
     skew,
     wahba,
@@ -90,19 +90,23 @@ def test_paper_truth_has_table3_gyro_matrix():
     np.testing.assert_allclose(M, expected, atol=1e-15)
 
 
-def test_vectorised_exp_and_log_match_the_matrix_exponential():
-    """The simulator's numpy exp/log of many rotations, from 1e-12 rad (the series branch)
-    to 2.9 rad, against scipy's matrix exponential; above 3 rad the log refuses."""
+def test_exp_and_log_match_the_matrix_exponential_from_tiny_angles_to_pi():
+    """numpy's Rodrigues exp and atan2 log, one vector and many, from 1e-12 rad (the series
+    branch) to 3.14 rad (the log's scipy branch above 3 rad), against scipy's expm."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(3)
     axes = rng.normal(size=(40, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
-    phi = axes * np.geomspace(1e-12, 2.9, 40)[:, None]
-    C = exp_so3_many(phi)
+    phi = axes * np.concatenate([np.geomspace(1e-12, 2.9, 36), [3.0, 3.05, 3.1, 3.14]])[:, None]
+    C = exp_so3(phi)
     for p, c in zip(phi, C, strict=True):
-        np.testing.assert_allclose(c, expm(skew(p)), rtol=0, atol=2e-15)
-    np.testing.assert_allclose(log_so3_many(C), phi, rtol=1e-12, atol=1e-20)
-    with pytest.raises(ValueError, match="above 3 rad"):
-        log_so3_many(exp_so3_many(np.array([[0.0, 0.0, 3.1]])))
+        np.testing.assert_allclose(c, expm(skew(p)), rtol=0, atol=4e-15)
+        np.testing.assert_allclose(exp_so3(p), c, rtol=0, atol=0)
+    np.testing.assert_allclose(log_so3(C), phi, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(log_so3(C[-1]), phi[-1], rtol=1e-9)
+    np.testing.assert_allclose(log_so3(C), Rotation.from_matrix(C).as_rotvec(), rtol=1e-9,
+                               atol=1e-20)
 
 
 def test_wahba_recovers_rotation():

@@ -37,51 +37,41 @@ def skew(v: ArrayLike) -> Array:
 
 
 def exp_so3(phi: ArrayLike) -> Array:
-    """Rotation matrix ``expm([phi x])`` of a rotation vector ``phi`` (rad)."""
-    from scipy.spatial.transform import Rotation  # here: scipy.spatial costs 0.3 s to import
-
-    return Rotation.from_rotvec(np.asarray(phi, dtype=float)).as_matrix()
-
-
-def log_so3(C: ArrayLike) -> Array:
-    """Rotation vector ``phi`` with ``exp_so3(phi) == C``."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(C, dtype=float)).as_rotvec()
-
-
-def exp_so3_many(phi: ArrayLike) -> Array:
-    """``exp_so3`` of many rotation vectors, shape (n, 3) -> (n, 3, 3), in numpy (Rodrigues;
-    the series below 1e-4 rad keeps it exact to rounding). For the simulator's per-sample
-    increments, where scipy's per-call overhead dominated."""
+    """Rotation matrix ``expm([phi x])`` of rotation vectors ``phi`` (rad), shape (..., 3) ->
+    (..., 3, 3), by Rodrigues' formula in numpy (its series below 1e-4 rad keeps it exact to
+    rounding). scipy's Rotation costs about 40 us a call, which the factor graphs' inner loops
+    and the simulator's per-sample increments felt."""
     phi = np.asarray(phi, dtype=float)
-    th2 = np.einsum("ni,ni->n", phi, phi)
+    th2 = np.einsum("...i,...i->...", phi, phi)[..., None, None]
     small = th2 < 1e-8
     th = np.sqrt(th2)
     safe = np.where(small, 1.0, th)
     a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, th2))
-    K = np.zeros(phi.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = phi[..., 2], -phi[..., 1], phi[..., 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                  np.stack([-y, x, zero], -1)], -2)
+    return np.eye(3) + a * K + b * (K @ K)
 
 
-def log_so3_many(C: ArrayLike) -> Array:
-    """``log_so3`` of many rotations whose angles are below about 3 rad, shape (n, 3, 3) ->
-    (n, 3); angle from atan2(|sin|, cos), so it stays exact for small angles. Nearer pi
-    (the axis is then ill-conditioned from the skew part) use ``log_so3``."""
+def log_so3(C: ArrayLike) -> Array:
+    """Rotation vector ``phi`` with ``exp_so3(phi) == C``, shape (..., 3, 3) -> (..., 3). The
+    angle is atan2(|sin|, cos), exact for small angles; rotations above 3 rad, where the axis
+    is ill-conditioned from the skew part, go to scipy."""
     C = np.asarray(C, dtype=float)
-    v = 0.5 * np.stack([C[:, 2, 1] - C[:, 1, 2], C[:, 0, 2] - C[:, 2, 0],
-                        C[:, 1, 0] - C[:, 0, 1]], axis=-1)  # sin(theta) * axis
+    v = 0.5 * np.stack([C[..., 2, 1] - C[..., 1, 2], C[..., 0, 2] - C[..., 2, 0],
+                        C[..., 1, 0] - C[..., 0, 1]], axis=-1)  # sin(theta) * axis
     s = np.linalg.norm(v, axis=-1)
-    c = 0.5 * (C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2] - 1.0)
-    th = np.arctan2(s, c)
-    if np.any(th > 3.0):
-        raise ValueError("log_so3_many: a rotation angle above 3 rad; use log_so3")
+    th = np.arctan2(s, 0.5 * (np.trace(C, axis1=-2, axis2=-1) - 1.0))
     small = s < 1e-8
-    k = np.where(small, 1.0 + th**2 / 6.0, th / np.where(small, 1.0, s))
-    return v * k[:, None]
+    phi = v * np.where(small, 1.0 + th**2 / 6.0, th / np.where(small, 1.0, s))[..., None]
+    near_pi = th > 3.0
+    if np.any(near_pi):
+        from scipy.spatial.transform import Rotation  # here: scipy.spatial costs 0.3 s to import
+
+        phi[near_pi] = Rotation.from_matrix(C[near_pi]).as_rotvec()
+    return phi
 
 
 def wahba(v_a: ArrayLike, v_b: ArrayLike, weights: ArrayLike | None = None) -> Array:

@@ -30,7 +30,7 @@ from sysid.model.chunk import (
     rechunk,
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
-from sysid.model.frames import Array, exp_so3_many, log_so3_many
+from sysid.model.frames import Array, exp_so3, log_so3
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
@@ -268,8 +268,8 @@ class Simulator:
         dt = np.diff(tb)
         C = self.turntable.C_n_k(cmd[:, 0], cmd[:, 1], cmd[:, 2], err[:, 0], err[:, 1])
         C_k_n0 = np.swapaxes(C[:-1], -1, -2)
-        rotvec = log_so3_many(C_k_n0 @ C[1:])  # k-frame increment of the turntable
-        C_k_n_mid = np.swapaxes(exp_so3_many(rotvec / 2), -1, -2) @ C_k_n0
+        rotvec = log_so3(C_k_n0 @ C[1:])  # k-frame increment of the turntable
+        C_k_n_mid = np.swapaxes(exp_so3(rotvec / 2), -1, -2) @ C_k_n0
         int_w = rotvec + (C_k_n_mid @ self.w_ie_n) * dt[:, None]
         w_k = rotvec / dt[:, None]
         wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
