@@ -192,16 +192,22 @@ def memory(b: Bench) -> list[Row]:
     estimate at every chunk end) and in the final estimate (whose batch frame unification works
     on all segments at once). The chunks are simulated before tracing starts."""
     rows, peaks = [], []
-    for times in (1, b.grow):
-        plan = b.plan.repeated(times) if times > 1 else b.plan
-        meta, chunks = simulate(plan, 1, b.chunk_size, fast_moves=b.plan.name == "quick")
-        n = sum(len(c) for c in chunks)
-        tracemalloc.start()
+
+    def stream(meta: SessionMeta, chunks: list[Chunk]) -> EkfEstimator:
         est = EkfEstimator(meta)
         for c in chunks:
             est.update(c)
             est.state_vector()
         est.finish()
+        return est
+
+    stream(b.meta, b.chunks).estimate()  # untraced: first-call caches are not the stream's
+    for times in (1, b.grow):
+        plan = b.plan.repeated(times) if times > 1 else b.plan
+        meta, chunks = simulate(plan, 1, b.chunk_size, fast_moves=b.plan.name == "quick")
+        n = sum(len(c) for c in chunks)
+        tracemalloc.start()
+        est = stream(meta, chunks)
         stream_peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.reset_peak()
         est.estimate()
@@ -471,13 +477,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=None, help="best of N runs (default 3, "
                    "1 with --quick)")
     p.add_argument("--seed", type=int, default=0)
+    names = [f.__name__ for f in SECTIONS]
+    p.add_argument("--only", nargs="+", choices=names, metavar="SECTION",
+                   help=f"run these sections only ({', '.join(names)}; default all)")
     args = p.parse_args(argv)
     plan = quick_plan() if args.quick else load_plan(args.plan)
     repeats = args.repeats or (1 if args.quick else 3)
     meta, chunks = simulate(plan, args.seed, args.chunk, fast_moves=args.quick)
     with tempfile.TemporaryDirectory() as tmp:
         bench = Bench(plan, meta, chunks, args.chunk, repeats, Path(tmp))
-        rows = [row for section in SECTIONS for row in section(bench)]
+        rows = [row for section in SECTIONS if not args.only or section.__name__ in args.only
+                for row in section(bench)]
     print(f"plan {plan.name}: {bench.samples:,} samples at {meta.sample_rate_hz:g} Hz "
           f"({bench.samples / meta.sample_rate_hz:,.0f} s of data); best of {repeats}")
     print(format_table(rows, meta.sample_rate_hz))

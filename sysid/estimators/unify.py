@@ -465,10 +465,8 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     C_d_b = C
     # chi2 under the residuals' own covariance: output noise per run, the triads' errors
     # common to all runs, after the fit's projection (the weights above are approximate)
-    V = block_diag(*np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)) \
-        + J_shared @ cov_shared @ J_shared.T
-    R = np.eye(3 * n) - Jf @ H_inv @ Jf.T
-    chi2 = float(r.reshape(-1) @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r.reshape(-1))
+    blocks = np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)
+    chi2 = _projected_chi2(r.reshape(-1), Jf, blocks, J_shared, cov_shared)
     diag: dict[str, Any] = {"rate_runs": n, "chi2": chi2, "dof": int(3 * n - k)}
     try:
         ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
@@ -486,6 +484,28 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
         lam, cov_lam = np.full(3, np.nan), np.full((3, 3), np.nan)
     return Unification("angle-free", C_d_b, theta4, lam, tilt, cov_q[:3, :3], cov_tt, cov_lam,
                        r_b if estimate_lever_arm else None, diag)
+
+
+def _projected_chi2(r: Array, J: Array, blocks: Array, S: Array, cov_s: Array) -> float:
+    """``r^T (R V R)^+ r`` for least-squares residuals r (3n,) of a fit with Jacobian J (3n, k),
+    R = I - J (J^T J)^-1 J^T, under the covariance ``V = blockdiag(blocks) + S cov_s S^T``
+    ((n, 3, 3) blocks, S (3n, m)) in O(n): (R V R)^+ = Q = V^-1 - V^-1 J (J^T V^-1 J)^-1
+    J^T V^-1 (R r = r), V^-1 by Woodbury (the dense 3n-square pseudo-inverse grew as n^3)."""
+    B_inv = np.linalg.inv(blocks)
+
+    def solve_B(X: Array) -> Array:  # blockdiag(blocks)^-1 X, X (3n, c)
+        return (B_inv @ X.reshape(len(blocks), 3, -1)).reshape(X.shape)
+
+    BiS = solve_B(S)
+    inner = np.eye(len(cov_s)) + S.T @ BiS @ cov_s
+
+    def solve_V(X: Array) -> Array:  # V^-1 X by Woodbury
+        BX = solve_B(X)
+        return BX - BiS @ (cov_s @ np.linalg.solve(inner, S.T @ BX))
+
+    Vr, VJ = solve_V(r[:, None])[:, 0], solve_V(J)
+    g = J.T @ Vr
+    return float(r @ Vr - g @ np.linalg.solve(J.T @ VJ, g))
 
 
 def skew_rows(v: Array) -> Array:
