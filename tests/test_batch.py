@@ -153,3 +153,24 @@ def test_document_round_trip_and_apply(paper_session, tmp_path):
     m = ch.segment == 0
     f_b, w_b = cal.apply(ch.acc[m], ch.gyro[m], 0.01, sim.meta.scale)
     assert np.linalg.norm(f_b.mean(axis=0)) == pytest.approx(sim.meta.gravity_mps2, rel=3e-5)
+
+
+def test_projected_chi2_equals_the_dense_pseudo_inverse():
+    """The angle-free fit's O(n) chi-square (Woodbury) against r^T (R V R)^+ r built densely."""
+    from scipy.linalg import block_diag
+
+    from sysid.estimators.unify import _projected_chi2
+
+    rng = np.random.default_rng(8)
+    n, k = 15, 6
+    J = rng.normal(size=(3 * n, k))
+    blocks = np.array([(lambda A: A @ A.T + 0.1 * np.eye(3))(rng.normal(size=(3, 3)))
+                       for _ in range(n)])
+    S = rng.normal(size=(3 * n, 18))
+    L = rng.normal(size=(18, 18))
+    cov_s = 0.01 * L @ L.T
+    V = block_diag(*blocks) + S @ cov_s @ S.T
+    R = np.eye(3 * n) - J @ np.linalg.solve(J.T @ J, J.T)
+    r = R @ rng.normal(size=3 * n)
+    dense = r @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r
+    assert _projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
