@@ -1,9 +1,9 @@
 """Long runs: a stream 100x the paper2018 session, streamed from the simulator (never held
 whole), through the stream guard into the EKF (fast path) and the iSAM2 graph in lockstep.
 
-- The result equals the batch solvers' on the same segments, within what those estimators
-  promise (EKF vs norm-exact: |z| < 0.5, sigmas within 10%; iSAM2 vs the batch graph:
-  |z| < 0.1, sigmas within 1%).
+- The result equals the batch solvers' on the same segments (measured at 100x: EKF vs
+  norm-exact max |z| 0.0014, sigmas within 7e-5; iSAM2 vs the batch graph max |z| 1e-5,
+  sigmas within 8e-7; the bounds below are about 3x those).
 - A checkpoint written to JSON mid-run (guard and both estimators, mid-segment) and resumed
   gives the identical result.
 - Memory: the tracemalloc peak is working memory (chunks, the segment the guard holds), which
@@ -128,9 +128,9 @@ def test_ekf_equals_norm_exact_on_the_same_segments(long_run):
     cal = long_run["estimates"]["ekf"]
     z = _z(cal, ref, PARAMETER_NAMES)
     assert len(z) == len(PARAMETER_NAMES)
-    assert max(abs(v) for v in z.values()) < 0.5, z
+    assert max(abs(v) for v in z.values()) < 0.005, z
     ratio = _ratio(cal, ref, SENSOR_PARAMETERS)
-    assert all(abs(r - 1) < 0.10 for r in ratio.values()), ratio
+    assert all(abs(r - 1) < 2e-4 for r in ratio.values()), ratio
 
 
 def test_isam2_equals_the_batch_graph_on_the_same_segments(long_run):
@@ -139,9 +139,9 @@ def test_isam2_equals_the_batch_graph_on_the_same_segments(long_run):
     cal = long_run["estimates"]["graph-incremental"]
     z = _z(cal, ref, PARAMETER_NAMES)
     assert len(z) == len(PARAMETER_NAMES)
-    assert max(abs(v) for v in z.values()) < 0.1, z
+    assert max(abs(v) for v in z.values()) < 3e-5, z
     ratio = _ratio(cal, ref, PARAMETER_NAMES)
-    assert all(abs(r - 1) < 0.01 for r in ratio.values()), ratio
+    assert all(abs(r - 1) < 3e-6 for r in ratio.values()), ratio
     # a bounded graph: the summary prior and one live factor per triad
     assert max(cal.diagnostics["graph"]["live_factors"].values()) <= 1
 
