@@ -400,6 +400,11 @@ def test_fix_names_checked() -> None:
         parse_fixes(["accel.tilt=0"])
     with pytest.raises(UndeterminedError, match="expected NAME=VALUE with a number"):
         parse_fixes(["accel.bias=x"])
+    for bad in ("accel.bias.x=nan", "gyro.g_sensitivity=inf"):  # were a LinAlgError, a crash
+        with pytest.raises(UndeterminedError, match=f"--fix '{bad}': the value must be a finite"):
+            parse_fixes([bad])
+    with pytest.raises(UndeterminedError, match="a scale-factor error must be above -1"):
+        parse_fixes(["accel.scale_factor_error.y=-1"])
 
 
 def test_accelerometer_alone(simulated: simulate.SimulatedLog) -> None:

@@ -259,6 +259,22 @@ def test_review_missing_or_unreadable_file(tmp_path, capsys):
     assert err.count("\n") == 1
 
 
+def test_review_png_of_a_log_sysid_did_not_write(tmp_path, capsys):
+    """A readable rerun log without sysid's series: a one-line refusal, exit 2 (was a
+    ValueError traceback)."""
+    import rerun as rr
+
+    other = tmp_path / "other.rrd"
+    rec = rr.RecordingStream("someone-else")
+    rec.save(str(other))
+    rec.log("a", rr.Scalars(1.0))
+    rec.flush()
+    del rec
+    assert main(["review", str(other), "--png", str(tmp_path / "png")]) == 2
+    assert capsys.readouterr().err == (f"sysid review: error: {other}: no estimator series in "
+                                       "this log (was it written by sysid?)\n")
+
+
 def test_estimators_side_by_side_with_reported_rejections(tmp_path):
     """Two observers on one logger, no truth. Rejections reported as typed records
     (``calibration.Rejection`` under ``diagnostics["rejections"]``: the EKF's gated segment,

@@ -16,6 +16,8 @@ matrix M, entries ``.xy .xz .yx .yz .zx .zy``), ``gyro.bias[.x|.y|.z]``,
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sysid.model.errors import CalibrationError
@@ -64,6 +66,11 @@ def parse_fixes(items: list[str] | None) -> dict[str, float]:
                 from None
         if not eq:
             raise UndeterminedError(f"--fix {item!r}: expected NAME=VALUE")
+        if not math.isfinite(v):
+            raise UndeterminedError(f"--fix {item!r}: the value must be a finite number")
+        if name.split(".")[1:2] == ["scale_factor_error"] and v <= -1.0:
+            raise UndeterminedError(f"--fix {item!r}: a scale-factor error must be above -1 "
+                                    "(a positive scale)")
         if name == "gyro.misalignment":
             names = GYRO_MISALIGNMENT
         elif name in GROUPS:

@@ -203,7 +203,7 @@ def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -
 
     log = read_log(path)
     if not log.series:
-        raise ValueError(f"{path}: no estimator series in this log")
+        raise InputError(f"{path}: no estimator series in this log (was it written by sysid?)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -328,7 +328,7 @@ def read_blueprint(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     reader = RrdReader(Path(path))
     stores = reader.blueprints()
     if not stores:
-        raise ValueError(f"{path}: no blueprint in this log")
+        raise InputError(f"{path}: no blueprint in this log (was it written by sysid?)")
     comps: dict[str, dict[str, Any]] = {}
     for ch in reader.stream(store=stores[-1]).to_chunks():
         rb = ch.to_record_batch()
