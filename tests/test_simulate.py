@@ -1,4 +1,5 @@
 import json
+import re
 from dataclasses import asdict
 
 import numpy as np
@@ -190,3 +191,20 @@ def test_simulate_cli_takes_the_noise_flags(tmp_path, capsys):
     stated = read_meta(out).extra["simulator"]["noise"]
     assert stated["gyro_bias_rw_radps_per_sqrt_s"] == pytest.approx(1.6e-4 * DEG_PER_H)
     assert stated["student_t_dof"] == 6.0 and stated["accel_bias_instability_mps2"] > 0
+
+
+@pytest.mark.parametrize(("setting", "message"), [
+    ({"sample_rate_hz": 0.0}, "sample_rate_hz must be in (0, 100000] Hz, got 0"),
+    ({"sample_rate_hz": float("nan")}, "sample_rate_hz must be in (0, 100000] Hz, got nan"),
+    ({"latitude_deg": 91.0}, "latitude_deg must be in [-90, 90] deg, got 91"),
+    ({"slew_accel_dps2": -1.0}, "slew_accel_dps2 must be in (0, inf] deg/s^2, got -1"),
+    ({"settle_s": -0.1}, "settle_s must be >= 0 s, got -0.1"),
+    ({"gravity_mps2": 0.0}, "gravity_mps2 must be in (0, 100) m/s^2, got 0")])
+def test_simulator_settings_are_checked(setting, message):
+    """A setting out of range is a ConfigError naming it (a zero sample rate was a
+    ZeroDivisionError from ``sysid simulate``)."""
+    from sysid.model.errors import ConfigError
+    from sysid.stream.simulate import SimConfig
+
+    with pytest.raises(ConfigError, match=re.escape(f"simulator: {message}")):
+        SimConfig(**setting)

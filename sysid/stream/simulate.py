@@ -12,6 +12,7 @@ integers with the fraction carried, as real counters do.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
@@ -30,6 +31,7 @@ from sysid.model.chunk import (
     rechunk,
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
+from sysid.model.errors import ConfigError
 from sysid.model.frames import Array, exp_so3, log_so3
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
@@ -55,6 +57,22 @@ class SimConfig:
     slew_rate_dps: float = 30.0
     slew_accel_dps2: float = 30.0
     settle_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = (("sample_rate_hz", self.sample_rate_hz, 0.0, 1e5, "Hz"),
+                  ("latitude_deg", self.latitude_deg, -90.0, 90.0, "deg"),
+                  ("slew_rate_dps", self.slew_rate_dps, 0.0, math.inf, "deg/s"),
+                  ("slew_accel_dps2", self.slew_accel_dps2, 0.0, math.inf, "deg/s^2"))
+        for name, v, lo, hi, unit in checks:
+            closed = name == "latitude_deg"
+            if not (math.isfinite(v) and (lo <= v <= hi if closed else lo < v <= hi)):
+                span = f"[{lo:g}, {hi:g}]" if closed else f"({lo:g}, {hi:g}]"
+                raise ConfigError(f"simulator: {name} must be in {span} {unit}, got {v:g}")
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0.0):
+            raise ConfigError(f"simulator: settle_s must be >= 0 s, got {self.settle_s:g}")
+        if self.gravity_mps2 is not None and not (0.0 < self.gravity_mps2 < 100.0):
+            raise ConfigError(f"simulator: gravity_mps2 must be in (0, 100) m/s^2, got "
+                              f"{self.gravity_mps2:g}")
 
     @property
     def gravity(self) -> float:
