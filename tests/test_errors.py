@@ -48,6 +48,28 @@ def test_montecarlo_output_folder_is_checked_first(tmp_path: Path, capsys):
                                        f"folder {tmp_path}/no does not exist (create it first)\n")
 
 
+@pytest.mark.parametrize("command", [["demo", "--out-dir"], ["compare", "SESSION", "--out-dir"]])
+def test_an_output_folder_that_is_a_file_is_refused_first(tmp_path: Path, capsys, command):
+    """demo and compare make their output folder before the work; a file in the way is one
+    line (demo's was a FileExistsError traceback; compare's came after every method ran)."""
+    blocker = tmp_path / "taken"
+    blocker.write_text("x")
+    session = tmp_path / "missing.csv"
+    args = [str(session) if a == "SESSION" else a for a in command] + [str(blocker)]
+    if command[0] == "compare":  # a readable sidecar, so that the folder is what fails
+        import numpy as np
+
+        from sysid.io.session import write_session
+        from sysid.stream.simulate import paper2018_simulator
+
+        sim = paper2018_simulator(np.random.default_rng(0), plan="table2")
+        write_session(session, sim.meta, sim.chunks())
+    assert main(args) == 2
+    assert capsys.readouterr().err == (f"sysid {command[0]}: error: {blocker}: exists and is "
+                                       "not a folder; give a folder name\n")
+    assert not list(tmp_path.glob("*.compare.*"))
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for d in filter(str.isdigit, os.listdir("/proc")):

@@ -25,7 +25,7 @@ import numpy as np
 
 from sysid.estimators import METHODS, estimator_class, make_estimator
 from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
-from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
@@ -362,6 +362,7 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     by an observer of the recorder it builds (closed at the end, also on failure)."""
     session = Path(session_csv)
     meta = read_meta(session)
+    out = output_dir(out_dir if out_dir is not None else session.parent)  # before the work
     names, skipped = available_methods(methods)
     tp = truth_path(session)
     truth = Calibration.load(tp) if tp.is_file() else None
@@ -389,8 +390,6 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
             logger.close()
     duration = runs[0].samples / meta.sample_rate_hz if runs else 0.0
     result = CompareResult(session, duration, truth, runs, skipped)
-    out = Path(out_dir) if out_dir is not None else session.parent
-    out.mkdir(parents=True, exist_ok=True)
     stem = session.stem
     result.files = {"markdown": out / f"{stem}.compare.md", "csv": out / f"{stem}.compare.csv",
                     "figure": out / f"{stem}.compare.png"}

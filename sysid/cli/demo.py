@@ -21,11 +21,12 @@ def run_demo(out_dir: Path, seed: int = 0) -> int:
 
     from sysid.analysis.compare import run_compare
     from sysid.cli.compare import rerun_factory
+    from sysid.io.atomic import output_dir
     from sysid.io.calibration import Calibration
     from sysid.io.session import write_session
     from sysid.stream.simulate import paper2018_simulator
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_dir(out_dir)
     session = out_dir / "paper2018.csv"
     sim = paper2018_simulator(np.random.default_rng(seed))
     e = sim.turntable.errors

@@ -71,6 +71,21 @@ def check_output(path: str | os.PathLike[str]) -> Path:
     return path
 
 
+def output_dir(path: str | os.PathLike[str]) -> Path:
+    """The folder ``path``, made (with its parents) if missing, else ``OutputError`` saying
+    why not (a file is in the way, no permission): call it before long work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: exists and is not a folder; give a folder name")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot make the folder ({exc.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise OutputError(f"{path}: folder is not writable")
+    return path
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``path`` atomically (see ``atomic_open``)."""
     with atomic_open(path, "w", encoding=encoding) as f:

@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 from rerun.chunk import RrdReader
 
-from sysid.io.atomic import atomic_open
+from sysid.io.atomic import atomic_open, output_dir
 from sysid.io.calibration import PARAMETER_NAMES
 from sysid.model.errors import InputError
 from sysid.model.frames import Array
@@ -204,8 +204,7 @@ def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -
     log = read_log(path)
     if not log.series:
         raise InputError(f"{path}: no estimator series in this log (was it written by sysid?)")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(out_dir)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     shared = [n for n in log.series if n != BASELINE]
     colour = {n: colours[i % len(colours)] for i, n in enumerate(shared)}
