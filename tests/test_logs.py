@@ -440,3 +440,17 @@ def test_clock_gap_in_a_motion_leaves_that_motion_out(tmp_path: Path,
     assert lost["direction_miss_deg"] is None
     assert lost["t_start_s"] < mid - gap["t0_s"] < lost["t_end_s"]
     assert fit["direction_residual_rms_deg"] < 0.3  # the rest still carry the directions
+
+
+def test_a_turntable_session_given_as_a_log_is_named(tmp_path: Path) -> None:
+    """A sysid session file passed where a sensor log belongs (calibrate-log, noise) is named as
+    such, not refused at its first non-numeric field."""
+    from sysid.io.session import write_session
+    from sysid.stream.simulate import paper2018_simulator
+
+    sim = paper2018_simulator(np.random.default_rng(0), plan="table2")
+    path = tmp_path / "s.csv"
+    write_session(path, sim.meta, sim.chunks())
+    with pytest.raises(SessionError, match=r"s\.csv: a sysid turntable session \(header "
+                                           r"t_s,segment,mode,\.\.\.\): `sysid calibrate` reads"):
+        logs.read_table(path)

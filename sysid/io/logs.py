@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.io.atomic import atomic_open
+from sysid.model.chunk import COLUMNS
 from sysid.model.errors import SessionError
 
 LOG_COLUMNS = ("t", "x", "y", "z")
@@ -136,6 +137,10 @@ def read_table(path: str | Path, names: tuple[str, ...] | None = None) -> Table:
         text = _line_text(buf, nl, data_lines[0])
         if not any(_parses(s) for s in text.split()):
             header = [s.decode(errors="replace").strip().lower() for s in text.split()]
+            if tuple(header) == COLUMNS:
+                raise SessionError(f"{p}: a sysid turntable session (header {','.join(COLUMNS[:3])}"
+                                   ",...): `sysid calibrate` reads it; this command reads a "
+                                   "sensor log (t x y z, or named columns)")
             data[data_lines[0]] = False
             data_lines = data_lines[1:]
     if not len(data_lines):
