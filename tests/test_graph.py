@@ -15,11 +15,14 @@ from scipy.stats import chi2
 from sysid.estimators import graph as G  # noqa: N812
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.batch import calibrate_segments, noise_for
+from sysid.estimators.graph import factors, unification
 from sysid.estimators.lsq import numeric_jacobian
 from sysid.estimators.runner import run_estimator
+from sysid.estimators.triad import MIN_POSITIONS
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.model.chunk import RATE, STATIC, Chunk, concat_chunks
 from sysid.model.errors import CalibrationError
+from sysid.model.frames import exp_so3
 from sysid.model.plans import load_plan
 from sysid.stream.segments import SegmentArrays, segment_stats
 from sysid.stream.simulate import paper2018_simulator
@@ -190,7 +193,7 @@ def test_nine_dwells_lm_runs_to_convergence_and_incremental_agrees():
 def test_lm_that_does_not_converge_is_refused(monkeypatch):
     meta, chunks = _nine_dwell_session(2)
     segs = segment_stats(chunks, meta.sample_rate_hz)
-    monkeypatch.setattr(G, "LM_MAX_ITERATIONS", 10)
+    monkeypatch.setattr(factors, "LM_MAX_ITERATIONS", 10)
     cal = G.calibrate_graph(segs, meta, body=False)
     (conv,) = cal.diagnostics["convergence"]
     assert not conv["converged"] and conv["iterations"] == 10
@@ -239,7 +242,7 @@ def _check(fn, args, steps, rtol=1e-6):
 
 def test_angle_free_factor_jacobian_matches_central_differences():
     pa, pg = _triads(np.random.default_rng(0))
-    C0 = G.exp_so3([0.01, -0.02, 0.005])
+    C0 = exp_so3([0.01, -0.02, 0.005])
     q = np.array([2e-3, -1e-3, 3e-3, 0.02, -0.01, 0.03])  # phi far from 0: exercises J_r
     acc, gyro = np.array([1.0, -6.5, 7.2]), np.array([0.09, 0.11, -0.07])
     _check(lambda a, b, qq: G.angle_free_error(a, b, qq, acc, gyro, 0.17, C0, 9.8),
@@ -277,7 +280,8 @@ def _whitened_check(factor, values, keys_units):
 def test_every_graph_factor_linearises_to_its_analytic_jacobian(session):
     meta, _, segs = session
     pa, pg = _triads(np.random.default_rng(0))
-    un = G._Unifier(SegmentArrays.from_stats(segs, meta, noise_for(segs, meta)), meta, pa, pg)
+    seg = SegmentArrays.from_stats(segs, meta, noise_for(segs, meta))
+    un = unification._Unifier(seg, meta, pa, pg)
     values = gtsam.Values()
     values.insert(G.KEYS["accel"], pa / G.UNITS["accel"])
     values.insert(G.KEYS["gyro"], pg / G.UNITS["gyro"])
@@ -289,10 +293,10 @@ def test_every_graph_factor_linearises_to_its_analytic_jacobian(session):
     # robust: inside the Huber threshold (IRLS linearises with the weight held fixed)
     _whitened_check(G.norm_factor("gyro", np.array([0.1, -0.12, 0.08]), 0.17, 1e-2, 1.345),
                     values, [kg])
-    _whitened_check(G._observation_factor(un.runs[0], None), values, [ka, kg, ku])
-    _whitened_check(G._observation_factor(un.runs[0], (pa, pg)), values, [ku])
-    _whitened_check(G._observation_factor(un.dwells[0], None), values, [ka, kg, kt])
-    _whitened_check(G._observation_factor(un.dwells[0], (pa, pg)), values, [kt])
+    _whitened_check(unification._observation_factor(un.runs[0], None), values, [ka, kg, ku])
+    _whitened_check(unification._observation_factor(un.runs[0], (pa, pg)), values, [ku])
+    _whitened_check(unification._observation_factor(un.dwells[0], None), values, [ka, kg, kt])
+    _whitened_check(unification._observation_factor(un.dwells[0], (pa, pg)), values, [kt])
 
 
 def test_a_jacobian_of_the_wrong_shape_is_refused_not_accepted():
@@ -415,7 +419,7 @@ def test_options_are_typed_validated_and_old_checkpoints_load(session):
     with pytest.raises(ValueError, match="huber_k must be positive, got -1"):
         G.GraphEstimator(meta, huber_k=-1.0)
     est = G.IncrementalGraphEstimator(meta, robust=True, tol=1e-5)
-    assert (est.options.window, est.options.huber_k) == (2 * G.MIN_POSITIONS, G.HUBER_K)
+    assert (est.options.window, est.options.huber_k) == (2 * MIN_POSITIONS, G.HUBER_K)
     cal = stream(est, chunks[:6]).estimate(body=False)
     doc = json.loads(json.dumps(cal.to_document()))
     assert doc["diagnostics"]["graph"]["options"]["tol"] == 1e-5

@@ -1,0 +1,488 @@
+"""The factor graph solved incrementally: ``IncrementalGraphEstimator``, one ``gtsam.ISAM2``
+holding the two triad keys of ``graph.factors``, fed one norm factor (eqs 3, 4) as each segment
+completes.
+
+Per-update cost is bounded by a *summary* per key: the datasheet prior and every factor folded
+so far, linearised by GTSAM into one ``HessianFactor`` (in the graph a ``LinearContainerFactor``,
+``_Track``; refreshed when factors are folded in), plus at most ``window`` live norm factors
+(default 1; with the robust loss ``2 * MIN_POSITIONS``, because a folded factor's Huber weight
+is frozen and needs redundant data around it to tell an outlier). A factor is folded
+(linearised at the current estimate, with its sigma and Huber weight re-evaluated there) only
+when the pending Gauss-Newton step is below 0.01 sigma and the linearisation error it can
+still make is negligible: half the norm's curvature (about r0 per unit of relative parameter
+error, bias relative to r0) times the squared distance the estimate may still move (three
+posterior sigmas of every parameter, from the iSAM2 marginal) is below ``FOLD_ERROR`` of the
+factor's sigma. Until the data make the triad observable that bound is huge (the datasheet
+prior is loose), so the first factors stay live until then; a triad that the data never make
+observable (a degenerate plan) folds anyway beyond ``MAX_LIVE`` live factors, counted in
+``diagnostics["graph"]["forced_folds"]``. Each update is one ISAM2 update plus Gauss-Newton
+re-updates while the step exceeds ``tol`` key units (iSAM2 takes one step per update);
+``estimate()`` converges fully. The unification (stage 2, ``graph.unification``) is solved on
+demand in ``estimate(body=True)`` from the stored segment statistics, never per segment.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from sysid.estimators.base import SegmentStreamMixin
+from sysid.estimators.batch import set_body
+from sysid.estimators.graph.batch import (
+    NEEDS_TRIADS,
+    GraphOptions,
+    _calibration,
+    _finish,
+    _huber,
+    _noise_or_reason,
+)
+from sysid.estimators.graph.factors import (
+    CONVERGED_SIGMA,
+    KEYS,
+    LABEL,
+    SENSORS,
+    UNITS,
+    _downweighted,
+    _scaled_cov,
+    datasheet_prior,
+    huber_weight,
+    norm_factor,
+    norm_observations,
+    prior_factor,
+)
+from sysid.estimators.graph.unification import _two_stage_unification
+from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information
+from sysid.io.calibration import (
+    NOISE_WEIGHTS_FINAL,
+    NOISE_WEIGHTS_PROVISIONAL,
+    Calibration,
+    Convergence,
+)
+from sysid.model.chunk import RATE, STATIC, SessionMeta
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array
+from sysid.model.observation import norm_error, residual, residual_variance
+from sysid.model.sensors import ImuPrior, TriadModel, TriadPrior
+from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
+
+ESTIMATE_STEPS = 20  # iSAM2 re-updates estimate() may take to converge
+FOLD_ERROR = 1e-3  # bound on a folded factor's linearisation error, in its sigmas
+MAX_LIVE = 64  # live factors of a triad that no data make observable are folded anyway
+
+
+def _summary_factor(key: int, hessian: gtsam.HessianFactor, point: Array
+                    ) -> gtsam.LinearContainerFactor:
+    values = gtsam.Values()
+    values.insert(key, np.asarray(point, float))
+    return gtsam.LinearContainerFactor(hessian, values)
+
+
+@dataclass
+class _Track:
+    """Bookkeeping of one triad key in the iSAM2 graph (key units).
+
+    hessian, point: the summary of the past, GTSAM's linearisation of the datasheet prior and
+    every folded norm factor (``NonlinearFactorGraph.linearize`` combined into one
+    ``gtsam.HessianFactor``) and the point it was linearised at; in the graph it is a
+    ``gtsam.LinearContainerFactor``. live: [factor index, segment position, sigma] of the norm
+    factors still in the graph; folded: rows (segment, whitened residual, weight) of the folded
+    factors that were down-weighted."""
+
+    hessian: gtsam.HessianFactor
+    point: Array
+    prior_index: int | None = None
+    live: list[list] = field(default_factory=list)
+    n_data: int = 0
+    forced: int = 0
+    folded: list[list] = field(default_factory=list)
+
+    @classmethod
+    def datasheet(cls, prior: TriadPrior, sensor: str) -> _Track:
+        """The track before any data: the summary is the datasheet prior, linearised at its
+        mean."""
+        mean, info = datasheet_prior(prior, sensor)
+        return cls(_linearised([prior_factor(KEYS[sensor], mean, info)], KEYS[sensor], mean),
+                   mean)
+
+    @property
+    def summary(self) -> gtsam.LinearContainerFactor:
+        return _summary_factor(self.prior_key, self.hessian, self.point)
+
+    @property
+    def prior_key(self) -> int:
+        return int(self.hessian.keys()[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        h = self.hessian
+        return {"summary": {"point": self.point.tolist(), "information": h.information().tolist(),
+                            "linear": h.linearTerm().reshape(-1).tolist(),
+                            "constant": float(h.constantTerm())},
+                "live": [[int(p), float(s)] for _, p, s in self.live], "n_data": self.n_data,
+                "forced": self.forced, "folded": self.folded}
+
+    @classmethod
+    def from_dict(cls, key: int, d: dict[str, Any]) -> _Track:
+        sm = d["summary"]
+        h = gtsam.HessianFactor(key, np.asarray(sm["information"], float),
+                                np.asarray(sm["linear"], float)[:, None], float(sm["constant"]))
+        return cls(h, np.asarray(sm["point"], float), n_data=int(d["n_data"]),
+                   forced=int(d["forced"]), folded=d["folded"])
+
+
+def _linearised(factors: list[gtsam.NonlinearFactor], key: int, z: Array) -> gtsam.HessianFactor:
+    """GTSAM's linearisation of ``factors`` at z (key units), combined into one HessianFactor
+    (its constant term keeps their chi2 at the linearisation point)."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for f in factors:
+        graph.add(f)
+    values.insert(key, np.asarray(z, float))
+    return gtsam.HessianFactor(graph.linearize(values))
+
+
+class IncrementalGraphEstimator(SegmentStreamMixin):
+    """The factor graph solved by iSAM2 as segments complete (module docstring: bounded cost
+    by GTSAM's linearised summary of the past per triad, a ``LinearContainerFactor``, plus
+    ``window`` live factors; relinearisation threshold and convergence tolerance ``tol`` in key
+    units, relinearise every update)."""
+
+    name = "graph-incremental"
+
+    def __init__(self, meta: SessionMeta, noise: str = "auto", robust: bool = False,
+                 huber_k: float | None = None, prior: ImuPrior | None = None,
+                 window: int | None = None, tol: float = 1e-4, max_steps: int = 5,
+                 block_samples: int = 100) -> None:
+        self.options = o = GraphOptions(noise, _huber(robust, huber_k), False,
+                                        prior or ImuPrior(), window, tol, max_steps,
+                                        block_samples)
+        self.noise, self.huber_k, self.prior = o.noise, o.huber_k, o.prior
+        self.window, self.tol, self.max_steps = int(o.window or 1), o.tol, o.max_steps
+        self._init_stream(meta, block_samples)
+        self._pending: list[int] = []
+        self._pool: dict[int, SegmentStats] = {}
+        self._reset()
+
+    def _reset(self) -> None:
+        self._tracks = {s: _Track.datasheet(getattr(self.prior, s), s) for s in SENSORS}
+        self._final_weights = False
+        self._new_isam()
+
+    # -- iSAM2 plumbing -------------------------------------------------------------------
+    def _new_isam(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.tol)
+        params.relinearizeSkip = 1
+        params.findUnusedFactorSlots = True  # removed factors free their slots: bounded graph
+        params.setFactorization("QR")  # the datasheet prior is 1e-8 of the data's information
+        self._isam = gtsam.ISAM2(params)
+
+    def _in_graph(self, sensor: str) -> bool:
+        return self._tracks[sensor].prior_index is not None
+
+    def _current(self, sensor: str) -> Array:
+        """Current estimate of the triad, key units."""
+        if not self._in_graph(sensor):
+            return self._tracks[sensor].point.copy()
+        return self._isam.calculateEstimate().atVector(KEYS[sensor])
+
+    def _converge(self, sensors: tuple[str, ...], max_steps: int) -> None:
+        """Gauss-Newton re-updates (at most max_steps) until the pending step is below ``tol``
+        key units."""
+        keys = [KEYS[s] for s in sensors if self._in_graph(s)]
+        for _ in range(max_steps):
+            delta = self._isam.getDelta()
+            if all(np.max(np.abs(delta.at(k))) < self.tol for k in keys):
+                return
+            self._isam.update()
+
+    def _noise(self) -> NoiseEstimate | None:
+        return _noise_or_reason(list(self._pool.values()), self.meta, self.noise)[0]
+
+    def _pool_add(self, seg: SegmentStats) -> None:
+        """Pooled block statistics (additive), so the data noise estimate costs O(1)."""
+        if seg.block_dof <= 0:
+            return
+        mode = RATE if seg.mode == RATE else STATIC
+        p = self._pool.setdefault(mode, SegmentStats(-1, mode, block_samples=seg.block_samples))
+        p.block_dof += seg.block_dof
+        p.acc_rss = p.acc_rss + seg.acc_rss
+        p.gyro_rss = p.gyro_rss + seg.gyro_rss
+        p.quant_rss += seg.quant_rss
+
+    def _observation(self, pos: int, nm: NoiseEstimate) -> tuple[str, Array, float, Array]:
+        arr = SegmentArrays.from_stats([self._segments[pos]], self.meta, nm)
+        sensor = "accel" if arr.mode[0] == STATIC else "gyro"
+        x, r0, var, _ = norm_observations(arr, sensor, self.meta)
+        return sensor, x[0], float(r0[0]), var[0]
+
+    def _factor(self, pos: int, sigma: float, nm: NoiseEstimate) -> gtsam.CustomFactor:
+        sensor, x, r0, _ = self._observation(pos, nm)
+        return norm_factor(sensor, x, r0, sigma, self.huber_k)
+
+    # -- streaming ------------------------------------------------------------------------
+    def _on_segment(self, seg: SegmentStats) -> None:
+        if seg.mode not in (STATIC, RATE):
+            return
+        self._final_weights = False
+        self._pool_add(seg)
+        self._pending.append(len(self._segments) - 1)
+        nm = self._noise()
+        if nm is None:
+            return  # weights unknown until the noise is: keep the segment pending
+        pending, self._pending = self._pending, []
+        for pos in pending:
+            self._add(pos, nm)
+
+    def _add(self, pos: int, nm: NoiseEstimate) -> None:
+        sensor, x, r0, var = self._observation(pos, nm)
+        tr, key = self._tracks[sensor], KEYS[sensor]
+        new, values, remove = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        z = self._current(sensor)
+        if not self._in_graph(sensor):
+            values.insert(key, z)
+            new.add(tr.summary)
+        elif len(tr.live) >= self.window and (
+                self._foldable(sensor, tr.live[:len(tr.live) + 1 - self.window], r0)
+                or len(tr.live) >= MAX_LIVE):
+            tr.forced += len(tr.live) >= MAX_LIVE
+            fold = tr.live[:len(tr.live) + 1 - self.window]
+            tr.live = tr.live[len(fold):]
+            self._fold(sensor, [p for _, p, _ in fold], z, nm)
+            remove = [tr.prior_index] + [i for i, _, _ in fold]
+            new.add(tr.summary)
+        sigma = float(np.sqrt(residual_variance(z * UNITS[sensor], x[None], var[None])[0]))
+        new.add(norm_factor(sensor, x, r0, sigma, self.huber_k))
+        idx = list(self._isam.update(new, values, remove).getNewFactorsIndices())
+        if len(idx) == 2:
+            tr.prior_index = idx[0]
+        tr.live.append([idx[-1], pos, sigma])
+        tr.n_data += 1
+        self._converge((sensor,), self.max_steps)
+
+    def _foldable(self, sensor: str, fold: list[list], r0: float) -> bool:
+        """May these factors be folded now? The pending Gauss-Newton step is below 0.01 sigma
+        (the estimate is converged) and the linearisation error they can still make is below
+        FOLD_ERROR of their sigmas (module docstring)."""
+        Pz = self._isam.marginalCovariance(KEYS[sensor])
+        step = np.abs(self._isam.getDelta().at(KEYS[sensor]))
+        if np.any(step > 0.01 * np.sqrt(np.diag(Pz))):
+            return False
+        rel = UNITS[sensor] * np.concatenate([np.ones(6), np.full(3, 1.0 / r0)])
+        spread = 9.0 * float(np.trace(Pz * np.outer(rel, rel)))  # (3 sigma)^2, every parameter
+        return 0.5 * r0 * spread < FOLD_ERROR * min(sigma for _, _, sigma in fold)
+
+    def _fold(self, sensor: str, positions: list[int], z: Array, nm: NoiseEstimate) -> None:
+        """Fold norm factors into the summary of the past: the summary and the factors (sigma
+        and Huber weight re-evaluated at z, key units) linearised by GTSAM at z and combined
+        into one HessianFactor (``_linearised``)."""
+        tr, unit, key = self._tracks[sensor], UNITS[sensor], KEYS[sensor]
+        factors: list[gtsam.NonlinearFactor] = [tr.summary]
+        for pos in positions:
+            _, x, r0, var = self._observation(pos, nm)
+            p = z * unit
+            sigma = float(np.sqrt(residual_variance(p, x[None], var[None])[0]))
+            factors.append(norm_factor(sensor, x, r0, sigma, self.huber_k))
+            r = float(residual(p, x[None], r0)[0]) / sigma
+            w = float(huber_weight(r, self.huber_k))
+            if w < 1.0:
+                tr.folded.append([int(self._segments[pos].segment), r, w])
+        tr.hessian, tr.point = _linearised(factors, key, z), z.copy()
+
+    # -- estimate -------------------------------------------------------------------------
+    def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
+        """Converge the iSAM2 solution, read the triads and their marginal covariances, and
+        (``body=True``) solve the unification on the stored statistics."""
+        self._converge(SENSORS, ESTIMATE_STEPS)
+        nm, reason = _noise_or_reason(list(self._pool.values()), self.meta, self.noise)
+        diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
+                                          "options": self.options.to_dict(),
+                                          "huber_k": self.huber_k, "window": self.window,
+                                          "live_factors": {s: len(t.live) for s, t in
+                                                           self._tracks.items()},
+                                          "forced_folds": {s: t.forced for s, t in
+                                                           self._tracks.items()}}}
+        why: dict[str, str] = {}
+        if nm is None:
+            why["noise"] = reason
+            return _finish(_calibration(self.name, self.meta, {}, why, diag), why, partial)
+        diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
+                         if nm.source == "stated" or self._final_weights
+                         else NOISE_WEIGHTS_PROVISIONAL}
+        conv = self._convergence()
+        diag["convergence"] = [asdict(conv)]
+        if not conv.converged:
+            why["convergence"] = conv.message()
+        fits, rows = {}, []
+        values = self._isam.calculateEstimate()
+        for sensor in SENSORS:
+            tr, unit = self._tracks[sensor], UNITS[sensor]
+            if not self._in_graph(sensor):
+                what = "static segments" if sensor == "accel" else "rate runs"
+                why[sensor] = f"{LABEL[sensor]}: need at least {MIN_POSITIONS} {what}, got 0"
+                continue
+            z = values.atVector(KEYS[sensor])
+            p = z * unit
+            m0, info0 = datasheet_prior(getattr(self.prior, sensor), sensor)
+            # the folded factors: the summary's information and chi2 less the datasheet's
+            data_info = tr.summary.linearize(values).information() - info0
+            chi2 = 2.0 * tr.summary.error(values) - float((z - m0) @ info0 @ (z - m0))
+            for _, pos, sigma in tr.live:
+                _, x, r0, _ = self._observation(pos, nm)
+                e, (J,) = norm_error(p, x, r0)
+                Jz, r = J[0] * unit / sigma, float(e[0]) / sigma
+                w = float(huber_weight(r, self.huber_k))
+                data_info = data_info + w * np.outer(Jz, Jz)
+                chi2 += w * r * r
+                rows.append((self._segments[pos].segment, sensor, r, w))
+            rows += [(s, sensor, r, w) for s, r, w in tr.folded]
+            bad = self._unobservable(sensor, tr.n_data, data_info / np.outer(unit, unit))
+            if bad:
+                why[sensor] = bad
+                continue
+            cov = _scaled_cov(self._isam.marginalCovariance(KEYS[sensor]), unit)
+            fits[sensor] = TriadFit(TriadModel.from_vector(p), cov, np.zeros(0), chi2,
+                                    tr.n_data - MIN_POSITIONS)
+        if self.huber_k is not None:
+            diag["rejections"] = _downweighted(rows, self.huber_k)
+        cal = _calibration(self.name, self.meta, fits, why, diag)
+        if body and len(fits) == 2:
+            try:
+                seg = SegmentArrays.from_stats(self._segments, self.meta, nm)
+                set_body(cal, _two_stage_unification(seg, self.meta, fits), fits["gyro"])
+            except CalibrationError as exc:
+                why["body"] = str(exc)
+        elif body:
+            why.setdefault("body", NEEDS_TRIADS)
+        return _finish(cal, why, partial)
+
+    def _convergence(self) -> Convergence:
+        """The iSAM2 solution's pending Gauss-Newton step in sigmas (``getDelta`` over the
+        marginal sigmas), after ``estimate()``'s re-updates."""
+        step = 0.0
+        for sensor in SENSORS:
+            if self._in_graph(sensor):
+                sigma = np.sqrt(np.diag(self._isam.marginalCovariance(KEYS[sensor])))
+                step = max(step, float(np.max(np.abs(self._isam.getDelta().at(KEYS[sensor]))
+                                              / sigma)))
+        return Convergence("graph-incremental: iSAM2", step <= CONVERGED_SIGMA,
+                           ESTIMATE_STEPS, step, CONVERGED_SIGMA)
+
+    @staticmethod
+    def _unobservable(sensor: str, n: int, info_si: Array) -> str | None:
+        if n < MIN_POSITIONS:
+            what = "static segments" if sensor == "accel" else "rate runs"
+            return f"{LABEL[sensor]}: need at least {MIN_POSITIONS} {what}, got {n}"
+        try:
+            check_information(info_si / np.max(np.diag(info_si)), LABEL[sensor])
+        except CalibrationError as exc:
+            return str(exc)
+        return None
+
+    # -- state ----------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        from sysid.io.session import meta_to_dict
+
+        values = self._isam.calculateEstimate()
+        est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
+        state = {"estimator": "graph-incremental", "method": self.name,
+                "options": self.options.to_dict(), "meta": meta_to_dict(self.meta),
+                "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
+                "pending": list(self._pending), "final_weights": self._final_weights,
+                "pool": {str(k): v.to_dict() for k, v in self._pool.items()},
+                **self._stream_state()}
+        # re-base this iSAM2 at the saved estimate as from_state does, so that the run and a
+        # run resumed from the checkpoint continue bit for bit alike (iSAM2 keeps its own
+        # linearisation points, which a checkpoint does not hold)
+        self._rebuild(json.loads(json.dumps(state)))
+        return state
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> IncrementalGraphEstimator:
+        """Rebuild the iSAM2 graph (summary priors and live factors) at the saved estimate."""
+        from sysid.io.session import meta_from_dict
+
+        o = GraphOptions.from_state(state)
+        est = cls(meta_from_dict(state["meta"], "<state>"), o.noise, huber_k=o.huber_k,
+                  prior=o.prior, window=o.window, tol=o.tol, max_steps=o.max_steps,
+                  block_samples=o.block_samples)
+        est._restore_stream(state)
+        est._pending = [int(p) for p in state["pending"]]
+        est._pool = {int(k): SegmentStats.from_dict(v) for k, v in state["pool"].items()}
+        est._final_weights = bool(state.get("final_weights", False))
+        est._rebuild(state)
+        return est
+
+    def _rebuild(self, state: dict[str, Any]) -> None:
+        """A fresh iSAM2 holding a checkpoint's summaries and live factors at its estimate."""
+        self._new_isam()
+        nm = self._noise()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        order: list[tuple[str, int | None, float | None]] = []
+        for s in SENSORS:
+            tr = self._tracks[s] = _Track.from_dict(KEYS[s], state["tracks"][s])
+            if s not in state["estimate"]:
+                continue
+            values.insert(KEYS[s], np.asarray(state["estimate"][s], float))
+            graph.add(tr.summary)
+            order.append((s, None, None))
+            for pos, sigma in state["tracks"][s]["live"]:
+                # a live factor was made under a noise estimate of the (restored) pool
+                assert nm is not None
+                graph.add(self._factor(pos, sigma, nm))
+                order.append((s, pos, sigma))
+        self._insert(graph, values, order)
+
+    def _insert(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                order: list[tuple[str, int | None, float | None]]) -> None:
+        """Add a rebuilt graph (summaries and live factors, ``order`` naming each factor: sensor,
+        segment position and sigma, None for a summary) to the empty iSAM2."""
+        if not graph.size():
+            return
+        idx = list(self._isam.update(graph, values).getNewFactorsIndices())
+        for i, (s, pos, sigma) in zip(idx, order, strict=True):
+            if pos is None:
+                self._tracks[s].prior_index = i
+            else:
+                self._tracks[s].live.append([i, pos, sigma])
+
+    # -- end of stream --------------------------------------------------------------------
+    def finish(self) -> list[SegmentStats]:
+        """End of stream: close the open segment, then re-weight every norm factor with the
+        final noise estimate when the noise comes from the data (module docstring)."""
+        done = super().finish()
+        self.reweight()
+        return done
+
+    def reweight(self) -> None:
+        """Rebuild the iSAM2 graph from the kept segment statistics: the datasheet priors and
+        every norm factor live, its sigma from the noise estimated from all segments at the
+        current estimate (nothing to do with stated densities)."""
+        nm = self._noise()
+        if nm is None or nm.source == "stated":
+            return
+        z = {s: self._current(s) for s in SENSORS if self._in_graph(s)}
+        positions = [i for i, seg in enumerate(self._segments) if seg.mode in (STATIC, RATE)]
+        self._pending = []
+        self._reset()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        order: list[tuple[str, int | None, float | None]] = []
+        for pos in positions:
+            sensor, x, _, var = self._observation(pos, nm)
+            if sensor not in z:
+                z[sensor] = self._current(sensor)
+            if not values.exists(KEYS[sensor]):
+                values.insert(KEYS[sensor], z[sensor])
+                graph.add(self._tracks[sensor].summary)
+                order.append((sensor, None, None))
+            sigma = float(np.sqrt(residual_variance(z[sensor] * UNITS[sensor], x[None],
+                                                    var[None])[0]))
+            graph.add(self._factor(pos, sigma, nm))
+            order.append((sensor, pos, sigma))
+            self._tracks[sensor].n_data += 1
+        self._insert(graph, values, order)
+        self._converge(SENSORS, ESTIMATE_STEPS)
+        self._final_weights = True
+

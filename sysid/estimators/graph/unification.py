@@ -1,0 +1,319 @@
+"""The angle-free frame unification on the factor graph (stage 2 of the two-stage
+formulation, or part of the joint graph): C_d_b and the lever arm from the rate runs, theta4
+and the outer-axis tilt from the Table 2 dwells, as ``unify.angle_free`` and
+``unify.solve_attitude`` solve them, with full (not diagonal) noise models.
+
+Variables (key units, as the triads' in ``graph.factors``):
+
+- ``u0``: a small rotation phi of C_d_b about the closed-form reference C0 (``C_d_b = exp(phi)
+  C0``, unify.angle_free's convention; 1e-6 rad) and the lever arm r_b (1e-4 m).
+- ``t0``: theta4 and the outer-axis tilt (1e-6 rad), from the Table 2 dwells when present.
+
+Factors, with analytic Jacobians (checked against central differences in the tests):
+
+- one angle-free factor per rate run: the residual of ``unify.angle_free``,
+  ``a - g C_b_d u_d + w^2 (I - u u^T) r_b`` (keys a0, g0, u0), with the full first-order
+  3x3 covariance of the segment means' noise as its noise model.
+- one attitude factor per Table 2 dwell (keys a0, t0): compensated specific force minus the
+  chain's ``C_b_k C_n_k^T e_z`` (unify.solve_attitude's residual, full 3x3 noise).
+
+Formulations:
+
+- two-stage (default; reproduces ``norm-exact``): stage 1 solves the triads from the norm
+  factors and priors (``graph.batch``); stage 2 (``_two_stage_unification``) solves u0 and t0
+  from the unification and attitude factors with the stage-1 triads entering as Gaussian
+  priors (``Marginals``, full covariance). The sensor parameters reported are stage 1's; the
+  body values and their sigmas are stage 2's (they carry the triads' uncertainty through the
+  priors). Stage 2 re-uses the four Table 2 dwells that stage 1 saw through their norms, as
+  ``unify.solve_attitude`` does.
+- joint (``joint=True``, batch only; ``_joint_unification``): one graph with every factor. The
+  rate runs' accelerometer outputs then inform the accelerometer triad too, so its values and
+  sigmas differ from ``norm-exact`` (smaller sigmas; not the paper's two-stage method).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gtsam
+import numpy as np
+from scipy.linalg import block_diag
+
+from sysid.estimators import unify
+from sysid.estimators.graph.factors import KEYS, UNITS, _joint_cov, _optimize, custom_factor
+from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.triad import TriadFit
+from sysid.model.chunk import RATE, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
+from sysid.model.observation import compensation
+from sysid.model.sensors import TriadModel
+from sysid.stream.segments import SegmentArrays
+
+UNIFY_KEY = gtsam.symbol("u", 0)
+ATTITUDE_KEY = gtsam.symbol("t", 0)
+UNIFY_UNIT = np.array([1e-6] * 3 + [1e-4] * 3)
+ATTITUDE_UNIT = np.full(5, 1e-6)
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+# -- residuals and their analytic Jacobians (SI) -------------------------------------------
+
+def right_jacobian(phi: Array) -> Array:
+    """Right Jacobian of SO(3): ``exp(phi + d) = exp(phi) exp(J_r(phi) d)`` to first order."""
+    phi = np.asarray(phi, float)
+    th = float(np.linalg.norm(phi))
+    K = skew(phi)
+    if th < 1e-6:
+        return np.eye(3) - K / 2 + K @ K / 6
+    return np.eye(3) - (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * K @ K
+
+
+def angle_free_error(pa: Array, pg: Array, q: Array, acc: Array, gyro: Array, rate: float,
+                     C0: Array, gravity: float) -> tuple[Array, list[Array]]:
+    """Residual of one rate run in ``unify.angle_free`` (unwhitened), shape (3,), m/s^2:
+    ``a - (g u - w^2 (r - (u.r) u))`` with ``a = T_a^-1 (acc - b_a)``, ``u_d`` the unit
+    compensated mean rate, ``u = C_b_d u_d``, ``C_d_b = exp(phi) C0``, ``q = [phi, r_b]``.
+    Jacobians wrt pa (3, 9), pg (3, 9) and q (3, 6)."""
+    a, Da, _ = compensation(pa, acc)
+    v, Dv, _ = compensation(pg, gyro)
+    nv = float(np.linalg.norm(v))
+    ud = v / nv
+    Dud = (np.eye(3) - np.outer(ud, ud)) / nv @ Dv
+    E = exp_so3(-q[:3])
+    u = C0.T @ E @ ud
+    r, w2 = q[3:], rate**2
+    pred = gravity * u - w2 * (r - (u @ r) * u)
+    P = gravity * np.eye(3) + w2 * ((u @ r) * np.eye(3) + np.outer(u, r))  # d pred / d u
+    du_dphi = C0.T @ E @ skew(ud) @ right_jacobian(-q[:3])
+    H_q = np.hstack([-P @ du_dphi, w2 * (np.eye(3) - np.outer(u, u))])
+    return a - pred, [Da, -P @ C0.T @ E @ Dud, H_q]
+
+
+def attitude_error(pa: Array, v: Array, acc: Array, alpha: float, gamma: float,
+                   gravity: float) -> tuple[Array, list[Array]]:
+    """Residual of one Table 2 dwell (``unify.solve_attitude``, unwhitened, in g), shape (3,):
+    ``T_a^-1 (acc - b_a) / g - C_b_k C_n_k^T e_z`` with ``C_b_k = exp(-[theta4 x])`` and
+    ``C_n_k = Rx(tilt_x0) Ry(tilt_y0) Rz(gamma) Rx(alpha)``, ``v = [theta4, tilt]``.
+    Jacobians wrt pa (3, 9) and v (3, 5)."""
+    f, D, _ = compensation(pa, acc)
+    th, (tx, ty) = v[:3], v[3:]
+    B = rot_z(gamma) @ rot_x(alpha)
+    s1 = rot_x(tx).T @ _EZ
+    c = B.T @ rot_y(ty).T @ s1
+    dRyT = np.array([[-np.sin(ty), 0.0, -np.cos(ty)], [0.0, 0.0, 0.0],
+                     [np.cos(ty), 0.0, -np.sin(ty)]])
+    dc = np.column_stack([B.T @ rot_y(ty).T @ np.array([0.0, np.cos(tx), -np.sin(tx)]),
+                          B.T @ dRyT @ s1])
+    E = exp_so3(-th)
+    H_v = -np.hstack([E @ skew(c) @ right_jacobian(-th), E @ dc])
+    return f / gravity - E @ c, [D / gravity, H_v]
+
+
+def _output_covariance(pairs: list[tuple[Array, Array]]) -> Array:
+    """First-order covariance of a residual from independent output means: ``sum H V H^T`` over
+    (H = d residual / d mean, per-axis variances V); pairs is not empty."""
+    rows = pairs[0][0].shape[0]
+    return sum((H @ np.diag(var) @ H.T for H, var in pairs), np.zeros((rows, rows)))
+
+
+# -- frame unification (stage 2) ------------------------------------------------------------
+
+@dataclass
+class _Observation:
+    """One unification observation: its unification keys, ``fn(pa, pg, *free) -> (e, [dE/dpa,
+    dE/dpg, dE/dfree...])`` (SI) and the covariance of e from the output noise."""
+
+    keys: tuple[int, ...]
+    fn: Callable[..., tuple[Array, list[Array]]]
+    cov: Array
+
+
+FREE_UNITS = {UNIFY_KEY: UNIFY_UNIT, ATTITUDE_KEY: ATTITUDE_UNIT}
+
+
+def _observation_factor(o: _Observation, triads: tuple[Array, Array] | None) -> gtsam.CustomFactor:
+    """The factor of an observation: on the triad keys too (``triads=None``, joint graph) or
+    conditional on fixed triads (pa, pg)."""
+    noise = gtsam.noiseModel.Gaussian.Covariance(o.cov, False)
+    units = [FREE_UNITS[k] for k in o.keys]
+    if triads is None:
+        return custom_factor(noise, [KEYS["accel"], KEYS["gyro"], *o.keys],
+                             [UNITS["accel"], UNITS["gyro"], *units], o.fn)
+    pa, pg = triads
+
+    def fn(*free: Array) -> tuple[Array, list[Array]]:
+        e, H = o.fn(pa, pg, *free)
+        return e, H[2:]
+
+    return custom_factor(noise, list(o.keys), units, fn)
+
+
+class _Unifier:
+    """The angle-free observations of the rate runs and the attitude observations of the Table 2
+    dwells, with the closed-form reference C0. pa, pg: triads (SI) at which C0 and the noise
+    models are evaluated; the attitude noise adds the turntable's stated angular-position
+    scatter (sidecar ``turntable_angle_sigma_rad``, as unify does). Raises CalibrationError when
+    the rate runs cannot give C_d_b."""
+
+    def __init__(self, seg: SegmentArrays, meta: SessionMeta, pa: Array, pg: Array) -> None:
+        if not unify.angle_free_axes_ok(seg):
+            raise CalibrationError("angle-free unification: needs rate runs about at least three "
+                                   "non-coplanar axes")
+        g = meta.gravity_mps2
+        r = seg.select(seg.mode == RATE)
+        a0 = TriadModel.from_vector(pa).compensate(r.acc)
+        w0 = TriadModel.from_vector(pg).compensate(r.gyro)
+        self.C0 = wahba(w0 / np.linalg.norm(w0, axis=1)[:, None],
+                        a0 / np.linalg.norm(a0, axis=1)[:, None])
+        self.runs: list[_Observation] = []
+        for i in range(len(r)):
+            args = (r.acc[i], r.gyro[i], float(r.rate[i]), self.C0, g)
+
+            def run(a: Array, b: Array, q: Array, args=args) -> tuple[Array, list[Array]]:
+                return angle_free_error(a, b, q, *args)
+
+            _, H = run(pa, pg, np.zeros(6))
+            cov = _output_covariance([(-H[0][:, 6:], r.acc_var[i]), (-H[1][:, 6:], r.gyro_var[i])])
+            self.runs.append(_Observation((UNIFY_KEY,), run, cov))
+        masks = unify.table2_dwells(seg)
+        self.turntable = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
+        self.dwells: list[_Observation] = []
+        if all(m.any() for m in masks):
+            self.dwells.append(self._attitude(seg, masks, pa, g))
+
+    def _attitude(self, seg: SegmentArrays, masks: list[Array], pa: Array,
+                  g: float) -> _Observation:
+        """One attitude observation of the four Table 2 dwell means (residual (12,), in g),
+        with the noise and the turntable's errors as they act (``unify.turntable_covariance``:
+        angular position per gimbal axis, zero and perpendicularity errors common to the four;
+        the angular scatter estimated from the dwells when the sidecar does not state it, as
+        norm-exact does)."""
+        ts = self.turntable
+        if ts.angle_rad is None:
+            fit = TriadFit(TriadModel.from_vector(pa), np.zeros((9, 9)), np.zeros(0), 0.0, 0)
+            sigma, dof = unify.estimate_angle_sigma(seg, fit, g)
+            ts = self.turntable = ts.with_angle(
+                sigma, f"estimated from the static dwells' attitude residuals ({dof} dof)")
+        n = np.array([m.sum() for m in masks], float)
+        acc = np.array([seg.acc[m].mean(axis=0) for m in masks])
+        var = np.array([seg.acc_var[m].mean(axis=0) / m.sum() for m in masks])
+        angles = [(float(seg.alpha[m][0]), float(seg.beta[m][0]), float(seg.gamma[m][0]))
+                  for m in masks]
+
+        def dwells(a: Array, b: Array, v: Array) -> tuple[Array, list[Array]]:
+            es, has, hvs = [], [], []
+            for x, (alpha, _, gamma) in zip(acc, angles, strict=True):
+                e, (Ha, Hv) = attitude_error(a, v, x, alpha, gamma, g)
+                es.append(e)
+                has.append(Ha)
+                hvs.append(Hv)
+            return np.concatenate(es), [np.vstack(has), np.zeros((12, 9)), np.vstack(hvs)]
+
+        _, H = dwells(pa, np.zeros(9), np.zeros(5))
+        noise = block_diag(*[_output_covariance([(-H[0][3 * i:3 * i + 3, 6:], var[i])])
+                             for i in range(4)])
+        f_b = compensation(pa, acc)[0]  # SI; the turntable turns the input itself
+        turn = unify.turntable_covariance(f_b, np.array([a for a, _, _ in angles]),
+                                          np.array([b for _, b, _ in angles]), n, ts) / g**2
+        return _Observation((ATTITUDE_KEY,), dwells, noise + turn)
+
+    def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        """The angle-free factors on the triad keys (joint graph)."""
+        for o in self.runs:
+            graph.add(_observation_factor(o, None))
+        values.insert(UNIFY_KEY, np.zeros(6))
+
+    def conditional(self, obs: list[_Observation], pa: Array, pg: Array,
+                    P: Array) -> tuple[dict[int, Array], Array, Array]:
+        """MAP of the observations' keys with the triads held at (pa, pg), as norm-exact's
+        two-stage unification does. Covariance (SI, keys in order): the noise part from
+        Marginals plus the triads' part ``D P D^T``, ``D = -C_n sum H_q^T W H_p`` (P: covariance
+        of [pa, pg], 18x18). Returns (values, covariance, D)."""
+        keys = list(dict.fromkeys(k for o in obs for k in o.keys))
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for o in obs:
+            graph.add(_observation_factor(o, (pa, pg)))
+        for k in keys:
+            values.insert(k, np.zeros(FREE_UNITS[k].size))
+        result, conv = _optimize(graph, values, "frame unification")
+        if not conv.converged:
+            raise CalibrationError(conv.message())
+        unit = np.concatenate([FREE_UNITS[k] for k in keys])
+        Cn = _joint_cov(gtsam.Marginals(graph, result), keys, [FREE_UNITS[k] for k in keys])
+        vals = {k: result.atVector(k) * FREE_UNITS[k] for k in keys}
+        start = dict(zip(keys, np.cumsum([0] + [FREE_UNITS[k].size for k in keys]), strict=False))
+        Lqp = np.zeros((unit.size, 18))
+        for o in obs:
+            e, H = o.fn(pa, pg, *(vals[k] for k in o.keys))
+            Hq = np.zeros((e.size, unit.size))
+            for k, Hk in zip(o.keys, H[2:], strict=True):
+                Hq[:, start[k]:start[k] + Hk.shape[1]] = Hk
+            Lqp += Hq.T @ np.linalg.solve(o.cov, np.hstack(H[:2]))
+        D = -Cn @ Lqp
+        return vals, Cn + D @ P @ D.T, D
+
+    @staticmethod
+    def chi2(obs: list[_Observation], pa: Array, pg: Array, vals: dict[int, Array]) -> float:
+        out = 0.0
+        for o in obs:
+            e, _ = o.fn(pa, pg, *(vals[k] for k in o.keys))
+            out += float(e @ np.linalg.solve(o.cov, e))
+        return out
+
+    def result(self, q: Array, v: Array | None, cov: Array,
+               diag: dict[str, Any]) -> unify.Unification:
+        """The Unification of q = [phi, r_b] and v = [theta4, tilt] (None without Table 2
+        dwells) with their joint covariance (SI, 6 or 11 square)."""
+        C_d_b = exp_so3(q[:3]) @ self.C0
+        diag = {**diag, "rate_runs": len(self.runs), "dof": 3 * len(self.runs) - 6,
+                "attitude_dwells": 4 * len(self.dwells), "turntable": self.turntable.to_dict()}
+        if v is None:
+            nan3 = np.full(3, np.nan)
+            diag["attitude"] = "frame unification: the session lacks the four Table 2 dwells"
+            return unify.Unification("graph-angle-free", C_d_b, nan3, nan3, np.full(2, np.nan),
+                                     cov[:3, :3], np.full((5, 5), np.nan),
+                                     np.full((3, 3), np.nan), q[3:], diag)
+
+        def lam(s: Array) -> Array:  # lambda4 = -log(C_d_b C_b_k) of [phi, r_b, theta4, tilt]
+            return -log_so3(exp_so3(s[:3]) @ self.C0 @ exp_so3(-s[6:9]))
+
+        s0 = np.concatenate([q, v])
+        J = numeric_jacobian(lam, s0)
+        return unify.Unification("graph-angle-free", C_d_b, v[:3], lam(s0), v[3:], cov[:3, :3],
+                                 cov[6:, 6:], J @ cov @ J.T, q[3:], diag)
+
+
+def _two_stage_unification(seg: SegmentArrays, meta: SessionMeta,
+                           fits: dict[str, TriadFit]) -> unify.Unification:
+    """Stage 2: the unification keys conditional on the stage-1 triads, whose covariance enters
+    through ``D P D^T`` (norm-exact's two-stage method)."""
+    pa, pg = fits["accel"].model.to_vector(), fits["gyro"].model.to_vector()
+    un = _Unifier(seg, meta, pa, pg)
+    P = block_diag(fits["accel"].covariance, fits["gyro"].covariance)
+    vals, cov, _ = un.conditional(un.runs + un.dwells, pa, pg, P)
+    diag = {"formulation": "two-stage", "chi2": un.chi2(un.runs, pa, pg, vals)}
+    if un.dwells:
+        diag["attitude_chi2"] = un.chi2(un.dwells, pa, pg, vals)
+    return un.result(vals[UNIFY_KEY], vals.get(ATTITUDE_KEY), cov, diag)
+
+
+def _joint_unification(un: _Unifier, result: gtsam.Values, marginals: gtsam.Marginals,
+                       fits: dict[str, TriadFit]) -> unify.Unification:
+    """Joint graph: u0 from the joint solution (Marginals give its covariance with the triads);
+    theta4 and the tilt conditional on the joint accelerometer triad."""
+    pa, pg = fits["accel"].model.to_vector(), fits["gyro"].model.to_vector()
+    q = result.atVector(UNIFY_KEY) * UNIFY_UNIT
+    C = _joint_cov(marginals, [KEYS["accel"], KEYS["gyro"], UNIFY_KEY],
+                   [UNITS["accel"], UNITS["gyro"], UNIFY_UNIT])
+    diag = {"formulation": "joint", "chi2": un.chi2(un.runs, pa, pg, {UNIFY_KEY: q})}
+    if not un.dwells:
+        return un.result(q, None, C[18:, 18:], diag)
+    vals, cov_v, D = un.conditional(un.dwells, pa, pg, C[:18, :18])
+    diag["attitude_chi2"] = un.chi2(un.dwells, pa, pg, vals)
+    cross = C[18:, :18] @ D.T  # cov(q, v) through the shared triads
+    cov = np.block([[C[18:, 18:], cross], [cross.T, cov_v]])
+    return un.result(q, vals[ATTITUDE_KEY], cov, diag)
+
