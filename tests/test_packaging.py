@@ -37,6 +37,9 @@ def test_the_wheel_ships_every_plan_and_no_tests(wheel):
     assert shipped == sorted(f"sysid/plans/{p.name}" for p in (ROOT / "plans").glob("*.toml"))
     assert "sysid/py.typed" in names
     assert not [n for n in names if n.startswith(("tests/", "examples/"))]
+    # every package of the tree (pyproject lists them by hand), e.g. sysid/estimators/graph/
+    packages = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "sysid").rglob("__init__.py"))
+    assert packages and [p for p in packages if p not in names] == []
 
 
 def test_plans_load_from_the_wheel_outside_the_tree(wheel, tmp_path):
