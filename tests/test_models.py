@@ -102,7 +102,7 @@ def test_exp_and_log_match_the_matrix_exponential_from_tiny_angles_to_pi():
     C = exp_so3(phi)
     for p, c in zip(phi, C, strict=True):
         np.testing.assert_allclose(c, expm(skew(p)), rtol=0, atol=4e-15)
-        np.testing.assert_allclose(exp_so3(p), c, rtol=0, atol=0)
+        np.testing.assert_allclose(exp_so3(p), c, rtol=0, atol=1e-15)  # one vs many: rounding
     np.testing.assert_allclose(log_so3(C), phi, rtol=1e-9, atol=1e-20)
     np.testing.assert_allclose(log_so3(C[-1]), phi[-1], rtol=1e-9)
     np.testing.assert_allclose(log_so3(C), Rotation.from_matrix(C).as_rotvec(), rtol=1e-9,

@@ -435,7 +435,7 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
                                                + ur[:, None, None] * eye)
         PC = P @ C.T
         Jq = np.empty((n, 3, k))
-        Jq[:, :, :3] = -np.einsum("nij,njk->nik", PC, skew_rows(u_d))
+        Jq[:, :, :3] = -np.einsum("nij,njk->nik", PC, skew(u_d))
         if estimate_lever_arm:
             Jq[:, :, 3:] = s[:, None, None] * (eye - np.einsum("ni,nj->nij", u, u))
         return (a - pred) * sw, Jq * sw[:, :, None], -PC * sw[:, :, None]
@@ -506,11 +506,6 @@ def _projected_chi2(r: Array, J: Array, blocks: Array, S: Array, cov_s: Array) -
     Vr, VJ = solve_V(r[:, None])[:, 0], solve_V(J)
     g = J.T @ Vr
     return float(r @ Vr - g @ np.linalg.solve(J.T @ VJ, g))
-
-
-def skew_rows(v: Array) -> Array:
-    """[v_i x] for each row of v (n, 3): shape (n, 3, 3)."""
-    return np.array([skew(x) for x in v])
 
 
 UNIFIERS = {"table2-linear": table2_linear, "table2-exact": table2_exact,

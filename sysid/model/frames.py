@@ -6,6 +6,8 @@ Rotations are active and right-handed; ``C_a_b`` maps coordinates in frame b to 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -31,9 +33,16 @@ def rot_z(a: float) -> Array:
 
 
 def skew(v: ArrayLike) -> Array:
-    """Cross-product matrix ``[v x]`` of a 3-vector, so ``skew(v) @ w == cross(v, w)``."""
-    x, y, z = np.asarray(v, dtype=float)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """Cross-product matrices ``[v x]`` of 3-vectors, shape (..., 3) -> (..., 3, 3), so
+    ``skew(v) @ w == cross(v, w)``."""
+    v = np.asarray(v, dtype=float)
+    if v.shape == (3,):  # the common case, without the stacking
+        x, y, z = v
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = np.zeros_like(x)
+    return np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
+                     np.stack([-y, x, zero], -1)], -2)
 
 
 def exp_so3(phi: ArrayLike) -> Array:
@@ -42,16 +51,20 @@ def exp_so3(phi: ArrayLike) -> Array:
     rounding). scipy's Rotation costs about 40 us a call, which the factor graphs' inner loops
     and the simulator's per-sample increments felt."""
     phi = np.asarray(phi, dtype=float)
+    if phi.shape == (3,):  # one vector: scalars, not masked arrays (the factors' inner loop)
+        t2 = float(phi @ phi)
+        t = math.sqrt(t2)
+        a1, b1 = ((1.0 - t2 / 6.0, 0.5 - t2 / 24.0) if t2 < 1e-8
+                  else (math.sin(t) / t, (1.0 - math.cos(t)) / t2))
+        K1 = skew(phi)
+        return np.eye(3) + a1 * K1 + b1 * (K1 @ K1)
     th2 = np.einsum("...i,...i->...", phi, phi)[..., None, None]
     small = th2 < 1e-8
     th = np.sqrt(th2)
     safe = np.where(small, 1.0, th)
     a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
     b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
-    zero = np.zeros_like(x)
-    K = np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
-                  np.stack([-y, x, zero], -1)], -2)
+    K = skew(phi)
     return np.eye(3) + a * K + b * (K @ K)
 
 

@@ -11,11 +11,13 @@ Variables (key units, as the triads' in ``graph.factors``):
 
 Factors, with analytic Jacobians (checked against central differences in the tests):
 
-- one angle-free factor per rate run: the residual of ``unify.angle_free``,
-  ``a - g C_b_d u_d + w^2 (I - u u^T) r_b`` (keys a0, g0, u0), with the full first-order
-  3x3 covariance of the segment means' noise as its noise model.
-- one attitude factor per Table 2 dwell (keys a0, t0): compensated specific force minus the
-  chain's ``C_b_k C_n_k^T e_z`` (unify.solve_attitude's residual, full 3x3 noise).
+- the angle-free factor of the rate runs: per run the residual of ``unify.angle_free``,
+  ``a - g C_b_d u_d + w^2 (I - u u^T) r_b`` (keys a0, g0, u0), whitened by the full
+  first-order 3x3 covariance of its segment means' noise; all runs in one factor (vectorised,
+  unit noise model), as they share their keys.
+- the attitude factor of the four Table 2 dwells (keys a0, t0): compensated specific force
+  minus the chain's ``C_b_k C_n_k^T e_z`` (unify.solve_attitude's residual), whitened by the
+  12x12 covariance of the noise and the turntable's errors.
 
 Formulations:
 
@@ -39,6 +41,7 @@ from typing import Any
 
 import gtsam
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import block_diag
 
 from sysid.estimators import unify
@@ -71,25 +74,33 @@ def right_jacobian(phi: Array) -> Array:
     return np.eye(3) - (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * K @ K
 
 
-def angle_free_error(pa: Array, pg: Array, q: Array, acc: Array, gyro: Array, rate: float,
-                     C0: Array, gravity: float) -> tuple[Array, list[Array]]:
-    """Residual of one rate run in ``unify.angle_free`` (unwhitened), shape (3,), m/s^2:
+def angle_free_error(pa: Array, pg: Array, q: Array, acc: Array, gyro: Array,
+                     rate: ArrayLike, C0: Array, gravity: float) -> tuple[Array, list[Array]]:
+    """Residuals of rate runs in ``unify.angle_free`` (unwhitened), m/s^2:
     ``a - (g u - w^2 (r - (u.r) u))`` with ``a = T_a^-1 (acc - b_a)``, ``u_d`` the unit
     compensated mean rate, ``u = C_b_d u_d``, ``C_d_b = exp(phi) C0``, ``q = [phi, r_b]``.
-    Jacobians wrt pa (3, 9), pg (3, 9) and q (3, 6)."""
-    a, Da, _ = compensation(pa, acc)
-    v, Dv, _ = compensation(pg, gyro)
-    nv = float(np.linalg.norm(v))
-    ud = v / nv
-    Dud = (np.eye(3) - np.outer(ud, ud)) / nv @ Dv
-    E = exp_so3(-q[:3])
-    u = C0.T @ E @ ud
-    r, w2 = q[3:], rate**2
-    pred = gravity * u - w2 * (r - (u @ r) * u)
-    P = gravity * np.eye(3) + w2 * ((u @ r) * np.eye(3) + np.outer(u, r))  # d pred / d u
-    du_dphi = C0.T @ E @ skew(ud) @ right_jacobian(-q[:3])
-    H_q = np.hstack([-P @ du_dphi, w2 * (np.eye(3) - np.outer(u, u))])
-    return a - pred, [Da, -P @ C0.T @ E @ Dud, H_q]
+    One run (acc, gyro (3,), rate scalar): residual (3,), Jacobians wrt pa (3, 9), pg (3, 9)
+    and q (3, 6); n runs (acc, gyro (n, 3), rate (n,)): the same with a leading n."""
+    one = np.ndim(acc) == 1
+    a, Da, _ = compensation(pa, np.atleast_2d(acc))
+    v, Dv, _ = compensation(pg, np.atleast_2d(gyro))
+    w2 = np.atleast_1d(np.asarray(rate, float)) ** 2
+    nv = np.linalg.norm(v, axis=1)
+    ud = v / nv[:, None]
+    eye = np.eye(3)
+    Dud = (eye - ud[:, :, None] * ud[:, None, :]) / nv[:, None, None] @ Dv
+    M = C0.T @ exp_so3(-q[:3])  # u = M u_d
+    u = ud @ M.T
+    r = q[3:]
+    ur = u @ r
+    pred = gravity * u - w2[:, None] * (r - ur[:, None] * u)
+    # d pred / d u = g I + w^2 ((u.r) I + u r^T)
+    P = gravity * eye + w2[:, None, None] * (ur[:, None, None] * eye + u[:, :, None] * r)
+    du_dphi = M @ skew(ud) @ right_jacobian(-q[:3])
+    H_q = np.concatenate([-P @ du_dphi, w2[:, None, None] * (eye - u[:, :, None] * u[:, None, :])],
+                         axis=2)
+    e, H = a - pred, [Da, -P @ M @ Dud, H_q]
+    return (e[0], [h[0] for h in H]) if one else (e, H)
 
 
 def attitude_error(pa: Array, v: Array, acc: Array, alpha: float, gamma: float,
@@ -123,12 +134,28 @@ def _output_covariance(pairs: list[tuple[Array, Array]]) -> Array:
 
 @dataclass
 class _Observation:
-    """One unification observation: its unification keys, ``fn(pa, pg, *free) -> (e, [dE/dpa,
-    dE/dpg, dE/dfree...])`` (SI) and the covariance of e from the output noise."""
+    """Unification observations stacked: their unification keys, ``fn(pa, pg, *free) -> (e,
+    [dE/dpa, dE/dpg, dE/dfree...])`` (SI, e of shape (m,)) and ``white`` (b, d, d), b = m / d
+    blocks: the inverse Cholesky factors of the blocks of e's covariance from the output noise
+    (the rate runs are independent: one 3x3 block each; the four Table 2 dwells share the
+    turntable's errors: one 12x12 block). ``whitened`` applies them, so one factor with a unit
+    noise model carries every rate run (a factor per run cost a Python call each)."""
 
     keys: tuple[int, ...]
     fn: Callable[..., tuple[Array, list[Array]]]
-    cov: Array
+    white: Array
+
+    @classmethod
+    def with_covariance(cls, keys: tuple[int, ...], fn: Callable[..., tuple[Array, list[Array]]],
+                        cov_blocks: Array) -> _Observation:
+        """From the covariance blocks (b, d, d) of e."""
+        return cls(keys, fn, np.linalg.inv(np.linalg.cholesky(cov_blocks)))
+
+    def whitened(self, *args: Array) -> tuple[Array, list[Array]]:
+        e, H = self.fn(*args)
+        b, d, _ = self.white.shape
+        return ((self.white @ e.reshape(b, d, 1)).reshape(-1),
+                [(self.white @ h.reshape(b, d, -1)).reshape(h.shape) for h in H])
 
 
 FREE_UNITS = {UNIFY_KEY: UNIFY_UNIT, ATTITUDE_KEY: ATTITUDE_UNIT}
@@ -137,15 +164,15 @@ FREE_UNITS = {UNIFY_KEY: UNIFY_UNIT, ATTITUDE_KEY: ATTITUDE_UNIT}
 def _observation_factor(o: _Observation, triads: tuple[Array, Array] | None) -> gtsam.CustomFactor:
     """The factor of an observation: on the triad keys too (``triads=None``, joint graph) or
     conditional on fixed triads (pa, pg)."""
-    noise = gtsam.noiseModel.Gaussian.Covariance(o.cov, False)
+    noise = gtsam.noiseModel.Unit.Create(o.white.shape[0] * o.white.shape[1])
     units = [FREE_UNITS[k] for k in o.keys]
     if triads is None:
         return custom_factor(noise, [KEYS["accel"], KEYS["gyro"], *o.keys],
-                             [UNITS["accel"], UNITS["gyro"], *units], o.fn)
+                             [UNITS["accel"], UNITS["gyro"], *units], o.whitened)
     pa, pg = triads
 
     def fn(*free: Array) -> tuple[Array, list[Array]]:
-        e, H = o.fn(pa, pg, *free)
+        e, H = o.whitened(pa, pg, *free)
         return e, H[2:]
 
     return custom_factor(noise, list(o.keys), units, fn)
@@ -168,16 +195,18 @@ class _Unifier:
         w0 = TriadModel.from_vector(pg).compensate(r.gyro)
         self.C0 = wahba(w0 / np.linalg.norm(w0, axis=1)[:, None],
                         a0 / np.linalg.norm(a0, axis=1)[:, None])
-        self.runs: list[_Observation] = []
-        for i in range(len(r)):
-            args = (r.acc[i], r.gyro[i], float(r.rate[i]), self.C0, g)
+        self.rate_runs = len(r)
+        acc, gyro, rate, C0 = r.acc, r.gyro, r.rate, self.C0
 
-            def run(a: Array, b: Array, q: Array, args=args) -> tuple[Array, list[Array]]:
-                return angle_free_error(a, b, q, *args)
+        def runs(a: Array, b: Array, q: Array) -> tuple[Array, list[Array]]:
+            e, H = angle_free_error(a, b, q, acc, gyro, rate, C0, g)
+            return e.reshape(-1), [h.reshape(-1, h.shape[-1]) for h in H]
 
-            _, H = run(pa, pg, np.zeros(6))
-            cov = _output_covariance([(-H[0][:, 6:], r.acc_var[i]), (-H[1][:, 6:], r.gyro_var[i])])
-            self.runs.append(_Observation((UNIFY_KEY,), run, cov))
+        _, H = angle_free_error(pa, pg, np.zeros(6), acc, gyro, rate, C0, g)
+        # the residual's noise from the means': d e / d acc = -T_a^-1, likewise for gyro
+        cov = (H[0][:, :, 6:] * r.acc_var[:, None, :]) @ np.swapaxes(H[0][:, :, 6:], 1, 2) \
+            + (H[1][:, :, 6:] * r.gyro_var[:, None, :]) @ np.swapaxes(H[1][:, :, 6:], 1, 2)
+        self.runs = [_Observation.with_covariance((UNIFY_KEY,), runs, cov)]
         masks = unify.table2_dwells(seg)
         self.turntable = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
         self.dwells: list[_Observation] = []
@@ -218,7 +247,7 @@ class _Unifier:
         f_b = compensation(pa, acc)[0]  # SI; the turntable turns the input itself
         turn = unify.turntable_covariance(f_b, np.array([a for a, _, _ in angles]),
                                           np.array([b for _, b, _ in angles]), n, ts) / g**2
-        return _Observation((ATTITUDE_KEY,), dwells, noise + turn)
+        return _Observation.with_covariance((ATTITUDE_KEY,), dwells, (noise + turn)[None])
 
     def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """The angle-free factors on the triad keys (joint graph)."""
@@ -247,11 +276,11 @@ class _Unifier:
         start = dict(zip(keys, np.cumsum([0] + [FREE_UNITS[k].size for k in keys]), strict=False))
         Lqp = np.zeros((unit.size, 18))
         for o in obs:
-            e, H = o.fn(pa, pg, *(vals[k] for k in o.keys))
+            e, H = o.whitened(pa, pg, *(vals[k] for k in o.keys))
             Hq = np.zeros((e.size, unit.size))
             for k, Hk in zip(o.keys, H[2:], strict=True):
                 Hq[:, start[k]:start[k] + Hk.shape[1]] = Hk
-            Lqp += Hq.T @ np.linalg.solve(o.cov, np.hstack(H[:2]))
+            Lqp += Hq.T @ np.hstack(H[:2])
         D = -Cn @ Lqp
         return vals, Cn + D @ P @ D.T, D
 
@@ -259,8 +288,8 @@ class _Unifier:
     def chi2(obs: list[_Observation], pa: Array, pg: Array, vals: dict[int, Array]) -> float:
         out = 0.0
         for o in obs:
-            e, _ = o.fn(pa, pg, *(vals[k] for k in o.keys))
-            out += float(e @ np.linalg.solve(o.cov, e))
+            e, _ = o.whitened(pa, pg, *(vals[k] for k in o.keys))
+            out += float(e @ e)
         return out
 
     def result(self, q: Array, v: Array | None, cov: Array,
@@ -268,7 +297,7 @@ class _Unifier:
         """The Unification of q = [phi, r_b] and v = [theta4, tilt] (None without Table 2
         dwells) with their joint covariance (SI, 6 or 11 square)."""
         C_d_b = exp_so3(q[:3]) @ self.C0
-        diag = {**diag, "rate_runs": len(self.runs), "dof": 3 * len(self.runs) - 6,
+        diag = {**diag, "rate_runs": self.rate_runs, "dof": 3 * self.rate_runs - 6,
                 "attitude_dwells": 4 * len(self.dwells), "turntable": self.turntable.to_dict()}
         if v is None:
             nan3 = np.full(3, np.nan)
