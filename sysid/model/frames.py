@@ -14,22 +14,34 @@ from numpy.typing import ArrayLike, NDArray
 Array = NDArray[np.float64]
 
 
-def rot_x(a: float) -> Array:
-    """Active rotation about x by ``a`` rad: ``[[1,0,0],[0,c,-s],[0,s,c]]``."""
+def rot_axis(axis: int, a: ArrayLike) -> Array:
+    """Active rotations about coordinate axis ``axis`` (0 x, 1 y, 2 z) by angles ``a`` (rad):
+    shape a.shape + (3, 3); about z ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``."""
+    a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    R = np.zeros(a.shape + (3, 3))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R[..., axis, axis] = 1.0
+    R[..., i, i] = c
+    R[..., j, j] = c
+    R[..., i, j] = -s
+    R[..., j, i] = s
+    return R
 
 
-def rot_y(a: float) -> Array:
-    """Active rotation about y by ``a`` rad."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+def rot_x(a: ArrayLike) -> Array:
+    """Active rotation(s) about x by ``a`` rad: ``[[1,0,0],[0,c,-s],[0,s,c]]``."""
+    return rot_axis(0, a)
 
 
-def rot_z(a: float) -> Array:
-    """Active rotation about z by ``a`` rad."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def rot_y(a: ArrayLike) -> Array:
+    """Active rotation(s) about y by ``a`` rad."""
+    return rot_axis(1, a)
+
+
+def rot_z(a: ArrayLike) -> Array:
+    """Active rotation(s) about z by ``a`` rad."""
+    return rot_axis(2, a)
 
 
 def skew(v: ArrayLike) -> Array:

@@ -12,22 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sysid.model.frames import Array
+from sysid.model.frames import Array, rot_axis
 from sysid.model.units import ARCMIN, ARCSEC
-
-
-def _stack_rot(axis: int, a: ArrayLike) -> Array:
-    """Active rotations about one axis for an array of angles: shape a.shape + (3, 3)."""
-    a = np.asarray(a, dtype=float)
-    c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R[..., axis, axis] = 1.0
-    R[..., i, i] = c
-    R[..., j, j] = c
-    R[..., i, j] = -s
-    R[..., j, i] = s
-    return R
 
 
 @dataclass(frozen=True)
@@ -63,7 +49,7 @@ class Turntable:
     def C_n_o(self) -> Array:
         """Outer-axis base frame o (tilted vertical) to n; the outer axis is z_o."""
         e = self.errors
-        return _stack_rot(0, e.tilt_x0) @ _stack_rot(1, e.tilt_y0)
+        return rot_axis(0, e.tilt_x0) @ rot_axis(1, e.tilt_y0)
 
     def C_o_k(self, alpha: ArrayLike, beta: ArrayLike, e_alpha: ArrayLike = 0.0,
               e_beta: ArrayLike = 0.0) -> Array:
@@ -71,13 +57,13 @@ class Turntable:
         e = self.errors
         middle = np.asarray(alpha, float) + e.zero_mid + np.asarray(e_alpha, float)
         inner = np.asarray(beta, float) + e.zero_in + np.asarray(e_beta, float)
-        return (_stack_rot(1, e.perp_mo) @ _stack_rot(0, middle) @ _stack_rot(2, e.perp_mi)
-                @ _stack_rot(1, inner))
+        return (rot_axis(1, e.perp_mo) @ rot_axis(0, middle) @ rot_axis(2, e.perp_mi)
+                @ rot_axis(1, inner))
 
     def C_n_k(self, gamma: ArrayLike, alpha: ArrayLike, beta: ArrayLike,
               e_alpha: ArrayLike = 0.0, e_beta: ArrayLike = 0.0) -> Array:
         """Fixture frame k to n for true gimbal angles (rad); arrays broadcast to (..., 3, 3)."""
-        return self.C_n_o @ _stack_rot(2, gamma) @ self.C_o_k(alpha, beta, e_alpha, e_beta)
+        return self.C_n_o @ rot_axis(2, gamma) @ self.C_o_k(alpha, beta, e_alpha, e_beta)
 
     def outer_axis_k(self, alpha: ArrayLike, beta: ArrayLike, e_alpha: ArrayLike = 0.0,
                      e_beta: ArrayLike = 0.0) -> Array:

@@ -32,10 +32,10 @@ from sysid.model.chunk import (
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
 from sysid.model.errors import ConfigError
-from sysid.model.frames import Array, exp_so3, log_so3
+from sysid.model.frames import Array, exp_so3, log_so3, rot_z
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
-from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
+from sysid.model.turntable import Turntable, TurntableErrors
 from sysid.model.units import ARCMIN, DEG, DEG_PER_H
 from sysid.stream.noise import NoiseSource, NoiseSpec
 
@@ -233,7 +233,7 @@ class Simulator:
         we_o = C_n_o.T @ self.w_ie_n
         # integrals over each sample of Rz(gamma(t))^T v, v = g_o, we_o: shape (n, 3)
         if w == 0.0:
-            Rz_T = _stack_rot(2, angles[0]).T
+            Rz_T = rot_z(angles[0]).T
             rot_g, rot_w = np.outer(dt, Rz_T @ g_o), np.outer(dt, Rz_T @ we_o)
         else:  # closed form: the cos and sin integrals of gamma(t) = gamma0 + w t
             gam = angles[0] + w * (tb - tb[0])

@@ -103,24 +103,27 @@ def angle_free_error(pa: Array, pg: Array, q: Array, acc: Array, gyro: Array,
     return (e[0], [h[0] for h in H]) if one else (e, H)
 
 
-def attitude_error(pa: Array, v: Array, acc: Array, alpha: float, gamma: float,
+def attitude_error(pa: Array, v: Array, acc: Array, alpha: ArrayLike, gamma: ArrayLike,
                    gravity: float) -> tuple[Array, list[Array]]:
-    """Residual of one Table 2 dwell (``unify.solve_attitude``, unwhitened, in g), shape (3,):
+    """Residuals of Table 2 dwells (``unify.solve_attitude``, unwhitened, in g):
     ``T_a^-1 (acc - b_a) / g - C_b_k C_n_k^T e_z`` with ``C_b_k = exp(-[theta4 x])`` and
     ``C_n_k = Rx(tilt_x0) Ry(tilt_y0) Rz(gamma) Rx(alpha)``, ``v = [theta4, tilt]``.
-    Jacobians wrt pa (3, 9) and v (3, 5)."""
-    f, D, _ = compensation(pa, acc)
+    One dwell (acc (3,), scalar angles): residual (3,), Jacobians wrt pa (3, 9) and v (3, 5);
+    n dwells (acc (n, 3), angles (n,)): the same with a leading n."""
+    one = np.ndim(acc) == 1
+    f, D, _ = compensation(pa, np.atleast_2d(acc))
     th, (tx, ty) = v[:3], v[3:]
-    B = rot_z(gamma) @ rot_x(alpha)
+    B_T = np.swapaxes(rot_z(np.atleast_1d(gamma)) @ rot_x(np.atleast_1d(alpha)), 1, 2)
     s1 = rot_x(tx).T @ _EZ
-    c = B.T @ rot_y(ty).T @ s1
+    c = B_T @ (rot_y(ty).T @ s1)  # (n, 3)
     dRyT = np.array([[-np.sin(ty), 0.0, -np.cos(ty)], [0.0, 0.0, 0.0],
                      [np.cos(ty), 0.0, -np.sin(ty)]])
-    dc = np.column_stack([B.T @ rot_y(ty).T @ np.array([0.0, np.cos(tx), -np.sin(tx)]),
-                          B.T @ dRyT @ s1])
+    dc = np.stack([B_T @ (rot_y(ty).T @ np.array([0.0, np.cos(tx), -np.sin(tx)])),
+                   B_T @ (dRyT @ s1)], axis=2)  # (n, 3, 2)
     E = exp_so3(-th)
-    H_v = -np.hstack([E @ skew(c) @ right_jacobian(-th), E @ dc])
-    return f / gravity - E @ c, [D / gravity, H_v]
+    H_v = -np.concatenate([E @ skew(c) @ right_jacobian(-th), E @ dc], axis=2)
+    e, H = f / gravity - c @ E.T, [D / gravity, H_v]
+    return (e[0], [h[0] for h in H]) if one else (e, H)
 
 
 def _output_covariance(pairs: list[tuple[Array, Array]]) -> Array:
@@ -232,14 +235,12 @@ class _Unifier:
         angles = [(float(seg.alpha[m][0]), float(seg.beta[m][0]), float(seg.gamma[m][0]))
                   for m in masks]
 
+        alphas = np.array([a for a, _, _ in angles])
+        gammas = np.array([c for _, _, c in angles])
+
         def dwells(a: Array, b: Array, v: Array) -> tuple[Array, list[Array]]:
-            es, has, hvs = [], [], []
-            for x, (alpha, _, gamma) in zip(acc, angles, strict=True):
-                e, (Ha, Hv) = attitude_error(a, v, x, alpha, gamma, g)
-                es.append(e)
-                has.append(Ha)
-                hvs.append(Hv)
-            return np.concatenate(es), [np.vstack(has), np.zeros((12, 9)), np.vstack(hvs)]
+            e, (Ha, Hv) = attitude_error(a, v, acc, alphas, gammas, g)
+            return e.reshape(-1), [Ha.reshape(12, 9), np.zeros((12, 9)), Hv.reshape(12, 5)]
 
         _, H = dwells(pa, np.zeros(9), np.zeros(5))
         noise = block_diag(*[_output_covariance([(-H[0][3 * i:3 * i + 3, 6:], var[i])])
