@@ -19,6 +19,8 @@ checked against central differences in ``tests/test_observation.py``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -67,11 +69,14 @@ def compensation(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
 def jacobians(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
     """h = |y|, dh/dp and dh/dx of the norm observation: shapes (n,), (n, 9) and (n, 3).
 
-    ``dh/dp = u^T dy/dp`` and ``dh/dx = u^T T^-1 = w`` with ``u = y / |y|``."""
-    y, D, Ti = compensation(p, np.atleast_2d(np.asarray(x, float)))
-    h = np.linalg.norm(y, axis=1)
-    u = y / h[:, None]
-    return h, np.einsum("ni,nij->nj", u, D), u @ Ti
+    With ``u = y / |y|`` and ``w = T^-T u``: ``dh/dT_ij = -w_i y_j``, ``dh/db = -w``,
+    ``dh/dx = w`` (``u^T dy/dp`` written out: no (n, 3, 9) array)."""
+    X = np.atleast_2d(np.asarray(x, float))
+    Ti, b = _inverse_T(np.asarray(p, float))
+    y = (X - b) @ Ti.T
+    h = np.sqrt(np.einsum("ni,ni->n", y, y))
+    w = (y / h[:, None]) @ Ti
+    return h, -np.concatenate([w[:, _ROW_I] * y[:, _COL_J], w], axis=1), w
 
 
 def predicted_norm(p: ArrayLike, x: ArrayLike) -> Array:
@@ -87,9 +92,16 @@ def residual(p: ArrayLike, x: ArrayLike, r0: ArrayLike) -> Array:
 
 def norm_error(p: ArrayLike, x: ArrayLike, r0: float) -> tuple[Array, list[Array]]:
     """One segment mean x (3,): the residual ``h - r0`` (1,) and ``[dh/dp]`` (1, 9), the form
-    a GTSAM ``CustomFactor`` takes (``estimators.graph.norm_factor``)."""
-    h, J, _ = jacobians(p, np.asarray(x, float)[None, :])
-    return h - r0, [J]
+    a GTSAM ``CustomFactor`` takes (``estimators.graph.norm_factor``); ``jacobians`` for one
+    vector, without its batch overhead (this runs in every factor evaluation)."""
+    Ti, b = _inverse_T(np.asarray(p, float))
+    y = Ti @ (np.asarray(x, float) - b)
+    h = math.sqrt(float(y @ y))
+    w = (y / h) @ Ti
+    J = np.empty((1, 9))
+    J[0, :6] = -w[_ROW_I] * y[_COL_J]
+    J[0, 6:] = -w
+    return np.array([h - r0]), [J]
 
 
 def residual_variance(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
