@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from sysid.model.frames import flip_lower_cholesky, lower_times_rotation, skew, wahba
+from sysid.model.frames import (
+    exp_so3,
+    flip_lower_cholesky,
+    log_so3,
+    lower_times_rotation,
+    skew,
+    wahba,
+)
 from sysid.model.sensors import ImuModel, TriadModel, TriadPrior, k_vector_rows, mounting_dcm
 from sysid.stream.simulate import paper2018_truth
 
@@ -81,6 +88,25 @@ def test_paper_truth_has_table3_gyro_matrix():
     M = paper2018_truth().gyro_matrix
     expected = np.array([[1.002, 1e-4, 1e-4], [2e-4, 0.9985, 1e-4], [-6e-4, 5e-4, 0.9985]])
     np.testing.assert_allclose(M, expected, atol=1e-15)
+
+
+def test_exp_and_log_match_the_matrix_exponential_from_tiny_angles_to_pi():
+    """numpy's Rodrigues exp and atan2 log, one vector and many, from 1e-12 rad (the series
+    branch) to 3.14 rad (the log's scipy branch above 3 rad), against scipy's expm."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    phi = axes * np.concatenate([np.geomspace(1e-12, 2.9, 36), [3.0, 3.05, 3.1, 3.14]])[:, None]
+    C = exp_so3(phi)
+    for p, c in zip(phi, C, strict=True):
+        np.testing.assert_allclose(c, expm(skew(p)), rtol=0, atol=4e-15)
+        np.testing.assert_allclose(exp_so3(p), c, rtol=0, atol=1e-15)  # one vs many: rounding
+    np.testing.assert_allclose(log_so3(C), phi, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(log_so3(C[-1]), phi[-1], rtol=1e-9)
+    np.testing.assert_allclose(log_so3(C), Rotation.from_matrix(C).as_rotvec(), rtol=1e-9,
+                               atol=1e-20)
 
 
 def test_wahba_recovers_rotation():

@@ -17,7 +17,7 @@ import numpy as np
 import pyarrow as pa
 from rerun.chunk import RrdReader
 
-from sysid.io.atomic import atomic_open
+from sysid.io.atomic import atomic_open, output_dir
 from sysid.io.calibration import PARAMETER_NAMES
 from sysid.model.errors import InputError
 from sysid.model.frames import Array
@@ -203,9 +203,8 @@ def render_pngs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -
 
     log = read_log(path)
     if not log.series:
-        raise ValueError(f"{path}: no estimator series in this log")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+        raise InputError(f"{path}: no estimator series in this log (was it written by sysid?)")
+    out = output_dir(out_dir)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     shared = [n for n in log.series if n != BASELINE]
     colour = {n: colours[i % len(colours)] for i, n in enumerate(shared)}
@@ -328,7 +327,7 @@ def read_blueprint(path: str | os.PathLike[str]) -> dict[str, dict[str, Any]]:
     reader = RrdReader(Path(path))
     stores = reader.blueprints()
     if not stores:
-        raise ValueError(f"{path}: no blueprint in this log")
+        raise InputError(f"{path}: no blueprint in this log (was it written by sysid?)")
     comps: dict[str, dict[str, Any]] = {}
     for ch in reader.stream(store=stores[-1]).to_chunks():
         rb = ch.to_record_batch()
