@@ -50,7 +50,9 @@ def noise_for(segments: list[SegmentStats], meta: SessionMeta,
         raise CalibrationError("noise 'stated': the sidecar states no noise densities")
     jitter = estimate_jitter(segments)  # never stated: estimated whichever the source
     if stated is not None and source in ("auto", "stated"):
-        return replace(NoiseEstimate.from_densities(*stated, meta), jitter_var_s2=jitter)
+        # with a jitter the weights change with the data: the filters re-weight at the end
+        return replace(NoiseEstimate.from_densities(*stated, meta), jitter_var_s2=jitter,
+                       source="stated, jitter from the data" if jitter else "stated")
     noise = estimate_noise(segments, jitter)
     if noise.acc_dof == 0 or noise.gyro_dof == 0:
         raise CalibrationError("noise: segments too short to estimate the noise from the data")

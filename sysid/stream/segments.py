@@ -16,6 +16,7 @@ correlated (lag-1 covariance -1/12); the expected quantisation part of the block
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from sysid.model.frames import Array
 from sysid.model.units import ARCSEC
 
 QUANT_VAR = 1.0 / 6.0  # count^2, variance of a carried-fraction sum's error
+JITTER_T = 4.0  # standard errors above 0 at which the jitter estimate is taken
 
 
 @dataclass
@@ -35,7 +37,7 @@ class SegmentStats:
     counts^2, shape (3,); block_dof: blocks minus regressors (0 when too short to tell);
     quant_rss: the part of each RSS that quantisation alone is expected to give, counts^2;
     jitter_sums: the sample-time jitter regression's sums (``jitter_sums``) over the axes at
-    a constant rate (all in a dwell, the gyros in a rate run), additive over segments, (5,);
+    a constant rate (all in a dwell, the gyros in a rate run), additive over segments, (6,);
     acc_endpoint_r2, gyro_endpoint_r2: the part of each RSS per unit of jitter variance,
     counts^2/s^2, (3,): tr((I - H)(2I - L - L^T)) R^2, R the axis's mean rate (counts/s).
     """
@@ -59,7 +61,7 @@ class SegmentStats:
     block_dof: int = 0
     quant_rss: float = 0.0
     rejected_samples: int = 0
-    jitter_sums: Array = field(default_factory=lambda: np.zeros(5))
+    jitter_sums: Array = field(default_factory=lambda: np.zeros(6))
     acc_endpoint_r2: Array = field(default_factory=lambda: np.zeros(3))
     gyro_endpoint_r2: Array = field(default_factory=lambda: np.zeros(3))
 
@@ -82,7 +84,7 @@ class SegmentStats:
     def from_dict(cls, d: dict) -> SegmentStats:
         d = dict(d)
         for k, size in (("acc_sum", 3), ("gyro_sum", 3), ("acc_rss", 3), ("gyro_rss", 3),
-                        ("jitter_sums", 5), ("acc_endpoint_r2", 3), ("gyro_endpoint_r2", 3)):
+                        ("jitter_sums", 6), ("acc_endpoint_r2", 3), ("gyro_endpoint_r2", 3)):
             d[k] = np.asarray(d.get(k, np.zeros(size)), float)
         return cls(**d)
 
@@ -123,10 +125,12 @@ class NoiseEstimate:
         axis here. Along R (what a norm observes) that is exact; the solvers take the axes
         as independent, and a per-axis 2 R_j^2 would give the norm too little (up to 3x)."""
         var = self.acc_var if sensor == "acc" else self.gyro_var
+        white = seg.n * var + (QUANT_VAR if seg.quantised else 0.0)
+        if not self.jitter_var_s2:
+            return white
         total = seg.acc_sum if sensor == "acc" else seg.gyro_sum
         rate2 = np.sum(np.square(total), axis=-1, keepdims=True) / np.square(seg.duration_s)
-        return (seg.n * var + (QUANT_VAR if seg.quantised else 0.0)
-                + 2.0 * self.jitter_var_s2 * rate2)
+        return white + 2.0 * self.jitter_var_s2 * rate2
 
     def acc_mean_var(self, seg: SegmentStats, meta: SessionMeta) -> Array:
         """Variance of the segment-mean accelerometer output, (m/s^2)^2, shape (3,)."""
@@ -164,11 +168,12 @@ def estimate_noise(segments: list[SegmentStats], jitter_var_s2: float = 0.0) -> 
 
 
 def jitter_sums(lag1: Array, rate: Array) -> Array:
-    """One segment's sums for ``estimate_jitter``, shape (5,): over its axes, the count and the
-    sums of R^2, R^4, y and y R^2, with y = -lag1 (lag1: each axis's lag-one autocovariance of
-    the per-sample pulses, counts^2; rate R: its mean rate, counts/s; both shape (k,))."""
+    """One segment's sums for ``estimate_jitter``, shape (6,): over its axes, the count and the
+    sums of R^2, R^4, y, y R^2 and y^2, with y = -lag1 (lag1: each axis's lag-one
+    autocovariance of the per-sample pulses, counts^2; rate R: its mean rate, counts/s; both
+    shape (k,))."""
     y, r2 = -lag1, rate**2
-    return np.array([len(y), r2.sum(), (r2**2).sum(), y.sum(), (y * r2).sum()])
+    return np.array([len(y), r2.sum(), (r2**2).sum(), y.sum(), (y * r2).sum(), (y**2).sum()])
 
 
 def estimate_jitter(segments: list[SegmentStats]) -> float:
@@ -178,15 +183,20 @@ def estimate_jitter(segments: list[SegmentStats]) -> float:
     axis's rate, counts/s), so the lag-one autocovariance is -R^2 var(e) plus what the
     quantisation gives (-1/12 count^2 for independent end fractions; less regular at low
     noise, and not related to R). The slope of -lag1 on R^2 over every axis of every segment
-    (least squares with an intercept) is var(e), floored at 0: dwells give the accelerometer
-    axes the spread of gravity's components, rate runs the gyros that of the table's rate.
+    (least squares with an intercept) is var(e): dwells give the accelerometer axes the
+    spread of gravity's components, rate runs the gyros that of the table's rate. Taken only
+    when ``JITTER_T`` standard errors above 0 (a clock without jitter reads a few us of
+    quantisation scatter, which would only add noise to every sigma); else 0.
     """
-    n, sx, sxx, sy, sxy = np.sum([s.jitter_sums for s in segments], axis=0) \
-        if segments else np.zeros(5)
+    n, sx, sxx, sy, sxy, syy = np.sum([s.jitter_sums for s in segments], axis=0) \
+        if segments else np.zeros(6)
     det = n * sxx - sx**2
-    if n < 3 or det <= 0.0:
+    if n < 4 or det <= 0.0:
         return 0.0
-    return max(float((n * sxy - sx * sy) / det), 0.0)
+    slope = (n * sxy - sx * sy) / det
+    rss = syy - (sy - slope * sx) * sy / n - slope * sxy
+    se = math.sqrt(max(rss, 0.0) / (n - 2) * n / det)
+    return float(slope) if slope > JITTER_T * se else 0.0
 
 
 @dataclass
@@ -380,10 +390,11 @@ class SegmentAccumulator:
             # tr((I - H) S) for block errors a_end - a_start of unit variance each:
             # S = 2I - L - L^T, tr(S) - tr(G^-1 W^T S W)
             P = self._lag[:k, :k]
-            trace = float(2 * self._nblocks - 2 * k + np.trace(np.linalg.solve(G, P + P.T)))
+            trace = float(2 * self._nblocks - (2 * k - np.trace(np.linalg.solve(G, P + P.T))))
             seg.acc_endpoint_r2, seg.gyro_endpoint_r2 = trace * rate[:3] ** 2, trace * rate[3:] ** 2
             if seg.quantised:  # end fractions of variance 1/12
-                seg.quant_rss = trace / 12.0
+                seg.quant_rss = float(self._nblocks * QUANT_VAR
+                                      - (2 * k - np.trace(np.linalg.solve(G, P + P.T))) / 12)
         return seg
 
 
