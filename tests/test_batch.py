@@ -64,7 +64,7 @@ def test_noisy_session_within_4_sigma(paper_session):
     names = list(SENSOR_PARAMETERS) + [f"body.m{k}" for k in ("12", "13", "21", "23", "31", "32")]
     for n in names:
         assert abs(v[n] - t[n]) < 4 * s[n], (n, (v[n] - t[n]) / s[n])
-    assert cal.diagnostics["accel_fit"]["consistent"] and cal.diagnostics["gyro_fit"]["consistent"]
+    assert cal.diagnostics["accel_fit"].consistent and cal.diagnostics["gyro_fit"].consistent
 
 
 def test_covariance_is_honest_over_a_seeded_monte_carlo():
@@ -124,10 +124,10 @@ def test_refuses_non_convergence(paper_session):
                        max_iter=1)
     cal = calibrate_segments(segs, sim.meta)
     conv = cal.diagnostics["convergence"]
-    assert [c["solver"] for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
-                                           "gyro norm-exact: Gauss-Newton"]
-    assert all(c["converged"] and c["last_step_sigma"] < c["tolerance_sigma"] == 1e-6
-               and 1 <= c["iterations"] <= 5 for c in conv), conv
+    assert [c.solver for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
+                                        "gyro norm-exact: Gauss-Newton"]
+    assert all(c.converged and c.last_step_sigma < c.tolerance_sigma == 1e-6
+               and 1 <= c.iterations <= 5 for c in conv), conv
 
 
 def test_partial_estimate_says_what_is_unobservable():
@@ -135,7 +135,7 @@ def test_partial_estimate_says_what_is_unobservable():
     est = BatchEstimator(meta)
     est._segments = segs
     cal = est.estimate()
-    assert "no rate runs" in cal.diagnostics["unobservable"]["sensors"]
+    assert "no rate runs" in {u.what: u.reason for u in cal.unobservable}["sensors"]
     assert np.isnan(cal.values()["gyro.dKx"])
 
 

@@ -136,7 +136,7 @@ def test_theta4_unbiased_when_the_turntable_geometry_is_drawn():
 
 
 def test_white_noise_rarely_triggers_the_noise_model_test():
-    scaled = [trial(i, "white")[2]["unification"]["fit"]["scale"] > 1.0 for i in range(40)]
+    scaled = [trial(i, "white")[2]["unification"]["fit"].scale > 1.0 for i in range(40)]
     assert sum(scaled) <= 3  # 1% per session expected
 
 
@@ -146,8 +146,8 @@ def test_a_strongly_drifting_bias_is_flagged_and_scaled():
     fit's chi2 (36 dof) flags every session and its Birge ratio scales both triads."""
     runs = [trial(i, "drift-10x") for i in range(30)]
     for _, _, d in runs:
-        assert d["unification"]["fit"]["scale"] > 1.5
-        assert "warning" in d["gyro_fit"] and "warning" in d["accel_fit"]
+        assert d["unification"]["fit"].scale > 1.5
+        assert d["gyro_fit"].warning and d["accel_fit"].warning
     z = np.array([e / s for e, s, _ in runs])
     gyro = np.sqrt(np.mean(z[:, GROUPS["gyro"]] ** 2))
     assert 0.6 <= gyro <= 1.6  # 2.8 without the scaling

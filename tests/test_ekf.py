@@ -96,9 +96,9 @@ def test_end_of_paper_session_agrees_with_norm_exact(paper, paper_ekf):
     # the fit statistic at the filter's K is batch's (algebraic and orthogonal residuals agree
     # to first order)
     for sensor in ("accel", "gyro"):
-        assert cal.diagnostics[f"{sensor}_fit"]["dof"] == ref.diagnostics[f"{sensor}_fit"]["dof"]
-        assert cal.diagnostics[f"{sensor}_fit"]["chi2"] == pytest.approx(
-            ref.diagnostics[f"{sensor}_fit"]["chi2"], rel=0.01)
+        fit, ref_fit = cal.fit_check(sensor), ref.fit_check(sensor)
+        assert fit is not None and ref_fit is not None and fit.dof == ref_fit.dof
+        assert fit.chi2 == pytest.approx(ref_fit.chi2, rel=0.01)
 
 
 def test_with_noise_from_the_data_the_final_estimate_is_norm_exacts(unstated):
@@ -234,9 +234,8 @@ def test_outlier_dwell_is_gated_and_both_paths_agree(paper):
     n10 = next(s.n for s in segs if s.segment == 10)
     assert gated["count"] == 1 and gated["samples"] == n10
     (g,) = cal.diagnostics["rejections"]
-    assert (g["segment"], g["sensor"], g["status"], g["quantity"]) == (10, "accel", "gated",
-                                                                       "nis")
-    assert g["value"] > g["gate"] == gated["threshold_nis"] and g["samples"] == n10
+    assert (g.segment, g.sensor, g.status, g.quantity) == (10, "accel", "gated", "nis")
+    assert g.value > g.gate == gated["threshold_nis"] and g.samples == n10
     assert gated["threshold_nis"] == pytest.approx(chi2.ppf(0.9999, 1))
     assert cal_ref.diagnostics["gated"] == gated
     assert cal_ref.diagnostics["rejections"] == cal.diagnostics["rejections"]
@@ -253,7 +252,7 @@ def test_partial_and_provisional_estimates(paper):
     after5 = int(np.flatnonzero(whole.segment == 5)[0])
     est = run(EkfEstimator(meta), whole[:after5], finish=False)
     cal = est.estimate()
-    why = cal.diagnostics["unobservable"]
+    why = {u.what: u.reason for u in cal.unobservable}
     assert why["accel"] == "5 dwells applied so far; the norm observation needs at least 9"
     assert why["gyro"].startswith("no rate run yet")
     assert "body" in why and np.all(np.isnan(values(cal)))
@@ -292,7 +291,7 @@ def test_data_noise_waits_for_an_estimate(short):
     # 1 s dwells are single 100-sample blocks: the dwells give no noise estimate at all
     est = run(EkfEstimator(meta, noise="data"), whole)
     cal = est.estimate()
-    assert cal.diagnostics["unobservable"]["noise"].startswith("segments too short")
+    assert {u.what: u.reason for u in cal.unobservable}["noise"].startswith("segments too short")
     assert cal.diagnostics["filter"]["pending_segments"] == len(est.segments)
     # 20-sample blocks: from the first dwell on
     est = run(EkfEstimator(meta, noise="data", block_samples=20), whole)

@@ -84,8 +84,8 @@ def test_batch_graph_reproduces_norm_exact(session, batch):
     assert batch.diagnostics["unification"]["formulation"] == "two-stage"
     assert batch.diagnostics["unification"]["turntable"] == ne.diagnostics["unification"][
         "turntable"]
-    assert "unobservable" not in batch.diagnostics
-    assert batch.diagnostics["accel_fit"]["dof"] == 16 - 9
+    assert "unobservable" not in batch.diagnostics and batch.unobservable == []
+    assert batch.diagnostics["accel_fit"].dof == 16 - 9
 
 
 @pytest.mark.parametrize("options", [{}, {"window": 4}, {"tol": 1e-6, "max_steps": 1}])
@@ -99,8 +99,8 @@ def test_incremental_after_last_segment_matches_batch(session, batch, options):
     assert all(abs(r - 1) < 0.01 for r in ratio.values()), ratio
     live = cal.diagnostics["graph"]["live_factors"]
     assert max(live.values()) <= max(options.get("window", 1), 1)
-    assert cal.diagnostics["accel_fit"]["chi2"] == pytest.approx(
-        batch.diagnostics["accel_fit"]["chi2"], rel=0.02)
+    assert cal.diagnostics["accel_fit"].chi2 == pytest.approx(
+        batch.diagnostics["accel_fit"].chi2, rel=0.02)
 
 
 def test_incremental_graph_stays_bounded_on_a_long_stream():
@@ -152,7 +152,7 @@ def test_with_noise_from_the_data_the_final_graph_estimate_is_norm_exacts(unstat
     assert all(abs(r - 1) < 0.05 for r in ratio.values()), ratio
     assert cal.diagnostics["noise"]["source"] == "data"
     assert cal.diagnostics["noise"]["weights"].startswith("final")
-    assert all(c["converged"] for c in cal.diagnostics["convergence"])
+    assert all(c.converged for c in cal.diagnostics["convergence"])
 
 
 def _nine_dwell_session(seed: int):
@@ -180,10 +180,10 @@ def test_nine_dwells_lm_runs_to_convergence_and_incremental_agrees():
     meta, chunks = _nine_dwell_session(2)
     batch = stream(G.GraphEstimator(meta), chunks).estimate(body=False)
     (conv,) = batch.diagnostics["convergence"]
-    assert conv["converged"] and 50 < conv["iterations"] < G.LM_MAX_ITERATIONS, conv
-    assert conv["last_step_sigma"] < G.CONVERGED_SIGMA
+    assert conv.converged and 50 < conv.iterations < G.LM_MAX_ITERATIONS, conv
+    assert conv.last_step_sigma < G.CONVERGED_SIGMA
     inc = stream(G.IncrementalGraphEstimator(meta), chunks).estimate(body=False)
-    assert inc.diagnostics["convergence"][0]["converged"]
+    assert inc.diagnostics["convergence"][0].converged
     dz = z_diff(inc, batch, SENSOR_PARAMETERS)
     assert max(abs(v) for v in dz.values()) < 0.02, dz
     ratio = sigma_ratio(inc, batch, SENSOR_PARAMETERS)
@@ -196,8 +196,9 @@ def test_lm_that_does_not_converge_is_refused(monkeypatch):
     monkeypatch.setattr(factors, "LM_MAX_ITERATIONS", 10)
     cal = G.calibrate_graph(segs, meta, body=False)
     (conv,) = cal.diagnostics["convergence"]
-    assert not conv["converged"] and conv["iterations"] == 10
-    assert "did not converge in 10 iterations" in cal.diagnostics["unobservable"]["convergence"]
+    assert not conv.converged and conv.iterations == 10
+    (why,) = [u.reason for u in cal.unobservable if u.what == "convergence"]
+    assert "did not converge in 10 iterations" in why
     with pytest.raises(CalibrationError, match=r"graph: Levenberg-Marquardt did not converge "
                                                 r"in 10 iterations \(pending step"):
         G.calibrate_graph(segs, meta, body=False, partial=False)
@@ -350,14 +351,13 @@ def test_robust_graph_resists_a_contaminated_dwell_and_reports_it(session, batch
     assert max(abs(v) for v in z_diff(plain, batch, accel).values()) > 3
     assert max(abs(v) for v in z_diff(robust, batch, SENSOR_PARAMETERS).values()) < 3
     worst = robust.diagnostics["rejections"][0]
-    assert (worst["segment"], worst["sensor"], worst["status"]) == (target, "accel",
-                                                                    "downweighted")
-    assert worst["weight"] < 0.1 and abs(worst["value"]) > 10 and worst["gate"] == 1.345
-    assert worst["quantity"] == "residual_sigma"
+    assert (worst.segment, worst.sensor, worst.status) == (target, "accel", "downweighted")
+    assert worst.weight < 0.1 and abs(worst.value) > 10 and worst.gate == 1.345
+    assert worst.quantity == "residual_sigma"
     assert "rejections" not in plain.diagnostics
     # the streaming robust graph flags the same segment
     inc = stream(G.IncrementalGraphEstimator(meta, robust=True), dirty).estimate(body=False)
-    assert inc.diagnostics["rejections"][0]["segment"] == target
+    assert inc.diagnostics["rejections"][0].segment == target
     assert max(abs(v) for v in z_diff(inc, batch, SENSOR_PARAMETERS).values()) < 3
 
 
@@ -396,7 +396,7 @@ def test_unobservable_parts_are_nan_with_the_reason(session, cls):
     # the first five dwells only
     cut = int(np.flatnonzero(whole.segment == 5)[0])
     cal = stream(cls(meta), [whole[:cut]]).estimate()
-    why = cal.diagnostics["unobservable"]
+    why = {u.what: u.reason for u in cal.unobservable}
     assert why["accel"] == "accelerometer: need at least 9 static segments, got 5"
     assert why["gyro"].startswith("gyro: ")
     assert why["body"] == "frame unification: needs both triads"
@@ -404,7 +404,7 @@ def test_unobservable_parts_are_nan_with_the_reason(session, cls):
     # every dwell, no rate run: the accelerometers are observable, the gyros are not
     cut = int(np.flatnonzero(whole.mode == RATE)[0])
     cal = stream(cls(meta), [whole[:cut]]).estimate()
-    why = cal.diagnostics["unobservable"]
+    why = {u.what: u.reason for u in cal.unobservable}
     assert set(why) == {"gyro", "body"}
     assert np.all(np.isfinite(cal.accel.to_vector()))
     assert np.all(np.isnan(cal.gyro.to_vector()))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -174,7 +173,7 @@ def test_residuals_are_the_fit_residuals(run):
     for sensor, key, mode in (("accel", "accel_fit", 0), ("gyro", "gyro_fit", 1)):
         r = log[f"/estimators/{NAME}/residuals/{sensor}"]["Scalars:scalars"][:, 0]
         assert len(r) == sum(s.mode == mode for s in segs)
-        assert np.sum(r**2) == pytest.approx(cal.diagnostics[key]["chi2"], rel=1e-9)
+        assert np.sum(r**2) == pytest.approx(cal.diagnostics[key].chi2, rel=1e-9)
 
 
 def test_directions_on_the_unit_sphere(run):
@@ -271,10 +270,10 @@ def test_estimators_side_by_side_with_reported_rejections(tmp_path):
     with pytest.raises(ValueError, match="observer name must be"):
         logger.observer("a/b")
     reports = {
-        "norm-exact": {"rejections": [asdict(Rejection(3, "accel", "downweighted",
-                                                       "residual_sigma", 2.7, 1.345, 0.5))]},
-        "norm-linear": {"rejections": [asdict(Rejection(20, "gyro", "gated", "nis", 40.0, 15.1,
-                                                        samples=3600))]}}
+        "norm-exact": {"rejections": [Rejection(3, "accel", "downweighted", "residual_sigma",
+                                                2.7, 1.345, 0.5)]},
+        "norm-linear": {"rejections": [Rejection(20, "gyro", "gated", "nis", 40.0, 15.1,
+                                                 samples=3600)]}}
     results = {}
     for method in ("norm-exact", "norm-linear"):
         obs = logger.observer(method)

@@ -96,8 +96,8 @@ class MethodRun:
     def notes(self) -> str:
         if self.error:
             return f"failed: {self.error}"
-        why = self.calibration.diagnostics.get("unobservable") if self.calibration else None
-        return "; ".join(f"{k} unobservable: {v}" for k, v in why.items()) if why else ""
+        why = self.calibration.unobservable if self.calibration else []
+        return "; ".join(f"{u.what} unobservable: {u.reason}" for u in why)
 
     @property
     def variant(self) -> str:

@@ -188,8 +188,8 @@ def run_trial(spec: TrialSpec) -> Columns:
             status, variant = f"failed: {type(exc).__name__}: {exc}", ""
         else:
             cal, seconds = res.calibration, res.seconds
-            why = cal.diagnostics.get("unobservable")
-            status = ("unobservable: " + "; ".join(f"{k}: {v}" for k, v in why.items())
+            why = cal.unobservable
+            status = ("unobservable: " + "; ".join(f"{u.what}: {u.reason}" for u in why)
                       if why else "ok")
             variant = str(cal.diagnostics.get("unification", {}).get("variant", ""))
         v = cal.values() if cal is not None else {}

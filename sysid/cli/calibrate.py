@@ -130,10 +130,10 @@ def run(args: argparse.Namespace) -> int:
         obs.finish(est, cal)
         obs.logger.close()
     print(format_table(cal, truth))
-    for key in ("accel_fit", "gyro_fit"):
-        warn = cal.diagnostics.get(key, {}).get("warning")
-        if warn:
-            print(f"warning: {key.replace('_fit', '')}: {warn}")
+    for sensor in ("accel", "gyro"):
+        check = cal.fit_check(sensor)
+        if check is not None and check.warning:
+            print(f"warning: {sensor}: {check.warning}")
     for flag in cal.diagnostics.get("plausibility", []):
         print(f"warning: {flag}")
     if result.faults:

@@ -7,8 +7,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
-from types import SimpleNamespace
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -18,7 +17,7 @@ from scipy.stats import f as f_dist
 from sysid.estimators import unify
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.triad import TriadFit, fit_norm_exact, fit_norm_linear, fit_traditional
-from sysid.io.calibration import M_INDEX, M_KEYS, NOISE_WEIGHTS_FINAL, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, NOISE_WEIGHTS_FINAL, Calibration, FitCheck
 from sysid.model.chunk import RATE, STATIC, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.earth import earth_rate_n, rate_norm
 from sysid.model.errors import CalibrationError
@@ -55,11 +54,14 @@ NOISE_TEST_P = 0.01
 
 
 class FitStatistic(Protocol):
-    chi2: float
-    dof: int
+    @property
+    def chi2(self) -> float | None: ...
+
+    @property
+    def dof(self) -> int: ...
 
 
-def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
+def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
     """Do a fit's residuals agree with the noise model? ``fit.chi2`` of the residuals normalised
     by the model's noise, ``fit.dof`` their degrees of freedom (positions - unknowns). Noise
     stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
@@ -68,28 +70,28 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> dict[str, Any]:
     drifting bias, unmodelled noise): a warning, and ``scale`` is the Birge ratio
     sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
     whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
-    chi2, dof = float(fit.chi2), int(fit.dof)
-    out: dict[str, Any] = {"chi2": chi2, "dof": dof, "noise_dof": int(noise_dof),
-                           "p_value": None, "consistent": None, "scale": 1.0}
-    if dof <= 0 or not np.isfinite(chi2):
-        return out
-    ratio = chi2 / dof
+    dof = int(fit.dof)
+    untested = FitCheck(fit.chi2 if fit.chi2 is None else float(fit.chi2), dof,
+                        noise_dof=int(noise_dof))
+    if fit.chi2 is None or dof <= 0 or not np.isfinite(fit.chi2):
+        return untested
+    chi2, ratio = float(fit.chi2), float(fit.chi2) / dof
     p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
-    out.update(p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
+    check = replace(untested, p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
     if p <= NOISE_TEST_P:
-        out["scale"] = float(np.sqrt(ratio))
-        out["warning"] = (f"residuals disagree with the noise model: chi2 = {chi2:.3g} for {dof} "
-                          f"dof (p = {p:.2g}); sigmas scaled by the Birge ratio "
-                          f"{out['scale']:.3g}")
-    elif p >= 1.0 - NOISE_TEST_P:
-        out["warning"] = (f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for "
-                          f"{dof} dof (p = {1.0 - p:.2g} low tail); the stated noise may be "
-                          f"too large")
-    return out
+        scale = float(np.sqrt(ratio))
+        return replace(check, scale=scale, warning=(
+            f"residuals disagree with the noise model: chi2 = {chi2:.3g} for {dof} dof (p = "
+            f"{p:.2g}); sigmas scaled by the Birge ratio {scale:.3g}"))
+    if p >= 1.0 - NOISE_TEST_P:
+        return replace(check, warning=(
+            f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for {dof} dof (p = "
+            f"{1.0 - p:.2g} low tail); the stated noise may be too large"))
+    return check
 
 
-def _scaled(fit: TriadFit, check: dict[str, Any]) -> TriadFit:
-    return replace(fit, covariance=fit.covariance * check["scale"] ** 2)
+def _scaled(fit: TriadFit, check: FitCheck) -> TriadFit:
+    return replace(fit, covariance=fit.covariance * check.scale ** 2)
 
 
 def _rate_r0(seg: SegmentArrays, meta: SessionMeta) -> Array:
@@ -180,7 +182,7 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         return nan_calibration(method, meta, diag, unobservable)
     diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
     diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
-    diag["convergence"] = [{**asdict(f.convergence), "solver": f"{what} {f.convergence.solver}"}
+    diag["convergence"] = [replace(f.convergence, solver=f"{what} {f.convergence.solver}")
                            for what, f in (("accelerometer", fa), ("gyro", fg)) if f.convergence]
     fa, fg = _scaled(fa, diag["accel_fit"]), _scaled(fg, diag["gyro_fit"])
     cal = Calibration(method, fa.model, fg.model, gravity_mps2=meta.gravity_mps2,
@@ -196,9 +198,9 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
         if not partial:
             raise
         unobservable["body"] = str(exc)
-        diag["unobservable"] = unobservable
+        cal.set_unobservable(unobservable)
         return cal
-    if "chi2" in u.diagnostics:
+    if "fit" in u.diagnostics:
         fa, fg = _joint_misfit(cal, u, fa, fg, nm)
     set_body(cal, u, fg)
     return cal
@@ -211,9 +213,9 @@ def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: Tria
     that drifts through the session is mostly absorbed by the triad's parameters, so its own
     Birge ratio understates the harm. When this test fails, neither triad's sigmas are trusted:
     both are scaled by at least its Birge ratio, and so is C_d_b."""
-    check = chi2_check(SimpleNamespace(**u.diagnostics), nm.gyro_dof)
+    check = chi2_check(u.diagnostics["fit"], nm.gyro_dof)
     u.diagnostics["fit"] = check
-    k = check["scale"]
+    k = check.scale
     if k == 1.0:
         return fa, fg
     u.cov_C_d_b = u.cov_C_d_b * k**2
@@ -221,10 +223,9 @@ def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: Tria
     out = []
     for name, fit in (("accel", fa), ("gyro", fg)):
         own = cal.diagnostics[f"{name}_fit"]
-        extra = max(k / own["scale"], 1.0)
-        own["scale"] = own["scale"] * extra
-        if "warning" in check:
-            own.setdefault("warning", check["warning"])
+        extra = max(k / own.scale, 1.0)
+        cal.diagnostics[f"{name}_fit"] = replace(own, scale=own.scale * extra,
+                                                 warning=own.warning or check.warning)
         fit = replace(fit, covariance=fit.covariance * extra**2)
         cal.set_triad_sigma(name, fit.covariance)
         out.append(fit)
@@ -265,11 +266,14 @@ def _density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
     return (np.sqrt(var_counts2) / k / np.sqrt(dt)).tolist()
 
 
-def nan_calibration(method: str, meta: SessionMeta, diag: dict, why: dict) -> Calibration:
-    """A calibration with every value NaN and the reasons in ``diagnostics['unobservable']``."""
-    diag["unobservable"] = why
-    return Calibration(method, TriadModel.unknown(), TriadModel.unknown(),
-                       gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+def nan_calibration(method: str, meta: SessionMeta, diag: dict[str, Any],
+                    why: dict[str, str]) -> Calibration:
+    """A calibration with every value NaN and the reasons (what -> why) in
+    ``diagnostics['unobservable']`` (``Unobservable`` records)."""
+    cal = Calibration(method, TriadModel.unknown(), TriadModel.unknown(),
+                      gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    cal.set_unobservable(why)
+    return cal
 
 
 def _traditional(seg: SegmentArrays, meta: SessionMeta, diag: dict[str, Any]) -> Calibration:
@@ -314,37 +318,70 @@ def _lower_cov(covs: list[Array]) -> Array:
     return cov
 
 
+@dataclass(frozen=True)
+class BatchOptions:
+    """The batch estimator's options, validated; in its checkpoints (``to_dict``). method: one
+    of ``BATCH_METHODS``; unification: ``UNIFICATIONS`` (``auto`` picks per method,
+    ``choose_unification``); noise: ``NOISE_SOURCES``; block_samples: the segment statistics'
+    block length."""
+
+    method: str = "norm-exact"
+    unification: str = "auto"
+    noise: str = "auto"
+    block_samples: int = 100
+
+    def __post_init__(self) -> None:
+        if self.method not in BATCH_METHODS:
+            raise ValueError(f"method must be one of {BATCH_METHODS}, got {self.method!r}")
+        if self.unification not in UNIFICATIONS:
+            raise ValueError(f"unification must be one of {UNIFICATIONS}, got "
+                             f"{self.unification!r}")
+        if self.noise not in NOISE_SOURCES:
+            raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {self.noise!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> BatchOptions:
+        """From a checkpoint, also one written before the options were typed (flat keys)."""
+        if "options" in state:
+            return cls(**state["options"])
+        return cls(state["method"], state["unification"], state["noise"],
+                   state["accumulator"]["block_samples"])
+
+
 class BatchEstimator(SegmentStreamMixin):
     """The batch solvers in the streaming protocol: ``estimate()`` solves on the segments seen so
     far (plus nothing of the open one: a partial dwell is not a position yet)."""
 
     def __init__(self, meta: SessionMeta, method: str = "norm-exact", unification: str = "auto",
                  noise: str = "auto", block_samples: int = 100) -> None:
-        if method not in BATCH_METHODS:
-            raise ValueError(f"method must be one of {BATCH_METHODS}, got {method!r}")
-        self.name, self.method, self.unification, self.noise = method, method, unification, noise
+        self.options = BatchOptions(method, unification, noise, int(block_samples))
+        self.name = method
         self._init_stream(meta, block_samples)
 
     def _on_segment(self, seg: SegmentStats) -> None:
         pass  # the batch solver keeps the statistics and solves on demand
 
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
-        return calibrate_segments(self._segments, self.meta, self.method, self.unification,
-                                  self.noise, partial=partial, body=body)
+        o = self.options
+        return calibrate_segments(self._segments, self.meta, o.method, o.unification, o.noise,
+                                  partial=partial, body=body)
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict
 
-        return {"estimator": "batch", "method": self.method, "unification": self.unification,
-                "noise": self.noise, "meta": meta_to_dict(self.meta), **self._stream_state()}
+        return {"estimator": "batch", "method": self.options.method,
+                "options": self.options.to_dict(), "meta": meta_to_dict(self.meta),
+                **self._stream_state()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> BatchEstimator:
         from sysid.io.session import meta_from_dict
 
-        est = cls(meta_from_dict(state["meta"], "<state>"), state["method"], state["unification"],
-                  state["noise"], state["accumulator"]["block_samples"])
+        o = BatchOptions.from_state(state)
+        est = cls(meta_from_dict(state["meta"], "<state>"), o.method, o.unification, o.noise,
+                  o.block_samples)
         est._restore_stream(state)
         return est
-
-

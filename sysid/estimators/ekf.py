@@ -110,6 +110,7 @@ from sysid.io.calibration import (
     NOISE_WEIGHTS_FINAL,
     NOISE_WEIGHTS_PROVISIONAL,
     Calibration,
+    FitCheck,
     Rejection,
 )
 from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
@@ -612,8 +613,7 @@ class EkfEstimator(SegmentStreamMixin):
             cal.set_triad_sigma(sensor, triads[sensor][1])
         if body:
             self._body(cal, triads, seg, unobservable)
-        if unobservable:
-            diag["unobservable"] = unobservable
+        cal.set_unobservable(unobservable)
         return cal
 
     def _sensor_estimate(self, st: _State, sensor: str, used: int,
@@ -653,13 +653,13 @@ class EkfEstimator(SegmentStreamMixin):
                 if i not in gated]
         return SegmentArrays.from_stats(segs, self.meta, noise) if segs else None
 
-    def _fit_check(self, sensor: str, seg: SegmentArrays) -> dict[str, Any]:
+    def _fit_check(self, sensor: str, seg: SegmentArrays) -> FitCheck:
         """Chi-square of the applied segments' weighted residuals at the committed K."""
         st, blk = self._state, BLOCKS[sensor]
         mask = seg.mode == (STATIC if sensor == "accel" else RATE)
         scale = self.meta.gravity_mps2 if sensor == "accel" else st.r0
         if scale is None or not mask.any():
-            return {"chi2": None, "dof": 0, "p_value": None, "consistent": None}
+            return FitCheck(None, 0)
         N, var = (seg.acc, seg.acc_var) if sensor == "accel" else (seg.gyro, seg.gyro_var)
         x = N[mask] / scale
         r = k_jacobians(st.x[blk], x)[0]
@@ -700,9 +700,8 @@ class EkfEstimator(SegmentStreamMixin):
                       "samples": int(sum(g["samples"] for g in self._gated)),
                       "probability": self.gate_probability, "threshold_nis": self.gate_nis,
                       "after_updates": self.gate_after},
-            "rejections": [asdict(Rejection(int(g["segment"]), g["sensor"], "gated", "nis",
-                                            float(g["nis"]), self.gate_nis,
-                                            samples=int(g["samples"])))
+            "rejections": [Rejection(int(g["segment"]), g["sensor"], "gated", "nis",
+                                     float(g["nis"]), self.gate_nis, samples=int(g["samples"]))
                            for g in self._gated],
         }
         return diag

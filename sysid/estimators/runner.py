@@ -87,9 +87,9 @@ def _conclude(est: Any, report: FaultReport | None, final: bool, t0: float) -> R
     except CalibrationError as exc:  # a refusal gets what the guard found; anything else is a bug
         raise CalibrationError(f"{exc}{note}") from None
     seconds = time.perf_counter() - t0
-    why = cal.diagnostics.get("unobservable")
+    why = cal.unobservable
     if final and why:
-        raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()) + note)
+        raise CalibrationError("; ".join(f"{u.what}: {u.reason}" for u in why) + note)
     if final:
         rates = [abs(s.rate_dps) for s in est.segments if s.rate_dps]
         flags = enforce(check_calibration(cal, est.meta, max_rate_dps=max(rates, default=None)),

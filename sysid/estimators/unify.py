@@ -41,6 +41,7 @@ from scipy.optimize import brentq
 
 from sysid.estimators.lsq import gauss_newton, numeric_jacobian, propagate
 from sysid.estimators.triad import TriadFit
+from sysid.io.calibration import FitCheck
 from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -469,7 +470,8 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
         + J_shared @ cov_shared @ J_shared.T
     R = np.eye(3 * n) - Jf @ H_inv @ Jf.T
     chi2 = float(r.reshape(-1) @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r.reshape(-1))
-    diag: dict[str, Any] = {"rate_runs": n, "chi2": chi2, "dof": int(3 * n - k)}
+    # the test of this chi2 against the noise model is the caller's (batch._joint_misfit)
+    diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k))}
     try:
         ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
         theta4, tilt, cov_tt, D_a = solve_attitude(seg, accel, gravity, ts)

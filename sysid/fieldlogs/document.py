@@ -156,7 +156,7 @@ def make_calibration(accel: SensorResult, gyro: SensorResult | None, counts: boo
     if gyro is None:
         cal = Calibration("calibrate-log", acc_tri, TriadModel.unknown(), gravity_mps2=gravity,
                           gyro_matrix=np.full((3, 3), np.nan), diagnostics=diagnostics)
-        cal.diagnostics.setdefault("unobservable", {})["gyro"] = "no gyro log given"
+        cal.set_unobservable({"gyro": "no gyro log given"})
     else:
         gyr_tri, gyr_cov, ref = triad(gyro)
         Mg = np.diag(1.0 / ref) @ gyro.model.matrix

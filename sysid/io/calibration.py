@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +97,45 @@ class Convergence:
                 f"{self.last_step_sigma:.2g} sigma, tolerance {self.tolerance_sigma:g})")
 
 
+@dataclass(frozen=True)
+class FitCheck:
+    """Do a fit's residuals agree with the noise model (a chi-square test)? chi2: the sum of
+    the squared whitened residuals (None before there are any); dof: their degrees of freedom
+    (observations - unknowns); p_value: the upper-tail probability of chi2 (None: not tested,
+    no dof); consistent: p_value inside the test's two-sided band (None: not tested); scale:
+    the factor the fit's sigmas were multiplied by (the Birge ratio sqrt(chi2 / dof) when the
+    residuals scatter more than the model says, else 1); noise_dof: the degrees of freedom of
+    a noise estimated from the data (0: stated noise, chi2 ~ chi-square(dof); else chi2 / dof ~
+    F(dof, noise_dof)); warning: what a failed test means (None when it passed). In the
+    document under ``diagnostics["accel_fit"]``, ``["gyro_fit"]`` and
+    ``["unification"]["fit"]`` (``dataclasses.asdict``)."""
+
+    chi2: float | None
+    dof: int
+    p_value: float | None = None
+    consistent: bool | None = None
+    scale: float = 1.0
+    noise_dof: int = 0
+    warning: str | None = None
+
+
+@dataclass(frozen=True)
+class Unobservable:
+    """Something the data cannot give (yet), which the calibration leaves NaN. what: a sensor
+    (``accel``, ``gyro``), one parameter (``gyro.dKx``) or a step (``noise``, ``sensors``,
+    ``body``, ``convergence``); reason: why, one line. In the document under
+    ``diagnostics["unobservable"]`` (a list, ``dataclasses.asdict``)."""
+
+    what: str
+    reason: str
+
+
+#: where the typed diagnostics sit: key -> record type (a list of them for the list keys)
+FIT_CHECK_KEYS = ("accel_fit", "gyro_fit")
+_RECORD_LISTS: dict[str, type] = {"rejections": Rejection, "convergence": Convergence,
+                                  "unobservable": Unobservable}
+
+
 def _nan3() -> Array:
     return np.full(3, np.nan)
 
@@ -150,6 +189,24 @@ class Calibration:
         return cls("truth", truth.accel, truth.gyro, truth.theta4, truth.lambda4,
                    np.asarray(outer_tilt_rad, float), truth.gyro_matrix, gravity_mps2,
                    diagnostics=dict(diagnostics))
+
+    @property
+    def unobservable(self) -> list[Unobservable]:
+        """What this calibration leaves NaN and why (empty when everything is estimated)."""
+        return list(self.diagnostics.get("unobservable", []))
+
+    def set_unobservable(self, why: dict[str, str]) -> None:
+        """Record what is unobservable (what -> reason, in order); nothing when ``why`` is
+        empty."""
+        if why:
+            self.diagnostics["unobservable"] = [Unobservable(k, v) for k, v in why.items()]
+        else:
+            self.diagnostics.pop("unobservable", None)
+
+    def fit_check(self, sensor: str) -> FitCheck | None:
+        """The chi-square check of a triad's fit (``accel``, ``gyro``), None without one."""
+        check = self.diagnostics.get(f"{sensor}_fit")
+        return check if isinstance(check, FitCheck) else None
 
     # -- flat view -------------------------------------------------------------------------
     def values(self) -> dict[str, float]:
@@ -267,7 +324,7 @@ class Calibration:
             cal = cls(str(doc["method"]), accel, gyro, _vals(body["theta4_rad"]),
                       _vals(body["lambda4_rad"]), _vals(body["outer_tilt_rad"]),
                       np.array([[_val(x) for x in row] for row in body["gyro_matrix"]]), g,
-                      diagnostics=doc.get("diagnostics", {}))
+                      diagnostics=typed_diagnostics(doc.get("diagnostics", {})))
             S = doc["gyro"].get("g_sensitivity_radps_per_mps2")
             if S is not None:
                 cal.gyro_g_sensitivity = np.array(S, float).reshape(3, 3)
@@ -335,7 +392,35 @@ def _vals(xs: Any) -> Array:
     return np.array([_val(x) for x in xs], float)
 
 
+def typed_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
+    """A document's diagnostics with the typed records read back: ``FitCheck`` at
+    ``FIT_CHECK_KEYS`` and ``unification.fit``, lists of ``Rejection``, ``Convergence`` and
+    ``Unobservable``. Also reads the layout before ``Unobservable`` was typed (what -> reason)."""
+    out = dict(diag)
+    for key in FIT_CHECK_KEYS:
+        if isinstance(out.get(key), dict):
+            out[key] = _fit_check(out[key])
+    unification = out.get("unification")
+    if isinstance(unification, dict) and isinstance(unification.get("fit"), dict):
+        out["unification"] = {**unification, "fit": _fit_check(unification["fit"])}
+    why = out.get("unobservable")
+    if isinstance(why, dict):  # the old layout
+        out["unobservable"] = [{"what": k, "reason": v} for k, v in why.items()]
+    for key, kind in _RECORD_LISTS.items():
+        if key in out:
+            out[key] = [kind(**rec) for rec in out[key]]
+    return out
+
+
+def _fit_check(d: dict[str, Any]) -> FitCheck:
+    names = {f.name for f in fields(FitCheck)}
+    return FitCheck(**{k: v for k, v in d.items() if k in names})
+
+
 def _jsonable(obj: Any) -> Any:
+    """JSON-ready: the typed records by ``dataclasses.asdict``, NaN and inf as null."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(asdict(obj))
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
@@ -375,5 +460,6 @@ def _fmt(x: float, width: int) -> str:
     return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
-__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "PARAMETERS", "Rejection",
-           "PARAMETER_NAMES", "SENSOR_PARAMETERS", "format_table"]
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "FitCheck", "PARAMETERS",
+           "PARAMETER_NAMES", "Rejection", "SENSOR_PARAMETERS", "Unobservable", "format_table",
+           "typed_diagnostics"]

@@ -39,8 +39,8 @@ logged.
 
 Estimator diagnostics the logger reads (all optional; what is absent is not logged): the typed
 ``calibration.Rejection`` records under ``diagnostics["rejections"]`` (the EKF's gated segments,
-the robust graph's down-weighted ones) become innovation series and events. Any string under
-``warning`` becomes an event too.
+the robust graph's down-weighted ones) become innovation series and events; the warnings of the
+typed ``calibration.FitCheck`` records (a failed noise-model test) become events too.
 """
 
 from __future__ import annotations
@@ -61,7 +61,13 @@ from numpy.typing import ArrayLike
 
 from sysid.estimators.batch import noise_for
 from sysid.io.atomic import atomic_open
-from sysid.io.calibration import PARAMETER_NAMES, Calibration, Rejection, format_table
+from sysid.io.calibration import (
+    FIT_CHECK_KEYS,
+    PARAMETER_NAMES,
+    Calibration,
+    FitCheck,
+    format_table,
+)
 from sysid.model.chunk import MODE_NAMES, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -440,19 +446,17 @@ def diagnostic_records(diag: dict[str, Any]) -> list[dict[str, Any]]:
     "quantity", "value", "gate", "weight"}``."""
     keys = ("segment", "sensor", "status", "quantity", "value", "gate", "weight")
     rows = diag.get("rejections", []) if isinstance(diag, dict) else []
-    return [{k: getattr(r, k) for k in keys} for r in (Rejection(**d) for d in rows)]
+    return [{k: getattr(r, k) for k in keys} for r in rows]
 
 
-def _warnings(diag: Any, prefix: str = "", depth: int = 0) -> list[tuple[str, str]]:
-    out: list[tuple[str, str]] = []
-    if not isinstance(diag, dict) or depth > 2:
-        return out
-    for key, val in diag.items():
-        if key == "warning" and isinstance(val, str):
-            out.append((prefix.rstrip(".") or "warning", val))
-        elif isinstance(val, dict):
-            out += _warnings(val, f"{prefix}{key}.", depth + 1)
-    return out
+def _warnings(diag: dict[str, Any]) -> list[tuple[str, str]]:
+    """(where, warning) of the failed noise-model tests: the typed ``calibration.FitCheck``
+    records under ``diagnostics["accel_fit"]``, ``["gyro_fit"]`` and ``["unification"]["fit"]``."""
+    checks = {key: diag.get(key) for key in FIT_CHECK_KEYS}
+    unification = diag.get("unification")
+    if isinstance(unification, dict):
+        checks["unification.fit"] = unification.get("fit")
+    return [(key, c.warning) for key, c in checks.items() if isinstance(c, FitCheck) and c.warning]
 
 
 

@@ -86,8 +86,7 @@ def _calibration(method: str, meta: SessionMeta, fits: dict[str, TriadFit],
 def _finish(cal: Calibration, why: dict[str, str], partial: bool) -> Calibration:
     if why and not partial:
         raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()))
-    if not why:
-        cal.diagnostics.pop("unobservable", None)
+    cal.set_unobservable(why)
     return cal
 
 
@@ -154,7 +153,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     iters = conv.iterations
     marginals = gtsam.Marginals(graph, result)
     diag["graph"].update({"factors": int(graph.size()), "lm_iterations": iters})
-    diag["convergence"] = [asdict(conv)]
+    diag["convergence"] = [conv]
     if not conv.converged:
         why["convergence"] = conv.message()
     fits, rows = {}, []

@@ -25,8 +25,6 @@ Factors, all with analytic Jacobians (checked against central differences in the
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
-from typing import Any
 
 import gtsam
 import numpy as np
@@ -174,10 +172,10 @@ def norm_observations(seg: SegmentArrays, sensor: str,
 
 
 def _downweighted(rows: list[tuple[int, str, float, float]],
-                  huber_k: float) -> list[dict[str, Any]]:
+                  huber_k: float) -> list[Rejection]:
     """(segment, sensor, whitened residual, weight) -> ``Rejection`` records of the factors the
     Huber loss down-weighted, weakest first (``diagnostics["rejections"]``)."""
     out = [Rejection(int(s), sensor, "downweighted", "residual_sigma", float(r), huber_k,
                      float(w)) for s, sensor, r, w in rows if w < 1.0]
-    return [asdict(r) for r in sorted(out, key=lambda r: r.weight or 0.0)]
+    return sorted(out, key=lambda r: r.weight or 0.0)
 

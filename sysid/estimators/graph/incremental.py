@@ -24,7 +24,7 @@ demand in ``estimate(body=True)`` from the stored segment statistics, never per 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import gtsam
@@ -312,7 +312,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
                          if nm.source == "stated" or self._final_weights
                          else NOISE_WEIGHTS_PROVISIONAL}
         conv = self._convergence()
-        diag["convergence"] = [asdict(conv)]
+        diag["convergence"] = [conv]
         if not conv.converged:
             why["convergence"] = conv.message()
         fits, rows = {}, []

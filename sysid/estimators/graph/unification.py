@@ -45,6 +45,7 @@ from sysid.estimators import unify
 from sysid.estimators.graph.factors import KEYS, UNITS, _joint_cov, _optimize, custom_factor
 from sysid.estimators.lsq import numeric_jacobian
 from sysid.estimators.triad import TriadFit
+from sysid.io.calibration import FitCheck
 from sysid.model.chunk import RATE, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
@@ -268,8 +269,9 @@ class _Unifier:
         """The Unification of q = [phi, r_b] and v = [theta4, tilt] (None without Table 2
         dwells) with their joint covariance (SI, 6 or 11 square)."""
         C_d_b = exp_so3(q[:3]) @ self.C0
-        diag = {**diag, "rate_runs": len(self.runs), "dof": 3 * len(self.runs) - 6,
-                "attitude_dwells": 4 * len(self.dwells), "turntable": self.turntable.to_dict()}
+        diag = {**diag, "rate_runs": len(self.runs), "attitude_dwells": 4 * len(self.dwells),
+                "turntable": self.turntable.to_dict()}
+        diag["fit"] = FitCheck(diag.pop("chi2"), 3 * len(self.runs) - 6)  # not tested here
         if v is None:
             nan3 = np.full(3, np.nan)
             diag["attitude"] = "frame unification: the session lacks the four Table 2 dwells"
