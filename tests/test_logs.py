@@ -194,9 +194,9 @@ def test_xsens_scale_factors_near_factory(xsens: tuple[dict, str]) -> None:
     assert doc["gravity_mps2"] == pytest.approx(9.80620, abs=1e-5)
     np.testing.assert_array_less(np.abs(acc / FACTORY_ACCEL - 1), 0.005)
     np.testing.assert_array_less(np.abs(gyr / FACTORY_GYRO - 1), 0.005)
-    fit = doc["diagnostics"]["accel_fit"]
+    fit = doc["diagnostics"]["accel_stats"]
     assert fit["norm_residual_rms_mg"] < 0.3
-    assert doc["diagnostics"]["gyro_fit"]["direction_residual_rms_deg"] < 0.3
+    assert doc["diagnostics"]["gyro_stats"]["direction_residual_rms_deg"] < 0.3
     n = len(doc["diagnostics"]["static_intervals"])
     assert 36 <= n <= 40 and fit["positions"] == n
     assert f"{n} static intervals:" in text
@@ -277,7 +277,7 @@ def test_simulated_unlabelled_log_within_3_sigma(simulated: simulate.SimulatedLo
         err = (value - truth.vector())[:n] / sigma[:n]
         assert np.all(np.abs(err) < 3), (sensor, err)
     fit, gfit = doc["diagnostics"]["accel_fit"], doc["diagnostics"]["gyro_fit"]
-    assert fit["norm_residual_rms_mg"] < 0.02
+    assert doc["diagnostics"]["accel_stats"]["norm_residual_rms_mg"] < 0.02
     assert fit["consistent"] and gfit["consistent"]  # chi2 agrees with the noise model
 
 
@@ -410,7 +410,7 @@ def test_accelerometer_alone(simulated: simulate.SimulatedLog) -> None:
     assert np.all(np.abs(err) < 3), err
     doc = result.document()
     assert doc["gyro"]["scale_factor_error"] == [None, None, None]
-    assert doc["diagnostics"]["unobservable"] == {"gyro": "no gyro log given"}
+    assert doc["diagnostics"]["unobservable"] == [{"what": "gyro", "reason": "no gyro log given"}]
 
 
 def test_clock_gap_in_a_motion_leaves_that_motion_out(tmp_path: Path,
@@ -428,7 +428,7 @@ def test_clock_gap_in_a_motion_leaves_that_motion_out(tmp_path: Path,
     gap = json.loads(out.read_text())["diagnostics"]
     assert gap["clock"]["action"] == "as recorded" and len(gap["clock"]["gaps"]) == 1
     assert gap["clock"]["gaps"][0][1] == pytest.approx(0.61, abs=0.02)
-    fit = gap["gyro_fit"]
+    fit = gap["gyro_stats"]
     kinds = [m["kind"] for m in fit["per_motion"]]
     assert kinds.count("gap") == 1 and fit["motions_used"] == fit["motions"] - 1
     lost = fit["per_motion"][kinds.index("gap")]

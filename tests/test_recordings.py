@@ -75,7 +75,7 @@ def test_t265_short_hand_poses_found_without_tuning(t265: tuple[dict, str]) -> N
 
 def test_t265_accelerometer_norms_and_low_gains(t265: tuple[dict, str]) -> None:
     doc, _ = t265
-    fit = doc["diagnostics"]["accel_fit"]
+    fit = doc["diagnostics"]["accel_stats"]
     assert 0.2 < fit["norm_residual_rms_mg"] < 2.0
     # the raw accelerometer reads about 9.42 m/s^2 at rest: its gains are below 1
     gains = 1.0 + np.array(doc["accel"]["scale_factor_error"])
@@ -87,7 +87,7 @@ def test_t265_accelerometer_norms_and_low_gains(t265: tuple[dict, str]) -> None:
 
 def test_t265_gyro_carries_the_gravity_direction(t265: tuple[dict, str]) -> None:
     doc, text = t265
-    g = doc["diagnostics"]["gyro_fit"]
+    g = doc["diagnostics"]["gyro_stats"]
     # the bound (a published tool on this recording): 1.73 deg RMS
     assert 0.3 < g["direction_residual_rms_deg"] <= 1.73
     assert g["motions_used"] == g["motions"] == len(doc["diagnostics"]["static_intervals"]) - 1
@@ -121,7 +121,7 @@ def test_ferraris_poses_and_turns_found_without_the_list(ferraris: tuple[dict, s
         lo, hi = ann[name]
         overlap = np.minimum(spans[:, 1], hi) - np.maximum(spans[:, 0], lo)
         assert overlap.max() > 0.8 * (hi - lo), name
-    motions = doc["diagnostics"]["gyro_fit"]["per_motion"]
+    motions = doc["diagnostics"]["gyro_stats"]["per_motion"]
     turns = [m for m in motions if m["turns"]]
     assert len(turns) == 3 and all(m["kind"] == "turn" for m in turns)
     for m, name in zip(turns, ("x_rot", "y_rot", "z_rot"), strict=True):
@@ -134,7 +134,7 @@ def test_ferraris_poses_and_turns_found_without_the_list(ferraris: tuple[dict, s
 
 def test_ferraris_turn_angles_and_directions(ferraris: tuple[dict, str]) -> None:
     doc, _ = ferraris
-    g = doc["diagnostics"]["gyro_fit"]
+    g = doc["diagnostics"]["gyro_stats"]
     res = [m["turn_residual_deg"] for m in g["per_motion"] if m["turns"]]
     assert max(abs(r) for r in res) < 8.0  # a turn by hand against an edge
     assert 0.1 < g["turn_residual_rms_deg"] < 6.0
@@ -142,7 +142,7 @@ def test_ferraris_turn_angles_and_directions(ferraris: tuple[dict, str]) -> None
     # the scale from the whole turns: gains of a nominally scaled gyro near 1, each axis
     gains = 1.0 + np.array(doc["gyro"]["scale_factor_error"])
     assert np.all(np.abs(gains - 1.0) < 0.05), gains
-    fit = doc["diagnostics"]["accel_fit"]
+    fit = doc["diagnostics"]["accel_stats"]
     assert 0.05 < fit["norm_residual_rms_mg"] < 1.0
 
 

@@ -21,6 +21,7 @@ from sysid.estimators.triad import exact_initial
 from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import CountsTriad
 from sysid.fieldlogs.params import check_determined
+from sysid.io.calibration import FitCheck
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 from sysid.model.observation import jacobians, residual, residual_variance
@@ -34,14 +35,14 @@ OUTLIER_SIGMAS = 6.0
 @dataclass
 class SensorResult:
     """A calibrated triad: the raw-count (or SI) model, the covariance of ``model.vector()``
-    (12x12, SI / counts), the fit statistics, and the residuals (accelerometer: the norm
-    residual of each position, mg; gyro: the up-direction miss after each motion, deg)."""
+    (12x12, SI / counts), the residuals (accelerometer: the norm residual of each position, mg;
+    gyro: the up-direction miss after each motion, deg), the chi-square test of the residuals
+    against the noise model and the fit's other statistics."""
 
     model: CountsTriad
     covariance: Array
     residuals: Array
-    chi2: float
-    dof: int
+    check: FitCheck
     stats: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -74,19 +75,17 @@ def chi2_sf(chi2: float, dof: int) -> float:
     return 0.5 * math.erfc(z / math.sqrt(2.0))
 
 
-def noise_check(chi2: float, dof: int) -> tuple[float, dict[str, Any]]:
+def noise_check(chi2: float, dof: int) -> tuple[float, FitCheck]:
     """Do the residuals agree with the noise model (two-sided 1 % chi-square test)? Returns the
     factor the covariance is scaled by (chi2/dof when the residuals are too large: the
-    within-interval scatter misses low-frequency noise, or the model misses an error) and the
-    statistics."""
+    within-interval scatter misses low-frequency noise, or the model misses an error; the
+    check's ``scale`` is its square root, the sigmas' factor) and the check."""
     if dof <= 0:
-        return 1.0, {"chi2": chi2, "dof": dof, "p_value": None, "consistent": None,
-                     "covariance_scaled_by": 1.0}
+        return 1.0, FitCheck(chi2, dof)
     p = chi2_sf(chi2, dof)
     ok = 0.005 < p < 0.995
     factor = chi2 / dof if not ok and chi2 > dof else 1.0
-    return factor, {"chi2": chi2, "dof": dof, "p_value": p, "consistent": ok,
-                    "covariance_scaled_by": factor}
+    return factor, FitCheck(chi2, dof, p, ok, math.sqrt(factor))
 
 
 def interval_means(x: Array, intervals: list[StaticInterval]) -> tuple[Array, Array, Array]:
@@ -226,9 +225,9 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
              "norm_residual_rms_mg": float(np.sqrt(np.mean(res**2))) / gravity_mps2 * 1e3,
              "norm_residual_max_mg": float(np.max(np.abs(res))) / gravity_mps2 * 1e3,
              "norm_residual_mg": (res / gravity_mps2 * 1e3).tolist(),
-             **check, "gravity_mps2": gravity_mps2}
+             "gravity_mps2": gravity_mps2}
     return (SensorResult(CountsTriad(v[0:3], v[3:6], v[6:9]), cov, res / gravity_mps2 * 1e3,
-                         chi2, dof, stats), AccelFit(p, cov_p, x, var_x, c0, s0))
+                         check, stats), AccelFit(p, cov_p, x, var_x, c0, s0))
 
 
 def up_directions(p: Array, x: Array, var_x: Array) -> tuple[Array, Array]:

@@ -66,7 +66,7 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         "t0_s": start,
         "static_intervals": [[iv.t_start_s - start, iv.t_end_s - start] for iv in intervals],
         "detector": det.settings, "clock": clock or {"action": "as given"},
-        "fixed": dict(fixes), "accel_fit": accel.stats,
+        "fixed": dict(fixes), "accel_fit": accel.check, "accel_stats": accel.stats,
         "units": {"accel": units[0], "gyro": units[1], "fit": "counts" if counts else "SI"},
         "gravity_source": "given" if gravity_mps2 is not None
         else f"WGS-84 normal gravity at {latitude_deg:g} deg",
@@ -75,7 +75,7 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
         for m in gyr.stats["per_motion"]:
             m["t_start_s"] -= start
             m["t_end_s"] -= start
-        diag["gyro_fit"] = gyr.stats
+        diag["gyro_fit"], diag["gyro_stats"] = gyr.check, gyr.stats
     cal = make_calibration(accel, gyr, counts, gravity, diag)
     seconds = time.perf_counter() - t0
     cal.diagnostics["timing"] = {"calibrate_s": seconds}

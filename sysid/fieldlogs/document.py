@@ -10,7 +10,6 @@ settings, what was done to the clock, the units and what was fixed (``--fix``).
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import MODEL_COUNTS, model_matrix
 from sysid.fieldlogs.motions import Motion, matrix_rotvec, rotvec_matrix
 from sysid.io.atomic import atomic_write_text
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, Calibration, FitCheck
 from sysid.model.frames import Array
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
 from sysid.model.units import DEG
@@ -112,7 +111,7 @@ class LogCalibration:
         a = self.accel.stats
         lines.append(f"accel: {a['positions']} positions, norm residual RMS "
                      f"{a['norm_residual_rms_mg']:.3f} mg (max {a['norm_residual_max_mg']:.3f} mg),"
-                     f" chi2/dof {a['chi2']:.1f}/{a['dof']}{_scaled(a)}, gravity "
+                     f" chi2/dof {_chi2_dof(self.accel.check)}, gravity "
                      f"{a['gravity_mps2']:.5f} m/s^2")
         if self.gyro is not None:
             gs = self.gyro.stats
@@ -122,13 +121,14 @@ class LogCalibration:
                          "gravity-direction residual RMS "
                          f"{gs['direction_residual_rms_deg']:.3f} deg (max "
                          f"{gs['direction_residual_max_deg']:.3f} deg){turns}, chi2/dof "
-                         f"{gs['chi2']:.1f}/{gs['dof']}{_scaled(gs)}")
+                         f"{_chi2_dof(self.gyro.check)}")
         return "\n".join(lines)
 
 
-def _scaled(stats: dict[str, Any]) -> str:
-    f = stats["covariance_scaled_by"]
-    return f" (sigmas scaled by sqrt(chi2/dof) = {math.sqrt(f):.2f})" if f > 1 else ""
+def _chi2_dof(check: FitCheck) -> str:
+    scaled = (f" (sigmas scaled by sqrt(chi2/dof) = {check.scale:.2f})" if check.scale > 1
+              else "")
+    return f"{check.chi2:.1f}/{check.dof}{scaled}"
 
 
 def make_calibration(accel: SensorResult, gyro: SensorResult | None, counts: bool,

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -503,15 +504,15 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
                                          axis=1))
     sig = np.sqrt(np.clip(np.diag(cov), 0, None))
     used = miss[prob.use]
-    stats = {"motions": len(motions), "motions_used": int(prob.use.sum()),
-             "turns": len(fit.turn), "nominal_scale": s0,
-             "direction_residual_rms_deg": float(np.sqrt(np.mean(used**2))),
-             "direction_residual_max_deg": float(np.max(used)),
-             "turn_residual_rms_deg": float(np.sqrt(np.mean(turn_res**2))) if len(turn_res)
-             else None, **check, "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
-             "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
-             "g_sensitivity": not all(int(i) in fixed and fixed[int(i)] == 0 for i in _Q_G),
-             "free_parameters": len(free)}
+    stats: dict[str, Any] = {
+        "motions": len(motions), "motions_used": int(prob.use.sum()), "turns": len(fit.turn),
+        "nominal_scale": s0, "direction_residual_rms_deg": float(np.sqrt(np.mean(used**2))),
+        "direction_residual_max_deg": float(np.max(used)),
+        "turn_residual_rms_deg": float(np.sqrt(np.mean(turn_res**2))) if len(turn_res) else None,
+        "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
+        "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
+        "g_sensitivity": not all(int(i) in fixed and fixed[int(i)] == 0 for i in _Q_G),
+        "free_parameters": len(free)}
     per_motion = []
     k_turn = {int(i): float(r) for i, r in zip(fit.turn, turn_res, strict=True)}
     k_off = {int(i): float(r) for i, r in zip(fit.turn, off_axis, strict=True)}
@@ -526,7 +527,7 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     if stats["g_sensitivity"]:  # in the log's unit (counts or rad/s) per m/s^2
         stats["g_sensitivity_per_mps2"] = v[12:21].reshape(3, 3).tolist()
         stats["g_sensitivity_sigma_per_mps2"] = sig[12:21].reshape(3, 3).tolist()
-    return SensorResult(model, cov[:12, :12], miss, check["chi2"], check["dof"], stats), motions
+    return SensorResult(model, cov[:12, :12], miss, check, stats), motions
 
 
 __all__ = ["HEADING_PRIOR_RAD", "TURN_SIGMA_DEG", "calibrate_gyro", "check_gyro_unit",

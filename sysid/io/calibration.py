@@ -395,14 +395,19 @@ def _vals(xs: Any) -> Array:
 def typed_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
     """A document's diagnostics with the typed records read back: ``FitCheck`` at
     ``FIT_CHECK_KEYS`` and ``unification.fit``, lists of ``Rejection``, ``Convergence`` and
-    ``Unobservable``. Also reads the layout before ``Unobservable`` was typed (what -> reason)."""
+    ``Unobservable``. Also reads the layout before the records were typed: unobservable as
+    what -> reason, and a field-log fit's statistics beside its check under ``accel_fit``
+    (moved to ``accel_stats``; ``covariance_scaled_by``, a variance factor, is ``scale``
+    squared)."""
     out = dict(diag)
     for key in FIT_CHECK_KEYS:
         if isinstance(out.get(key), dict):
-            out[key] = _fit_check(out[key])
+            out[key], stats = _fit_check(out[key])
+            if stats:
+                out.setdefault(key.replace("_fit", "_stats"), stats)
     unification = out.get("unification")
     if isinstance(unification, dict) and isinstance(unification.get("fit"), dict):
-        out["unification"] = {**unification, "fit": _fit_check(unification["fit"])}
+        out["unification"] = {**unification, "fit": _fit_check(unification["fit"])[0]}
     why = out.get("unobservable")
     if isinstance(why, dict):  # the old layout
         out["unobservable"] = [{"what": k, "reason": v} for k, v in why.items()]
@@ -412,9 +417,14 @@ def typed_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _fit_check(d: dict[str, Any]) -> FitCheck:
+def _fit_check(d: dict[str, Any]) -> tuple[FitCheck, dict[str, Any]]:
+    """The check in a document's fit record, and the record's other statistics (old layout)."""
     names = {f.name for f in fields(FitCheck)}
-    return FitCheck(**{k: v for k, v in d.items() if k in names})
+    known = {k: v for k, v in d.items() if k in names}
+    if "covariance_scaled_by" in d and "scale" not in d:
+        known["scale"] = math.sqrt(float(d["covariance_scaled_by"]))
+    rest = {k: v for k, v in d.items() if k not in names and k != "covariance_scaled_by"}
+    return FitCheck(**known), rest
 
 
 def _jsonable(obj: Any) -> Any:
