@@ -153,3 +153,32 @@ def test_document_round_trip_and_apply(paper_session, tmp_path):
     m = ch.segment == 0
     f_b, w_b = cal.apply(ch.acc[m], ch.gyro[m], 0.01, sim.meta.scale)
     assert np.linalg.norm(f_b.mean(axis=0)) == pytest.approx(sim.meta.gravity_mps2, rel=3e-5)
+
+
+def test_batch_options_are_typed_validated_and_old_checkpoints_load():
+    import json
+
+    from sysid.estimators import restore_estimator
+    from sysid.estimators.batch import BatchOptions
+
+    with pytest.raises(ValueError, match="method must be one of .* got 'norm'"):
+        BatchEstimator(ideal_simulator(noise=TINY).meta, method="norm")
+    with pytest.raises(ValueError, match="unification must be one of .* got 'none'"):
+        BatchOptions(unification="none")
+    with pytest.raises(ValueError, match="noise source must be one of .* got 'loud'"):
+        BatchOptions(noise="loud")
+    sim = ideal_simulator(noise=TINY)
+    est = BatchEstimator(sim.meta, "norm-linear", "table2-exact", "stated", block_samples=50)
+    for chunk in sim.chunks():
+        est.update(chunk)
+    state = json.loads(json.dumps(est.get_state()))
+    assert state["options"] == {"method": "norm-linear", "unification": "table2-exact",
+                                "noise": "stated", "block_samples": 50}
+    back = restore_estimator(state)
+    assert back.options == est.options and back.name == "norm-linear"
+    # a checkpoint written before the options were typed: flat keys
+    old = {k: v for k, v in state.items() if k != "options"}
+    old.update(method="norm-linear", unification="table2-exact", noise="stated")
+    assert restore_estimator(old).options == est.options
+    a, b = est.estimate().values(), restore_estimator(old).estimate().values()
+    assert a == b
