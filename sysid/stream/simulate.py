@@ -12,11 +12,11 @@ integers with the fraction carried, as real counters do.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sysid.model.chunk import (
     ACCEL_NOISE_KEY,
@@ -31,10 +31,11 @@ from sysid.model.chunk import (
     rechunk,
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
-from sysid.model.frames import Array
+from sysid.model.errors import ConfigError
+from sysid.model.frames import Array, exp_so3, log_so3, rot_z
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
-from sysid.model.turntable import Turntable, TurntableErrors, _stack_rot
+from sysid.model.turntable import Turntable, TurntableErrors
 from sysid.model.units import ARCMIN, DEG, DEG_PER_H
 from sysid.stream.noise import NoiseSource, NoiseSpec
 
@@ -56,6 +57,22 @@ class SimConfig:
     slew_rate_dps: float = 30.0
     slew_accel_dps2: float = 30.0
     settle_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = (("sample_rate_hz", self.sample_rate_hz, 0.0, 1e5, "Hz"),
+                  ("latitude_deg", self.latitude_deg, -90.0, 90.0, "deg"),
+                  ("slew_rate_dps", self.slew_rate_dps, 0.0, math.inf, "deg/s"),
+                  ("slew_accel_dps2", self.slew_accel_dps2, 0.0, math.inf, "deg/s^2"))
+        for name, v, lo, hi, unit in checks:
+            closed = name == "latitude_deg"
+            if not (math.isfinite(v) and (lo <= v <= hi if closed else lo < v <= hi)):
+                span = f"[{lo:g}, {hi:g}]" if closed else f"({lo:g}, {hi:g}]"
+                raise ConfigError(f"simulator: {name} must be in {span} {unit}, got {v:g}")
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0.0):
+            raise ConfigError(f"simulator: settle_s must be >= 0 s, got {self.settle_s:g}")
+        if self.gravity_mps2 is not None and not (0.0 < self.gravity_mps2 < 100.0):
+            raise ConfigError(f"simulator: gravity_mps2 must be in (0, 100) m/s^2, got "
+                              f"{self.gravity_mps2:g}")
 
     @property
     def gravity(self) -> float:
@@ -91,13 +108,26 @@ class Simulator:
 
     def __init__(self, plan: Plan, truth: ImuModel, turntable: Turntable, config: SimConfig,
                  rng: np.random.Generator) -> None:
-        self.plan, self.truth, self.turntable, self.config = plan, truth, turntable, config
+        self.plan, self.turntable, self.config = plan, turntable, config
+        self.truth = truth
         self.rng = rng
         self.g = config.gravity
         self.lat = config.latitude_deg * DEG
         self.w_ie_n = earth_rate_n(self.lat)
         self.lever_k = np.asarray(config.lever_arm_k_m, float)
         self.dt = 1.0 / config.sample_rate_hz
+
+    @property
+    def truth(self) -> ImuModel:
+        """The SIMU model simulated (settable: the output matrices follow)."""
+        return self._truth
+
+    @truth.setter
+    def truth(self, truth: ImuModel) -> None:
+        self._truth = truth
+        # output = input_k @ A + b with A = (T_a C_b_k)^T, (T_g C_d_k)^T: made once, not per piece
+        self._A_acc = (truth.accel.T @ truth.C_b_k).T
+        self._A_gyro = (truth.gyro.T @ truth.C_d_k).T
 
     @property
     def meta(self) -> SessionMeta:
@@ -166,8 +196,8 @@ class Simulator:
         over the sample intervals with boundaries tb (s, shape (n+1,))."""
         tr, c = self.truth, self.config
         dt = np.diff(tb)
-        acc = int_f_k @ (tr.accel.T @ tr.C_b_k).T + np.outer(dt, tr.accel.bias)
-        gyr = int_w_k @ (tr.gyro.T @ tr.C_d_k).T + np.outer(dt, tr.gyro.bias)
+        acc = int_f_k @ self._A_acc + np.outer(dt, tr.accel.bias)
+        gyr = int_w_k @ self._A_gyro + np.outer(dt, tr.gyro.bias)
         acc = acc + self._noise.acc.increments(tb, self.dt)
         gyr = gyr + self._noise.gyro.increments(tb, self.dt)
         acc = acc * c.scale.accel_pulses_per_mps2_s(self.g)
@@ -201,17 +231,19 @@ class Simulator:
         C_n_o = tt.C_n_o
         g_o = C_n_o.T @ np.array([0.0, 0.0, self.g])
         we_o = C_n_o.T @ self.w_ie_n
+        # integrals over each sample of Rz(gamma(t))^T v, v = g_o, we_o: shape (n, 3)
         if w == 0.0:
-            Iz = np.repeat(_stack_rot(2, angles[0]).T[None], len(dt), axis=0) * dt[:, None, None]
-        else:  # closed-form integral of Rz(gamma(t))^T over each sample
+            Rz_T = rot_z(angles[0]).T
+            rot_g, rot_w = np.outer(dt, Rz_T @ g_o), np.outer(dt, Rz_T @ we_o)
+        else:  # closed form: the cos and sin integrals of gamma(t) = gamma0 + w t
             gam = angles[0] + w * (tb - tb[0])
             sc, ss = np.diff(np.sin(gam)) / w, -np.diff(np.cos(gam)) / w
-            Iz = np.zeros((len(dt), 3, 3))
-            Iz[:, 0, 0] = Iz[:, 1, 1] = sc
-            Iz[:, 0, 1], Iz[:, 1, 0] = ss, -ss
-            Iz[:, 2, 2] = dt
-        int_f = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, g_o)
-        int_w = np.einsum("ij,njk,k->ni", C_o_k.T, Iz, we_o)
+
+            def rotated(v: Array) -> Array:
+                return np.column_stack([sc * v[0] + ss * v[1], sc * v[1] - ss * v[0], dt * v[2]])
+
+            rot_g, rot_w = rotated(g_o), rotated(we_o)
+        int_f, int_w = rot_g @ C_o_k, rot_w @ C_o_k  # rows: C_o_k^T applied
         if w != 0.0:
             u_k = C_o_k.T[:, 2]
             int_w = int_w + np.outer(dt, w * u_k)
@@ -253,15 +285,14 @@ class Simulator:
         """Samples of a move through boundary angles ``cmd`` (gamma, alpha, beta), (n+1, 3)."""
         dt = np.diff(tb)
         C = self.turntable.C_n_k(cmd[:, 0], cmd[:, 1], cmd[:, 2], err[:, 0], err[:, 1])
-        dC = np.einsum("nji,njk->nik", C[:-1], C[1:])  # C_k_n(t0) C_n_k(t1)
-        rotvec = Rotation.from_matrix(dC).as_rotvec()  # k-frame increment of the turntable
-        mid = (Rotation.from_matrix(C[:-1]) * Rotation.from_rotvec(rotvec / 2)).as_matrix()
-        C_k_n_mid = np.swapaxes(mid, -1, -2)
-        int_w = rotvec + np.einsum("nij,j->ni", C_k_n_mid, self.w_ie_n) * dt[:, None]
+        C_k_n0 = np.swapaxes(C[:-1], -1, -2)
+        rotvec = log_so3(C_k_n0 @ C[1:])  # k-frame increment of the turntable
+        C_k_n_mid = np.swapaxes(exp_so3(rotvec / 2), -1, -2) @ C_k_n0
+        int_w = rotvec + (C_k_n_mid @ self.w_ie_n) * dt[:, None]
         w_k = rotvec / dt[:, None]
         wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
         lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
-        up = np.einsum("nij,j->ni", C_k_n_mid, np.array([0.0, 0.0, self.g]))
+        up = self.g * C_k_n_mid[:, :, 2]  # C_k_n (0, 0, g)
         int_f = (up + lever) * dt[:, None]
         acc, gyr = self._sensor(int_f, int_w, tb)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
