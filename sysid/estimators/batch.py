@@ -71,11 +71,11 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
     sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
     whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
     dof = int(fit.dof)
-    untested = FitCheck(fit.chi2 if fit.chi2 is None else float(fit.chi2), dof,
-                        noise_dof=int(noise_dof))
-    if fit.chi2 is None or dof <= 0 or not np.isfinite(fit.chi2):
+    chi2 = None if fit.chi2 is None else float(fit.chi2)
+    untested = FitCheck(chi2, dof, noise_dof=int(noise_dof))
+    if chi2 is None or dof <= 0 or not np.isfinite(chi2):
         return untested
-    chi2, ratio = float(fit.chi2), float(fit.chi2) / dof
+    ratio = chi2 / dof
     p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
     check = replace(untested, p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
     if p <= NOISE_TEST_P:

@@ -130,8 +130,9 @@ class Unobservable:
     reason: str
 
 
-#: where the typed diagnostics sit: key -> record type (a list of them for the list keys)
+#: the diagnostics keys of the triads' fit checks (the unification's is ``unification.fit``)
 FIT_CHECK_KEYS = ("accel_fit", "gyro_fit")
+#: the diagnostics keys that hold lists of typed records, and their type
 _RECORD_LISTS: dict[str, type] = {"rejections": Rejection, "convergence": Convergence,
                                   "unobservable": Unobservable}
 
