@@ -32,6 +32,15 @@ UNIFICATIONS = ("auto", *unify.VARIANTS)
 NOISE_SOURCES = ("auto", "data", "stated")
 
 
+def check_choices(noise: str, unification: str) -> None:
+    """Refuse an unknown noise source or unification variant (an estimator option) with a
+    ValueError that lists the choices."""
+    if noise not in NOISE_SOURCES:
+        raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {noise!r}")
+    if unification not in UNIFICATIONS:
+        raise ValueError(f"unification must be one of {UNIFICATIONS}, got {unification!r}")
+
+
 def noise_for(segments: list[SegmentStats], meta: SessionMeta,
               source: str = "auto") -> NoiseEstimate:
     """The noise model: densities stated in the sidecar (``stated``; ``auto`` prefers them when
@@ -333,11 +342,7 @@ class BatchOptions:
     def __post_init__(self) -> None:
         if self.method not in BATCH_METHODS:
             raise ValueError(f"method must be one of {BATCH_METHODS}, got {self.method!r}")
-        if self.unification not in UNIFICATIONS:
-            raise ValueError(f"unification must be one of {UNIFICATIONS}, got "
-                             f"{self.unification!r}")
-        if self.noise not in NOISE_SOURCES:
-            raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {self.noise!r}")
+        check_choices(self.noise, self.unification)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

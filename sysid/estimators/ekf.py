@@ -96,8 +96,7 @@ from scipy.stats import chi2 as chi2_dist
 
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.batch import (
-    NOISE_SOURCES,
-    UNIFICATIONS,
+    check_choices,
     chi2_check,
     choose_unification,
     noise_for,
@@ -271,11 +270,7 @@ class EkfOptions:
     block_samples: int = 100
 
     def __post_init__(self) -> None:
-        if self.noise not in NOISE_SOURCES:
-            raise ValueError(f"noise source must be one of {NOISE_SOURCES}, got {self.noise!r}")
-        if self.unification not in UNIFICATIONS:
-            raise ValueError(f"unification must be one of {UNIFICATIONS}, got "
-                             f"{self.unification!r}")
+        check_choices(self.noise, self.unification)
         if not 0.0 < self.gate_probability <= 1.0:
             raise ValueError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
         if self.gate_after < 0:
