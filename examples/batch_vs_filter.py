@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     filters = [m for m in methods if m != BATCH]
     session = out / "batch_vs_filter.csv"
     simulate_session(session, args.seed)
-    cmp = run_compare(session, methods, out_dir=out, echo=False)
+    cmp = run_compare(session, methods, out_dir=out)
     with client_for(args.scheduler, args.workers) as client:
         res = run_montecarlo([Scenario()], runs, methods, args.seed, client)
     res.write(out / "batch_vs_filter.parquet")

@@ -30,7 +30,7 @@ def session(tmp_path_factory) -> Path:
 
 
 def test_every_method_side_by_side(session: Path, tmp_path: Path):
-    res = run_compare(session, BATCH, out_dir=tmp_path, echo=False)
+    res = run_compare(session, BATCH, out_dir=tmp_path)
     assert [r.method for r in res.runs] == BATCH
     assert all(r.error is None and r.seconds > 0 and r.read_seconds > 0 for r in res.runs)
     assert res.duration_s == pytest.approx(res.runs[0].samples / 100.0)
@@ -59,7 +59,7 @@ def test_without_truth_shows_estimates_and_sigmas(session: Path, tmp_path: Path)
     copy = tmp_path / "bare.csv"
     copy.write_bytes(session.read_bytes())
     (tmp_path / "bare.json").write_bytes(session.with_suffix(".json").read_bytes())
-    res = run_compare(copy, ["norm-exact"], echo=False)
+    res = run_compare(copy, ["norm-exact"])
     assert res.truth is None and res.files["markdown"].parent == tmp_path
     assert "estimate ± one-sigma" in res.format()
     assert all(np.isnan(r["error"]) for r in res.rows())
@@ -102,7 +102,7 @@ def test_rrd_gets_one_observer_per_method(session: Path, tmp_path: Path):
             calls.append(("close",))
 
     rrd = tmp_path / "log.rrd"
-    run_compare(session, ["norm-exact", "traditional"], out_dir=tmp_path, echo=False,
+    run_compare(session, ["norm-exact", "traditional"], out_dir=tmp_path,
                 observe=lambda meta, truth: RunLogger(rrd, meta, truth))
     assert calls[0] == ("open", str(rrd), True) and calls[-1] == ("close",)
     finishes = [c for c in calls if c[0] == "finish"]

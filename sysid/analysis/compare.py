@@ -354,10 +354,10 @@ ObserverFactory = Callable[[SessionMeta, Calibration | None], RunRecorder]
 
 
 def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
-                out_dir: str | Path | None = None, echo: bool = True,
+                out_dir: str | Path | None = None,
                 observe: ObserverFactory | None = None) -> CompareResult:
     """Run every method (default: every importable method) on the session ``session_csv``,
-    print the table (``echo``), and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
+    and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
     ``out_dir`` (default: beside the session); with ``observe``, every method's run is watched
     by an observer of the recorder it builds (closed at the end, also on failure)."""
     session = Path(session_csv)
@@ -396,9 +396,6 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
     atomic_write_text(result.files["markdown"], result.markdown())
     result.write_csv(result.files["csv"])
     result.plot(result.files["figure"])
-    if echo:
-        print(result.format())
-        print("wrote " + ", ".join(str(p) for p in result.files.values()))
     return result
 
 
@@ -417,7 +414,7 @@ def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -
     return MethodRun(method, res.calibration, res.seconds, read_seconds, res.samples)
 
 
-# -- the paper's printed results and the issue-3 targets ---------------------------------------
+# -- the paper's printed results and the accuracy targets ----------------------------------------
 
 #: Table 3 of Dong et al. 2018: (our flat name, the paper's label, real value, norm-observation
 #: result, previous-method result), as printed (the strings keep the printed precision).

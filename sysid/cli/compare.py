@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sysid.analysis.compare import CompareResult
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -26,9 +30,16 @@ def run(args: argparse.Namespace) -> int:
 
     result = run_compare(args.session, args.methods, args.out_dir,
                          observe=rerun_factory(args.rrd) if args.rrd else None)
+    print_result(result)
     if args.rrd:
         print(f"wrote {args.rrd}")
     return 0 if any(r.error is None for r in result.runs) else 1
+
+
+def print_result(result: CompareResult) -> None:
+    """The comparison table and the files written."""
+    print(result.format())
+    print("wrote " + ", ".join(str(p) for p in result.files.values()))
 
 
 def rerun_factory(rrd: str):

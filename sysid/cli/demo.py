@@ -20,7 +20,7 @@ def run_demo(out_dir: Path, seed: int = 0) -> int:
     import numpy as np
 
     from sysid.analysis.compare import run_compare
-    from sysid.cli.compare import rerun_factory
+    from sysid.cli.compare import print_result, rerun_factory
     from sysid.io.atomic import output_dir
     from sysid.io.calibration import Calibration
     from sysid.io.session import write_session
@@ -37,7 +37,8 @@ def run_demo(out_dir: Path, seed: int = 0) -> int:
     print(f"simulated the paper2018 session (seed {seed}): {session} "
           f"({time.perf_counter() - t0:.2f} s)")
     rrd = out_dir / "paper2018.rrd"
-    run_compare(session, methods=None, out_dir=out_dir, observe=rerun_factory(str(rrd)))
+    print_result(run_compare(session, methods=None, out_dir=out_dir,
+                             observe=rerun_factory(str(rrd))))
     print(f"\nrerun log: {rrd}  (open it with `sysid review {rrd}` or `rerun {rrd}`)")
     return 0
 
