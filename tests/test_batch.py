@@ -64,7 +64,7 @@ def test_noisy_session_within_4_sigma(paper_session):
     names = list(SENSOR_PARAMETERS) + [f"body.m{k}" for k in ("12", "13", "21", "23", "31", "32")]
     for n in names:
         assert abs(v[n] - t[n]) < 4 * s[n], (n, (v[n] - t[n]) / s[n])
-    assert cal.diagnostics["accel_fit"]["consistent"] and cal.diagnostics["gyro_fit"]["consistent"]
+    assert cal.diagnostics["accel_fit"].consistent and cal.diagnostics["gyro_fit"].consistent
 
 
 def test_covariance_is_honest_over_a_seeded_monte_carlo():
@@ -124,10 +124,10 @@ def test_refuses_non_convergence(paper_session):
                        max_iter=1)
     cal = calibrate_segments(segs, sim.meta)
     conv = cal.diagnostics["convergence"]
-    assert [c["solver"] for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
-                                           "gyro norm-exact: Gauss-Newton"]
-    assert all(c["converged"] and c["last_step_sigma"] < c["tolerance_sigma"] == 1e-6
-               and 1 <= c["iterations"] <= 5 for c in conv), conv
+    assert [c.solver for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
+                                        "gyro norm-exact: Gauss-Newton"]
+    assert all(c.converged and c.last_step_sigma < c.tolerance_sigma == 1e-6
+               and 1 <= c.iterations <= 5 for c in conv), conv
 
 
 def test_partial_estimate_says_what_is_unobservable():
@@ -135,7 +135,7 @@ def test_partial_estimate_says_what_is_unobservable():
     est = BatchEstimator(meta)
     est._segments = segs
     cal = est.estimate()
-    assert "no rate runs" in cal.diagnostics["unobservable"]["sensors"]
+    assert "no rate runs" in {u.what: u.reason for u in cal.unobservable}["sensors"]
     assert np.isnan(cal.values()["gyro.dKx"])
 
 
@@ -153,6 +153,35 @@ def test_document_round_trip_and_apply(paper_session, tmp_path):
     m = ch.segment == 0
     f_b, w_b = cal.apply(ch.acc[m], ch.gyro[m], 0.01, sim.meta.scale)
     assert np.linalg.norm(f_b.mean(axis=0)) == pytest.approx(sim.meta.gravity_mps2, rel=3e-5)
+
+
+def test_batch_options_are_typed_validated_and_old_checkpoints_load():
+    import json
+
+    from sysid.estimators import restore_estimator
+    from sysid.estimators.batch import BatchOptions
+
+    with pytest.raises(ValueError, match="method must be one of .* got 'norm'"):
+        BatchEstimator(ideal_simulator(noise=TINY).meta, method="norm")
+    with pytest.raises(ValueError, match="unification must be one of .* got 'none'"):
+        BatchOptions(unification="none")
+    with pytest.raises(ValueError, match="noise source must be one of .* got 'loud'"):
+        BatchOptions(noise="loud")
+    sim = ideal_simulator(noise=TINY)
+    est = BatchEstimator(sim.meta, "norm-linear", "table2-exact", "stated", block_samples=50)
+    for chunk in sim.chunks():
+        est.update(chunk)
+    state = json.loads(json.dumps(est.get_state()))
+    assert state["options"] == {"method": "norm-linear", "unification": "table2-exact",
+                                "noise": "stated", "block_samples": 50}
+    back = restore_estimator(state)
+    assert back.options == est.options and back.name == "norm-linear"
+    # a checkpoint written before the options were typed: flat keys
+    old = {k: v for k, v in state.items() if k != "options"}
+    old.update(method="norm-linear", unification="table2-exact", noise="stated")
+    assert restore_estimator(old).options == est.options
+    a, b = est.estimate().values(), restore_estimator(old).estimate().values()
+    assert a == b
 
 
 def test_projected_chi2_equals_the_dense_pseudo_inverse():

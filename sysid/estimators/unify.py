@@ -41,6 +41,7 @@ from scipy.optimize import brentq
 
 from sysid.estimators.lsq import gauss_newton, numeric_jacobian, propagate
 from sysid.estimators.triad import TriadFit
+from sysid.io.calibration import FitCheck
 from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -467,7 +468,8 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     # common to all runs, after the fit's projection (the weights above are approximate)
     blocks = np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)
     chi2 = _projected_chi2(r.reshape(-1), Jf, blocks, J_shared, cov_shared)
-    diag: dict[str, Any] = {"rate_runs": n, "chi2": chi2, "dof": int(3 * n - k)}
+    # the test of this chi2 against the noise model is the caller's (batch._joint_misfit)
+    diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k))}
     try:
         ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
         theta4, tilt, cov_tt, D_a = solve_attitude(seg, accel, gravity, ts)
