@@ -83,20 +83,21 @@ def test_one_shared_pass_gives_every_method_the_streaming_result(paper_session):
 
 @pytest.mark.parametrize("jitter_s", [0.0, 1e-5, 1e-4])
 def test_sample_time_jitter_is_estimated_from_the_pulses(jitter_s):
-    """The slope of -lag1 on R^2 (estimate_jitter) recovers the simulator's jitter (measured
-    over eight sessions at 20 and 100 Hz: within 1-19% at 1e-5 s, 0-4% at 1e-4 s) and reads
-    under 2e-5 s without one (measured up to 7.8e-6 s: the scatter of quantisation)."""
+    """The slope of -lag1 on R^2 (estimate_jitter) recovers the simulator's jitter at 100 Hz
+    (measured over eight sessions: 1-19% off at 1e-5 s, 0-2% at 1e-4 s) and reads 0 without
+    one (the slope's t over every prefix of twelve jitter-free streams: at most 3.0, under
+    JITTER_T = 4). At 20 Hz a 1e-5 s jitter reads t 3.1-3.9: not taken."""
     from sysid.stream.noise import NoiseSpec
     from sysid.stream.segments import estimate_jitter
 
-    fs = 20.0
+    fs = 100.0
     noise = NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, 9.8, sample_jitter_s=jitter_s)
     sim = paper2018_simulator(np.random.default_rng(4), sample_rate_hz=fs, noise=noise)
     got = np.sqrt(estimate_jitter(segment_stats(sim.chunks(), fs)))
     if jitter_s:
-        assert got == pytest.approx(jitter_s, rel=0.3 if jitter_s < 1e-4 else 0.1)
+        assert got == pytest.approx(jitter_s, rel=0.3 if jitter_s < 1e-4 else 0.06)
     else:
-        assert got < 2e-5
+        assert got == 0.0
 
 
 def test_jitter_adds_endpoint_variance_along_the_rate():

@@ -27,6 +27,7 @@ from sysid.model.units import ARCSEC
 
 QUANT_VAR = 1.0 / 6.0  # count^2, variance of a carried-fraction sum's error
 JITTER_T = 4.0  # standard errors above 0 at which the jitter estimate is taken
+JITTER_MIN_POINTS = 36  # axes over segments (six dwells) before the jitter is estimated
 
 
 @dataclass
@@ -185,13 +186,14 @@ def estimate_jitter(segments: list[SegmentStats]) -> float:
     noise, and not related to R). The slope of -lag1 on R^2 over every axis of every segment
     (least squares with an intercept) is var(e): dwells give the accelerometer axes the
     spread of gravity's components, rate runs the gyros that of the table's rate. Taken only
-    when ``JITTER_T`` standard errors above 0 (a clock without jitter reads a few us of
-    quantisation scatter, which would only add noise to every sigma); else 0.
+    from ``JITTER_MIN_POINTS`` points on and when ``JITTER_T`` standard errors above 0 (a
+    clock without jitter reads a few us of quantisation scatter, which would only add noise
+    to every sigma); else 0.
     """
     n, sx, sxx, sy, sxy, syy = np.sum([s.jitter_sums for s in segments], axis=0) \
         if segments else np.zeros(6)
     det = n * sxx - sx**2
-    if n < 4 or det <= 0.0:
+    if n < JITTER_MIN_POINTS or det <= 0.0:
         return 0.0
     slope = (n * sxy - sx * sy) / det
     rss = syy - (sy - slope * sx) * sy / n - slope * sxy
