@@ -712,7 +712,7 @@ def test_no_false_alarm_on_clean_sessions_of_every_noise_model(model):
 def test_the_spike_threshold_follows_the_tail():
     """spike_threshold on exceedance counts: a normal tail and a plateau of spikes keep the
     floor; a Student-t-like tail (counts falling 8-10x per octave) gives the power-law
-    extrapolation to half the 1e-3 budget per triad."""
+    extrapolation from its top octave to half the 1e-3 budget per triad."""
     from sysid.stream.guard import spike_threshold
 
     seen, n = 200_000, 3000
@@ -723,11 +723,11 @@ def test_the_spike_threshold_follows_the_tail():
     quantised = np.array([3000, 20, 20, 20, 20, 20, 20, 19, 15, 8, 2], float)  # sigma 0
     assert spike_threshold(seen, quantised, np.zeros(11), n, 8.0) == 8.0
     tail = np.array([30000, 8000, 1000, 110, 12, 1, 0, 0, 0, 0, 0], float)
-    upper = 12 + 2 * math.sqrt(12)  # beyond 16 sigmas; alpha from 110 and 12, both moved
-    alpha = math.log2((110 - 2 * math.sqrt(110)) / upper)
-    want = 16 * (upper / seen / (1e-3 / (2 * n))) ** (1 / alpha)
+    upper = 11 + 2 * math.sqrt(11)  # in (16, 32]; alpha from 98 in (8, 16] and 11, both moved
+    alpha = math.log2((98 - 2 * math.sqrt(98)) / upper)
+    want = 16 * (upper / (1 - 2**-alpha) / seen / (1e-3 / (2 * n))) ** (1 / alpha)
     assert spike_threshold(seen, tail, np.zeros(11), n, 8.0) == pytest.approx(want)
-    assert 2.2 < alpha < 2.3 and 200 < want < 300
+    assert 2.1 < alpha < 2.3 and 200 < want < 400
 
 
 @pytest.mark.parametrize("model", ["white", "noisy"])

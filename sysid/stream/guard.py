@@ -601,40 +601,44 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
     samples: this segment's residuals (its samples times three axes); floor: the threshold
     for a tail no heavier than normal (``spike_sigma``).
 
-    The noise's tail is the run of levels L from 2 or 4 sigmas up (``TAIL_MIN_COUNT``
-    or more between each and 2L) whose count falls by at least 2^``TAIL_ALPHA_MIN`` from the
-    level below: spikes,
-    however many, form a plateau (as many beyond 2L as beyond L) that ends the run. The tail
-    is heavy when on some level of the run the count is ``HEAVY_FACTOR`` times the normal one
-    (a quantised axis, of sigma 0, has none) and the run has two levels or more, or goes on
-    past its one level L (a residual between 2L and 4L: a light tail stops there, and a lone
-    spike is further out), or falls into L by less than 2^``TAIL_ALPHA_LIGHT``.
-    Its survival function is then a power law from the run's top level L: P(z > x) =
-    P(z > L) (x / L)^-alpha, alpha = log2 of the counts beyond L / 2 and L, each moved two
+    The noise's tail is the run of octaves (L, 2L] from 2 or 4 sigmas up, each holding
+    ``TAIL_MIN_COUNT`` residuals or more and 2^``TAIL_ALPHA_MIN`` times fewer than the octave
+    below (a spike lands in one octave; a plateau of spikes leaves those below it empty). The
+    tail is heavy when on some octave of the run the count is ``HEAVY_FACTOR`` times the
+    normal one (a quantised axis, of sigma 0, has none) and the run has two octaves or more,
+    or goes on past its one octave (a residual in the next: a light tail stops there, and a
+    lone spike is further out), or falls into it by less than 2^``TAIL_ALPHA_LIGHT``. Its
+    survival function is then a power law from the run's top octave (L, 2L]: P(z > x) =
+    P(z > L) (x / L)^-alpha, alpha = log2 of the counts in the top two octaves, each moved two
     Poisson sigmas toward the heavier tail, and at least ``TAIL_ALPHA_MIN`` (which it is when
-    the run has under three levels: next to the body, and to quantisation, the slope is too
-    steep). The threshold x has P(z > x) = SPIKE_FALSE_ALARM / (2 samples), half the
-    segment's false-alarm budget per triad; never below ``floor``.
+    the run has under three octaves: next to the body, and to quantisation, the slope is too
+    steep), P(z > L) = the top octave's count / (1 - 2^-alpha). The threshold x has P(z > x)
+    = SPIKE_FALSE_ALARM / (2 samples), half the segment's false-alarm budget per triad;
+    never below ``floor``.
     """
-    within = beyond - np.append(beyond[1:], 0.0)  # between each level and the next
-    decays = (within[1:] >= TAIL_MIN_COUNT) & (beyond[:-1] >= 2.0**TAIL_ALPHA_MIN * beyond[1:])
+    # counts between each level and the next: a spike lands in one band, a plateau of
+    # spikes (as many beyond 2L as beyond L) leaves the bands below it empty
+    within = beyond - np.append(beyond[1:], 0.0)
+    normal_within = normal - np.append(normal[1:], 0.0)
+    decays = (within[1:] >= TAIL_MIN_COUNT) & (within[:-1] >= 2.0**TAIL_ALPHA_MIN * within[1:])
     if not decays[:2].any():  # a tail starts at the body (2 or 4 sigmas); far out, a few
         return floor  # spikes of spread sizes can look like one
     first = 1 if decays[0] else 2
     top = first + int(np.argmin(np.append(decays[first - 1:], False))) - 1
     run = slice(first, top + 1)
     past = within[top + 1] if top + 1 < len(within) else 0.0
-    steep = beyond[top - 1] >= 2.0**TAIL_ALPHA_LIGHT * beyond[top]
+    steep = within[top - 1] >= 2.0**TAIL_ALPHA_LIGHT * within[top]
     if (top == first and past < 1.0 and steep) or not np.any(
-            beyond[run] >= HEAVY_FACTOR * normal[run]):
+            within[run] >= HEAVY_FACTOR * normal_within[run]):
         return floor
-    upper = beyond[top] + 2.0 * math.sqrt(beyond[top])
+    upper = within[top] + 2.0 * math.sqrt(within[top])
     alpha = TAIL_ALPHA_MIN  # the run's first level borders the body: its slope is too steep
     if top - 1 > first:
-        lower = beyond[top - 1] - 2.0 * math.sqrt(beyond[top - 1])
+        lower = within[top - 1] - 2.0 * math.sqrt(within[top - 1])
         alpha = max(alpha, math.log2(lower / upper))
+    beyond_top = upper / (1.0 - 2.0**-alpha)  # the band's share of a power law's tail
     p = SPIKE_FALSE_ALARM / (2.0 * samples)
-    return max(floor, float(TAIL_LEVELS[top]) * (upper / seen / p) ** (1.0 / alpha))
+    return max(floor, float(TAIL_LEVELS[top]) * (beyond_top / seen / p) ** (1.0 / alpha))
 
 
 def _running_median(p: Array, window: int) -> Array:
