@@ -8,6 +8,19 @@ segment of a clean session on which a detector reports a fault (or the guard ref
 thresholds of ``StreamGuard`` are set from the statistics' distributions measured here
 (``examples/guard_rates.py`` prints them). Injected faults (``FAULTS``) go into one segment of
 a clean session; detected means the guard reports that kind of fault in that segment.
+
+Detection against size (``detection_by_size``: one fault in every segment of a session;
+``examples/guard_rates.py --tables spikes transients``, 4 sessions per model). The smallest
+spike detected 99% of the time (and every larger one): 10 counts on the paper's sensors
+(white, flicker, the random walks, temperature, Student-t: sigma floored at 1 count), 16 on
+the 30x sensor and in dwells with 1e-4 s jitter, 512 with Student-t on the 30x sensor (whose
+own tail reaches hundreds of counts: the threshold follows it). Not reached in rate runs with
+jitter (the table's rate makes the gyro noise up to 6 counts, and one spike in every segment
+feeds its tail fit: 84-89% from 256 counts; one spike per session: 19 of 20). The smallest
+rate-run settling transient (tau 0.5 s) detected 99% of the time, in per-sample noise sigmas
+(white and quantisation): 1 on the paper's sensors, 4 on the 30x sensor and with Student-t
+on it, 8 with jitter; the 2-count transient of ``FAULTS`` is 1.9 sigmas of the 30x sensor's
+accelerometer, detected in 25% (14 of 56): its threshold stays at the 1e-3 false-alarm rate.
 """
 
 from __future__ import annotations
@@ -49,7 +62,7 @@ NOISE_MODELS: dict[str, tuple[tuple[float, float], dict[str, float]]] = {
                                   "gyro_temp_coeff_radps_per_K": 0.02 * DEG_PER_H}),
     "jitter": (PAPER_WHITE, {"sample_jitter_s": 1e-4}),
     "student-t3": (PAPER_WHITE, {"student_t_dof": 3.0}),
-    #: heavy tails well above the quantisation: the spike test's known limit
+    #: heavy tails well above the quantisation: the spike threshold follows the tail
     "noisy-student-t3": ((3e-4, 0.3), {"student_t_dof": 3.0}),
 }
 

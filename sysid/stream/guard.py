@@ -34,7 +34,9 @@ time, segment, axis) and handled:
   from the rest of the segment (a mean for dwells, mean and first harmonic of the outer angle
   for rate runs) beyond ``settle_sigma`` (dwells) or ``settle_sigma_rate`` (rate runs) of its
   noise (the statistic ``settle_z``). A dwell's unsettled head is trimmed; a rate run cannot
-  lose its head without losing whole revolutions, so it is refused.
+  lose its head without losing whole revolutions, so it is refused. A rate run's transient
+  (tau 0.5 s) is caught 99% of the time from 4 per-sample noise sigmas on the 30x sensor (1 on
+  the paper's; ``sysid.analysis.detectors``).
 
 False alarms: every detector's statistic is recorded per segment (``FaultReport.statistics``)
 and its threshold set from the statistic's distribution on clean simulated sessions, under
@@ -91,12 +93,14 @@ GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
 # of sysid.analysis.detectors, 3,000 segments each; examples/guard_rates.py): the largest
 # 1e-4 quantile over the models of a Gumbel fit to each statistic, rounded up, so that a
 # clean segment raises a false alarm with a probability well under 1e-3.
-SPIKE_SIGMA = 8.0  # robust sigmas; 1e-4 quantiles 1.0-7.0 (jitter), measured max 6.5
+SPIKE_SIGMA = 8.0  # robust sigmas, the floor; 1e-4 quantiles 1.0-7.0 (jitter), measured max 6
+# (student-t3). On noisy-student-t3 the tail fit raises it to 8-1,050 in dwells and 133-1,090 in
+# rate runs (clean max 0.63 of it, 1,200 segments; at 8 it alarmed on 68% of the dwells)
 # The spike threshold follows the measured tail (``spike_threshold``): per triad, the counts
 # of |residual| beyond each of TAIL_LEVELS robust sigmas, pooled over the segments so far.
 SPIKE_FALSE_ALARM = 1e-3  # per segment, both triads: the budget of the tail-fitted threshold
 TAIL_LEVELS = 2.0 ** np.arange(11)  # robust sigmas: 1, 2, 4, ..., 1024
-TAIL_MIN_COUNT = 2  # exceedances a level needs to enter the tail fit
+TAIL_MIN_COUNT = 2  # residuals an octave needs to enter the tail fit
 HEAVY_FACTOR = 10.0  # a tail is heavy where it holds this many times a normal one's count
 TAIL_ALPHA_MIN = 2.0  # the heaviest (power-law) tail taken for noise: finite variance
 TAIL_ALPHA_LIGHT = 8.0  # a tail falling faster than 2^8 per octave is light (normal-like)
