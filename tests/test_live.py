@@ -230,6 +230,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+# the server's --save writes the streamed form, without the footer a saved .rrd has
+@pytest.mark.filterwarnings("ignore:RRD file has no footer/manifest")
 def test_rerun_connect_streams_the_file_entities_per_segment(session, tmp_path):
     """A headless rerun gRPC server on 127.0.0.1 saves what arrives; it holds the entities of
     the ``.rrd`` written beside it, the same final estimates, and the estimates arrived in one
