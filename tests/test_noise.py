@@ -198,3 +198,14 @@ def test_t265_rest(tmp_path: Path) -> None:
     assert all(1.1e-4 < n < 1.9e-4 for n in doc["gyro"]["N"])
     assert all(1.0e-3 < n < 1.6e-3 for n in doc["accel"]["N"])
     assert any("rebuilt" in n for n in doc["notes"])
+
+
+def test_without_the_noise_extra_the_message_says_what_to_install(monkeypatch) -> None:
+    """allantools is the ``sysid[noise]`` extra: without it, a one-line ConfigError."""
+    import sys
+
+    from sysid.model.errors import ConfigError
+
+    monkeypatch.setitem(sys.modules, "allantools", None)  # import allantools -> ImportError
+    with pytest.raises(ConfigError, match=r"needs the noise extra: pip install 'sysid\[noise\]'"):
+        allan_curve(np.random.default_rng(0).normal(size=4096), 100.0)

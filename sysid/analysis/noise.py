@@ -31,7 +31,7 @@ from scipy.optimize import nnls
 
 from sysid.io.exports import ACCEL_RANDOM_WALK_KEY, GYRO_RANDOM_WALK_KEY, NOISE_FORMAT
 from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 
 #: AVAR of bias instability: C_B B^2 (IEEE 952 annex C).
@@ -80,10 +80,19 @@ class AxisNoise:
         return np.sqrt(self.N**2 / t + C_B * self.B**2 + self.K**2 * t / 3.0)
 
 
+def _allantools() -> Any:
+    try:
+        import allantools
+    except ImportError:  # the extra is not installed
+        raise ConfigError("the Allan deviation needs the noise extra: pip install "
+                          "'sysid[noise]'") from None
+    return allantools
+
+
 def allan_curve(x: ArrayLike, rate_hz: float) -> AllanCurve:
     """Overlapping Allan deviation of the rate samples x (n,) at octave-spaced tau, with
     Greenhall's edf for white FM noise (refined by ``fit_allan``) and 68.3 % bounds."""
-    import allantools
+    allantools = _allantools()
 
     x = np.asarray(x, float)
     if x.ndim != 1 or len(x) < MIN_SAMPLES:
@@ -103,7 +112,7 @@ def allan_curve(x: ArrayLike, rate_hz: float) -> AllanCurve:
 
 
 def _set_edf(curve: AllanCurve, n: int, rate_hz: float, alphas: np.ndarray) -> None:
-    import allantools
+    allantools = _allantools()
 
     m = np.rint(curve.tau_s * rate_hz).astype(int)
     edf = np.array([allantools.edf_greenhall(alpha=int(a), d=2, m=int(mi), N=n + 1,
