@@ -28,6 +28,7 @@ from sysid.analysis.montecarlo import (
 )
 from sysid.cli.montecarlo import run as cli_montecarlo
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
+from sysid.model.errors import ConfigError
 from sysid.model.plans import load_plan
 from sysid.stream.simulate import paper2018_truth
 
@@ -191,6 +192,27 @@ def test_cli_serial(tmp_path: Path, capsys):
         assert p.stat().st_size > 0
     res = load_results(out)
     assert sorted(set(res.table["gyro_noise_dph"])) == [0.01, 0.02]
+
+
+def test_without_dask_the_default_runs_serially_and_says_so(tmp_path: Path, capsys,
+                                                             monkeypatch):
+    """``pip install sysid`` has no dask: the default ``--workers`` runs serially, with a note
+    on what to install; an explicit worker count still needs the extra."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    monkeypatch.setattr("sysid.analysis.montecarlo.distributed_installed", lambda: False)
+    args = argparse.Namespace(runs=1, sweep=None, methods=["traditional"], scheduler=None,
+                              workers=None, seed=3, plan="icosahedron12",
+                              out=str(tmp_path / "m.parquet"))
+    assert cli_montecarlo(args) == 0
+    out, err = capsys.readouterr()
+    assert err.startswith("montecarlo: dask is not installed (pip install "
+                          "'sysid[distributed]'): running the trials serially\n")
+    assert "1 trials in" in out and "serially" in out
+    args.workers = 2
+    with pytest.raises(ConfigError, match=r"needs the distributed extra"):
+        cli_montecarlo(args)
 
 
 def test_cli_on_an_existing_scheduler(tmp_path: Path, capsys):

@@ -353,10 +353,18 @@ def _quiet_on_interrupt(client: Any) -> Iterator[None]:
         raise
 
 
+def distributed_installed() -> bool:
+    """Whether the ``sysid[distributed]`` extra (dask.distributed) can be imported."""
+    import importlib.util
+
+    return importlib.util.find_spec("distributed") is not None
+
+
 @contextmanager
 def client_for(scheduler: str | None, workers: int | None) -> Iterator[Any]:
-    """``None`` (serial) when there is no scheduler and ``workers == 0``, else ``dask_client``."""
-    if scheduler is None and workers == 0:
+    """``None`` (serial) when there is no scheduler and ``workers == 0``, or ``workers`` is
+    None (the default) without the distributed extra; else ``dask_client``."""
+    if scheduler is None and (workers == 0 or (workers is None and not distributed_installed())):
         yield None
         return
     with dask_client(scheduler, workers) as client:

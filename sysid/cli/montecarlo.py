@@ -22,8 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    + " (default: every method that imports)")
     p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler "
                    "(default: a local cluster)")
-    p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: 2; "
-                   "0: serial in this process)")
+    p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: 2, "
+                   "or serial without the distributed extra; 0: serial in this process)")
     p.add_argument("--seed", type=int, default=0, help="trial i of sweep point p draws from "
                    "numpy.random.default_rng([seed, p, i])")
     p.add_argument("--plan", default="paper2018", help="plan name (sysid plan list) or a "
@@ -62,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from sysid.analysis.montecarlo import (
         Scenario,
         client_for,
+        distributed_installed,
         format_summary,
         parse_sweep,
         run_montecarlo,
@@ -78,6 +79,9 @@ def run(args: argparse.Namespace) -> int:
     names, skipped = available_methods(args.methods)
     if skipped:
         print(format_skipped(skipped), file=sys.stderr)
+    if args.scheduler is None and args.workers is None and not distributed_installed():
+        print("montecarlo: dask is not installed (pip install 'sysid[distributed]'): running "
+              "the trials serially", file=sys.stderr)
     with client_for(args.scheduler, args.workers) as client:
         result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
     result.skipped = skipped
