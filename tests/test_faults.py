@@ -690,11 +690,11 @@ def test_no_false_alarm_on_clean_sessions_of_every_noise_model(model):
     alarms, and every statistic stays below its threshold (examples/guard_rates.py measures
     3,000 segments per model). The spike threshold follows the measured tail: SPIKE_SIGMA for
     every model but heavy tails well above the quantisation (noisy-student-t3), where the
-    tail fit raises it to hundreds of robust sigmas (medians measured here: 239 over the
-    dwells, 380 over the rate runs; it alarmed on 68% of the dwells at 8)."""
+    tail fit raises it to hundreds of robust sigmas (medians measured here: 166 over the
+    dwells, 352 over the rate runs; it alarmed on 68% of the dwells at 8)."""
     r = clean_rates(model, 2, seed=SEED)
     assert r.segments == {"static": 32, "rate": 28}
-    measured = {"static": 239.0, "rate": 380.0}
+    measured = {"static": 166.0, "rate": 352.0}
     for mode in ("static", "rate"):
         assert not any(r.alarms[mode].values()), (mode, r.alarms[mode])
         v = r.values[mode]
