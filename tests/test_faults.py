@@ -743,3 +743,33 @@ def test_each_injected_fault_kind_is_detected(model):
             assert n == 3
             if (model, fault, mode) != ("noisy", "transient", "rate"):
                 assert hit == 3, (fault, mode, hit)
+
+
+def test_the_local_median_is_the_running_median_where_it_matters():
+    """The guard's local level: on a smooth signal (a rate run's rotating gravity, 1-count
+    noise) as close to the signal as scipy's running median (RMS 0.26 against 0.30 counts,
+    measured); across a step and a clipped shock it is the running median exactly (the bends
+    go to the rank filter); a spike does not move it."""
+    from scipy.ndimage import median_filter
+
+    from sysid.stream.guard import _running_median
+
+    rng = np.random.default_rng(4)
+    t = np.arange(3600) / 100.0
+    signal = 108.0 * np.cos(np.deg2rad(10.0) * t)[:, None] * np.ones((1, 2))
+    smooth = signal + rng.normal(size=(3600, 2))
+    exact = median_filter(smooth, size=(21, 1), mode="mirror")
+    rms_new, rms_exact = (np.sqrt(np.mean((x - signal) ** 2))
+                          for x in (_running_median(smooth, 21), exact))
+    assert 0.6 * rms_exact < rms_new < 1.05 * rms_exact
+    assert np.max(np.abs(_running_median(smooth, 21) - signal)) < 1.6
+    edgy = np.round(smooth)
+    edgy[1000:, 0] += 50.0  # a step
+    edgy[2000:2030, 1] = 150.0  # a clipped shock
+    level = _running_median(edgy, 21)
+    exact = median_filter(edgy, size=(21, 1), mode="mirror")
+    for col, rows in ((0, slice(980, 1020)), (1, slice(1980, 2050))):
+        np.testing.assert_array_equal(level[rows, col], exact[rows, col])
+    spiked = edgy.copy()
+    spiked[500, 0] += 1000.0
+    assert np.max(np.abs(_running_median(spiked, 21)[490:511, 0] - level[490:511, 0])) <= 1.0

@@ -647,10 +647,47 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
 
 def _running_median(p: Array, window: int) -> Array:
     """Running median of each column of p (n, k) over ``window`` (odd) samples, mirrored at
-    the ends so that an outlier in the first or last sample is not its own median. Filtered
-    along contiguous rows (p transposed): a quarter faster than down the columns."""
-    rows = np.ascontiguousarray(p.T)
-    return median_filter(rows, size=(1, window), mode="mirror").T
+    the ends so that an outlier in the first or last sample is not its own median.
+
+    Where the signal is smooth the medians of consecutive blocks of ``window`` samples,
+    interpolated linearly between the blocks' centres (extrapolated beyond the first and
+    last), are that median to well within the noise, at a twentieth of the cost (scipy's rank
+    filter was half the guard's time): a spike moves its block's median by one rank. Where
+    the block medians bend by more than 4 robust sigmas of their second difference (a step,
+    a clipped shock, the ends of a short segment), the rank filter gives the exact running
+    median, so edges stay sharp."""
+    n = len(p)
+    m = n // window
+    if m < 4:
+        return _rank_median(p, window, 0, n)
+    lead = (n - m * window) // 2  # the blocks centred in the segment
+    med = np.median(p[lead:lead + m * window].reshape(m, window, -1), axis=1)  # (m, k)
+    centres = lead + window * np.arange(m) + (window - 1) / 2
+    t = np.arange(n)
+    i = np.clip(np.searchsorted(centres, t), 1, m - 1)
+    level = med[i - 1] + ((t - centres[i - 1]) / window)[:, None] * (med[i] - med[i - 1])
+    # a block median's sigma is about 1.25 s / sqrt(window), s the per-sample sigma (from
+    # first differences, robust); its second difference's is sqrt(6) times that
+    s = _MAD_SIGMA * np.median(np.abs(np.diff(p, axis=0)), axis=0) / math.sqrt(2.0)
+    bend = np.abs(med[2:] - 2.0 * med[1:-1] + med[:-2]) > np.maximum(
+        4.0 * math.sqrt(6.0) * 1.2533 * s / math.sqrt(window), 1.0)
+    rough = np.zeros(m, bool)
+    for j in np.flatnonzero(bend.any(axis=1)).tolist():  # block j + 1 bends: j .. j + 2 exact
+        rough[j:j + 3] = True
+    for a, b in _runs(rough):
+        lo = 0 if a == 0 else lead + a * window
+        hi = n if a + b == m else lead + (a + b) * window
+        level[lo:hi] = _rank_median(p, window, lo, hi)
+    return level
+
+
+def _rank_median(p: Array, window: int, lo: int, hi: int) -> Array:
+    """The exact running median (mirrored at the segment's ends) of rows lo:hi of p: the
+    rows beyond lo:hi that its windows reach are filtered with them."""
+    h = window // 2
+    a, b = max(lo - h, 0), min(hi + h, len(p))
+    out = median_filter(np.ascontiguousarray(p[a:b].T), size=(1, window), mode="mirror").T
+    return out[lo - a:hi - a]
 
 
 def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
