@@ -127,11 +127,10 @@ def attitude_error(pa: Array, v: Array, acc: Array, alpha: ArrayLike, gamma: Arr
     return (e[0], [h[0] for h in H]) if one else (e, H)
 
 
-def _output_covariance(pairs: list[tuple[Array, Array]]) -> Array:
-    """First-order covariance of a residual from independent output means: ``sum H V H^T`` over
-    (H = d residual / d mean, per-axis variances V); pairs is not empty."""
-    rows = pairs[0][0].shape[0]
-    return sum((H @ np.diag(var) @ H.T for H, var in pairs), np.zeros((rows, rows)))
+def _mean_noise(H: Array, var: Array) -> Array:
+    """First-order covariances of residual blocks from independent output means, ``H V H^T``
+    per block: H (n, 3, 3) = d residual / d mean, V = diag(var), var (n, 3) -> (n, 3, 3)."""
+    return (H * var[:, None, :]) @ np.swapaxes(H, 1, 2)
 
 
 # -- frame unification (stage 2) ------------------------------------------------------------
@@ -208,8 +207,7 @@ class _Unifier:
 
         _, H = angle_free_error(pa, pg, np.zeros(6), acc, gyro, rate, C0, g)
         # the residual's noise from the means': d e / d acc = -T_a^-1, likewise for gyro
-        cov = (H[0][:, :, 6:] * r.acc_var[:, None, :]) @ np.swapaxes(H[0][:, :, 6:], 1, 2) \
-            + (H[1][:, :, 6:] * r.gyro_var[:, None, :]) @ np.swapaxes(H[1][:, :, 6:], 1, 2)
+        cov = _mean_noise(H[0][:, :, 6:], r.acc_var) + _mean_noise(H[1][:, :, 6:], r.gyro_var)
         self.runs = [_Observation.with_covariance((UNIFY_KEY,), runs, cov)]
         masks = unify.table2_dwells(seg)
         self.turntable = unify.TurntableSigma.from_extra(meta.extra, TURNTABLE_ANGLE_SIGMA_KEY)
@@ -233,22 +231,17 @@ class _Unifier:
         n = np.array([m.sum() for m in masks], float)
         acc = np.array([seg.acc[m].mean(axis=0) for m in masks])
         var = np.array([seg.acc_var[m].mean(axis=0) / m.sum() for m in masks])
-        angles = [(float(seg.alpha[m][0]), float(seg.beta[m][0]), float(seg.gamma[m][0]))
-                  for m in masks]
-
-        alphas = np.array([a for a, _, _ in angles])
-        gammas = np.array([c for _, _, c in angles])
+        alphas, betas, gammas = (np.array([float(angle[m][0]) for m in masks])
+                                 for angle in (seg.alpha, seg.beta, seg.gamma))
 
         def dwells(a: Array, b: Array, v: Array) -> tuple[Array, list[Array]]:
             e, (Ha, Hv) = attitude_error(a, v, acc, alphas, gammas, g)
             return e.reshape(-1), [Ha.reshape(12, 9), np.zeros((12, 9)), Hv.reshape(12, 5)]
 
-        _, H = dwells(pa, np.zeros(9), np.zeros(5))
-        noise = block_diag(*[_output_covariance([(-H[0][3 * i:3 * i + 3, 6:], var[i])])
-                             for i in range(4)])
+        _, (H_a, _) = attitude_error(pa, np.zeros(5), acc, alphas, gammas, g)
+        noise = block_diag(*_mean_noise(H_a[:, :, 6:], var))
         f_b = compensation(pa, acc)[0]  # SI; the turntable turns the input itself
-        turn = unify.turntable_covariance(f_b, np.array([a for a, _, _ in angles]),
-                                          np.array([b for _, b, _ in angles]), n, ts) / g**2
+        turn = unify.turntable_covariance(f_b, alphas, betas, n, ts) / g**2
         return _Observation.with_covariance((ATTITUDE_KEY,), dwells, (noise + turn)[None])
 
     def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
