@@ -76,7 +76,13 @@ def jacobians(p: ArrayLike, x: ArrayLike) -> tuple[Array, Array, Array]:
     y = (X - b) @ Ti.T
     h = np.sqrt(np.einsum("ni,ni->n", y, y))
     w = (y / h[:, None]) @ Ti
-    return h, -np.concatenate([w[:, _ROW_I] * y[:, _COL_J], w], axis=1), w
+    return h, _dh_dp(w, y), w
+
+
+def _dh_dp(w: Array, y: Array) -> Array:
+    """dh/dp = -[w_i y_j over the (i, j) of dK and the misalignments, w], shape (..., 9), from
+    ``w = T^-T u`` and y, each (..., 3)."""
+    return -np.concatenate([w[..., _ROW_I] * y[..., _COL_J], w], axis=-1)
 
 
 def predicted_norm(p: ArrayLike, x: ArrayLike) -> Array:
@@ -98,10 +104,7 @@ def norm_error(p: ArrayLike, x: ArrayLike, r0: float) -> tuple[Array, list[Array
     y = Ti @ (np.asarray(x, float) - b)
     h = math.sqrt(float(y @ y))
     w = (y / h) @ Ti
-    J = np.empty((1, 9))
-    J[0, :6] = -w[_ROW_I] * y[_COL_J]
-    J[0, 6:] = -w
-    return np.array([h - r0]), [J]
+    return np.array([h - r0]), [_dh_dp(w, y)[None]]
 
 
 def residual_variance(p: ArrayLike, x: ArrayLike, sigma2_x: ArrayLike) -> Array:
