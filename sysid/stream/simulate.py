@@ -32,7 +32,7 @@ from sysid.model.chunk import (
 )
 from sysid.model.earth import earth_rate_n, normal_gravity_mps2
 from sysid.model.errors import ConfigError
-from sysid.model.frames import Array, exp_so3, log_so3, rot_z
+from sysid.model.frames import Array, exp_so3, log_so3, lower_times_rotation, rot_z
 from sysid.model.plans import Plan, Step, load_plan
 from sysid.model.sensors import ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors
@@ -59,12 +59,11 @@ class SimConfig:
     settle_s: float = 0.5
 
     def __post_init__(self) -> None:
-        checks = (("sample_rate_hz", self.sample_rate_hz, 0.0, 1e5, "Hz"),
-                  ("latitude_deg", self.latitude_deg, -90.0, 90.0, "deg"),
-                  ("slew_rate_dps", self.slew_rate_dps, 0.0, math.inf, "deg/s"),
-                  ("slew_accel_dps2", self.slew_accel_dps2, 0.0, math.inf, "deg/s^2"))
-        for name, v, lo, hi, unit in checks:
-            closed = name == "latitude_deg"
+        checks = (("sample_rate_hz", self.sample_rate_hz, 0.0, 1e5, "Hz", False),
+                  ("latitude_deg", self.latitude_deg, -90.0, 90.0, "deg", True),
+                  ("slew_rate_dps", self.slew_rate_dps, 0.0, math.inf, "deg/s", False),
+                  ("slew_accel_dps2", self.slew_accel_dps2, 0.0, math.inf, "deg/s^2", False))
+        for name, v, lo, hi, unit, closed in checks:  # closed: lo itself allowed
             if not (math.isfinite(v) and (lo <= v <= hi if closed else lo < v <= hi)):
                 span = f"[{lo:g}, {hi:g}]" if closed else f"({lo:g}, {hi:g}]"
                 raise ConfigError(f"simulator: {name} must be in {span} {unit}, got {v:g}")
@@ -304,8 +303,6 @@ class Simulator:
 def paper2018_truth() -> ImuModel:
     """Table 3's real values with dtheta4 = (12', 2', -5'). The gyro frame is chosen so that the
     body-frame matrix M_g has Table 3's diagonal 1 + dK and off-diagonals m12 ... m32."""
-    from sysid.model.frames import log_so3, lower_times_rotation
-
     accel = TriadModel(np.array([0.002, 0.008, 0.006]), np.array([1e-4, 1e-4, 1e-4]),
                        np.array([0.0008, -0.001, -0.0032]) * normal_gravity_mps2(45 * DEG))
     theta4 = np.array([12.0, 2.0, -5.0]) * ARCMIN
