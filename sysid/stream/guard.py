@@ -94,8 +94,8 @@ GAP_FACTOR = 1.5  # a time step above this many sample intervals is a gap
 # 1e-4 quantile over the models of a Gumbel fit to each statistic, rounded up, so that a
 # clean segment raises a false alarm with a probability well under 1e-3.
 SPIKE_SIGMA = 8.0  # robust sigmas, the floor; 1e-4 quantiles 1.0-7.0 (jitter), measured max 6
-# (student-t3). On noisy-student-t3 the tail fit raises it to 8-1,050 in dwells and 133-1,090 in
-# rate runs (clean max 0.63 of it, 1,200 segments; at 8 it alarmed on 68% of the dwells)
+# (student-t3). On noisy-student-t3 the tail fit raises it to 8-1,220 in dwells and 154-1,370 in
+# rate runs (clean max 0.66 of it, 1,200 segments; at 8 it alarmed on 68% of the dwells)
 # The spike threshold follows the measured tail (``spike_threshold``): per triad, the counts
 # of |residual| beyond each of TAIL_LEVELS robust sigmas, pooled over the segments so far.
 SPIKE_FALSE_ALARM = 1e-3  # per segment, both triads: the budget of the tail-fitted threshold
