@@ -362,9 +362,8 @@ def distributed_installed() -> bool:
 
 @contextmanager
 def client_for(scheduler: str | None, workers: int | None) -> Iterator[Any]:
-    """``None`` (serial) when there is no scheduler and ``workers == 0``, or ``workers`` is
-    None (the default) without the distributed extra; else ``dask_client``."""
-    if scheduler is None and (workers == 0 or (workers is None and not distributed_installed())):
+    """``None`` (serial) when there is no scheduler and ``workers == 0``, else ``dask_client``."""
+    if scheduler is None and workers == 0:
         yield None
         return
     with dask_client(scheduler, workers) as client:

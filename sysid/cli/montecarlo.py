@@ -79,10 +79,12 @@ def run(args: argparse.Namespace) -> int:
     names, skipped = available_methods(args.methods)
     if skipped:
         print(format_skipped(skipped), file=sys.stderr)
-    if args.scheduler is None and args.workers is None and not distributed_installed():
+    workers = args.workers
+    if args.scheduler is None and workers is None and not distributed_installed():
         print("montecarlo: dask is not installed (pip install 'sysid[distributed]'): running "
               "the trials serially", file=sys.stderr)
-    with client_for(args.scheduler, args.workers) as client:
+        workers = 0  # the default falls back; an explicit count still needs the extra
+    with client_for(args.scheduler, workers) as client:
         result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
     result.skipped = skipped
     result.write(args.out)
