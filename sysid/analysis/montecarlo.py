@@ -189,7 +189,7 @@ def run_trial(spec: TrialSpec) -> Columns:
         else:
             cal, seconds = res.calibration, res.seconds
             why = cal.unobservable
-            status = ("unobservable: " + "; ".join(f"{u.what}: {u.reason}" for u in why)
+            status = ("unobservable: " + "; ".join(map(str, why))
                       if why else "ok")
             variant = str(cal.diagnostics.get("unification", {}).get("variant", ""))
         v = cal.values() if cal is not None else {}

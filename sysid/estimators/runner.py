@@ -89,7 +89,7 @@ def _conclude(est: Any, report: FaultReport | None, final: bool, t0: float) -> R
     seconds = time.perf_counter() - t0
     why = cal.unobservable
     if final and why:
-        raise CalibrationError("; ".join(f"{u.what}: {u.reason}" for u in why) + note)
+        raise CalibrationError("; ".join(map(str, why)) + note)
     if final:
         rates = [abs(s.rate_dps) for s in est.segments if s.rate_dps]
         flags = enforce(check_calibration(cal, est.meta, max_rate_dps=max(rates, default=None)),

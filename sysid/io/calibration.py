@@ -129,6 +129,9 @@ class Unobservable:
     what: str
     reason: str
 
+    def __str__(self) -> str:
+        return f"{self.what}: {self.reason}"
+
 
 #: the diagnostics keys of the triads' fit checks (the unification's is ``unification.fit``)
 FIT_CHECK_KEYS = ("accel_fit", "gyro_fit")
