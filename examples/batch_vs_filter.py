@@ -28,7 +28,7 @@ from sysid.analysis.montecarlo import (
     run_montecarlo,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
-from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import write_session
 
@@ -160,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     add_run_arguments(parser, runs=20, quick_runs=2)
     args = parser.parse_args(argv)
     runs = runs_of(args)
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out_dir)
     if args.methods is None:
         wanted, skipped = available_methods(None)
         methods = [m for m in (BATCH, *FILTERS) if m in wanted]

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -36,7 +35,7 @@ from sysid.analysis.detectors import (
     detection_rates,
     smallest_detected,
 )
-from sysid.io.atomic import atomic_write_text
+from sysid.io.atomic import atomic_write_text, output_dir
 from sysid.stream.guard import GAP_FACTOR, SETTLE_SIGMA, SETTLE_SIGMA_RATE
 
 THRESHOLDS = {("gaps", "static"): GAP_FACTOR, ("gaps", "rate"): GAP_FACTOR,
@@ -120,8 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     sessions = args.sessions or (5 if args.quick else 100)
     faults = args.faults or (3 if args.quick else 50)
     sized = args.sized or (1 if args.quick else 5)
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out_dir)
     inject = "; ".join(f"{k}: {' '.join(v[0].__doc__.split())}" for k, v in FAULTS.items())
     parts = {
         "false-alarms": lambda: [

@@ -39,7 +39,7 @@ from sysid.analysis.montecarlo import (
     write_summary,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
-from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import SENSOR_PARAMETERS
 
 
@@ -171,8 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="timed runs per cluster size, in alternating order (default 2)")
     args = parser.parse_args(argv)
     runs = runs_of(args)
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out_dir)
     methods, skipped = available_methods(args.methods)
     point = Scenario(angle_error_arcsec=args.angle_error_arcsec)
     with client_for(args.scheduler, args.workers) as client:

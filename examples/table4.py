@@ -41,7 +41,7 @@ from sysid.analysis.montecarlo import (
     write_summary,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
-from sysid.io.atomic import atomic_open, atomic_write_text
+from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS
 
 PARAMS = (*SENSOR_PARAMETERS, *GYRO_MATRIX)
@@ -153,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="angular-position errors to sweep (default: the paper's)")
     args = parser.parse_args(argv)
     runs = runs_of(args)
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out_dir)
     methods, skipped = available_methods(args.methods)
     points = sweep_points(Scenario(), "angle_error_arcsec", args.angles_arcsec)
     with client_for(args.scheduler, args.workers) as client:
