@@ -44,8 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from sysid.estimators import make_estimator
-from sysid.estimators.batch import calibrate_segments
-from sysid.estimators.ekf import EkfEstimator
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.ekf import EkfEstimator
 from sysid.io.session import iter_session, read_meta, write_session
 from sysid.model.chunk import Chunk, SessionMeta, concat_chunks
 from sysid.model.plans import Plan, load_plan

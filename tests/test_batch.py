@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from conftest import ideal_simulator
 
-from sysid.estimators.batch import BatchEstimator, calibrate_segments
-from sysid.estimators.triad import fit_norm_exact
+from sysid.estimators.norm.batch import BatchEstimator, calibrate_segments
+from sysid.estimators.norm.triad import fit_norm_exact
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC
 from sysid.model.errors import CalibrationError
@@ -159,7 +159,7 @@ def test_batch_options_are_typed_validated_and_old_checkpoints_load():
     import json
 
     from sysid.estimators import restore_estimator
-    from sysid.estimators.batch import BatchOptions
+    from sysid.estimators.norm.batch import BatchOptions
 
     with pytest.raises(ValueError, match="method must be one of .* got 'norm'"):
         BatchEstimator(ideal_simulator(noise=TINY).meta, method="norm")
@@ -188,7 +188,7 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     """The angle-free fit's O(n) chi-square (Woodbury) against r^T (R V R)^+ r built densely."""
     from scipy.linalg import block_diag
 
-    from sysid.estimators.unify import _projected_chi2
+    from sysid.estimators.shared.unify import projected_chi2
 
     rng = np.random.default_rng(8)
     n, k = 15, 6
@@ -202,4 +202,4 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     R = np.eye(3 * n) - J @ np.linalg.solve(J.T @ J, J.T)
     r = R @ rng.normal(size=3 * n)
     dense = r @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r
-    assert _projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
+    assert projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)

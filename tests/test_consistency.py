@@ -21,7 +21,7 @@ from functools import cache
 import numpy as np
 import pytest
 
-from sysid.estimators.batch import calibrate_segments
+from sysid.estimators.norm.batch import calibrate_segments
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY
 from sysid.model.earth import normal_gravity_mps2
@@ -175,8 +175,9 @@ def test_the_document_says_what_theta4_is_and_which_turntable_sigmas_it_carries(
 def test_angle_errors_act_about_the_middle_and_inner_axes_only():
     """At the Table 2 dwells 'up' lies along z_k or y_k (the inner axis): an error about the
     middle (x_k) and inner axes cannot turn it about z_k, so theta4_z owes nothing to them."""
-    from sysid.estimators import unify
-    from sysid.estimators.batch import _fit_triads, noise_for
+    from sysid.estimators.norm.batch import fit_triads
+    from sysid.estimators.shared import unify
+    from sysid.estimators.shared.noise import noise_for
     from sysid.stream.segments import SegmentArrays
 
     rng = np.random.default_rng(1)
@@ -185,7 +186,7 @@ def test_angle_errors_act_about_the_middle_and_inner_axes_only():
                     paper2018_config(sample_rate_hz=RATE_HZ), rng)
     segs = segment_stats(sim.chunks(), RATE_HZ)
     seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta))
-    fa, _ = _fit_triads(seg, sim.meta, "norm-exact")
+    fa, _ = fit_triads(seg, sim.meta, "norm-exact")
     g = sim.meta.gravity_mps2
     none = unify.TurntableSigma(0.0, 0.0, 0.0)
     angle = unify.TurntableSigma(1e-4, 0.0, 0.0)

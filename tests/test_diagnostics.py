@@ -10,8 +10,8 @@ import json
 import numpy as np
 import pytest
 
-from sysid.estimators.batch import calibrate_segments
-from sysid.estimators.graph import calibrate_graph
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.graph import calibrate_graph
 from sysid.io.calibration import (
     Calibration,
     Convergence,

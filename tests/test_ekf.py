@@ -14,8 +14,8 @@ import pytest
 from scipy.stats import chi2
 
 from sysid.estimators import make_estimator, restore_estimator
-from sysid.estimators.batch import calibrate_segments
-from sysid.estimators.ekf import BLOCKS, EkfEstimator
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.ekf import BLOCKS, EkfEstimator
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC, Chunk, SessionMeta, rechunk
 from sysid.model.errors import CalibrationError

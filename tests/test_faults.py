@@ -14,8 +14,8 @@ import pytest
 
 from sysid.analysis.detectors import NOISE_MODELS, clean_rates, detection_rates
 from sysid.estimators import make_estimator
-from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.estimators.runner import calibrate_stream, run_estimator
+from sysid.estimators.shared.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.model.chunk import MOVE, Chunk, concat_chunks, rechunk
 from sysid.model.errors import CalibrationError, SessionError

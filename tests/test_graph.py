@@ -12,13 +12,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from sysid.estimators import graph as G  # noqa: N812
 from sysid.estimators import make_estimator, restore_estimator
-from sysid.estimators.batch import calibrate_segments, noise_for
-from sysid.estimators.graph import factors, unification
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.norm import graph as G  # noqa: N812
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.graph import factors, unification
+from sysid.estimators.norm.triad import MIN_POSITIONS
 from sysid.estimators.runner import run_estimator
-from sysid.estimators.triad import MIN_POSITIONS
+from sysid.estimators.shared.lsq import numeric_jacobian
+from sysid.estimators.shared.noise import noise_for
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.model.chunk import RATE, STATIC, Chunk, concat_chunks
 from sysid.model.errors import CalibrationError
@@ -282,7 +283,7 @@ def test_every_graph_factor_linearises_to_its_analytic_jacobian(session):
     meta, _, segs = session
     pa, pg = _triads(np.random.default_rng(0))
     seg = SegmentArrays.from_stats(segs, meta, noise_for(segs, meta))
-    un = unification._Unifier(seg, meta, pa, pg)
+    un = unification.Unifier(seg, meta, pa, pg)
     values = gtsam.Values()
     values.insert(G.KEYS["accel"], pa / G.UNITS["accel"])
     values.insert(G.KEYS["gyro"], pg / G.UNITS["gyro"])
@@ -294,10 +295,10 @@ def test_every_graph_factor_linearises_to_its_analytic_jacobian(session):
     # robust: inside the Huber threshold (IRLS linearises with the weight held fixed)
     _whitened_check(G.norm_factor("gyro", np.array([0.1, -0.12, 0.08]), 0.17, 1e-2, 1.345),
                     values, [kg])
-    _whitened_check(unification._observation_factor(un.runs[0], None), values, [ka, kg, ku])
-    _whitened_check(unification._observation_factor(un.runs[0], (pa, pg)), values, [ku])
-    _whitened_check(unification._observation_factor(un.dwells[0], None), values, [ka, kg, kt])
-    _whitened_check(unification._observation_factor(un.dwells[0], (pa, pg)), values, [kt])
+    _whitened_check(unification.observation_factor(un.runs[0], None), values, [ka, kg, ku])
+    _whitened_check(unification.observation_factor(un.runs[0], (pa, pg)), values, [ku])
+    _whitened_check(unification.observation_factor(un.dwells[0], None), values, [ka, kg, kt])
+    _whitened_check(unification.observation_factor(un.dwells[0], (pa, pg)), values, [kt])
 
 
 def test_a_jacobian_of_the_wrong_shape_is_refused_not_accepted():

@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from sysid.estimators import make_estimator, restore_estimator
-from sysid.estimators.batch import calibrate_segments
-from sysid.estimators.graph import calibrate_graph
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.graph import calibrate_graph
 from sysid.io.atomic import atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.model.chunk import MOVE

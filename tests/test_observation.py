@@ -4,7 +4,7 @@ body-frame gyro matrix against central differences, over random triads of both s
 import numpy as np
 import pytest
 
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.model import observation as obs
 from sysid.model.earth import rate_norm
 from sysid.model.frames import exp_so3
@@ -126,8 +126,8 @@ def test_gyro_matrix_jacobians_match_central_differences(seed):
 def test_norm_linear_covariance_matches_central_differences():
     """norm-linear's analytic dK/dx (the normal equations of eqs 7/11 differentiated) gives the
     covariance that central differences through the whole fit give."""
-    from sysid.estimators.lsq import propagate
-    from sysid.estimators.triad import algebraic_k, fit_norm_linear
+    from sysid.estimators.norm.triad import algebraic_k, fit_norm_linear
+    from sysid.estimators.shared.lsq import propagate
 
     rng = np.random.default_rng(11)
     tri = TriadModel(np.array([2e-3, 8e-3, -6e-3]), np.array([1e-4, 2e-4, -1e-4]),

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from sysid.cli import main, review
 from sysid.estimators import make_estimator
-from sysid.estimators.batch import calibrate_segments
+from sysid.estimators.norm.batch import calibrate_segments
 from sysid.estimators.runner import run_estimator
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration, Rejection
 from sysid.model.chunk import STATIC, concat_chunks

@@ -16,12 +16,12 @@ if TYPE_CHECKING:
 
 #: method name -> "module:class" (imported on first use: gtsam and filterpy load only if asked)
 METHODS: dict[str, str] = {
-    "norm-exact": "sysid.estimators.batch:BatchEstimator",
-    "norm-linear": "sysid.estimators.batch:BatchEstimator",
-    "traditional": "sysid.estimators.batch:BatchEstimator",
-    "ekf": "sysid.estimators.ekf:EkfEstimator",
-    "graph": "sysid.estimators.graph:GraphEstimator",
-    "graph-incremental": "sysid.estimators.graph:IncrementalGraphEstimator",
+    "norm-exact": "sysid.estimators.norm.batch:BatchEstimator",
+    "norm-linear": "sysid.estimators.norm.batch:BatchEstimator",
+    "traditional": "sysid.estimators.norm.batch:BatchEstimator",
+    "ekf": "sysid.estimators.norm.ekf:EkfEstimator",
+    "graph": "sysid.estimators.norm.graph:GraphEstimator",
+    "graph-incremental": "sysid.estimators.norm.graph:IncrementalGraphEstimator",
 }
 BATCH = ("norm-exact", "norm-linear", "traditional")
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from sysid.estimators import make_estimator
-from sysid.estimators.plausibility import check_calibration, check_segments, enforce
+from sysid.estimators.shared.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import MOVE, Chunk, SessionMeta
 from sysid.model.errors import CalibrationError

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sysid.estimators.triad import exact_initial
+from sysid.estimators.norm.triad import exact_initial
 from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import CountsTriad
 from sysid.fieldlogs.params import check_determined

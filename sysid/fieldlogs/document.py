@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.fieldlogs.accel import SensorResult
 from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import MODEL_COUNTS, model_matrix

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.fieldlogs.accel import (
     AccelFit,
     SensorResult,

@@ -1,6 +1,6 @@
 """The stream guard between the source and the estimator: detects, reports and handles the
 faults of a stream (report types and counter decoding in ``sysid.stream.faults``; the
-plausibility of segments and results in ``sysid.estimators.plausibility``).
+plausibility of segments and results in ``sysid.estimators.shared.plausibility``).
 
 Data flows one way: source -> chunks -> ``StreamGuard`` -> segment statistics -> estimator.
 The guard passes ``move`` samples on at once and holds one segment at a time (memory: the

@@ -59,7 +59,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import ArrayLike
 
-from sysid.estimators.batch import noise_for
+from sysid.estimators.shared.noise import noise_for
 from sysid.io.atomic import atomic_open
 from sysid.io.calibration import (
     FIT_CHECK_KEYS,

@@ -14,35 +14,39 @@ import gtsam
 import numpy as np
 
 from sysid.estimators.base import SegmentStreamMixin
-from sysid.estimators.batch import chi2_check, nan_calibration, noise_for, set_body
-from sysid.estimators.graph.factors import (
-    HUBER_K,
+from sysid.estimators.norm.graph.factors import (
     KEYS,
     LABEL,
     SENSORS,
     UNITS,
-    _downweighted,
-    _optimize,
-    _scaled_cov,
     datasheet_prior,
+    downweighted,
+    huber_threshold,
     huber_weight,
     norm_factor,
     norm_observations,
+    optimize,
     prior_factor,
+    scaled_cov,
 )
-from sysid.estimators.graph.unification import (
-    _joint_unification,
-    _two_stage_unification,
-    _Unifier,
+from sysid.estimators.norm.graph.unification import (
+    Unifier,
+    joint_unification,
+    two_stage_unification,
 )
-from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information, exact_initial
+from sysid.estimators.norm.triad import MIN_POSITIONS, check_information, exact_initial
+from sysid.estimators.shared.body import set_body
+from sysid.estimators.shared.fitcheck import chi2_check
+from sysid.estimators.shared.noise import check_noise_source, noise_or_reason
+from sysid.estimators.shared.partial import finish_partial, nan_calibration
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import NOISE_WEIGHTS_FINAL, Calibration
 from sysid.model.chunk import RATE, STATIC, SessionMeta
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.observation import information, residual, residual_variance
 from sysid.model.sensors import ImuPrior, TriadModel, TriadPrior
-from sysid.stream.segments import NoiseEstimate, SegmentArrays, SegmentStats
+from sysid.stream.segments import SegmentArrays, SegmentStats
 
 NEEDS_TRIADS = "frame unification: needs both triads"
 
@@ -73,30 +77,16 @@ def _initial(x: Array, r0: Array, prior: TriadPrior) -> Array:
 
 # -- calibration assembly ------------------------------------------------------------------
 
-def _calibration(method: str, meta: SessionMeta, fits: dict[str, TriadFit],
-                 why: dict[str, str], diag: dict[str, Any]) -> Calibration:
+def assemble_calibration(method: str, meta: SessionMeta, fits: dict[str, TriadFit],
+                         why: dict[str, str], diag: dict[str, Any]) -> Calibration:
+    """The calibration of the fitted triads ``fits`` (sensor -> fit; NaN for the others, the
+    reasons ``why`` recorded), each fit's chi-square check in ``diag``."""
     cal = nan_calibration(method, meta, diag, why)
     for sensor, fit in fits.items():
         setattr(cal, sensor, fit.model)
         cal.set_triad_sigma(sensor, fit.covariance)
         diag[f"{sensor}_fit"] = chi2_check(fit)
     return cal
-
-
-def _finish(cal: Calibration, why: dict[str, str], partial: bool) -> Calibration:
-    if why and not partial:
-        raise CalibrationError("; ".join(f"{k}: {v}" for k, v in why.items()))
-    cal.set_unobservable(why)
-    return cal
-
-
-def _noise_or_reason(segments: list[SegmentStats], meta: SessionMeta,
-                     source: str) -> tuple[NoiseEstimate | None, str]:
-    """The noise estimate, or None and why not (the reason is "" when there is one)."""
-    try:
-        return noise_for(segments, meta, source), ""
-    except CalibrationError as exc:
-        return None, str(exc)
 
 
 def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str = "auto",
@@ -110,13 +100,13 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     are NaN with the reason in ``diagnostics['unobservable']`` (``partial=False`` raises
     CalibrationError instead)."""
     prior = prior or ImuPrior()
-    nm, reason = _noise_or_reason(segments, meta, noise)
+    nm, reason = noise_or_reason(segments, meta, noise)
     diag: dict[str, Any] = {"graph": {"formulation": "joint" if joint else "two-stage",
                                       "huber_k": huber_k}}
     why: dict[str, str] = {}
     if nm is None:
         why["noise"] = reason
-        return _finish(_calibration(method, meta, {}, why, diag), why, partial)
+        return finish_partial(assemble_calibration(method, meta, {}, why, diag), why, partial)
     seg = SegmentArrays.from_stats(segments, meta, nm)
     diag["segments"] = {"static": int(np.sum(seg.mode == STATIC)),
                         "rate": int(np.sum(seg.mode == RATE))}
@@ -140,7 +130,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     un = None
     if body and joint and len(obs) == 2:
         try:
-            un = _Unifier(seg, meta, values.atVector(KEYS["accel"]) * UNITS["accel"],
+            un = Unifier(seg, meta, values.atVector(KEYS["accel"]) * UNITS["accel"],
                           values.atVector(KEYS["gyro"]) * UNITS["gyro"])
             un.add_runs(graph, values)
         except CalibrationError as exc:
@@ -148,8 +138,8 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     if not obs:
         if body:
             why["body"] = NEEDS_TRIADS
-        return _finish(_calibration(method, meta, {}, why, diag), why, partial)
-    result, conv = _optimize(graph, values)
+        return finish_partial(assemble_calibration(method, meta, {}, why, diag), why, partial)
+    result, conv = optimize(graph, values)
     iters = conv.iterations
     marginals = gtsam.Marginals(graph, result)
     diag["graph"].update({"factors": int(graph.size()), "lm_iterations": iters})
@@ -162,23 +152,23 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
         p = result.atVector(KEYS[sensor]) * unit
         res = residual(p, x, r0) / sig
         fits[sensor] = TriadFit(TriadModel.from_vector(p),
-                                _scaled_cov(marginals.marginalCovariance(KEYS[sensor]), unit),
+                                scaled_cov(marginals.marginalCovariance(KEYS[sensor]), unit),
                                 res, float(res @ res), len(x) - MIN_POSITIONS, iters)
         rows += [(s, sensor, r, w) for s, r, w in zip(ids, res, huber_weight(res, huber_k),
                                                         strict=True)]
     if huber_k is not None:
-        diag["rejections"] = _downweighted(rows, huber_k)
-    cal = _calibration(method, meta, fits, why, diag)
+        diag["rejections"] = downweighted(rows, huber_k)
+    cal = assemble_calibration(method, meta, fits, why, diag)
     if body and len(fits) == 2:
         try:
-            u = _joint_unification(un, result, marginals, fits) if un is not None else \
-                _two_stage_unification(seg, meta, fits)
+            u = joint_unification(un, result, marginals, fits) if un is not None else \
+                two_stage_unification(seg, meta, fits)
             set_body(cal, u, fits["gyro"])
         except CalibrationError as exc:
             why["body"] = str(exc)
     elif body:
         why.setdefault("body", NEEDS_TRIADS)
-    return _finish(cal, why, partial)
+    return finish_partial(cal, why, partial)
 
 
 # -- streaming estimators ------------------------------------------------------------------
@@ -201,14 +191,15 @@ class GraphOptions:
     block_samples: int = 100
 
     def __post_init__(self) -> None:
+        check_noise_source(self.noise)
         if self.huber_k is not None and not self.huber_k > 0:
-            raise ValueError(f"huber_k must be positive, got {self.huber_k}")
+            raise ConfigError(f"huber_k must be positive, got {self.huber_k}")
         window = self.window
         if window is None:
             window = 1 if self.huber_k is None else 2 * MIN_POSITIONS
             object.__setattr__(self, "window", window)
         if window < 1:
-            raise ValueError(f"window must be >= 1, got {window}")
+            raise ConfigError(f"window must be >= 1, got {window}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
@@ -229,10 +220,6 @@ class GraphOptions:
                    block_samples=state["accumulator"]["block_samples"])
 
 
-def _huber(robust: bool, huber_k: float | None) -> float | None:
-    return float(huber_k) if huber_k is not None else HUBER_K if robust else None
-
-
 class GraphEstimator(SegmentStreamMixin):
     """The batch factor graph in the streaming protocol: ``estimate()`` solves the graph of the
     segments completed so far (``calibrate_graph``)."""
@@ -242,7 +229,7 @@ class GraphEstimator(SegmentStreamMixin):
     def __init__(self, meta: SessionMeta, noise: str = "auto", robust: bool = False,
                  huber_k: float | None = None, joint: bool = False,
                  prior: ImuPrior | None = None, block_samples: int = 100) -> None:
-        self.options = GraphOptions(noise, _huber(robust, huber_k), bool(joint),
+        self.options = GraphOptions(noise, huber_threshold(robust, huber_k), bool(joint),
                                     prior or ImuPrior(), block_samples=block_samples)
         self.noise, self.huber_k, self.joint = noise, self.options.huber_k, self.options.joint
         self.prior = self.options.prior

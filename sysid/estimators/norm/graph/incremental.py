@@ -31,31 +31,28 @@ import gtsam
 import numpy as np
 
 from sysid.estimators.base import SegmentStreamMixin
-from sysid.estimators.batch import set_body
-from sysid.estimators.graph.batch import (
-    NEEDS_TRIADS,
-    GraphOptions,
-    _calibration,
-    _finish,
-    _huber,
-    _noise_or_reason,
-)
-from sysid.estimators.graph.factors import (
+from sysid.estimators.norm.graph.batch import NEEDS_TRIADS, GraphOptions, assemble_calibration
+from sysid.estimators.norm.graph.factors import (
     CONVERGED_SIGMA,
     KEYS,
     LABEL,
     SENSORS,
     UNITS,
-    _downweighted,
-    _scaled_cov,
     datasheet_prior,
+    downweighted,
+    huber_threshold,
     huber_weight,
     norm_factor,
     norm_observations,
     prior_factor,
+    scaled_cov,
 )
-from sysid.estimators.graph.unification import _two_stage_unification
-from sysid.estimators.triad import MIN_POSITIONS, TriadFit, check_information
+from sysid.estimators.norm.graph.unification import two_stage_unification
+from sysid.estimators.norm.triad import MIN_POSITIONS, check_information
+from sysid.estimators.shared.body import set_body
+from sysid.estimators.shared.noise import noise_or_reason
+from sysid.estimators.shared.partial import finish_partial
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import (
     NOISE_WEIGHTS_FINAL,
     NOISE_WEIGHTS_PROVISIONAL,
@@ -155,7 +152,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
                  huber_k: float | None = None, prior: ImuPrior | None = None,
                  window: int | None = None, tol: float = 1e-4, max_steps: int = 5,
                  block_samples: int = 100) -> None:
-        self.options = o = GraphOptions(noise, _huber(robust, huber_k), False,
+        self.options = o = GraphOptions(noise, huber_threshold(robust, huber_k), False,
                                         prior or ImuPrior(), window, tol, max_steps,
                                         block_samples)
         self.noise, self.huber_k, self.prior = o.noise, o.huber_k, o.prior
@@ -199,7 +196,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             self._isam.update()
 
     def _noise(self) -> NoiseEstimate | None:
-        return _noise_or_reason(list(self._pool.values()), self.meta, self.noise)[0]
+        return noise_or_reason(list(self._pool.values()), self.meta, self.noise)[0]
 
     def _pool_add(self, seg: SegmentStats) -> None:
         """Pooled block statistics (additive), so the data noise estimate costs O(1)."""
@@ -299,7 +296,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         """Converge the iSAM2 solution, read the triads and their marginal covariances, and
         (``body=True``) solve the unification on the stored statistics."""
         self._converge(SENSORS, ESTIMATE_STEPS)
-        nm, reason = _noise_or_reason(list(self._pool.values()), self.meta, self.noise)
+        nm, reason = noise_or_reason(list(self._pool.values()), self.meta, self.noise)
         diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
                                           "options": self.options.to_dict(),
                                           "huber_k": self.huber_k, "window": self.window,
@@ -310,7 +307,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         why: dict[str, str] = {}
         if nm is None:
             why["noise"] = reason
-            return _finish(_calibration(self.name, self.meta, {}, why, diag), why, partial)
+            return finish_partial(assemble_calibration(self.name, self.meta, {}, why, diag), why,
+                                  partial)
         diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
                          if nm.source == "stated" or self._final_weights
                          else NOISE_WEIGHTS_PROVISIONAL}
@@ -345,21 +343,21 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             if bad:
                 why[sensor] = bad
                 continue
-            cov = _scaled_cov(self._isam.marginalCovariance(KEYS[sensor]), unit)
+            cov = scaled_cov(self._isam.marginalCovariance(KEYS[sensor]), unit)
             fits[sensor] = TriadFit(TriadModel.from_vector(p), cov, np.zeros(0), chi2,
                                     tr.n_data - MIN_POSITIONS)
         if self.huber_k is not None:
-            diag["rejections"] = _downweighted(rows, self.huber_k)
-        cal = _calibration(self.name, self.meta, fits, why, diag)
+            diag["rejections"] = downweighted(rows, self.huber_k)
+        cal = assemble_calibration(self.name, self.meta, fits, why, diag)
         if body and len(fits) == 2:
             try:
                 seg = SegmentArrays.from_stats(self._segments, self.meta, nm)
-                set_body(cal, _two_stage_unification(seg, self.meta, fits), fits["gyro"])
+                set_body(cal, two_stage_unification(seg, self.meta, fits), fits["gyro"])
             except CalibrationError as exc:
                 why["body"] = str(exc)
         elif body:
             why.setdefault("body", NEEDS_TRIADS)
-        return _finish(cal, why, partial)
+        return finish_partial(cal, why, partial)
 
     def _convergence(self) -> Convergence:
         """The iSAM2 solution's pending Gauss-Newton step in sigmas (``getDelta`` over the

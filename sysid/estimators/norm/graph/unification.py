@@ -22,13 +22,13 @@ Factors, with analytic Jacobians (checked against central differences in the tes
 Formulations:
 
 - two-stage (default; reproduces ``norm-exact``): stage 1 solves the triads from the norm
-  factors and priors (``graph.batch``); stage 2 (``_two_stage_unification``) solves u0 and t0
+  factors and priors (``graph.batch``); stage 2 (``two_stage_unification``) solves u0 and t0
   from the unification and attitude factors with the stage-1 triads entering as Gaussian
   priors (``Marginals``, full covariance). The sensor parameters reported are stage 1's; the
   body values and their sigmas are stage 2's (they carry the triads' uncertainty through the
   priors). Stage 2 re-uses the four Table 2 dwells that stage 1 saw through their norms, as
   ``unify.solve_attitude`` does.
-- joint (``joint=True``, batch only; ``_joint_unification``): one graph with every factor. The
+- joint (``joint=True``, batch only; ``joint_unification``): one graph with every factor. The
   rate runs' accelerometer outputs then inform the accelerometer triad too, so its values and
   sigmas differ from ``norm-exact`` (smaller sigmas; not the paper's two-stage method).
 """
@@ -44,10 +44,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import block_diag
 
-from sysid.estimators import unify
-from sysid.estimators.graph.factors import KEYS, UNITS, _joint_cov, _optimize, custom_factor
-from sysid.estimators.lsq import numeric_jacobian
-from sysid.estimators.triad import TriadFit
+from sysid.estimators.norm.graph.factors import KEYS, UNITS, custom_factor, joint_cov, optimize
+from sysid.estimators.shared import unify
+from sysid.estimators.shared.lsq import numeric_jacobian
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import FitCheck
 from sysid.model.chunk import RATE, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.errors import CalibrationError
@@ -164,7 +164,7 @@ class _Observation:
 FREE_UNITS = {UNIFY_KEY: UNIFY_UNIT, ATTITUDE_KEY: ATTITUDE_UNIT}
 
 
-def _observation_factor(o: _Observation, triads: tuple[Array, Array] | None) -> gtsam.CustomFactor:
+def observation_factor(o: _Observation, triads: tuple[Array, Array] | None) -> gtsam.CustomFactor:
     """The factor of an observation: on the triad keys too (``triads=None``, joint graph) or
     conditional on fixed triads (pa, pg)."""
     noise = gtsam.noiseModel.Unit.Create(o.white.shape[0] * o.white.shape[1])
@@ -181,7 +181,7 @@ def _observation_factor(o: _Observation, triads: tuple[Array, Array] | None) -> 
     return custom_factor(noise, list(o.keys), units, fn)
 
 
-class _Unifier:
+class Unifier:
     """The angle-free observations of the rate runs and the attitude observations of the Table 2
     dwells, with the closed-form reference C0. pa, pg: triads (SI) at which C0 and the noise
     models are evaluated; the attitude noise adds the turntable's stated angular-position
@@ -247,7 +247,7 @@ class _Unifier:
     def add_runs(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """The angle-free factors on the triad keys (joint graph)."""
         for o in self.runs:
-            graph.add(_observation_factor(o, None))
+            graph.add(observation_factor(o, None))
         values.insert(UNIFY_KEY, np.zeros(6))
 
     def conditional(self, obs: list[_Observation], pa: Array, pg: Array,
@@ -259,14 +259,14 @@ class _Unifier:
         keys = list(dict.fromkeys(k for o in obs for k in o.keys))
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for o in obs:
-            graph.add(_observation_factor(o, (pa, pg)))
+            graph.add(observation_factor(o, (pa, pg)))
         for k in keys:
             values.insert(k, np.zeros(FREE_UNITS[k].size))
-        result, conv = _optimize(graph, values, "frame unification")
+        result, conv = optimize(graph, values, "frame unification")
         if not conv.converged:
             raise CalibrationError(conv.message())
         unit = np.concatenate([FREE_UNITS[k] for k in keys])
-        Cn = _joint_cov(gtsam.Marginals(graph, result), keys, [FREE_UNITS[k] for k in keys])
+        Cn = joint_cov(gtsam.Marginals(graph, result), keys, [FREE_UNITS[k] for k in keys])
         vals = {k: result.atVector(k) * FREE_UNITS[k] for k in keys}
         start = dict(zip(keys, np.cumsum([0] + [FREE_UNITS[k].size for k in keys]), strict=False))
         Lqp = np.zeros((unit.size, 18))
@@ -311,12 +311,12 @@ class _Unifier:
                                  cov[6:, 6:], J @ cov @ J.T, q[3:], diag)
 
 
-def _two_stage_unification(seg: SegmentArrays, meta: SessionMeta,
+def two_stage_unification(seg: SegmentArrays, meta: SessionMeta,
                            fits: dict[str, TriadFit]) -> unify.Unification:
     """Stage 2: the unification keys conditional on the stage-1 triads, whose covariance enters
     through ``D P D^T`` (norm-exact's two-stage method)."""
     pa, pg = fits["accel"].model.to_vector(), fits["gyro"].model.to_vector()
-    un = _Unifier(seg, meta, pa, pg)
+    un = Unifier(seg, meta, pa, pg)
     P = block_diag(fits["accel"].covariance, fits["gyro"].covariance)
     vals, cov, _ = un.conditional(un.runs + un.dwells, pa, pg, P)
     diag = {"formulation": "two-stage", "chi2": un.chi2(un.runs, pa, pg, vals)}
@@ -325,13 +325,13 @@ def _two_stage_unification(seg: SegmentArrays, meta: SessionMeta,
     return un.result(vals[UNIFY_KEY], vals.get(ATTITUDE_KEY), cov, diag)
 
 
-def _joint_unification(un: _Unifier, result: gtsam.Values, marginals: gtsam.Marginals,
+def joint_unification(un: Unifier, result: gtsam.Values, marginals: gtsam.Marginals,
                        fits: dict[str, TriadFit]) -> unify.Unification:
     """Joint graph: u0 from the joint solution (Marginals give its covariance with the triads);
     theta4 and the tilt conditional on the joint accelerometer triad."""
     pa, pg = fits["accel"].model.to_vector(), fits["gyro"].model.to_vector()
     q = result.atVector(UNIFY_KEY) * UNIFY_UNIT
-    C = _joint_cov(marginals, [KEYS["accel"], KEYS["gyro"], UNIFY_KEY],
+    C = joint_cov(marginals, [KEYS["accel"], KEYS["gyro"], UNIFY_KEY],
                    [UNITS["accel"], UNITS["gyro"], UNIFY_UNIT])
     diag = {"formulation": "joint", "chi2": un.chi2(un.runs, pa, pg, {UNIFY_KEY: q})}
     if not un.dwells:

@@ -103,6 +103,12 @@ def datasheet_prior(prior: TriadPrior, sensor: str) -> tuple[Array, Array]:
     return prior.mean.to_vector() / unit, np.diag((unit / prior.sigma_vector) ** 2)
 
 
+def huber_threshold(robust: bool, huber_k: float | None) -> float | None:
+    """The Huber threshold of the norm factors: ``huber_k`` when given, else ``HUBER_K`` with
+    the robust loss and None (least squares) without."""
+    return float(huber_k) if huber_k is not None else HUBER_K if robust else None
+
+
 def huber_weight(r: ArrayLike, k: float | None) -> Array:
     """IRLS weight of whitened residuals under Huber's loss (1 inside +-k)."""
     r = np.abs(np.asarray(r, float))
@@ -119,7 +125,7 @@ def pending_step_sigma(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) 
     return float(np.sqrt(max(2.0 * (lin.error(zero) - lin.error(d)), 0.0)))
 
 
-def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
               what: str = "graph") -> tuple[gtsam.Values, Convergence]:
     """Levenberg-Marquardt until the pending Gauss-Newton step is below ``CONVERGED_SIGMA``
     (LM's own error tolerances can stop it earlier: it is restarted from where it stopped), at
@@ -140,11 +146,11 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                                iterations, step, CONVERGED_SIGMA)
 
 
-def _scaled_cov(cov_z: Array, unit: Array) -> Array:
+def scaled_cov(cov_z: Array, unit: Array) -> Array:
     return cov_z * np.outer(unit, unit)
 
 
-def _joint_cov(marginals: gtsam.Marginals, keys: list[int], units: list[Array]) -> Array:
+def joint_cov(marginals: gtsam.Marginals, keys: list[int], units: list[Array]) -> Array:
     """Joint marginal covariance (SI) of keys in the given order (``fullMatrix`` orders the
     blocks by key value, so the blocks are read one by one)."""
     jm = marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
@@ -171,7 +177,7 @@ def norm_observations(seg: SegmentArrays, sensor: str,
             seg.segment[m])
 
 
-def _downweighted(rows: list[tuple[int, str, float, float]],
+def downweighted(rows: list[tuple[int, str, float, float]],
                   huber_k: float) -> list[Rejection]:
     """(segment, sensor, whitened residual, weight) -> ``Rejection`` records of the factors the
     Huber loss down-weighted, weakest first (``diagnostics["rejections"]``)."""

@@ -39,8 +39,8 @@ import numpy as np
 from scipy.linalg import block_diag
 from scipy.optimize import brentq
 
-from sysid.estimators.lsq import gauss_newton, numeric_jacobian, propagate
-from sysid.estimators.triad import TriadFit
+from sysid.estimators.shared.lsq import gauss_newton, numeric_jacobian, propagate
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import FitCheck
 from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
@@ -467,7 +467,7 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     # chi2 under the residuals' own covariance: output noise per run, the triads' errors
     # common to all runs, after the fit's projection (the weights above are approximate)
     blocks = np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)
-    chi2 = _projected_chi2(r.reshape(-1), Jf, blocks, J_shared, cov_shared)
+    chi2 = projected_chi2(r.reshape(-1), Jf, blocks, J_shared, cov_shared)
     # the test of this chi2 against the noise model is the caller's (batch._joint_misfit)
     diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k))}
     try:
@@ -488,7 +488,7 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
                        r_b if estimate_lever_arm else None, diag)
 
 
-def _projected_chi2(r: Array, J: Array, blocks: Array, S: Array, cov_s: Array) -> float:
+def projected_chi2(r: Array, J: Array, blocks: Array, S: Array, cov_s: Array) -> float:
     """``r^T (R V R)^+ r`` for least-squares residuals r (3n,) of a fit with Jacobian J (3n, k),
     R = I - J (J^T J)^-1 J^T, under the covariance ``V = blockdiag(blocks) + S cov_s S^T``
     ((n, 3, 3) blocks, S (3n, m)) in O(n): (R V R)^+ = Q = V^-1 - V^-1 J (J^T V^-1 J)^-1

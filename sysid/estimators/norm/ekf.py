@@ -95,16 +95,17 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2 as chi2_dist
 
 from sysid.estimators.base import SegmentStreamMixin
-from sysid.estimators.batch import (
-    check_choices,
-    chi2_check,
+from sysid.estimators.norm.triad import MIN_POSITIONS
+from sysid.estimators.shared.body import (
+    check_unification,
     choose_unification,
-    noise_for,
     set_body,
     unify_segments,
 )
-from sysid.estimators.lsq import propagate
-from sysid.estimators.triad import MIN_POSITIONS, TriadFit
+from sysid.estimators.shared.fitcheck import chi2_check
+from sysid.estimators.shared.lsq import propagate
+from sysid.estimators.shared.noise import check_noise_source, noise_for
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import (
     NOISE_WEIGHTS_FINAL,
     NOISE_WEIGHTS_PROVISIONAL,
@@ -114,7 +115,7 @@ from sysid.io.calibration import (
 )
 from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.earth import rate_norm
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.observation import k_jacobians, k_row_variance
 from sysid.model.sensors import TRIAD_PARAMS, ImuPrior, TriadModel, TriadPrior
@@ -270,14 +271,15 @@ class EkfOptions:
     block_samples: int = 100
 
     def __post_init__(self) -> None:
-        check_choices(self.noise, self.unification)
+        check_noise_source(self.noise)
+        check_unification(self.unification)
         if not 0.0 < self.gate_probability <= 1.0:
-            raise ValueError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
+            raise ConfigError(f"gate_probability must be in (0, 1], got {self.gate_probability}")
         if self.gate_after < 0:
-            raise ValueError(f"gate_after must be >= 0, got {self.gate_after}")
+            raise ConfigError(f"gate_after must be >= 0, got {self.gate_after}")
         q = np.asarray(self.process_noise, float)
         if q.shape != (18,) or not np.all(np.isfinite(q)) or np.any(q < 0):
-            raise ValueError("process_noise must be finite and >= 0 (one value or 18)")
+            raise ConfigError("process_noise must be finite and >= 0 (one value or 18)")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""

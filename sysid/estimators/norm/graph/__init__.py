@@ -12,8 +12,13 @@ Modules, each importing only those above it:
 - ``incremental``: ``IncrementalGraphEstimator`` (iSAM2 with a bounded summary per triad).
 """
 
-from sysid.estimators.graph.batch import NEEDS_TRIADS, GraphEstimator, GraphOptions, calibrate_graph
-from sysid.estimators.graph.factors import (
+from sysid.estimators.norm.graph.batch import (
+    NEEDS_TRIADS,
+    GraphEstimator,
+    GraphOptions,
+    calibrate_graph,
+)
+from sysid.estimators.norm.graph.factors import (
     CONVERGED_SIGMA,
     HUBER_K,
     KEYS,
@@ -29,13 +34,13 @@ from sysid.estimators.graph.factors import (
     pending_step_sigma,
     prior_factor,
 )
-from sysid.estimators.graph.incremental import (
+from sysid.estimators.norm.graph.incremental import (
     ESTIMATE_STEPS,
     FOLD_ERROR,
     MAX_LIVE,
     IncrementalGraphEstimator,
 )
-from sysid.estimators.graph.unification import (
+from sysid.estimators.norm.graph.unification import (
     ATTITUDE_KEY,
     ATTITUDE_UNIT,
     FREE_UNITS,

@@ -9,12 +9,12 @@ variance of each mean ``var_x`` (n, 3).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.shared.lsq import numeric_jacobian
+from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import Convergence
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
@@ -22,25 +22,6 @@ from sysid.model.observation import information, jacobians, k_jacobians, residua
 from sysid.model.sensors import TRIAD_PARAMS, TriadModel, k_vector_rows
 
 MIN_POSITIONS = 9
-
-
-@dataclass
-class TriadFit:
-    """A fitted triad: model, covariance of its 9-vector (models.TRIAD_PARAMS order), and the
-    fit's statistics (chi2 of the normalised residuals, their degrees of freedom); for an
-    iterative fit its ``Convergence`` record."""
-
-    model: TriadModel
-    covariance: Array
-    residuals: Array
-    chi2: float
-    dof: int
-    iterations: int = 0
-    convergence: Convergence | None = None
-
-    @property
-    def sigma(self) -> Array:
-        return np.sqrt(np.diag(self.covariance))
 
 
 def _check_positions(x: Array, what: str) -> None:

@@ -1,0 +1,63 @@
+"""Fit checks: do a fit's residuals agree with the noise model? ``chi2_check`` is the one test
+(chi-square with the noise stated, F with the noise estimated from the data) and gives the
+Birge ratio by which the fit's sigmas are scaled when the data scatter more than the model says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Protocol
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+from scipy.stats import f as f_dist
+
+from sysid.io.calibration import FitCheck
+from sysid.model.frames import Array
+
+#: significance of the noise-model test (each tail); a chi2 in the upper tail scales the sigmas
+NOISE_TEST_P = 0.01
+
+
+class FitStatistic(Protocol):
+    """What ``chi2_check`` reads of a fit: its chi2 (None when not computed) and its dof."""
+
+    @property
+    def chi2(self) -> float | None: ...
+
+    @property
+    def dof(self) -> int: ...
+
+
+def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
+    """Do a fit's residuals agree with the noise model? ``fit.chi2`` of the residuals normalised
+    by the model's noise, ``fit.dof`` their degrees of freedom (positions - unknowns). Noise
+    stated (``noise_dof = 0``) chi2 ~ chi-square(dof); with the noise estimated from the data
+    on ``noise_dof`` degrees of freedom, chi2 / dof ~ F(dof, noise_dof). Two-sided test at
+    ``NOISE_TEST_P`` per tail. In the upper tail the data scatter more than the model says (a
+    drifting bias, unmodelled noise): a warning, and ``scale`` is the Birge ratio
+    sqrt(chi2 / dof) by which the sigmas are inflated; otherwise ``scale`` is 1 (scaling
+    whenever chi2 > dof would cost 7% of sigma at 5 dof on data that fit)."""
+    dof = int(fit.dof)
+    chi2 = None if fit.chi2 is None else float(fit.chi2)
+    untested = FitCheck(chi2, dof, noise_dof=int(noise_dof))
+    if chi2 is None or dof <= 0 or not np.isfinite(chi2):
+        return untested
+    ratio = chi2 / dof
+    p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
+    check = replace(untested, p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
+    if p <= NOISE_TEST_P:
+        scale = float(np.sqrt(ratio))
+        return replace(check, scale=scale, warning=(
+            f"residuals disagree with the noise model: chi2 = {chi2:.3g} for {dof} dof (p = "
+            f"{p:.2g}); sigmas scaled by the Birge ratio {scale:.3g}"))
+    if p >= 1.0 - NOISE_TEST_P:
+        return replace(check, warning=(
+            f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for {dof} dof (p = "
+            f"{1.0 - p:.2g} low tail); the stated noise may be too large"))
+    return check
+
+
+def scaled_covariance(cov: Array, check: FitCheck) -> Array:
+    """``cov`` inflated by the check's Birge ratio squared (unchanged when the fit agrees)."""
+    return cov * check.scale ** 2
