@@ -84,3 +84,21 @@ def ideal_up_k(alpha: ArrayLike, beta: ArrayLike, gamma: ArrayLike = 0.0) -> Arr
 def ideal_outer_axis_k(alpha: ArrayLike, beta: ArrayLike) -> Array:
     """Outer-axis direction in k on an ideal turntable, shape (..., 3)."""
     return Turntable().outer_axis_k(alpha, beta)
+
+
+def ideal_gimbal_angles(C_n_k: ArrayLike) -> tuple[Array, Array, Array]:
+    """The commanded angles (gamma, alpha, beta), rad, of an ideal turntable that holds the
+    attitude ``C_n_k = Rz(gamma) Rx(alpha) Ry(beta)`` (the chain without errors), for
+    rotation matrices of shape (..., 3, 3); each output has shape (...,).
+
+    alpha = asin(C[2, 1]) in [-pi/2, pi/2]; gamma from the second column; beta from what is
+    left, ``Ry(beta) = Rx(alpha)^T Rz(gamma)^T C``, so the angles rebuild C to rounding even
+    at gimbal lock (|alpha| = pi/2), where gamma is taken as 0.
+    """
+    C = np.asarray(C_n_k, float)
+    alpha = np.arctan2(C[..., 2, 1], np.hypot(C[..., 0, 1], C[..., 1, 1]))
+    locked = np.hypot(C[..., 0, 1], C[..., 1, 1]) < 1e-12
+    gamma = np.where(locked, 0.0, np.arctan2(-C[..., 0, 1], C[..., 1, 1]))
+    rest = np.swapaxes(rot_axis(2, gamma) @ rot_axis(0, alpha), -1, -2) @ C
+    beta = np.arctan2(rest[..., 0, 2], rest[..., 0, 0])
+    return gamma, alpha, beta

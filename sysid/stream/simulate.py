@@ -161,6 +161,8 @@ class Simulator:
         errors = np.zeros(2)
         rate = 0.0
         for index, step in enumerate(self.plan.steps):
+            if step.mode == "turn":
+                raise ConfigError("simulator: turn steps are not simulated yet")
             new_err = np.array(self.turntable.errors.draw_position_errors(self.rng))
             target = np.array([step.gamma_deg, step.alpha_deg, step.beta_deg]) * DEG
             w = step.rate_dps * DEG if step.mode == "rate" else 0.0
