@@ -119,15 +119,43 @@ def test_refuses_non_convergence(paper_session):
     sim, segs = paper_session
     st = [s for s in segs if s.mode == STATIC]
     x = np.array([s.acc_mean_mps2(sim.meta) for s in st])
-    with pytest.raises(CalibrationError, match="did not converge in 1 iterations"):
+    with pytest.raises(CalibrationError, match=r"^norm-exact: Gauss-Newton did not converge in 1 "
+                                               r"iterations \(pending step [0-9.e+-]+ sigma, "
+                                               r"tolerance 1e-06\)$"):
         fit_norm_exact(x, np.full(len(x), sim.meta.gravity_mps2), np.full_like(x, 1e-10),
                        max_iter=1)
     cal = calibrate_segments(segs, sim.meta)
     conv = cal.diagnostics["convergence"]
     assert [c.solver for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
-                                        "gyro norm-exact: Gauss-Newton"]
-    assert all(c.converged and c.last_step_sigma < c.tolerance_sigma == 1e-6
+                                        "gyro norm-exact: Gauss-Newton",
+                                        "frame unification: angle-free Gauss-Newton",
+                                        "frame unification: Table 2 attitude Gauss-Newton"]
+    assert all(c.converged and c.last_step_sigma <= c.tolerance_sigma
                and 1 <= c.iterations <= 5 for c in conv), conv
+    assert [c.tolerance_sigma for c in conv] == [1e-6, 1e-6, 1e-3, 1e-3]
+    # the records are in the document and read back
+    doc = cal.to_document()
+    assert [c["solver"] for c in doc["diagnostics"]["convergence"]] == [c.solver for c in conv]
+    assert Calibration.from_document(doc).diagnostics["convergence"] == conv
+
+
+def test_angle_free_unification_that_cannot_converge_in_its_cap_is_refused(paper_session):
+    from sysid.estimators.norm.batch import fit_triads
+    from sysid.estimators.shared import unify
+    from sysid.estimators.shared.convergence import StoppingRule
+    from sysid.estimators.shared.noise import noise_for
+    from sysid.stream.segments import SegmentArrays
+
+    sim, segs = paper_session
+    seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta))
+    fa, fg = fit_triads(seg, sim.meta, "norm-exact")
+    g, lat = sim.meta.gravity_mps2, sim.meta.latitude_rad
+    with pytest.raises(CalibrationError, match=r"^frame unification: angle-free Gauss-Newton did "
+                                               r"not converge in 1 iterations \(pending step "
+                                               r"[0-9.e+-]+ sigma, tolerance 0.001\)$"):
+        unify.angle_free(seg, fa, fg, g, lat, rule=StoppingRule(max_iterations=1))
+    u = unify.angle_free(seg, fa, fg, g, lat)
+    assert u.convergence[0].converged and 2 <= u.convergence[0].iterations <= 5
 
 
 def test_partial_estimate_says_what_is_unobservable():

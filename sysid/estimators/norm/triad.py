@@ -8,14 +8,12 @@ variance of each mean ``var_x`` (n, 3).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import ArrayLike
 
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.triadfit import TriadFit
-from sysid.io.calibration import Convergence
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 from sysid.model.observation import information, jacobians, k_jacobians, residual_variance
@@ -115,44 +113,37 @@ def exact_initial(x: ArrayLike, r0: ArrayLike) -> TriadModel:
 
 
 def fit_norm_exact(x: ArrayLike, r0: ArrayLike, var_x: ArrayLike, max_iter: int = 30,
-                   tol: float = 1e-6, init: TriadModel | None = None) -> TriadFit:
+                   tol: float = 1e-6, init: TriadModel | None = None,
+                   what: str = "norm-exact") -> TriadFit:
     """Exact algebraic initialisation, then maximum likelihood by Gauss-Newton on the
     orthogonal distance (the norm residual weighted by its first-order variance).
 
-    Converged when every step is below ``tol`` of its parameter's sigma (1e-6: far below any
+    Stops by ``shared.convergence``: a step of at most ``tol`` sigma (1e-6: far below any
     reported digit, and well above the rounding floor of a step, eps * r0 over the residual's
-    sigma, about 1e-9 sigma) or below the rounding floor itself, 1e-12 (bias: 1e-12 r0; for
-    noise-free data the sigmas are at that floor); not converged in ``max_iter`` steps raises
-    CalibrationError."""
+    sigma, about 1e-9 sigma), a step below the rounding floor itself counting as zero (1e-12;
+    bias: 1e-12 r0; for noise-free data the sigmas are at that floor); ``max_iter`` steps
+    without converging raise CalibrationError naming ``what`` and the last step."""
     x, r0, var_x = np.asarray(x, float), np.asarray(r0, float), np.asarray(var_x, float)
-    _check_positions(x, "norm-exact")
+    _check_positions(x, what)
     if np.any(~np.isfinite(var_x)) or np.any(var_x <= 0):
-        raise CalibrationError("norm-exact: the noise variance of the outputs is unknown or zero")
+        raise CalibrationError(f"{what}: the noise variance of the outputs is unknown or zero")
     p = (init or exact_initial(x, r0)).to_vector()
     floor = 1e-12 * np.concatenate([np.ones(6), np.full(3, float(np.median(r0)))])
-    iterations, worst = 0, math.inf
-    for iterations in range(1, max_iter + 1):  # noqa: B007 - the count is reported
+    it = Iterations(f"{what}: Gauss-Newton", StoppingRule(tol, max_iter))
+    while it.running():
         h, J, _ = jacobians(p, x)
         w = 1.0 / residual_variance(p, x, var_x)
         info = (J * w[:, None]).T @ J
         step = np.linalg.solve(info, -(J * w[:, None]).T @ (h - r0))
         p = p + step
-        sigma = np.sqrt(np.diag(np.linalg.inv(info)))
-        worst = float(np.max(np.abs(step) / sigma))
-        if np.all(np.abs(step) <= np.maximum(tol * sigma, floor)):
-            break
-    else:
-        raise CalibrationError(f"norm-exact: Gauss-Newton did not converge in {max_iter} "
-                               f"iterations (last step {worst:.2g} sigma, tolerance {tol:g}); "
-                               "the data may not fit the norm model (check the plan and the "
-                               "noise)")
+        it.step(step_sigma(step, np.sqrt(np.diag(np.linalg.inv(info))), floor))
+    convergence = it.record()
     _, J, _ = jacobians(p, x)
     w = 1.0 / residual_variance(p, x, var_x)
     cov = np.asarray(np.linalg.inv((J * w[:, None]).T @ J), np.float64)  # stubs: floating
     res = _normalised_residuals(p, x, r0, var_x)
     return TriadFit(TriadModel.from_vector(p), cov, res, float(res @ res), len(x) - 9,
-                    iterations, Convergence("norm-exact: Gauss-Newton", True, iterations, worst,
-                                            tol))
+                    convergence.iterations, convergence)
 
 
 def fit_traditional(x: ArrayLike, u_k: ArrayLike, var_x: ArrayLike,

@@ -58,7 +58,8 @@ def gyro_matrix_sigma(gyro_cov: Array, gyro: TriadModel, C_d_b: Array, cov_C: Ar
 
 def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
     """Fill the body-frame values of ``cal`` (M_g = T_g C_d_b, mounting angles, tilt) and their
-    sigmas from a unification and the gyro triad fit."""
+    sigmas from a unification and the gyro triad fit; the unification's ``Convergence`` records
+    join ``diagnostics["convergence"]``."""
     cal.theta4, cal.lambda4, cal.outer_tilt_rad = u.theta4, u.lambda4, u.tilt
     cal.gyro_matrix = fg.model.T @ u.C_d_b
     sig_m = gyro_matrix_sigma(fg.covariance, fg.model, u.C_d_b, u.cov_C_d_b)
@@ -74,3 +75,4 @@ def set_body(cal: Calibration, u: unify.Unification, fg: TriadFit) -> None:
                                       **u.diagnostics}
     if u.lever_arm_b_m is not None:
         cal.diagnostics["unification"]["lever_arm_b_m"] = u.lever_arm_b_m.tolist()
+    cal.diagnostics.setdefault("convergence", []).extend(u.convergence)

@@ -1,6 +1,6 @@
 """Small least-squares tools shared by the solvers: Gauss-Newton with a numerical Jacobian for
-problems of a few unknowns (refusing when it does not converge), and first-order covariance
-propagation (explicit and implicit)."""
+problems of a few unknowns (the stopping rule and refusal of ``shared.convergence``), and
+first-order covariance propagation (explicit and implicit)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,13 @@ from typing import TypeVar
 
 import numpy as np
 
-from sysid.model.errors import CalibrationError
+from sysid.estimators.shared.convergence import (
+    TOLERANCE_SIGMA,
+    Iterations,
+    StoppingRule,
+    step_sigma,
+)
+from sysid.io.calibration import Convergence
 from sysid.model.frames import Array
 
 Residual = Callable[[Array, Array], Array]
@@ -35,26 +41,23 @@ def numeric_jacobian(f: Callable[[Array], Array], x: Array, step: Array | float 
 
 
 def gauss_newton(res: Callable[[Array, X], Array], q0: Array, x: X, max_iter: int = 100,
-                 tol: float = 1e-13, sigma_tol: float = 1e-3,
-                 what: str = "Gauss-Newton") -> Array:
-    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian. Iterates until
-    the largest step is below ``tol`` (absolute, in q's units) or, at most, ``max_iter`` times;
-    then the last step, in the information metric ``|J step|`` (sigmas of q, residuals being
-    whitened), must be below ``sigma_tol``, else CalibrationError: it did not converge."""
+                 floor: float = 1e-13, sigma_tol: float = TOLERANCE_SIGMA,
+                 what: str = "Gauss-Newton") -> tuple[Array, Convergence]:
+    """Minimise |res(q, x)|^2 over q (whitened residuals), numerical Jacobian, stopping by
+    ``convergence.StoppingRule(sigma_tol, max_iter)``: the step over the sigmas of q (from
+    ``(J^T J)^-1``, residuals being whitened), steps below ``floor`` (absolute, q's units: the
+    rounding floor) counting as zero. Returns q and the ``Convergence`` record; raises
+    CalibrationError naming ``what`` and the last step when it does not converge."""
     q = np.asarray(q0, float).copy()
-    size = np.inf
-    for _ in range(max_iter):
+    it = Iterations(what, StoppingRule(sigma_tol, max_iter))
+    while it.running():
         r = res(q, x)
         J = numeric_jacobian(lambda qq: res(qq, x), q)
         step = np.linalg.lstsq(J, -r, rcond=None)[0]
         q += step
-        size = float(np.linalg.norm(J @ step))
-        if np.max(np.abs(step)) < tol:
-            return q
-    if size <= sigma_tol:
-        return q
-    raise CalibrationError(f"{what}: did not converge in {max_iter} iterations (last step "
-                           f"{size:.2g} sigma, tolerance {sigma_tol:g})")
+        sigma = np.sqrt(np.clip(np.diag(np.linalg.pinv(J.T @ J)), 0.0, None))
+        it.step(step_sigma(step, sigma, floor))
+    return q, it.record()
 
 
 def implicit_covariance(res: Residual, q: Array, x: Array, cov_x: Array,

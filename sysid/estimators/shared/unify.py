@@ -39,9 +39,10 @@ import numpy as np
 from scipy.linalg import block_diag
 from scipy.optimize import brentq
 
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.lsq import gauss_newton, numeric_jacobian, propagate
 from sysid.estimators.shared.triadfit import TriadFit
-from sysid.io.calibration import FitCheck
+from sysid.io.calibration import Convergence, FitCheck
 from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
@@ -113,7 +114,8 @@ class Unification:
     (``cov_C_d_b`` of the rotation vector of a left perturbation of C_d_b).
 
     theta4, lambda4: mounting angles (NaN if unknown); tilt: (tilt_x0, tilt_y0);
-    lever_arm_b_m: estimated lever arm (angle-free only).
+    lever_arm_b_m: estimated lever arm (angle-free only); convergence: the records of the
+    iterative fits it ran.
     """
 
     variant: str
@@ -126,6 +128,8 @@ class Unification:
     cov_lambda4: Array
     lever_arm_b_m: Array | None = None
     diagnostics: dict = field(default_factory=dict)
+    #: the ``Convergence`` records of its iterative fits (``shared.convergence``)
+    convergence: list[Convergence] = field(default_factory=list)
 
 
 def _near(a: Array, b: float) -> Array:
@@ -226,11 +230,12 @@ def _implicit(res, q: Array, x: Array, cov_x: Array) -> tuple[Array, Array]:
     return D, D @ cov_x @ D.T
 
 
-def _resolve(seg: SegmentArrays, accel: TriadFit, gravity: float,
-             ts: TurntableSigma) -> TurntableSigma:
+def _resolve(seg: SegmentArrays, accel: TriadFit, gravity: float, ts: TurntableSigma,
+             records: list[Convergence]) -> TurntableSigma:
     if ts.angle_rad is not None:
         return ts
-    sigma, dof = estimate_angle_sigma(seg, accel, gravity)
+    sigma, dof, conv = estimate_angle_sigma(seg, accel, gravity)
+    records.append(conv)
     return ts.with_angle(sigma, f"estimated from the static dwells' attitude residuals "
                                 f"({dof} dof)")
 
@@ -238,7 +243,8 @@ def _resolve(seg: SegmentArrays, accel: TriadFit, gravity: float,
 def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                   latitude_rad: float, turntable: TurntableSigma | None = None) -> Unification:
     """Eqs 25-27 as printed (docs/method.md reading) on raw outputs, first-order DCMs (eq 22)."""
-    ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
+    records: list[Convergence] = []
+    ts = _resolve(seg, accel, gravity, turntable or TurntableSigma(), records)
     x, cov_x, _, _ = _table2_inputs(seg, accel, gyro, ts)
     w = rate_norm(np.array([seg.rate[m].mean() for m in table2_runs(seg)]), latitude_rad)
 
@@ -261,7 +267,8 @@ def table2_linear(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: 
     # small-angle error of C_d_b is d(lambda) - d(theta) to first order
     D = np.hstack([-np.eye(3), np.zeros((3, 2)), np.eye(3)])
     return Unification("table2-linear", C_d_b, th, lam, tilt, D @ cov @ D.T, cov[:5, :5],
-                       cov[5:8, 5:8], diagnostics={"turntable": ts.to_dict()})
+                       cov[5:8, 5:8], diagnostics={"turntable": ts.to_dict()},
+                       convergence=records)
 
 
 def _up_b(theta4: Array, tilt: Array, alpha: Array, beta: Array, gamma: Array) -> Array:
@@ -281,7 +288,8 @@ def _attitude(theta4: Array, tilt: Array) -> Array:
 def table2_exact(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                  latitude_rad: float, turntable: TurntableSigma | None = None) -> Unification:
     """Compensated outputs; theta4, tilt and C_d_k solved jointly and exactly."""
-    ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
+    records: list[Convergence] = []
+    ts = _resolve(seg, accel, gravity, turntable or TurntableSigma(), records)
     x, cov_x, (G, vG), (_, vA) = _table2_inputs(seg, accel, gyro, ts)
     sign = np.array([np.sign(seg.rate[m].mean()) for m in table2_runs(seg)])
     u_k = sign[:, None] * np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
@@ -296,7 +304,9 @@ def table2_exact(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: f
         r_w = (w - u_k @ (exp_so3(q[5:8]) @ C0).T).reshape(-1) / s_w
         return np.concatenate([r_f, r_w])
 
-    q = gauss_newton(res, np.zeros(8), x)
+    q, conv = gauss_newton(res, np.zeros(8), x, what="frame unification: table2-exact "
+                                                     "Gauss-Newton")
+    records.append(conv)
     _, cov_q = _implicit(res, q, x, cov_x)
     theta4, tilt = q[:3], q[3:5]
     C_d_k = exp_so3(q[5:8]) @ C0
@@ -307,7 +317,7 @@ def table2_exact(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: f
     J_lam = numeric_jacobian(lambda qq: -log_so3(exp_so3(qq[5:8]) @ C0), q)
     return Unification("table2-exact", C_d_k @ C_b_k.T, theta4, -log_so3(C_d_k), tilt,
                        J_db @ cov_q @ J_db.T, cov_q[:5, :5], J_lam @ cov_q @ J_lam.T,
-                       diagnostics={"turntable": ts.to_dict()})
+                       diagnostics={"turntable": ts.to_dict()}, convergence=records)
 
 
 def _compensated_t2(x: Array, gravity: float) -> tuple[Array, Array]:
@@ -317,9 +327,11 @@ def _compensated_t2(x: Array, gravity: float) -> tuple[Array, Array]:
     return f, w / np.linalg.norm(w, axis=1)[:, None]
 
 
-def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) -> tuple[float, int]:
+def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit,
+                         gravity: float) -> tuple[float, int, Convergence]:
     """The turntable's angular-position scatter (rad, one sigma per axis and position) from the
-    residuals of the commanded attitudes at every static dwell, and its degrees of freedom.
+    residuals of the commanded attitudes at every static dwell, its degrees of freedom and the
+    convergence of the attitude fit.
 
     The compensated specific force f_i of dwell i is fitted with theta4 and the tilt (first
     order about a noise-weighted fit) under the covariance ``N_i + s^2 A_i`` (noise plus the
@@ -339,7 +351,8 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
     def res(q: Array, _: Any) -> Array:
         return (f - _up_b(q[:3], q[3:], st.alpha, st.beta, st.gamma)).reshape(-1) / s_n
 
-    q = gauss_newton(res, np.zeros(5), None)
+    q, conv = gauss_newton(res, np.zeros(5), None,
+                           what="frame unification: dwell attitudes Gauss-Newton")
     r0 = res(q, None) * s_n
     Jq = numeric_jacobian(lambda qq: res(qq, None), q) * s_n[:, None]
     A = np.array([(lambda J: J.T @ J)(np.cross(f[i], chain_axes_k(st.alpha[i], st.beta[i])[:2]))
@@ -354,17 +367,19 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit, gravity: float) ->
         return float(r @ Wb @ r) - dof
 
     if excess(0.0) <= 0.0:
-        return 0.0, dof
+        return 0.0, dof, conv
     hi = 1e-6
     while excess(hi) > 0.0:
         hi *= 10.0
-    return float(np.sqrt(brentq(excess, 0.0, hi, rtol=1e-6))), dof
+    return float(np.sqrt(brentq(excess, 0.0, hi, rtol=1e-6))), dof, conv
 
 
 def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
-                   turntable: TurntableSigma | None = None) -> tuple[Array, Array, Array, Array]:
+                   turntable: TurntableSigma | None = None
+                   ) -> tuple[Array, Array, Array, Array, Convergence]:
     """theta4 and the tilt from the Table 2 dwells alone (exact chain). Returns
-    (theta4, tilt, covariance of [theta4, tilt], d[theta4, tilt]/d accel parameters (5, 9))."""
+    (theta4, tilt, covariance of [theta4, tilt], d[theta4, tilt]/d accel parameters (5, 9),
+    the fit's ``Convergence``)."""
     ts = turntable or TurntableSigma()
     masks = table2_dwells(seg)
     A, vA, nA = _means(seg.acc, seg.acc_var, masks, "four Table 2 dwells")
@@ -379,12 +394,13 @@ def solve_attitude(seg: SegmentArrays, accel: TriadFit, gravity: float,
     def res(q: Array, _: Any) -> Array:
         return (f - _attitude(q[:3], q[3:5]).reshape(-1)) / s_f
 
-    q = gauss_newton(res, np.zeros(5), None)
+    q, conv = gauss_newton(res, np.zeros(5), None,
+                           what="frame unification: Table 2 attitude Gauss-Newton")
     Jq = numeric_jacobian(lambda qq: res(qq, None), q)
     # d res / d [accel p, dwell means]: the compensation's analytic Jacobians
     Jx = np.hstack([Jy_p.reshape(12, 9), block_diag(*[Ti] * 4)]) / gravity / s_f[:, None]
     D = np.asarray(-np.linalg.solve(Jq.T @ Jq, Jq.T @ Jx), np.float64)  # stubs: floating
-    return q[:3], q[3:5], D @ cov_x @ D.T, D[:, :9]
+    return q[:3], q[3:5], D @ cov_x @ D.T, D[:, :9], conv
 
 
 def angle_free_axes_ok(seg: SegmentArrays) -> bool:
@@ -400,13 +416,15 @@ def angle_free_axes_ok(seg: SegmentArrays) -> bool:
 
 def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: float,
                latitude_rad: float, turntable: TurntableSigma | None = None,
-               estimate_lever_arm: bool = True) -> Unification:
+               estimate_lever_arm: bool = True, rule: StoppingRule | None = None) -> Unification:
     """C_d_b from the rate runs without any turntable angle; theta4 and the tilt from the Table 2
     dwells when the session has them (NaN otherwise).
 
     Per rate run i: ``r_i = a_i - g u_i + w_i^2 (r_b - (u_i . r_b) u_i)`` with a_i the compensated
     mean specific force, ``u_i = C_b_d u_d,i`` the compensated mean rate's direction in b; solved
-    by Gauss-Newton on ``C_d_b = exp(delta) C`` (re-centred each step) and r_b."""
+    by Gauss-Newton on ``C_d_b = exp(delta) C`` (re-centred each step) and r_b, stopping by
+    ``rule`` (``shared.convergence``; default ``StoppingRule(max_iterations=30)``)."""
+    rule = rule or StoppingRule(max_iterations=30)
     if not angle_free_axes_ok(seg):
         raise CalibrationError("angle-free unification: needs rate runs about at least three "
                                "non-coplanar axes")
@@ -441,14 +459,17 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
             Jq[:, :, 3:] = s[:, None, None] * (eye - np.einsum("ni,nj->nij", u, u))
         return (a - pred) * sw, Jq * sw[:, :, None], -PC * sw[:, :, None]
 
-    for _ in range(30):
+    it = Iterations("frame unification: angle-free Gauss-Newton", rule)
+    while it.running():
         r, Jq, _ = linearise(C, r_b)
-        step = np.linalg.lstsq(Jq.reshape(-1, k), -r.reshape(-1), rcond=None)[0]
+        Jk = Jq.reshape(-1, k)
+        step = np.linalg.lstsq(Jk, -r.reshape(-1), rcond=None)[0]
         C = exp_so3(step[:3]) @ C
         if estimate_lever_arm:
             r_b = r_b + step[3:]
-        if np.max(np.abs(step)) < 1e-13:
-            break
+        sigma = np.sqrt(np.clip(np.diag(np.linalg.pinv(Jk.T @ Jk)), 0.0, None))
+        it.step(step_sigma(step, sigma, floor=1e-13))  # floor: the steps' rounding, rad and m
+    records = [it.record()]
     r, Jq, Ju = linearise(C, r_b)
     # u_d = y / |y|: du_d/dy = (I - u_d u_d^T) / |y|
     Juy = np.einsum("nij,njk->nik", Ju, (eye - np.einsum("ni,nj->nij", u_d, u_d))
@@ -471,8 +492,9 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     # the test of this chi2 against the noise model is the caller's (batch._joint_misfit)
     diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k))}
     try:
-        ts = _resolve(seg, accel, gravity, turntable or TurntableSigma())
-        theta4, tilt, cov_tt, D_a = solve_attitude(seg, accel, gravity, ts)
+        ts = _resolve(seg, accel, gravity, turntable or TurntableSigma(), records)
+        theta4, tilt, cov_tt, D_a, conv = solve_attitude(seg, accel, gravity, ts)
+        records.append(conv)
         diag["turntable"] = ts.to_dict()
         # lambda4 = -log(C_d_b C_b_k): d lambda4 = -d phi + C_d_b d theta4 (first order); phi
         # and theta4 share the accelerometer triad
@@ -485,7 +507,7 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
         theta4, tilt, cov_tt = np.full(3, np.nan), np.full(2, np.nan), np.full((5, 5), np.nan)
         lam, cov_lam = np.full(3, np.nan), np.full((3, 3), np.nan)
     return Unification("angle-free", C_d_b, theta4, lam, tilt, cov_q[:3, :3], cov_tt, cov_lam,
-                       r_b if estimate_lever_arm else None, diag)
+                       r_b if estimate_lever_arm else None, diag, records)
 
 
 def projected_chi2(r: Array, J: Array, blocks: Array, S: Array, cov_s: Array) -> float:

@@ -24,12 +24,11 @@ Factors, all with analytic Jacobians (checked against central differences in the
 
 from __future__ import annotations
 
-import math
-
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
 
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.io.calibration import Convergence, Rejection
 from sysid.model.chunk import RATE, STATIC, SessionMeta
 from sysid.model.earth import rate_norm
@@ -116,34 +115,38 @@ def huber_weight(r: ArrayLike, k: float | None) -> Array:
 
 
 def pending_step_sigma(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
-    """Length of the Gauss-Newton step still pending at ``values``, in sigmas: ``sqrt(d^T H d)``
-    of the linearised graph's solution d (twice its error decrease)."""
+    """The Gauss-Newton step still pending at ``values`` in sigma units
+    (``convergence.step_sigma``): each key's step (the linearised graph's solution) over its
+    marginal sigma at ``values``, the largest over the keys."""
     lin = graph.linearize(values)
     d = lin.optimize()
-    zero = gtsam.VectorValues(d)
-    zero.setZero()
-    return float(np.sqrt(max(2.0 * (lin.error(zero) - lin.error(d)), 0.0)))
+    marginals = gtsam.Marginals(lin, values)
+    keys = list(values.keys())
+    step = np.concatenate([d.at(k) for k in keys])
+    sigma = np.concatenate([np.sqrt(np.clip(np.diag(marginals.marginalCovariance(k)), 0.0, None))
+                            for k in keys])
+    return step_sigma(step, sigma)
 
 
 def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-              what: str = "graph") -> tuple[gtsam.Values, Convergence]:
-    """Levenberg-Marquardt until the pending Gauss-Newton step is below ``CONVERGED_SIGMA``
-    (LM's own error tolerances can stop it earlier: it is restarted from where it stopped), at
-    most ``LM_MAX_ITERATIONS`` iterations. The returned record says whether it converged."""
+             what: str = "graph") -> tuple[gtsam.Values, Convergence]:
+    """Levenberg-Marquardt under ``convergence.StoppingRule(CONVERGED_SIGMA,
+    LM_MAX_ITERATIONS)``: LM's own error tolerances may stop it early, so it is restarted from
+    where it stopped until the pending step (``pending_step_sigma``) is within the tolerance or
+    the iterations reach the cap. Returns the values reached and the ``Convergence`` record
+    (not converged at the cap: the caller refuses, ``convergence.refusal``, or records why)."""
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-10)  # the error is chi2/2 ~ n: steps below 1e-4 sigma
     params.setAbsoluteErrorTol(1e-10)
-    iterations, result, step = 0, values, math.inf
-    while iterations < LM_MAX_ITERATIONS:
-        params.setMaxIterations(LM_MAX_ITERATIONS - iterations)
+    it = Iterations(f"{what}: Levenberg-Marquardt",
+                    StoppingRule(CONVERGED_SIGMA, LM_MAX_ITERATIONS))
+    result = values
+    while it.running():
+        params.setMaxIterations(LM_MAX_ITERATIONS - it.iterations)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, result, params)
         result = opt.optimize()
-        iterations += max(int(opt.iterations()), 1)
-        step = pending_step_sigma(graph, result)
-        if step <= CONVERGED_SIGMA:
-            break
-    return result, Convergence(f"{what}: Levenberg-Marquardt", step <= CONVERGED_SIGMA,
-                               iterations, step, CONVERGED_SIGMA)
+        it.step(pending_step_sigma(graph, result), max(int(opt.iterations()), 1))
+    return result, it.record(refuse=False)
 
 
 def scaled_cov(cov_z: Array, unit: Array) -> Array:

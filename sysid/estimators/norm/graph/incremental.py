@@ -50,6 +50,7 @@ from sysid.estimators.norm.graph.factors import (
 from sysid.estimators.norm.graph.unification import two_stage_unification
 from sysid.estimators.norm.triad import MIN_POSITIONS, check_information
 from sysid.estimators.shared.body import set_body
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.noise import noise_or_reason
 from sysid.estimators.shared.partial import finish_partial
 from sysid.estimators.shared.triadfit import TriadFit
@@ -295,7 +296,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
         """Converge the iSAM2 solution, read the triads and their marginal covariances, and
         (``body=True``) solve the unification on the stored statistics."""
-        self._converge(SENSORS, ESTIMATE_STEPS)
+        conv = self._converge_fully()
         nm, reason = noise_or_reason(list(self._pool.values()), self.meta, self.noise)
         diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
                                           "options": self.options.to_dict(),
@@ -312,7 +313,6 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
                          if nm.source == "stated" or self._final_weights
                          else NOISE_WEIGHTS_PROVISIONAL}
-        conv = self._convergence()
         diag["convergence"] = [conv]
         if not conv.converged:
             why["convergence"] = conv.message()
@@ -359,17 +359,26 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             why.setdefault("body", NEEDS_TRIADS)
         return finish_partial(cal, why, partial)
 
-    def _convergence(self) -> Convergence:
-        """The iSAM2 solution's pending Gauss-Newton step in sigmas (``getDelta`` over the
-        marginal sigmas), after ``estimate()``'s re-updates."""
-        step = 0.0
+    def _pending_step_sigma(self) -> float:
+        """The iSAM2 solution's pending Gauss-Newton step in sigma units (``getDelta`` over the
+        marginal sigmas, ``convergence.step_sigma``), the largest over the triads in the graph."""
+        steps, sigmas = [], []
+        delta = self._isam.getDelta()
         for sensor in SENSORS:
             if self._in_graph(sensor):
-                sigma = np.sqrt(np.diag(self._isam.marginalCovariance(KEYS[sensor])))
-                step = max(step, float(np.max(np.abs(self._isam.getDelta().at(KEYS[sensor]))
-                                              / sigma)))
-        return Convergence("graph-incremental: iSAM2", step <= CONVERGED_SIGMA,
-                           ESTIMATE_STEPS, step, CONVERGED_SIGMA)
+                steps.append(delta.at(KEYS[sensor]))
+                sigmas.append(np.sqrt(np.diag(self._isam.marginalCovariance(KEYS[sensor]))))
+        return step_sigma(np.concatenate(steps), np.concatenate(sigmas)) if steps else 0.0
+
+    def _converge_fully(self) -> Convergence:
+        """iSAM2 re-updates under ``StoppingRule(CONVERGED_SIGMA, ESTIMATE_STEPS)``; the
+        record (not converged at the cap: the caller records why)."""
+        it = Iterations("graph-incremental: iSAM2", StoppingRule(CONVERGED_SIGMA, ESTIMATE_STEPS))
+        it.step(self._pending_step_sigma(), iterations=0)
+        while it.running():
+            self._isam.update()
+            it.step(self._pending_step_sigma())
+        return it.record(refuse=False)
 
     @staticmethod
     def _unobservable(sensor: str, n: int, info_si: Array) -> str | None:
@@ -484,6 +493,6 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             order.append((sensor, pos, sigma))
             self._tracks[sensor].n_data += 1
         self._insert(graph, values, order)
-        self._converge(SENSORS, ESTIMATE_STEPS)
+        self._converge_fully()
         self._final_weights = True
 

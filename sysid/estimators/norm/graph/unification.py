@@ -46,9 +46,10 @@ from scipy.linalg import block_diag
 
 from sysid.estimators.norm.graph.factors import KEYS, UNITS, custom_factor, joint_cov, optimize
 from sysid.estimators.shared import unify
+from sysid.estimators.shared.convergence import refusal
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.triadfit import TriadFit
-from sysid.io.calibration import FitCheck
+from sysid.io.calibration import Convergence, FitCheck
 from sysid.model.chunk import RATE, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
@@ -199,6 +200,7 @@ class Unifier:
         self.C0 = wahba(w0 / np.linalg.norm(w0, axis=1)[:, None],
                         a0 / np.linalg.norm(a0, axis=1)[:, None])
         self.rate_runs = len(r)
+        self.convergence: list[Convergence] = []  # of the fits it ran
         acc, gyro, rate, C0 = r.acc, r.gyro, r.rate, self.C0
 
         def runs(a: Array, b: Array, q: Array) -> tuple[Array, list[Array]]:
@@ -225,7 +227,8 @@ class Unifier:
         ts = self.turntable
         if ts.angle_rad is None:
             fit = TriadFit(TriadModel.from_vector(pa), np.zeros((9, 9)), np.zeros(0), 0.0, 0)
-            sigma, dof = unify.estimate_angle_sigma(seg, fit, g)
+            sigma, dof, conv = unify.estimate_angle_sigma(seg, fit, g)
+            self.convergence.append(conv)
             ts = self.turntable = ts.with_angle(
                 sigma, f"estimated from the static dwells' attitude residuals ({dof} dof)")
         n = np.array([m.sum() for m in masks], float)
@@ -263,8 +266,9 @@ class Unifier:
         for k in keys:
             values.insert(k, np.zeros(FREE_UNITS[k].size))
         result, conv = optimize(graph, values, "frame unification")
+        self.convergence.append(conv)
         if not conv.converged:
-            raise CalibrationError(conv.message())
+            raise refusal(conv)
         unit = np.concatenate([FREE_UNITS[k] for k in keys])
         Cn = joint_cov(gtsam.Marginals(graph, result), keys, [FREE_UNITS[k] for k in keys])
         vals = {k: result.atVector(k) * FREE_UNITS[k] for k in keys}
@@ -300,7 +304,8 @@ class Unifier:
             diag["attitude"] = "frame unification: the session lacks the four Table 2 dwells"
             return unify.Unification("graph-angle-free", C_d_b, nan3, nan3, np.full(2, np.nan),
                                      cov[:3, :3], np.full((5, 5), np.nan),
-                                     np.full((3, 3), np.nan), q[3:], diag)
+                                     np.full((3, 3), np.nan), q[3:], diag,
+                                     list(self.convergence))
 
         def lam(s: Array) -> Array:  # lambda4 = -log(C_d_b C_b_k) of [phi, r_b, theta4, tilt]
             return -log_so3(exp_so3(s[:3]) @ self.C0 @ exp_so3(-s[6:9]))
@@ -308,7 +313,8 @@ class Unifier:
         s0 = np.concatenate([q, v])
         J = numeric_jacobian(lam, s0)
         return unify.Unification("graph-angle-free", C_d_b, v[:3], lam(s0), v[3:], cov[:3, :3],
-                                 cov[6:, 6:], J @ cov @ J.T, q[3:], diag)
+                                 cov[6:, 6:], J @ cov @ J.T, q[3:], diag,
+                                 list(self.convergence))
 
 
 def two_stage_unification(seg: SegmentArrays, meta: SessionMeta,
