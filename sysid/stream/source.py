@@ -18,13 +18,15 @@ import socket
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import BinaryIO, Protocol, cast
+from typing import TYPE_CHECKING, BinaryIO, Protocol, cast
 
 import numpy as np
 
 from sysid.model.chunk import Chunk, SessionMeta, rechunk
 from sysid.model.errors import SessionError
-from sysid.stream.simulate import Simulator
+
+if TYPE_CHECKING:  # at run time only a caller that has one imports the simulator (scipy.signal)
+    from sysid.stream.simulate import Simulator
 
 #: Bytes asked of a live source per read (whole lines of it are parsed at once).
 READ_BYTES = 1 << 20
@@ -77,6 +79,8 @@ def open_stream(source: str | Path | Simulator | Iterable[Chunk | Mapping[str, n
         if follow:
             return (meta or read_meta(source)), follow_lines(source, idle_s)
         return (meta or read_meta(source)), iter_session(source, chunk_rows)
+    from sysid.stream.simulate import Simulator
+
     if isinstance(source, Simulator):
         return source.meta, source.chunks(chunk_rows)
     if meta is None:
