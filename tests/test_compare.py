@@ -60,7 +60,7 @@ def test_without_truth_shows_estimates_and_sigmas(session: Path, tmp_path: Path)
     copy.write_bytes(session.read_bytes())
     (tmp_path / "bare.json").write_bytes(session.with_suffix(".json").read_bytes())
     res = run_compare(copy, ["norm-exact"])
-    assert res.truth is None and res.files["markdown"].parent == tmp_path
+    assert res.truth is None and res.files == {}  # files only when asked
     assert "estimate ± one-sigma" in res.format()
     assert all(np.isnan(r["error"]) for r in res.rows())
 

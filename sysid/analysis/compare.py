@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, TypedDict
+from typing import TYPE_CHECKING, Any, Protocol, TypedDict
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
 from sysid.model.errors import ConfigError
 from sysid.stream.segments import SegmentStats
+
+if TYPE_CHECKING:
+    from sysid.stream.simulate import Simulator
 
 UNITS = dict(PARAMETERS)
 #: The baseline method, whose errors do not set the figure's scale.
@@ -198,15 +201,32 @@ class CompareResult:
             for name, cells in table.items():
                 lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
                     f" {self._cell(cells[m]):>{width - 1}}" for m in block))
-        lines.append("")
-        for method, speed, zs, variant, notes in self._method_lines():
-            lines.append(f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "
-                         f"unification: {variant}" + (f"; {notes}" if notes else ""))
+        return "\n".join([*lines, "", self.summary()])
+
+    def summary(self) -> str:
+        """The answer, one line per method: its time, error/sigma over the 18 sensor
+        parameters (with a truth), the frame unification and any notes."""
+        lines = [f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "
+                 f"unification: {variant}" + (f"; {notes}" if notes else "")
+                 for method, speed, zs, variant, notes in self._method_lines()]
         if self.runs:
             lines.append(f"reading the file: {self.runs[0].read_seconds:.3f} s per pass")
         if self.skipped:
             lines.append(format_skipped(self.skipped))
         return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.format()
+
+    def _repr_markdown_(self) -> str:  # Jupyter renders the comparison as its tables
+        return self.markdown()
+
+    def to_dataframe(self) -> Any:
+        """The long-format rows (``rows()``) as a pandas DataFrame (pandas must be installed:
+        ``pip install 'sysid[notebook]'``)."""
+        import pandas as pd
+
+        return pd.DataFrame(self.rows())
 
     def markdown(self) -> str:
         """Markdown: one wide table (value, sigma, error, error/sigma per method) and a summary
@@ -232,6 +252,17 @@ class CompareResult:
         if self.skipped:
             lines += ["", format_skipped(self.skipped)]
         return "\n".join(lines) + "\n"
+
+    def write(self, out_dir: str | Path) -> dict[str, Path]:
+        """Write ``NAME.compare.md``, ``.csv`` and ``.png`` into ``out_dir`` (made if missing);
+        returns them (also kept in ``files``)."""
+        out, stem = output_dir(out_dir), self.session.stem
+        self.files = {"markdown": out / f"{stem}.compare.md",
+                      "csv": out / f"{stem}.compare.csv", "figure": out / f"{stem}.compare.png"}
+        atomic_write_text(self.files["markdown"], self.markdown())
+        self.write_csv(self.files["csv"])
+        self.plot(self.files["figure"])
+        return self.files
 
     def write_csv(self, path: Path) -> None:
         rows = self.rows()
@@ -353,24 +384,30 @@ class RunRecorder(Protocol):
 ObserverFactory = Callable[[SessionMeta, Calibration | None], RunRecorder]
 
 
-def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
+def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = None,
                 out_dir: str | Path | None = None,
                 observe: ObserverFactory | None = None) -> CompareResult:
-    """Run every method (default: every importable method) on the session ``session_csv``,
-    and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
-    ``out_dir`` (default: beside the session); with ``observe``, every method's run is watched
-    by an observer of the recorder it builds (closed at the end, also on failure)."""
-    session = Path(session_csv)
-    meta = read_meta(session)
-    out = output_dir(out_dir if out_dir is not None else session.parent)  # before the work
+    """Run every method (default: every importable method) on ``source``: a session CSV
+    (its truth ``NAME.truth.json`` when present) or a ``Simulator`` (its truth known). With
+    ``out_dir``, write ``NAME.compare.md``, ``.csv`` and ``.png`` there
+    (``CompareResult.write``); with ``observe``, every method's run is watched by an observer
+    of the recorder it builds (closed at the end, also on failure)."""
+    if isinstance(source, str | Path):
+        session = Path(source)
+        meta = read_meta(session)
+        tp = truth_path(session)
+        truth = Calibration.load(tp) if tp.is_file() else None
+        stream: Iterable[Chunk] = iter_session(session)
+    else:
+        session, meta, truth = Path(source.plan.name), source.meta, source.truth_calibration()
+        stream = source.chunks()
+    out = output_dir(out_dir) if out_dir is not None else None  # before the work
     names, skipped = available_methods(methods)
-    tp = truth_path(session)
-    truth = Calibration.load(tp) if tp.is_file() else None
     logger = observe(meta, truth) if observe is not None else None
     runs = []
     try:
         observers = {m: logger.observer(m) for m in names} if logger is not None else {}
-        chunks = _TimedChunks(iter_session(session))
+        chunks = _TimedChunks(stream)
         t0 = time.perf_counter()
 
         def on_chunk(chunk: Chunk) -> None:  # the observers' rig view (no estimator needed)
@@ -390,12 +427,8 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
             logger.close()
     duration = runs[0].samples / meta.sample_rate_hz if runs else 0.0
     result = CompareResult(session, duration, truth, runs, skipped)
-    stem = session.stem
-    result.files = {"markdown": out / f"{stem}.compare.md", "csv": out / f"{stem}.compare.csv",
-                    "figure": out / f"{stem}.compare.png"}
-    atomic_write_text(result.files["markdown"], result.markdown())
-    result.write_csv(result.files["csv"])
-    result.plot(result.files["figure"])
+    if out is not None:
+        result.write(out)
     return result
 
 

@@ -39,7 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="with --follow: seconds without growth that end the stream "
                    "(default %(default)s)")
     p.add_argument("--out", default=None, help="calibration document (default "
-                   "NAME.<method>.json, NAME of the session or of its sidecar)")
+                   "NAME.<method>.json in the working folder, NAME of the session or of its "
+                   "sidecar)")
     p.add_argument("--estimates", default=None, metavar="FILE.jsonl",
                    help="write the estimate after every completed segment, one JSON line each, "
                    "flushed at once (- for standard output)")
@@ -67,8 +68,8 @@ def _load_truth(session: Path):
 
 def run(args: argparse.Namespace) -> int:
     from sysid.estimators import BATCH, make_estimator
+    from sysid.cli.output import Outputs
     from sysid.estimators.runner import run_estimator
-    from sysid.io.atomic import check_output
     from sysid.io.calibration import format_table
     from sysid.io.session import (
         check_session_path,
@@ -92,12 +93,12 @@ def run(args: argparse.Namespace) -> int:
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
     base = session_base(args.sidecar if live else args.session)
     csv_name = base.with_name(base.name + ".csv")
-    out = check_output(Path(args.out) if args.out else
-                       base.with_name(f"{base.name}.{args.method}.json"))
+    outputs = Outputs()
+    out = outputs.check(args.out or f"{base.name}.{args.method}.json")
     if args.rrd:
-        check_output(args.rrd)
+        outputs.check(args.rrd)
     if args.estimates and args.estimates != "-":
-        check_output(args.estimates)
+        outputs.check(args.estimates)
     if live or args.follow:  # a writer puts the sidecar down before its first row
         chunks = peek(open_live(args.session) if live else
                       follow_lines(args.session, args.idle_s))
@@ -142,8 +143,8 @@ def run(args: argparse.Namespace) -> int:
     if variant:
         print(f"frame unification: {variant}")
     print(f"{result.samples} samples, {len(result.segments)} segments in "
-          f"{time.perf_counter() - t0:.3f} s; wrote {out}"
-          + (f" and {args.rrd}" if args.rrd else ""))
+          f"{time.perf_counter() - t0:.3f} s; wrote "
+          + outputs.said(out, *([args.rrd] if args.rrd else [])))
     return 0
 
 

@@ -13,35 +13,39 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "print the comparison, write a rerun log")
     p.add_argument("--out-dir", default="demo", help="where the files go")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="also print the table of every parameter (it is in the .compare.md)")
     p.set_defaults(entry="sysid.cli.demo:run")
 
 
-def run_demo(out_dir: Path, seed: int = 0) -> int:
+def run_demo(out_dir: Path, seed: int = 0, verbose: bool = False) -> int:
     import numpy as np
 
     from sysid.analysis.compare import run_compare
     from sysid.cli.compare import print_result, rerun_factory
+    from sysid.cli.output import Outputs
     from sysid.io.atomic import output_dir
-    from sysid.io.calibration import Calibration
     from sysid.io.session import write_session
     from sysid.stream.simulate import paper2018_simulator
 
     out_dir = output_dir(out_dir)
-    session = out_dir / "paper2018.csv"
+    outputs = Outputs()
+    session, rrd = out_dir / "paper2018.csv", out_dir / "paper2018.rrd"
+    for path in (session, rrd, *(out_dir / f"paper2018.compare.{x}" for x in ("md", "csv",
+                                                                               "png"))):
+        outputs.check(path)
     sim = paper2018_simulator(np.random.default_rng(seed))
-    e = sim.turntable.errors
-    truth = Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0),
-                                   seed=seed, plan=sim.plan.name)
+    truth = sim.truth_calibration(seed=seed, plan=sim.plan.name)
     t0 = time.perf_counter()
     write_session(session, sim.meta, sim.chunks(), truth=truth.to_document())
-    print(f"simulated the paper2018 session (seed {seed}): {session} "
-          f"({time.perf_counter() - t0:.2f} s)")
-    rrd = out_dir / "paper2018.rrd"
-    print_result(run_compare(session, methods=None, out_dir=out_dir,
-                             observe=rerun_factory(str(rrd))))
-    print(f"\nrerun log: {rrd}  (open it with `sysid review {rrd}` or `rerun {rrd}`)")
+    print(f"simulated the paper's session (plan paper2018, seed {seed}) in "
+          f"{time.perf_counter() - t0:.2f} s: {outputs.said(session)}")
+    result = run_compare(session, observe=rerun_factory(str(rrd)))
+    result.write(out_dir)
+    print_result(result, outputs, verbose, str(rrd))
+    print(f"open the rerun log: sysid review {rrd}  (or rerun {rrd})")
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
-    return run_demo(Path(args.out_dir), args.seed)
+    return run_demo(Path(args.out_dir), args.seed, args.verbose)

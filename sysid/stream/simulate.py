@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,6 +39,9 @@ from sysid.model.sensors import ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors
 from sysid.model.units import ARCMIN, DEG, DEG_PER_H
 from sysid.stream.noise import NoiseSource, NoiseSpec
+
+if TYPE_CHECKING:
+    from sysid.io.calibration import Calibration
 
 __all__ = ["NoiseSpec", "SimConfig", "Simulator", "paper2018_config", "paper2018_simulator",
            "paper2018_truth"]
@@ -143,6 +147,14 @@ class Simulator:
                 "noise": asdict(c.noise), "quantise": c.quantise,
                 "lever_arm_k_m": list(c.lever_arm_k_m),
                 "turntable_errors_rad": vars(self.turntable.errors).copy()}})
+
+    def truth_calibration(self, **diagnostics: object) -> Calibration:
+        """The simulated truth as a calibration document (what ``NAME.truth.json`` holds), the
+        outer-axis tilt from the turntable's errors."""
+        from sysid.io.calibration import Calibration
+
+        e = self.turntable.errors
+        return Calibration.from_truth(self.truth, self.g, (e.tilt_x0, e.tilt_y0), **diagnostics)
 
     def run(self) -> Chunk:
         return concat_chunks(self.chunks())
