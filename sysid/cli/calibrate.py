@@ -67,8 +67,8 @@ def _load_truth(session: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sysid.estimators import BATCH, make_estimator
     from sysid.cli.output import Outputs
+    from sysid.estimators import BATCH, make_estimator
     from sysid.estimators.runner import run_estimator
     from sysid.io.calibration import format_table
     from sysid.io.session import (
