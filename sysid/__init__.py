@@ -44,6 +44,7 @@ __version__ = "0.1.0"
 #: The public API, by module. Imported on first use (PEP 562), so that ``import sysid`` and
 #: ``sysid --help`` do not pay for numpy, scipy, gtsam or rerun until something needs them.
 _API = {
+    "sysid.api": ("calibrate", "compare", "show"),
     "sysid.io.calibration": ("Calibration", "format_table"),
     "sysid.estimators": ("make_estimator", "restore_estimator"),
     "sysid.model.sensors": ("ImuModel", "ImuPrior", "PulseScale", "TriadModel", "TriadPrior"),

@@ -12,6 +12,7 @@ A value that is not (yet) observable is NaN inside and ``null`` in the document.
 
 from __future__ import annotations
 
+import html
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
@@ -235,6 +236,21 @@ class Calibration:
 
     def sigmas(self) -> dict[str, float]:
         return {n: float(self.sigma.get(n, math.nan)) for n in PARAMETER_NAMES}
+
+    def to_dataframe(self) -> Any:
+        """A pandas DataFrame view, one row per parameter (index ``parameter``; columns
+        ``unit``, ``value``, ``sigma`` in document units). Needs pandas
+        (``pip install 'sysid[notebook]'``)."""
+        import pandas as pd
+
+        v, s = self.values(), self.sigmas()
+        return pd.DataFrame({"unit": [u for _, u in PARAMETERS],
+                             "value": [v[n] for n in PARAMETER_NAMES],
+                             "sigma": [s[n] for n in PARAMETER_NAMES]},
+                            index=pd.Index(PARAMETER_NAMES, name="parameter"))
+
+    def _repr_html_(self) -> str:  # Jupyter shows a calibration as its table
+        return "<pre>" + html.escape(format_table(self)) + "</pre>"
 
     def set_triad_sigma(self, sensor: str, covariance: Array) -> None:
         """Store a triad's 9x9 covariance (SI) and its one-sigmas in document units."""
