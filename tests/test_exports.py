@@ -222,7 +222,8 @@ def test_refusals(counts_model: RawModel, si_cal: Calibration) -> None:
         NoiseFigures(1e-3, 0.0, 1e-4, 1e-5, 100.0)
 
 
-def test_cli_export_import(tmp_path, counts_model: RawModel, capsys) -> None:
+def test_cli_export_import(tmp_path, counts_model: RawModel, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # the exports land in the working folder
     doc = counts_model.to_document("xsens-like")
     doc["diagnostics"]["allan_noise"] = {
         "format": NOISE_FORMAT, "sample_rate_hz": 100.0,

@@ -109,15 +109,17 @@ def _quiet(argv: list[str]) -> tuple[int, str]:
     return code, buf.getvalue()
 
 
-def test_xsens_rest(xsens_logs: Path) -> None:
+def test_xsens_rest(xsens_logs: Path, monkeypatch) -> None:
     """The Xsens MTi's 51 s initial rest, calibrated to SI by its own calibrate-log document.
     Measured: accel N 7.7e-4 .. 8.1e-4 m/s^2/sqrt(Hz), gyro N 5.6e-4 .. 5.8e-4
     rad/s/sqrt(Hz); 51 s cannot resolve K."""
     acc, gyr, cal = (xsens_logs / n for n in ("xsens_acc.txt", "xsens_gyro.txt", "x.json"))
     assert _quiet(["calibrate-log", "--accel", str(acc), "--gyro", str(gyr), "--counts",
                    "--out", str(cal)])[0] == 0
+    monkeypatch.chdir(xsens_logs)  # the noise document lands in the working folder
     code, text = _quiet(["noise", str(acc), "--gyro", str(gyr), "--counts", "--cal", str(cal)])
     assert code == 0, text
+    assert "x.json (updated in place" in text
     doc = json.loads((xsens_logs / "xsens_acc.noise.json").read_text())
     assert doc["samples"] == pytest.approx(5145, abs=100)
     assert 7.0e-4 < doc[ACCEL_NOISE_KEY] < 8.8e-4

@@ -19,7 +19,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("calibration", help="sysid-calibration/1 document (CAL.json)")
     p.add_argument("--format", required=True, choices=list(SUFFIXES), help="the target tool")
     p.add_argument("--out", default=None, help="output file (imutk: the prefix of "
-                   "PREFIX_acc.calib and PREFIX_gyro.calib); default beside CAL.json")
+                   "PREFIX_acc.calib and PREFIX_gyro.calib); default CAL.<format suffix> in the "
+                   "working folder")
     p.add_argument("--raw", default="auto", choices=["auto", "si", "counts"],
                    help="unit of the raw samples the exported model takes: auto = counts for "
                    "imutk and imucal when the document has the raw-count model, else SI")
@@ -37,6 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from sysid.cli.output import Outputs
     from sysid.io.atomic import atomic_write_text
     from sysid.io.exports import (
         NOISE_FORMAT,
@@ -61,8 +63,12 @@ def run(args: argparse.Namespace) -> int:
     if args.g_sensitivity == "drop":
         model = model.without_g_sensitivity()
     stem = src.name.removesuffix(".json")
-    out = Path(args.out) if args.out else src.with_name(stem + SUFFIXES[args.format])
-    written = []
+    out = Path(args.out) if args.out else Path(stem + SUFFIXES[args.format])
+    written: list[Path] = []
+    outputs = Outputs()
+    for path in ([Path(f"{out}_acc.calib"), Path(f"{out}_gyro.calib")] if args.format == "imutk"
+                 else [out]):
+        outputs.check(path)
     if args.format in ("kalibr", "openvins"):
         if args.noise:
             ndoc, nsrc = read_noise_document(args.noise), args.noise
@@ -90,5 +96,5 @@ def run(args: argparse.Namespace) -> int:
         written.append(out)
     ua, ug = model.unit_names
     print(f"{args.format}: raw {ua} (accel), {ug} (gyro); frame: sysid body frame b; wrote "
-          + ", ".join(str(w) for w in written))
+          + outputs.said(*written))
     return 0

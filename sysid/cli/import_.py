@@ -11,8 +11,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "sysid-calibration/1")
     p.add_argument("files", nargs="+", help="ACC.calib GYRO.calib (IMU-TK) or FILE.json "
                    "(imucal)")
-    p.add_argument("--out", default=None, help="calibration document (default: beside the "
-                   "first file, its name with .imported.json for its last suffix)")
+    p.add_argument("--out", default=None, help="calibration document (default: the first "
+                   "file's name with .imported.json, in the working folder)")
     p.add_argument("--raw", default="counts", choices=["si", "counts"],
                    help="IMU-TK only: the unit of the raw samples it was calibrated on (its "
                    "files do not say); imucal states it (from_acc_unit, from_gyr_unit)")
@@ -26,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from sysid.cli.output import Outputs, here
     from sysid.io.atomic import atomic_write_text
     from sysid.io.exports import read_imucal, read_imutk, read_json
     from sysid.model.errors import CalibrationFormatError
@@ -48,9 +49,10 @@ def run(args: argparse.Namespace) -> int:
     diag = {"imported_from": [str(p) for p in paths], "tool": tool,
             "C_b_tool": C.tolist(), "C_b_tool_rotvec_rad": log_so3(C).tolist()}
     doc = model.to_document(f"import:{tool}", diag)
-    out = Path(args.out) if args.out else paths[0].with_suffix(".imported.json")
+    outputs = Outputs()
+    out = outputs.check(args.out or here(paths[0], ".imported.json"))
     atomic_write_text(out, json.dumps(doc, indent=2, allow_nan=False) + "\n")
     angle = float(np.degrees(np.linalg.norm(log_so3(C))))
     print(f"{tool}: raw {model.unit}; the tool's frame is {angle:.4f} deg from sysid's body "
-          f"frame b (C_b_tool in diagnostics); wrote {out}")
+          f"frame b (C_b_tool in diagnostics); wrote {outputs.said(out)}")
     return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 UNITS_HELP = ("Units: SI unless stated (accelerometer m/s^2, gyro rad/s); --accel-unit and "
               "--gyro-unit or --counts say otherwise (g is 9.80665 m/s^2).")
@@ -39,8 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="hold a parameter (repeatable), e.g. accel.misalignment=0, "
                    "gyro.misalignment=0, gyro.g_sensitivity=0, accel.bias.x=0.01 (default: "
                    "nothing fixed)")
-    p.add_argument("--out", default=None, help="calibration document (default: beside the "
-                   "accelerometer log, NAME.cal.json)")
+    p.add_argument("--out", default=None, help="calibration document (default: "
+                   "NAME.cal.json in the working folder, NAME of the accelerometer log)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals "
                    "(default: none)")
     p.set_defaults(entry="sysid.cli.logs:run")
@@ -94,6 +93,7 @@ def read_input(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
+    from sysid.cli.output import Outputs, here
     from sysid.fieldlogs.calibrate import calibrate_imu_log
     from sysid.fieldlogs.detect import StaticConfig, format_intervals
     from sysid.fieldlogs.params import parse_fixes
@@ -135,18 +135,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"noise: {args.noise} (accel {noise['accel_noise_density_mps2_sqrt_s']:.3g} "
               f"m/s^2/sqrt(Hz), gyro {noise['gyro_noise_density_radps_sqrt_s']:.3g} "
               "rad/s/sqrt(Hz)) stored as diagnostics.allan_noise")
-    out = Path(args.out) if args.out else Path(log.source[0]).with_suffix(".cal.json")
+    outputs = Outputs()
+    out = outputs.check(args.out or here(log.source[0], ".cal.json"))
+    if args.rrd:
+        outputs.check(args.rrd)
     result.save(out)
-    wrote = [str(out)]
+    wrote = [out]
     if args.rrd:
         from sysid.viz import logger as viz
 
         viz.log_static_intervals(args.rrd, result.t_s, result.flags,
                                  [(iv.t_start_s, iv.t_end_s) for iv in result.intervals])
-        wrote.append(str(args.rrd))
+        wrote.append(args.rrd)
     print(f"{len(log)} samples, {len(result.intervals)} static intervals; calibrated in "
           f"{result.seconds:.2f} s ({time.perf_counter() - t0:.2f} s with reading); wrote "
-          + " and ".join(wrote))
+          + outputs.said(*wrote))
     return 0
 
 

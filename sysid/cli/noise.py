@@ -22,7 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--span", default="auto", help="samples to analyse: auto (the longest "
                    "static interval the detector finds: the initial rest of a log that starts "
                    "with one), all, or T0:T1 in s from the first sample")
-    p.add_argument("--out", default=None, help="noise document (default LOG.noise.json)")
+    p.add_argument("--out", default=None, help="noise document (default LOG.noise.json in the "
+                   "working folder)")
     p.add_argument("--png", default=None, help="Allan plot (default LOG.allan.png)")
     p.set_defaults(entry="sysid.cli.noise:run")
 
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from sysid.analysis.noise import identify_noise, plot_allan
+    from sysid.cli.output import Outputs, here
     from sysid.io.atomic import atomic_write_text
     from sysid.io.exports import RawModel, read_json
 
@@ -80,16 +82,18 @@ def run(args: argparse.Namespace) -> int:
     if np.max(np.abs(dt * rate - 1.0)) > 0.1:
         report.notes.append(f"irregular sampling: intervals {dt.min() * 1e3:.3g} .. "
                             f"{dt.max() * 1e3:.3g} ms; analysed as uniform at {rate:.4g} Hz")
-    base = src.with_suffix("") if src.suffix in (".txt", ".csv", ".bag", ".gz") else src
-    out = Path(args.out) if args.out else Path(f"{base}.noise.json")
-    png = Path(args.png) if args.png else Path(f"{base}.allan.png")
+    outputs = Outputs()
+    out = outputs.check(args.out or here(src, ".noise.json"))
+    png = outputs.check(args.png or here(src, ".allan.png"))
+    if caldoc is not None:
+        outputs.check(args.cal)
     atomic_write_text(out, json.dumps(report.document(), indent=2, allow_nan=False) + "\n")
     plot_allan(report, png)
-    wrote = [str(out), str(png)]
+    wrote = [outputs.said(out, png)]
     if caldoc is not None:
         caldoc.setdefault("diagnostics", {})["allan_noise"] = report.document(curves=False)
         atomic_write_text(args.cal, json.dumps(caldoc, indent=2, allow_nan=False) + "\n")
-        wrote.append(f"{args.cal} (diagnostics.allan_noise)")
+        wrote.append(f"{args.cal} (updated in place: diagnostics.allan_noise)")
     print(report.summary())
     print("wrote " + ", ".join(wrote))
     return 0
