@@ -328,8 +328,10 @@ def test_constructor_checks(short):
     assert isinstance(est, EkfEstimator) and est.noise == "stated"
 
 
-def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys):
+def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys, monkeypatch):
     from sysid.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     from sysid.io.session import write_session
 
     meta, whole = short

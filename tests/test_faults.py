@@ -662,7 +662,8 @@ def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
+def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     from sysid.cli import main
     from sysid.io.session import write_session
 

@@ -421,7 +421,7 @@ def test_cli_through_a_subprocess(tmp_path, case):
         want = (r"sysid calibrate: error: sensors: accelerometer: norm-exact: need at least 9 "
                 r"usable positions, got 0 \(stream guard: 16 refused .*accel_scale_pps_per_g")
     run = subprocess.run([sys.executable, "-m", "sysid.cli", "calibrate", str(path)],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert run.returncode == 2, run.stderr
     assert "Traceback" not in run.stderr and run.stderr.count("\n") == 1, run.stderr
     assert re.match(want, run.stderr), run.stderr

@@ -112,7 +112,8 @@ def test_stdin_half_fed_gives_estimates_before_the_input_ends(session, reference
         assert last["estimates"][n]["sigma"] == pytest.approx(final.sigmas()[n], rel=1e-12)
 
 
-def test_follow_reads_a_file_being_written(session, reference, tmp_path):
+def test_follow_reads_a_file_being_written(session, reference, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     target = tmp_path / "grow.csv"
     sidecar_path(target).write_bytes(sidecar_path(session).read_bytes())
     est = tmp_path / "grow.jsonl"
@@ -147,9 +148,11 @@ def test_follow_reports_a_stream_cut_inside_a_line(session, tmp_path):
         list(iter_lines(_Follow(target, idle_s=0.2), str(target)))
 
 
-def test_loopback_socket_from_simulate_realtime(session, reference, tmp_path, capsys):
+def test_loopback_socket_from_simulate_realtime(session, reference, tmp_path, capsys,
+                                                monkeypatch):
     """``sysid simulate --realtime`` serves on 127.0.0.1 (port 0); ``sysid calibrate tcp://``
     gets the same calibration as from the file of the same seed and rate."""
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     side = tmp_path / "sock.json"
     proc = subprocess.Popen([*SYSID, "simulate", "--realtime", "--speed", "2000", "--seed", "0",
                              "--sample-rate-hz", str(RATE_HZ), "--out", "tcp://127.0.0.1:0",
