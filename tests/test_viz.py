@@ -224,7 +224,10 @@ def test_review_without_display_prints_the_summary(run, monkeypatch, capsys):
     assert main(["review", str(run["path"])]) == 0
     out = capsys.readouterr().out
     assert out.startswith("no display (DISPLAY and WAYLAND_DISPLAY are unset)")
-    assert f"{NAME}: final estimates" in out and "events" in out
+    assert f"  {NAME}: " in out and "within 3 sigma" in out and "events" in out
+    assert f"{NAME}: final estimates" not in out  # the tables: --verbose
+    assert main(["review", str(run["path"]), "--verbose"]) == 0
+    assert f"{NAME}: final estimates" in capsys.readouterr().out
 
 
 def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):

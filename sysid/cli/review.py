@@ -14,7 +14,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "without a display")
     p.add_argument("rrd", help="rerun log (.rrd) written by calibrate, compare or demo")
     p.add_argument("--summary", action="store_true",
-                   help="print each estimator's final table and events, never open a viewer")
+                   help="print one line per estimator (within 3 sigma of the truth or not, "
+                   "events), never open a viewer")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="with --summary (or without a display): each estimator's final table "
+                   "and every event")
     p.add_argument("--png", metavar="DIR", default=None,
                    help="draw the convergence (one PNG per parameter group, and summary.png) "
                    "into DIR with matplotlib, never open a viewer")
@@ -38,14 +42,15 @@ def run(args: argparse.Namespace) -> int:
     if png:
         files = render_pngs(args.rrd, png)
         print(f"wrote {len(files)} figures to {png}: " + ", ".join(f.name for f in files))
+    verbose = getattr(args, "verbose", False)
     if args.summary:
-        print(format_summary(summary))
+        print(format_summary(summary, detail=verbose))
     if png or args.summary:
         return 0
     if not _has_display():
         print(f"no display (DISPLAY and WAYLAND_DISPLAY are unset): cannot open the viewer; "
               f"summary of {args.rrd}:")
-        print(format_summary(summary))
+        print(format_summary(summary, detail=verbose))
         return 0
     exe = shutil.which("rerun")
     cmd = [exe] if exe else [sys.executable, "-m", "rerun"]

@@ -157,9 +157,12 @@ def summarize_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
             "blueprint": log.blueprint}
 
 
-def format_summary(summary: dict[str, Any]) -> str:
+def format_summary(summary: dict[str, Any], detail: bool = True) -> str:
     """The summary as text: the time ranges, then per estimator its final table (value, sigma,
-    truth, error / sigma) and its events."""
+    truth, error / sigma) and its events; without ``detail``, one line per estimator (how many
+    parameters lie within 3 sigma of the truth, the largest |error / sigma|, the events)."""
+    if not detail:
+        return _brief(summary)
     lines = [f"rerun log {summary['path']}" + ("" if summary["blueprint"] else
                                                 " (no blueprint)")
              + f": {len(summary['entities'])} entities"]
@@ -181,6 +184,22 @@ def format_summary(summary: dict[str, Any]) -> str:
         events = summary["events"].get(name, [])
         lines.append(f"  events ({len(events)}):" if events else "  events: none")
         lines += [f"    t = {t:8.2f} s  {level:<5} {text}" for t, level, text in events]
+    if not summary["estimators"]:
+        lines.append("no estimator series in this log")
+    return "\n".join(lines)
+
+
+def _brief(summary: dict[str, Any]) -> str:
+    lines = [f"rerun log {summary['path']}: {len(summary['estimators'])} estimator(s)"]
+    for name, params in summary["estimators"].items():
+        z = [(p["value"] - p["truth"]) / p["sigma"] for p in params.values()
+             if p["sigma"] > 0 and math.isfinite(p.get("truth", math.nan))]
+        z = [v for v in z if math.isfinite(v)]
+        events = summary["events"].get(name, [])
+        fit = (f"{sum(abs(v) <= SIGMA_BAND for v in z)} of {len(z)} within {SIGMA_BAND:g} sigma "
+               f"of the truth (largest |error/sigma| {max(map(abs, z)):.2f})" if z else
+               f"{len(params)} parameters (no truth)")
+        lines.append(f"  {name}: {fit}; events: {len(events) or 'none'}")
     if not summary["estimators"]:
         lines.append("no estimator series in this log")
     return "\n".join(lines)
