@@ -241,7 +241,7 @@ def test_review_with_display_opens_the_viewer(run, monkeypatch, capsys):
     assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=False)) == 0
     assert calls and calls[0][-1] == str(run["path"]) and "rerun" in " ".join(calls[0])
     assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=True)) == 0
-    assert len(calls) == 1 and "final estimates" in capsys.readouterr().out
+    assert len(calls) == 1 and "within 3 sigma" in capsys.readouterr().out
     png = run["path"].parent / "pngs"
     assert review.run(argparse.Namespace(rrd=str(run["path"]), summary=False, png=str(png))) == 0
     assert len(calls) == 1 and "wrote 4 figures" in capsys.readouterr().out
