@@ -624,9 +624,11 @@ def _not_ok(table: Columns, point: int, method: str) -> str:
     return f"{len(trials)}" + (f" ({table['status'][sel][0]})" if len(trials) else "")
 
 
-def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = None) -> str:
-    """Markdown: per sweep point, rows = parameters, per method RMS error and RMS / CRB; then
-    the mean NEES with its 95% interval and the time per trial."""
+def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = None,
+                   per_parameter: bool = True) -> str:
+    """Markdown: per sweep point, rows = parameters, per method RMS error and RMS / CRB (not
+    without ``per_parameter``); then the mean NEES with its 95% interval and the time per
+    trial."""
     s = result.summary()
     names = list(parameters or PARAMETER_NAMES)
     out = [f"# Monte Carlo: {result.runs} runs per point, seed {result.seed}, "
@@ -634,11 +636,12 @@ def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = 
     if result.skipped:
         out.append(format_skipped(result.skipped))
     for p, sc in enumerate(result.points):
-        out += ["", f"## point {p}: {describe_point(sc, result.sweep)}", "",
-                "RMS error (and RMS / CRB); the CRB is the one-sigma Cramer-Rao bound", "",
-                "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
-                "|---|---|---|" + "---|" * len(result.methods)]
-        for n in names:
+        out += ["", f"## point {p}: {describe_point(sc, result.sweep)}"]
+        if per_parameter:
+            out += ["", "RMS error (and RMS / CRB); the CRB is the one-sigma Cramer-Rao bound",
+                    "", "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
+                    "|---|---|---|" + "---|" * len(result.methods)]
+        for n in names if per_parameter else []:
             cells = []
             for m in result.methods:
                 r = s.get(p, m, n)
@@ -658,12 +661,17 @@ def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = 
     return "\n".join(out) + "\n"
 
 
+def summary_paths(out: str | Path) -> tuple[Path, Path]:
+    """``OUT.summary.md`` and ``OUT.summary.csv`` beside the Parquet file ``out``."""
+    base = Path(out)
+    return base.with_suffix(".summary.md"), base.with_suffix(".summary.csv")
+
+
 def write_summary(result: MonteCarloResult, out: str | Path) -> tuple[Path, Path]:
     """``OUT.summary.md`` and ``OUT.summary.csv`` beside the Parquet file ``out``."""
     import csv
 
-    base = Path(out)
-    md, cs = base.with_suffix(".summary.md"), base.with_suffix(".summary.csv")
+    md, cs = summary_paths(out)
     atomic_write_text(md, format_summary(result))
     s = result.summary()
     with atomic_open(cs, "w") as f:

@@ -16,7 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("montecarlo", help="seeded Monte Carlo trials and sweeps on dask")
     p.add_argument("--runs", type=int, default=50, help="seeded trials per sweep point")
     p.add_argument("--sweep", default=None, help="NAME=V1,V2,... with NAME one of "
-                   + ", ".join(SWEEPS))
+                   + ", ".join(SWEEPS) + " (default: no sweep, one point at the plan's "
+                   "settings: angular-position error 60 arcsec)")
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
                    help="methods to run: " + ", ".join(METHODS)
                    + " (default: every method that imports)")
@@ -25,11 +26,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: 2, "
                    "or serial without the distributed extra; 0: serial in this process)")
     p.add_argument("--seed", type=int, default=0, help="trial i of sweep point p draws from "
-                   "numpy.random.default_rng([seed, p, i])")
+                   "numpy.random.default_rng([seed, p, i]) (default: 0)")
     p.add_argument("--plan", default="paper2018", help="plan name (sysid plan list) or a "
                    "TOML path")
     p.add_argument("--out", default="montecarlo.parquet", help="results table (Parquet); the "
-                   "summary goes beside it as .md and .csv")
+                   "summary goes beside it as .summary.md and .summary.csv")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="also print every parameter's RMS error against the Cramer-Rao bound "
+                   "(it is in the .summary.md)")
     p.set_defaults(entry="sysid.cli.montecarlo:run")
 
 
@@ -66,13 +70,17 @@ def run(args: argparse.Namespace) -> int:
         format_summary,
         parse_sweep,
         run_montecarlo,
+        summary_paths,
         sweep_points,
         write_summary,
     )
-    from sysid.io.atomic import check_output
+    from sysid.cli.output import Outputs
     from sysid.model.plans import load_plan
 
-    check_output(args.out)
+    outputs = Outputs()
+    outputs.check(args.out)
+    for path in summary_paths(args.out):
+        outputs.check(path)
     name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
     points = sweep_points(Scenario(plan=args.plan), name, values)
     load_plan(args.plan)  # a bad plan name fails here, with its message
@@ -89,8 +97,12 @@ def run(args: argparse.Namespace) -> int:
     result.skipped = skipped
     result.write(args.out)
     md, cs = write_summary(result, args.out)
-    print(format_summary(result))
     where = "serially" if not result.workers else f"on {result.workers} Dask worker(s)"
-    print(f"{len(points) * args.runs} trials in {result.seconds:.1f} s {where}; wrote "
-          f"{args.out}, {md}, {cs}")
+    print(f"{len(points) * args.runs} trials in {result.seconds:.1f} s {where}; a method is "
+          "consistent when its mean NEES lies in the 95% interval")
+    verbose = getattr(args, "verbose", False)  # examples call run() with their own options
+    print(format_summary(result, per_parameter=verbose).strip())
+    print("wrote " + outputs.said(args.out, md, cs)
+          + ("" if verbose else f" (every parameter's RMS error against the Cramer-Rao "
+             f"bound: {md}, or --verbose)"))
     return 0
