@@ -203,18 +203,74 @@ class PulseScale:
 
 
 @dataclass(frozen=True)
+class AccelExtras:
+    """The accelerometer triad's errors beyond eq 5, zero by default (PSINS ``sysclbt``'s Ka2,
+    rx/ry/rz and tGA, stated here as the sensor's truth, not as a compensation).
+
+    quadratic_per_mps2: ka2, shape (3,), 1/(m/s^2): accelerometer i outputs
+        ``N_i = u_i + ka2_i u_i^2 + b_i`` with ``u = T_a f`` (m/s^2); documents and the CLI
+        state it in ug/g^2 (``ka2 * g`` in ug per g).
+    lever_arms_b_m: shape (3, 3), m: row i is the position of accelerometer i (x, y, z)
+        relative to the IMU's reference point, in b. Accelerometer i senses the specific force
+        at its own position, ``f + dw/dt x r_i + w x (w x r_i)`` (w the inertial angular rate
+        in b), along row i of T_a. The systematic estimators take the z accelerometer as the
+        reference point, so a truth meant for recovery keeps row z zero (as PSINS does).
+    time_offset_s: tau, s: the accelerometer samples lag the gyro's; a sample stamped t
+        integrates the specific force over ``[t - dt - tau, t - tau]``, to first order in tau:
+        ``f(t - tau) = f(t) - tau df/dt`` (``df/dt = -w x f`` for gravity seen by a turning
+        body: PSINS's ``tGA w x f``).
+    """
+
+    quadratic_per_mps2: Array = field(default_factory=lambda: np.zeros(3))
+    lever_arms_b_m: Array = field(default_factory=lambda: np.zeros((3, 3)))
+    time_offset_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "quadratic_per_mps2",
+                           _vec3(self.quadratic_per_mps2, "quadratic_per_mps2"))
+        r = np.asarray(self.lever_arms_b_m, float)
+        if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+            raise ValueError(f"lever_arms_b_m must be a finite 3x3 array, got shape {r.shape}")
+        object.__setattr__(self, "lever_arms_b_m", r)
+        if not np.isfinite(self.time_offset_s):
+            raise ValueError(f"time_offset_s must be finite, got {self.time_offset_s}")
+        object.__setattr__(self, "time_offset_s", float(self.time_offset_s))
+
+    @property
+    def is_zero(self) -> bool:
+        return not (np.any(self.quadratic_per_mps2) or np.any(self.lever_arms_b_m)
+                    or self.time_offset_s)
+
+    def lever_arm_outputs(self, T_a: Array, d_omega_b: Array, S_b: Array) -> Array:
+        """What the lever arms add to u = T_a f, shape (n, 3): accelerometer i gets
+        ``T_a[i] . (d_omega_b x r_i + (S_b - tr(S_b) I) r_i)``, the specific force at r_i less
+        that at the reference point (``w x (w x r) = (w w^T - |w|^2 I) r``).
+
+        For one instant, d_omega_b is dw/dt and S_b = w w^T; for a sample, their integrals
+        over it (``Delta w`` and ``integral of w w^T dt``), and the result is the integral.
+        d_omega_b: (n, 3), rad/s^2 (or rad/s); S_b: (n, 3, 3), rad^2/s^2 (or rad^2/s)."""
+        tr = np.trace(S_b, axis1=1, axis2=2)[:, None]
+        out = np.empty((len(d_omega_b), 3))
+        for i, r in enumerate(self.lever_arms_b_m):
+            out[:, i] = (np.cross(d_omega_b, r) + S_b @ r - tr * r) @ T_a[i]
+        return out
+
+
+@dataclass(frozen=True)
 class ImuModel:
     """True (or estimated) parameters of the whole SIMU.
 
     accel: triad in the body frame b (bias in m/s^2); gyro: triad in the gyro parameter frame d
     (bias in rad/s); theta4: dtheta4, b relative to the fixture frame k (``C_b_k =
-    expm(-[theta4 x])``); lambda4: dlambda4, ``C_d_k = expm(-[lambda4 x])``; rad.
+    expm(-[theta4 x])``); lambda4: dlambda4, ``C_d_k = expm(-[lambda4 x])``; rad;
+    accel_extras: the accelerometers' quadratic scale factor, lever arms and time offset.
     """
 
     accel: TriadModel = field(default_factory=TriadModel)
     gyro: TriadModel = field(default_factory=TriadModel)
     theta4: Array = field(default_factory=lambda: np.zeros(3))
     lambda4: Array = field(default_factory=lambda: np.zeros(3))
+    accel_extras: AccelExtras = field(default_factory=AccelExtras)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "theta4", _vec3(self.theta4, "theta4"))
