@@ -24,8 +24,14 @@ from numpy.typing import ArrayLike
 from sysid.io.atomic import atomic_write_text
 from sysid.model.errors import CalibrationFormatError
 from sysid.model.frames import Array
-from sysid.model.sensors import MISALIGNMENT_KEYS, ImuModel, PulseScale, TriadModel
-from sysid.model.units import ARCSEC, DEG_PER_H
+from sysid.model.sensors import (
+    MISALIGNMENT_KEYS,
+    AccelExtras,
+    ImuModel,
+    PulseScale,
+    TriadModel,
+)
+from sysid.model.units import ARCSEC, DEG_PER_H, MICRO_G_FRACTION
 
 CALIBRATION_FORMAT = "sysid-calibration/1"
 AXES = "xyz"
@@ -170,6 +176,9 @@ class Calibration:
     #: the gyro's g-sensitivity S, rad/s per m/s^2, shape (3, 3): N_g = M_g w_b + S f_b + b_g
     #: (fitted from unlabelled logs; None where the method does not model it)
     gyro_g_sensitivity: Array | None = None
+    #: the accelerometers' quadratic scale factor, lever arms and time offset (None where the
+    #: method does not model them); the document states them under "accel_extras"
+    accel_extras: AccelExtras | None = None
 
     def __post_init__(self) -> None:
         self.theta4 = np.asarray(self.theta4, float)
@@ -185,14 +194,15 @@ class Calibration:
     def imu(self) -> ImuModel:
         """The SIMU model (NaN mounting angles where unknown are replaced by zero)."""
         return ImuModel(self.accel, self.gyro, np.nan_to_num(self.theta4),
-                        np.nan_to_num(self.lambda4))
+                        np.nan_to_num(self.lambda4), self.accel_extras or AccelExtras())
 
     @classmethod
     def from_truth(cls, truth: ImuModel, gravity_mps2: float,
                    outer_tilt_rad: ArrayLike = (0.0, 0.0), **diagnostics) -> Calibration:
         return cls("truth", truth.accel, truth.gyro, truth.theta4, truth.lambda4,
                    np.asarray(outer_tilt_rad, float), truth.gyro_matrix, gravity_mps2,
-                   diagnostics=dict(diagnostics))
+                   diagnostics=dict(diagnostics),
+                   accel_extras=None if truth.accel_extras.is_zero else truth.accel_extras)
 
     @property
     def unobservable(self) -> list[Unobservable]:
@@ -298,6 +308,15 @@ class Calibration:
         if self.gyro_g_sensitivity is not None:
             doc["gyro"]["g_sensitivity_radps_per_mps2"] = self.gyro_g_sensitivity.tolist()
             doc["model"] += "; with the gyro's g-sensitivity S: N_g = M_g w_b + S f_b + b_g"
+        if self.accel_extras is not None:
+            ex = self.accel_extras
+            doc["accel_extras"] = {
+                "quadratic_ug_per_g2": (ex.quadratic_per_mps2 * self.gravity_mps2
+                                        / MICRO_G_FRACTION).tolist(),
+                "lever_arms_m": ex.lever_arms_b_m.tolist(), "time_offset_s": ex.time_offset_s}
+            doc["model"] += ("; accel_extras: N_a,i = u_i + ka2_i u_i^2 + b_a,i with u = T_a f, "
+                             "f the specific force at accelerometer i (lever_arms_m row i, in "
+                             "b), its samples lagging the gyros' by time_offset_s")
         if self.covariance:
             doc["covariance_si"] = {k: np.asarray(c).tolist() for k, c in self.covariance.items()}
         if self.diagnostics:
@@ -332,6 +351,11 @@ class Calibration:
             S = doc["gyro"].get("g_sensitivity_radps_per_mps2")
             if S is not None:
                 cal.gyro_g_sensitivity = np.array(S, float).reshape(3, 3)
+            ex = doc.get("accel_extras")
+            if ex is not None:
+                cal.accel_extras = AccelExtras(
+                    np.asarray(ex["quadratic_ug_per_g2"], float) * MICRO_G_FRACTION / g,
+                    np.asarray(ex["lever_arms_m"], float), float(ex["time_offset_s"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationFormatError(f"{source}: malformed calibration document: "
                                          f"{type(exc).__name__}: {exc}") from None
