@@ -306,7 +306,7 @@ class PlanReport:
         lines = [f"plan {p.name}: {len(p.steps)} steps "
                  f"({n_static} static, {len(p.rate_steps)} rate{turns}), "
                  f"{sum(s.duration_s for s in p.steps):.0f} s of dwells and runs"
-                 + (" and turns (at constant rate)" if turns else ""),
+                 + (", turns at constant rate" if turns else ""),
                  f"{'#':>3} {'mode':6} {'role':8} {'alpha':>10} {'beta':>10} {'gamma':>8} "
                  f"{'direction in k (up or outer axis)':>34} {'to vertex':>10}"]
         ups, axes = iter(zip(self.up_k, self.up_to_vertex_arcsec, strict=True)), iter(
