@@ -357,23 +357,49 @@ def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: in
     return q, nfev
 
 
+#: Samples summed into one increment of the coarse scale search.
+_COARSE = 8
+
+
 def _scale_search(prob: _GyroProblem, u: Array) -> float:
     """Common gyro scale (relative to the normalisation) that best carries each pose's up
-    direction into the next, ignoring everything else: a log grid over rates from 0.05 to
-    30 rad/s at the log's peak, then two finer grids; on increments summed over 8 samples
-    (a coarse search: the fit refines it)."""
-    peak = float(np.max(np.linalg.norm(prob.X, axis=1)))
-    V = (prob.X * prob.DT[:, None]).reshape(-1, BLOCK // 8, 8, 3).sum(axis=2)
-    use = prob.use
+    direction into the next, ignoring everything else; on increments summed over ``_COARSE``
+    samples (a coarse search: the fit refines it).
 
-    def cost(log_k: float) -> float:
-        q = rotvec_quat(V * math.exp(-log_k))
-        R = compose_blocks(q, prob.table)
+    The end directions alone alias: a turn by theta read at scale k lands where a turn by
+    theta / k does, so quarter turns read 21 times too far (5 turns and a quarter) land as
+    well as the right ones. So first the track: the up direction carried through each motion
+    must follow the accelerometer's direction all along it (no whole extra turns; linear
+    accelerations blur it, a hand log's by tens of percent), a log grid over rates from 0.05
+    to 30 rad/s at the log's peak; then the end directions within a factor ``2`` of the track's
+    scale (the nearest alias of a quarter turn is 5 times off, of a half turn 3 times)."""
+    peak = float(np.max(np.linalg.norm(prob.X, axis=1)))
+    phi = prob.X * prob.DT[:, None]
+    V = phi.reshape(-1, BLOCK // _COARSE, _COARSE, 3).sum(axis=2)
+    # the track on whole blocks: per block its rotation vector and mean specific force
+    Vb, dtb = phi.reshape(-1, BLOCK, 3).sum(axis=1), prob.DT.reshape(-1, BLOCK).sum(axis=1)
+    fb = (prob.F * prob.DT[:, None]).reshape(-1, BLOCK, 3).sum(axis=1)[dtb > 0]
+    u_meas = fb / np.linalg.norm(fb, axis=1)[:, None]
+    motion = np.empty(len(Vb), int)  # the motion of each block
+    for m, row in enumerate(prob.table):
+        motion[row[row >= 0]] = m
+    motion = motion[dtb > 0]
+    use, track_use = prob.use, prob.use[motion]
+
+    def track(log_k: float) -> float:
+        P, _ = prefix_products(Vb * math.exp(-log_k), prob.table, 1)
+        pred = np.einsum("nji,nj->ni", P[dtb > 0], u[motion])
+        return float(np.sum((u_meas - pred)[track_use] ** 2))
+
+    def ends(log_k: float) -> float:
+        R = compose_blocks(rotvec_quat(V * math.exp(-log_k)), prob.table)
         miss = u[1:] - np.einsum("nji,nj->ni", R, u[:-1])
         return float(np.sum(miss[use] ** 2))
 
-    return math.exp(_grid_minimum(cost, np.arange(math.log(peak / 30.0), math.log(peak / 0.05),
-                                                  0.1), levels=3))
+    k0 = _grid_minimum(track, np.arange(math.log(peak / 30.0), math.log(peak / 0.05), 0.2),
+                       levels=1)
+    return math.exp(_grid_minimum(ends, np.arange(k0 - math.log(2.0), k0 + math.log(2.0), 0.1),
+                                  levels=3))
 
 
 def _grid_minimum(cost: Callable[[float], float], grid: Array, levels: int) -> float:

@@ -119,12 +119,14 @@ def compose_blocks(q: Array, table: np.ndarray) -> Array:
     return quat_matrix(_reduce(b[table]))
 
 
-def prefix_products(rotvecs: Array, table: np.ndarray) -> tuple[Array, Array]:
+def prefix_products(rotvecs: Array, table: np.ndarray, block: int = BLOCK
+                    ) -> tuple[Array, Array]:
     """Running products ``P_j = exp(v_1) ... exp(v_j)`` within each motion (inclusive), as
-    matrices (n_blocks * BLOCK, 3, 3) in the layout of ``motion_blocks``, and each motion's
-    total (m, 3, 3). A scan within the blocks, then over each motion's blocks."""
-    q = rotvec_quat(rotvecs).reshape(-1, BLOCK, 4)
-    for i in range(1, BLOCK):
+    matrices (n_blocks * block, 3, 3) in the layout of ``motion_blocks``, and each motion's
+    total (m, 3, 3). A scan within the blocks, then over each motion's blocks. block: entries
+    per block (``BLOCK``; fewer for increments summed over groups of samples)."""
+    q = rotvec_quat(rotvecs).reshape(-1, block, 4)
+    for i in range(1, block):
         q[:, i] = quat_mul(q[:, i - 1], q[:, i])
     last = np.vstack([q[:, -1], _IDENTITY])
     before = np.empty((len(q) + 1, 4))  # product of a block's predecessors in its motion
