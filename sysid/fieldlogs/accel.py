@@ -52,8 +52,9 @@ class SensorResult:
 
 @dataclass
 class AccelFit:
-    """The triad in normalised units x = (c - c0) / s0: parameters p (9,), their covariance,
-    the position means x (m, 3) and their variances."""
+    """The triad in normalised units x = (c - c0) / s0: parameters p (9,), their covariance
+    (9, 9; zero rows and columns for the fixed entries), the free indices, the position means
+    x (m, 3) and their variances, gravity (m/s^2), the norm fit's check and iterations."""
 
     p: Array
     covariance: Array
@@ -61,10 +62,19 @@ class AccelFit:
     var_x: Array
     c0: Array
     s0: float
+    free: NDArray[np.int_]
+    gravity_mps2: float
+    check: FitCheck
+    iterations: int = 0
 
     @property
     def model(self) -> TriadModel:
         return TriadModel.from_vector(self.p)
+
+    def norm_residuals(self, p: Array) -> Array:
+        """Norm residuals |T^-1 (x - b)| - g at each position for the triad p (eq 3), m/s^2
+        in normalised units."""
+        return residual(p, self.x, self.gravity_mps2)
 
 
 def chi2_sf(chi2: float, dof: int) -> float:
@@ -216,18 +226,25 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
     check_determined("accel", free, np.sqrt(np.diag(cov_free)), len(x), hint)
     cov_p = np.zeros((9, 9))
     cov_p[np.ix_(free, free)] = cov_free
-    J = _counts_jacobian(p, s0)
+    fit = AccelFit(p, cov_p, x, var_x, c0, s0, free, gravity_mps2, check, iters)
+    return accel_result(fit), fit
+
+
+def accel_result(fit: AccelFit) -> SensorResult:
+    """The SensorResult of a fit: the raw-count (or SI) model, its covariance, the norm
+    residuals (mg) and their statistics."""
+    J = _counts_jacobian(fit.p, fit.s0)
     cov = np.zeros((12, 12))
-    cov[:9, :9] = J @ cov_p @ J.T
-    v = _accel_counts(p, c0, s0)
-    res = residual(p, x, gravity_mps2)
-    stats = {"positions": len(x), "free_parameters": len(free), "iterations": iters,
-             "norm_residual_rms_mg": float(np.sqrt(np.mean(res**2))) / gravity_mps2 * 1e3,
-             "norm_residual_max_mg": float(np.max(np.abs(res))) / gravity_mps2 * 1e3,
-             "norm_residual_mg": (res / gravity_mps2 * 1e3).tolist(),
-             "gravity_mps2": gravity_mps2}
-    return (SensorResult(CountsTriad(v[0:3], v[3:6], v[6:9]), cov, res / gravity_mps2 * 1e3,
-                         check, stats), AccelFit(p, cov_p, x, var_x, c0, s0))
+    cov[:9, :9] = J @ fit.covariance @ J.T
+    v = _accel_counts(fit.p, fit.c0, fit.s0)
+    g = fit.gravity_mps2
+    res_mg = fit.norm_residuals(fit.p) / g * 1e3
+    stats = {"positions": len(fit.x), "free_parameters": len(fit.free),
+             "iterations": fit.iterations,
+             "norm_residual_rms_mg": float(np.sqrt(np.mean(res_mg**2))),
+             "norm_residual_max_mg": float(np.max(np.abs(res_mg))),
+             "norm_residual_mg": res_mg.tolist(), "gravity_mps2": g}
+    return SensorResult(CountsTriad(v[0:3], v[3:6], v[6:9]), cov, res_mg, fit.check, stats)
 
 
 def up_directions(p: Array, x: Array, var_x: Array) -> tuple[Array, Array]:
@@ -243,5 +260,5 @@ def up_directions(p: Array, x: Array, var_x: Array) -> tuple[Array, Array]:
     return u, np.einsum("nij,nj,nkj->nik", J, var_x, J)
 
 
-__all__ = ["OUTLIER_SIGMAS", "AccelFit", "SensorResult", "calibrate_accel", "check_unit",
-           "interval_means", "noise_check", "sphere_fit", "up_directions"]
+__all__ = ["OUTLIER_SIGMAS", "AccelFit", "SensorResult", "accel_result", "calibrate_accel",
+           "check_unit", "interval_means", "noise_check", "sphere_fit", "up_directions"]

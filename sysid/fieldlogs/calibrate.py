@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike
 from sysid.fieldlogs.accel import SensorResult, calibrate_accel
 from sysid.fieldlogs.detect import StaticConfig, detect_static
 from sysid.fieldlogs.document import LogCalibration, make_calibration
-from sysid.fieldlogs.gyro import calibrate_gyro
+from sysid.fieldlogs.gyro import calibrate_pose
 from sysid.fieldlogs.motions import Motion
 from sysid.fieldlogs.params import fixed_indices
 from sysid.io.logs import GAP_FACTOR, ImuLog
@@ -59,7 +59,7 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
     if g is not None:
         dt = np.diff(t)
         gaps = np.concatenate(([False], dt > GAP_FACTOR * float(np.median(dt))))
-        gyr, motions = calibrate_gyro(t, g, intervals, afit, a, counts, math.radians(
+        accel, gyr, motions = calibrate_pose(t, g, intervals, afit, a, counts, math.radians(
             latitude_deg), fixed_indices(fixes, "gyro"), gaps, units[1])
     start = float(t[0])
     diag: dict[str, Any] = {

@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -40,6 +40,7 @@ from sysid.estimators.lsq import numeric_jacobian
 from sysid.fieldlogs.accel import (
     AccelFit,
     SensorResult,
+    accel_result,
     interval_means,
     noise_check,
     up_directions,
@@ -61,6 +62,7 @@ from sysid.fieldlogs.params import check_determined
 from sysid.model.earth import earth_rate_n
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, rot_z
+from sysid.model.observation import jacobians, residual_variance
 from sysid.model.sensors import TriadModel
 
 _E_Z = np.array([0.0, 0.0, 1.0])
@@ -178,12 +180,24 @@ class _GyroFit:
 
     def __init__(self, prob: _GyroProblem, p_accel: Array) -> None:
         self.prob = prob
-        self.p_accel = p_accel
-        self.u, self.P = up_directions(p_accel, prob.acc_x, prob.acc_var)
-        self.W = np.zeros((len(self.u) - 1, 2, 3))
+        self.W = np.zeros((len(prob.acc_x) - 1, 2, 3))
         self.turn = np.flatnonzero(prob.turns)
-        self.f_static = TriadModel.from_vector(p_accel).compensate(prob.acc_x)
         self.turn_sigma = np.zeros(len(self.turn))
+        self.set_accel(p_accel)
+
+    def set_accel(self, p_accel: Array) -> None:
+        """Take the up directions (and their covariances) and the static forces from the
+        accelerometer triad p_accel (9,)."""
+        self.p_accel = p_accel
+        self.u, self.P = up_directions(p_accel, self.prob.acc_x, self.prob.acc_var)
+        self.f_static = TriadModel.from_vector(p_accel).compensate(self.prob.acc_x)
+
+    def observed(self) -> np.ndarray:
+        """Which residuals observe something (the motions across a gap weigh 0; the heading's
+        prior is not an observation), (r,) bool."""
+        k = len(self.prob.means)
+        return np.concatenate([np.repeat(self.prob.use, 2), np.ones(len(self.turn) + 3 * k, bool),
+                               [False]])
 
     def reweight(self, q: Array) -> None:
         """Weights of the direction residuals at q: the accel direction noise at both poses
@@ -322,7 +336,71 @@ def skew_batch(v: Array) -> Array:
     return out
 
 
-def _levenberg_marquardt(fit: _GyroFit, q: Array, free: np.ndarray, max_iter: int = 30,
+class _PoseFit:
+    """The joint fit (module docstring) over z = [p (9), q (22)]: the accelerometer's norm
+    residuals at the poses (eq 3, weighted by their first-order variance at p_weights) and
+    the gyro fit's residuals with the up directions and static forces from p, each group's
+    weights divided by its variance factor (``factors``: accel, gyro). The motions' rates
+    keep the specific force of the accelerometer fit the pass starts from (it enters only
+    through the g-sensitivity, G times the accelerometer's correction: below 1e-5 of the
+    terms kept)."""
+
+    def __init__(self, gyro: _GyroFit, accel: AccelFit, p_weights: Array,
+                 factors: tuple[float, float]) -> None:
+        self.gyro, self.accel = gyro, accel
+        self.sd_a = np.sqrt(residual_variance(p_weights, accel.x, accel.var_x) * factors[0])
+        self.k_g = 1.0 / math.sqrt(factors[1])
+        self.gyro_rows = np.concatenate([np.zeros(len(accel.x), bool), gyro.observed()])
+        self.accel_rows = np.zeros(len(self.gyro_rows), bool)
+        self.accel_rows[:len(accel.x)] = True
+
+    def _scale(self, r_g: Array) -> Array:
+        r_g = r_g.copy()
+        r_g[:-1] *= self.k_g  # the heading's prior keeps its weight
+        return r_g
+
+    def residual(self, z: Array) -> Array:
+        """Whitened residuals: the poses' norms (m), then the gyro fit's (``_GyroFit``)."""
+        p, q = z[:9], z[9:]
+        return np.concatenate([self.accel.norm_residuals(p) / self.sd_a,
+                               self._scale(self.gyro.residual(q, p))])
+
+    def jacobian(self, z: Array) -> tuple[Array, Array, Array, Array]:
+        """Residuals, their Jacobian (r, 31): the norms' analytic (``jacobians``), the gyro's
+        analytic in q (``_GyroFit.jacobian``) and central differences in p (through the up
+        directions and static forces only, the motions integrated once), and the motions'
+        rotations and rate integrals."""
+        p, q = z[:9], z[9:]
+        self.gyro.set_accel(p)
+        r_g, J_q, R, wsum = self.gyro.jacobian(q)
+        _, J_h, _ = jacobians(p, self.accel.x)
+        J_p = numeric_jacobian(lambda pa: self.gyro.residual(q, pa, R=R, wsum=wsum), p, 1e-7)
+        m = len(self.accel.x)
+        J = np.zeros((m + len(r_g), 9 + _Q_SIZE))
+        J[:m, :9] = J_h / self.sd_a[:, None]
+        J[m:, :9], J[m:, 9:] = J_p, J_q
+        J[m:-1] *= self.k_g
+        r = np.concatenate([self.accel.norm_residuals(p) / self.sd_a, self._scale(r_g)])
+        return r, J, R, wsum
+
+
+def _inverse(H: Array) -> Array:
+    """H^-1 of an information matrix; inf throughout when H is singular."""
+    try:
+        if np.linalg.cond(H) > 1e14:
+            raise np.linalg.LinAlgError
+        return np.asarray(np.linalg.inv(H), np.float64)  # stubs: floating
+    except np.linalg.LinAlgError:
+        return np.full_like(H, np.inf)
+
+
+class _Residuals(Protocol):
+    def residual(self, q: Array) -> Array: ...
+
+    def jacobian(self, q: Array) -> tuple[Array, Array, Array, Array]: ...
+
+
+def _levenberg_marquardt(fit: _Residuals, q: Array, free: np.ndarray, max_iter: int = 30,
                          tol: float = 0.05) -> tuple[Array, int]:
     """Minimise |r(q)|^2 over q[free] with the analytic Jacobian (trial steps cost a residual
     only); stops when an accepted step moves every parameter by less than tol of its sigma
@@ -435,15 +513,17 @@ def check_gyro_unit(scale: float, unit: str) -> None:
                            f"{guess}")
 
 
-def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel: AccelFit,
+def calibrate_pose(t: Array, gyro: Array, intervals: list[StaticInterval], accel: AccelFit,
                    acc: Array, counts: bool, latitude_rad: float,
                    fixed: dict[int, float] | None = None, gaps: np.ndarray | None = None,
-                   unit: str = "rad/s") -> tuple[SensorResult, list[Motion]]:
-    """Gyro matrix M (= D (I + L) C_d_b), bias, the g-sensitivity G (unless fixed) and the
-    initial heading, from the motions between consecutive static poses and the static gyro
-    means (module docstring); ``fixed``: {index in q: value} (``params``). Returns the result
-    and the motions with what each carried. The covariance includes the accelerometer fit's.
-    Refuses a fit the motions do not determine (``params.check_determined``)."""
+                   unit: str = "rad/s") -> tuple[SensorResult, SensorResult, list[Motion]]:
+    """The accelerometer and the gyro together (module docstring): gyro matrix M (= D (I + L)
+    C_d_b), bias, the g-sensitivity G (unless fixed) and the initial heading from the motions
+    between consecutive static poses and the static gyro means, the accelerometer ``accel``
+    (its norm fit: the start, its fixed entries held) refined by the same motions; ``fixed``:
+    {index in q: value} (``params``). Returns the accelerometer's and the gyro's results and
+    the motions with what each carried. Refuses a gyro fit the motions do not determine
+    (``params.check_determined``)."""
     fixed = fixed or {}
     if len(intervals) < 4:
         raise CalibrationError(f"gyro: need at least 4 static poses (3 motions), got "
@@ -479,34 +559,53 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     fit.reweight(q)
     q = fit.best_heading(q)
     # The heading enters only through the Earth rate (on a MEMS log it is all but
-    # unobservable): a grid search gives it a start, then everything is solved together,
-    # reweighted once near the solution.
+    # unobservable): a grid search gives it a start, then the gyro alone, then both sensors
+    # together, twice, each group weighted by its variance factor: first those of the
+    # separate fits (upper bounds: each sees the other's errors as its own), then those of
+    # the first joint pass, reweighted at its solution.
     est = np.append(free, _HEADING)
-    q, nfev = _levenberg_marquardt(fit, q, est, tol=1.0)  # near enough to reweight
+    q, nfev = _levenberg_marquardt(fit, q, est, tol=1.0)
     fit.reweight(q)
     q, n = _levenberg_marquardt(fit, q, est)
     nfev += n
-    res, J, R, wsum = fit.jacobian(q)
-    n_obs = len(res) - 1 - 2 * int(np.sum(~prob.use))
-    factor, check = noise_check(float(res[:-1] @ res[:-1]), n_obs - len(free))
-    Je = J[:, est]
-    H = Je.T @ Je
-    try:
-        H_inv = np.linalg.inv(H)
-        if np.linalg.cond(H) > 1e14:
-            raise np.linalg.LinAlgError
-    except np.linalg.LinAlgError:
-        H_inv = np.full_like(H, np.inf)
-    cov_q = H_inv * factor
-    sig_q = np.sqrt(np.clip(np.diag(cov_q), 0, None)) if np.all(np.isfinite(cov_q)) else \
-        np.full(len(est), np.inf)
-    check_determined("gyro", free, sig_q[:-1], n_obs, "fix them with --fix (for example "
+    r_g = fit.residual(q)[fit.observed()]
+    z = np.concatenate([accel.p, q])
+    z_free = np.concatenate([accel.free, 9 + est])
+    n_a = len(accel.free)
+    factors = (accel.check.scale**2, noise_check(float(r_g @ r_g), len(r_g) - len(free))[0])
+    for _ in range(2):
+        used = factors
+        fit.set_accel(z[:9])
+        fit.reweight(z[9:])
+        pose = _PoseFit(fit, accel, z[:9], used)
+        z, n = _levenberg_marquardt(pose, z, z_free)
+        nfev += n
+        res, J, R, wsum = pose.jacobian(z)
+        # each group's chi-square against its own noise model, on its share of the degrees
+        # of freedom (its count less its leverages: both groups see the accelerometer)
+        Jf = J[:, z_free]
+        leverage = np.einsum("ij,jk,ik->i", Jf, _inverse(Jf.T @ Jf), Jf)
+        checks = [noise_check(float(np.sum(res[rows] ** 2) * k),
+                              int(round(rows.sum() - leverage[rows].sum())))
+                  for rows, k in ((pose.accel_rows, used[0]), (pose.gyro_rows, used[1]))]
+        factors = (checks[0][0], checks[1][0])
+    check_a, check_g = checks[0][1], checks[1][1]
+    # the covariance with the last checks' variance factors
+    w = np.ones(len(res))
+    w[pose.accel_rows] = used[0] / factors[0]
+    w[pose.gyro_rows] = used[1] / factors[1]
+    cov_z = _inverse((Jf * w[:, None]).T @ Jf)
+    sig_z = np.sqrt(np.clip(np.diag(cov_z), 0, None)) if np.all(np.isfinite(cov_z)) else \
+        np.full(len(z_free), np.inf)
+    q = z[9:]
+    n_obs = int(pose.gyro_rows.sum())
+    check_determined("gyro", free, sig_z[n_a:-1], n_obs, "fix them with --fix (for example "
                      "gyro.misalignment=0 or gyro.g_sensitivity=0) or add motions that turn "
                      "about other axes")
-    # the accelerometer's uncertainty through the up directions and the static forces
-    Jx = numeric_jacobian(lambda pa: fit.residual(q, pa, R=R, wsum=wsum), accel.p, 1e-7)
-    D = -H_inv @ Je.T @ Jx
-    cov_q = cov_q + D @ accel.covariance @ D.T
+    cov_p = np.zeros((9, 9))
+    cov_p[np.ix_(accel.free, accel.free)] = cov_z[:n_a, :n_a]
+    accel_out = replace(accel, p=z[:9], covariance=cov_p, check=check_a)
+    cov_q = cov_z[n_a:, n_a:]
 
     def counts_vector(x: Array) -> Array:
         qq = q.copy()
@@ -529,11 +628,11 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     off_axis = np.degrees(np.linalg.norm(wsum[fit.turn] - np.radians(theta)[:, None] * axes,
                                          axis=1))
     sig = np.sqrt(np.clip(np.diag(cov), 0, None))
-    used = miss[prob.use]
+    carried = miss[prob.use]
     stats: dict[str, Any] = {
         "motions": len(motions), "motions_used": int(prob.use.sum()), "turns": len(fit.turn),
-        "nominal_scale": s0, "direction_residual_rms_deg": float(np.sqrt(np.mean(used**2))),
-        "direction_residual_max_deg": float(np.max(used)),
+        "nominal_scale": s0, "direction_residual_rms_deg": float(np.sqrt(np.mean(carried**2))),
+        "direction_residual_max_deg": float(np.max(carried)),
         "turn_residual_rms_deg": float(np.sqrt(np.mean(turn_res**2))) if len(turn_res) else None,
         "heading_rad": float(v[21]), "heading_sigma_rad": float(sig[21]),
         "latitude_deg": math.degrees(latitude_rad), "nfev": int(nfev),
@@ -553,8 +652,9 @@ def calibrate_gyro(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     if stats["g_sensitivity"]:  # in the log's unit (counts or rad/s) per m/s^2
         stats["g_sensitivity_per_mps2"] = v[12:21].reshape(3, 3).tolist()
         stats["g_sensitivity_sigma_per_mps2"] = sig[12:21].reshape(3, 3).tolist()
-    return SensorResult(model, cov[:12, :12], miss, check, stats), motions
+    return (accel_result(accel_out), SensorResult(model, cov[:12, :12], miss, check_g, stats),
+            motions)
 
 
-__all__ = ["HEADING_PRIOR_RAD", "TURN_SIGMA_DEG", "calibrate_gyro", "check_gyro_unit",
+__all__ = ["HEADING_PRIOR_RAD", "TURN_SIGMA_DEG", "calibrate_pose", "check_gyro_unit",
            "skew_batch"]
