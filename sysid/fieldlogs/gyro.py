@@ -163,15 +163,30 @@ def _chain(prob: _GyroProblem, R: Array, u: Array, heading: float) -> tuple[Arra
     return pred, Cs
 
 
-def _tangent_whiteners(u_next: Array, cov: Array) -> Array:
-    """(m, 2, 3) maps of a residual at the unit vectors u_next to whitened 2-vectors."""
-    out = np.empty((len(u_next), 2, 3))
-    for i, (v, S) in enumerate(zip(u_next, cov, strict=True)):
+def _stacked_whitener(u_next: Array, cov: Array, cross: Array, use: np.ndarray
+                      ) -> tuple[Array, Array]:
+    """Tangent bases E (m, 2, 3) at the unit vectors u_next (a residual r_i at u_next[i]
+    projects to E_i r_i) and the whitener (2m, 2m) of the stacked projections, from the
+    residuals' covariances (m, 3, 3) and the cross-covariances of consecutive motions
+    (m - 1, 3, 3: the pose between them is the end of one and the start of the next); the
+    rows and columns of the motions not used are zero."""
+    m = len(u_next)
+    E = np.empty((m, 2, 3))
+    for i, v in enumerate(u_next):
         a = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
         a /= np.linalg.norm(a)
-        E = np.column_stack([a, np.cross(v, a)])
-        out[i] = np.linalg.solve(np.linalg.cholesky(E.T @ S @ E), E.T)
-    return out
+        E[i] = [a, np.cross(v, a)]
+    S = np.zeros((2 * m, 2 * m))
+    for i in range(m):
+        S[2 * i:2 * i + 2, 2 * i:2 * i + 2] = E[i] @ cov[i] @ E[i].T
+        if i + 1 < m:
+            S[2 * i:2 * i + 2, 2 * i + 2:2 * i + 4] = E[i] @ cross[i] @ E[i + 1].T
+            S[2 * i + 2:2 * i + 4, 2 * i:2 * i + 2] = S[2 * i:2 * i + 2, 2 * i + 2:2 * i + 4].T
+    keep = np.repeat(use, 2)
+    L = np.linalg.cholesky(S[np.ix_(keep, keep)])
+    out = np.zeros_like(S)
+    out[np.ix_(keep, keep)] = np.linalg.solve(L, np.eye(len(L)))
+    return E, out
 
 
 class _GyroFit:
@@ -180,7 +195,8 @@ class _GyroFit:
 
     def __init__(self, prob: _GyroProblem, p_accel: Array) -> None:
         self.prob = prob
-        self.W = np.zeros((len(prob.acc_x) - 1, 2, 3))
+        m = len(prob.acc_x) - 1
+        self.E, self.L = np.zeros((m, 2, 3)), np.zeros((2 * m, 2 * m))
         self.turn = np.flatnonzero(prob.turns)
         self.turn_sigma = np.zeros(len(self.turn))
         self.set_accel(p_accel)
@@ -201,14 +217,16 @@ class _GyroFit:
 
     def reweight(self, q: Array) -> None:
         """Weights of the direction residuals at q: the accel direction noise at both poses
-        and the gyro's angle random walk over the motion; motions across a gap weigh 0."""
+        (motion i's miss u_(i+1) - R_i^T u_i shares pose i+1's noise n with the next one's:
+        their covariance is -P_(i+1) R_(i+1)) and the gyro's angle random walk over the
+        motion; motions across a gap weigh 0."""
         w, _ = _rates(self.prob, q)
         R = compose_increments(w * self.prob.DT[:, None], self.prob.table)
         u, P = self.u, self.P
         cov = P[1:] + np.einsum("nji,njk,nkl->nil", R, P[:-1], R)
         tang = np.eye(3)[None] - u[1:, :, None] * u[1:, None, :]
-        self.W = _tangent_whiteners(u[1:], cov + self.prob.arw_var[:, None, None] * tang)
-        self.W[~self.prob.use] = 0.0
+        self.E, self.L = _stacked_whitener(u[1:], cov + self.prob.arw_var[:, None, None] * tang,
+                                           -P[1:-1] @ R[1:], self.prob.use)
         self.turn_sigma = np.sqrt(math.radians(TURN_SIGMA_DEG) ** 2
                                   + self.prob.arw_var[self.turn])
 
@@ -229,7 +247,7 @@ class _GyroFit:
             R = compose_increments(w * prob.DT[:, None], prob.table)
             wsum = prob.block_sums(w * prob.DT[:, None])
         pred, Cs = _chain(prob, R, u, heading)
-        r_move = np.einsum("nij,nj->ni", self.W, u[1:] - pred).ravel()
+        r_move = self.L @ np.einsum("nij,nj->ni", self.E, u[1:] - pred).ravel()
         theta = np.einsum("ni,ni->n", self.turn_axes(u), wsum[self.turn])
         r_turn = (theta - 2 * math.pi * prob.turns[self.turn]) / self.turn_sigma
         f = self.static_force(p_accel)
@@ -262,11 +280,11 @@ class _GyroFit:
         d_M = -np.einsum("mcab,br->marc", S[:, 1:4], N).reshape(m, 3, 9)
         d_G = -np.einsum("mcab,br->marc", S[:, 4:7], N).reshape(m, 3, 9)
         pred, _ = _chain(prob, R, self.u, heading)
-        Wp = -np.einsum("nij,njk->nik", self.W, skew_batch(pred))  # (m, 2, 3)
+        Wp = -np.einsum("nij,njk->nik", self.E, skew_batch(pred))  # (m, 2, 3)
         rows = slice(0, 2 * m)
-        J[rows, 0:9] = np.einsum("nij,njk->nik", Wp, d_M).reshape(2 * m, 9)
-        J[rows, 9:12] = np.einsum("nij,njk->nik", Wp, d_b).reshape(2 * m, 3)
-        J[rows, 12:21] = np.einsum("nij,njk->nik", Wp, d_G).reshape(2 * m, 9)
+        J[rows, 0:9] = self.L @ np.einsum("nij,njk->nik", Wp, d_M).reshape(2 * m, 9)
+        J[rows, 9:12] = self.L @ np.einsum("nij,njk->nik", Wp, d_b).reshape(2 * m, 3)
+        J[rows, 12:21] = self.L @ np.einsum("nij,njk->nik", Wp, d_G).reshape(2 * m, 9)
         # whole turns: theta = a^T N Y, Y = sum dt y
         if nt:
             aN = self.turn_axes(self.u) @ N  # (nt, 3): a^T N
