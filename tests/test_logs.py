@@ -15,11 +15,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sysid.cli import main
-from sysid.fieldlogs import calibrate, detect, document, forms, motions, simulate
+from sysid.fieldlogs import calibrate, detect, document, forms, methods, motions, simulate
 from sysid.io import logs
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE
-from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.errors import CalibrationError, ConfigError, SessionError
 
 #: the Xsens MTi recording shipped with the tests (gzipped; origin and licence in its README)
 XSENS = Path(__file__).parent / "data" / "xsens-mti"
@@ -551,3 +551,44 @@ def test_a_turntable_session_given_as_a_log_is_named(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match=r"s\.csv: a sysid turntable session \(header "
                                            r"t_s,segment,mode,\.\.\.\): `sysid calibrate` reads"):
         logs.read_table(path)
+
+
+# ---------------------------------------------------------------------------------- methods
+
+
+def _echo_method(data: methods.LogData) -> Calibration:
+    """A registered method that reports what it was given."""
+    from sysid.model.sensors import TriadModel
+
+    return Calibration("echo", TriadModel(), TriadModel(), gravity_mps2=data.gravity_mps2,
+                       diagnostics={"given": {
+                           "samples": len(data.t_s), "poses": len(data.intervals),
+                           "gyro_rms": float(np.sqrt(np.mean(data.gyro ** 2))),
+                           "latitude_deg": data.latitude_deg, "gaps": int(data.gaps.sum()),
+                           "fixes": data.fixes, "units": data.units}})
+
+
+def test_a_registered_method_gets_the_log_and_the_static_intervals(
+        simulated: simulate.SimulatedLog, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture) -> None:
+    sim = simulated
+    monkeypatch.setitem(methods.METHODS, "echo", f"{__name__}:_echo_method")
+    gyro = sim.gyro / sim.gyro_scale
+    result = calibrate.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, gyro,
+                                     gravity_mps2=sim.sim.g, latitude_deg=30.0,
+                                     fixes={"accel.bias.x": 0.0}, method="echo")
+    cal = result.calibration
+    assert cal.method == "echo" and result.accel is None and result.gyro is None
+    assert cal.diagnostics["given"] == {
+        "samples": len(sim.t_s), "poses": 17, "gyro_rms": pytest.approx(
+            float(np.sqrt(np.mean(gyro ** 2)))), "latitude_deg": 30.0, "gaps": 0,
+        "fixes": {"accel.bias.x": 0.0}, "units": ("m/s^2", "rad/s")}
+    assert len(cal.diagnostics["static_intervals"]) == 17  # the detector's record goes along
+    assert cal.diagnostics["gravity_source"] == "given"
+    assert "method: echo" in result.summary()
+    with pytest.raises(ConfigError, match=r"unknown calibrate-log method 'nope'; "
+                       r"choose from pose, echo"):
+        calibrate.calibrate_log(sim.t_s, sim.acc, sim.gyro, counts=True, method="nope")
+    with pytest.raises(SystemExit):
+        main(["calibrate-log", "--help"])
+    assert "--method {pose,echo}" in capsys.readouterr().out

@@ -11,6 +11,8 @@ UNITS_HELP = ("Units: SI unless stated (accelerometer m/s^2, gyro rad/s); --acce
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from sysid.fieldlogs.methods import METHODS, POSE
+
     p = sub.add_parser("calibrate-log", help="calibrate from an unlabelled IMU log",
                        description="Calibrate an accelerometer and a gyro from an unlabelled "
                        "log: hand-placed static poses, Ferraris turns, or turntable runs. "
@@ -19,6 +21,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "one CSV with named columns for both sensors; .gz is read directly (default: "
                    "none, then --bag is needed)")
     add_input_arguments(p)
+    p.add_argument("--method", default=POSE, choices=list(METHODS),
+                   help="calibration method (default %(default)s): pose fits the accelerometer "
+                   "to the norms of the static poses and both sensors to the motions between "
+                   "them, in one least squares")
     p.add_argument("--noise", default=None, metavar="FILE", help="sysid-noise/1 document "
                    "(sysid noise): its Allan figures go into the calibration's "
                    "diagnostics.allan_noise, where sysid export finds them (default: none)")
@@ -110,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     config = StaticConfig(rest_s=args.rest_s, window_s=args.window_s,
                           min_static_s=args.min_static_s, threshold=args.threshold)
     result = calibrate_imu_log(log, gravity_mps2=args.gravity, latitude_deg=args.latitude,
-                               config=config, fixes=fixes)
+                               config=config, fixes=fixes, method=args.method)
     diag = result.calibration.diagnostics
     print(f"read {', '.join(log.source)}: {len(log)} samples; units accel {au}, gyro {gu}"
           + ("" if (log.accel_unit, log.gyro_unit) == (au, gu) else

@@ -22,7 +22,7 @@ from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import MODEL_COUNTS, model_matrix
 from sysid.fieldlogs.motions import Motion, matrix_rotvec, rotvec_matrix
 from sysid.io.atomic import atomic_write_text
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration, FitCheck
+from sysid.io.calibration import M_INDEX, M_KEYS, Calibration, FitCheck, format_table
 from sysid.model.frames import Array
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
 from sysid.model.units import DEG
@@ -30,12 +30,13 @@ from sysid.model.units import DEG
 
 @dataclass
 class LogCalibration:
-    """Everything ``calibrate_log`` found: the intervals, both sensors, the calibration."""
+    """Everything ``calibrate_log`` found: the intervals, the calibration and, from the pose
+    method, both sensors' fits (None from the other methods)."""
 
     t_s: Array
     flags: np.ndarray
     intervals: list[StaticInterval]
-    accel: SensorResult
+    accel: SensorResult | None
     gyro: SensorResult | None
     counts: bool
     calibration: Calibration
@@ -80,7 +81,10 @@ class LogCalibration:
         atomic_write_text(path, json.dumps(self.document(), indent=2, allow_nan=False) + "\n")
 
     def summary(self) -> str:
-        """The parameters with one-sigmas, in the log's units, and the fit statistics."""
+        """The parameters with one-sigmas, in the log's units, and the fit statistics (the
+        calibration's table for a method without the pose fits)."""
+        if self.accel is None:
+            return format_table(self.calibration)
         unit = "counts" if self.counts else "SI"
         lines = [f"{'parameter':<28}{'x':>14}{'y':>14}{'z':>14}"]
 
