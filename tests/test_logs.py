@@ -414,6 +414,38 @@ def test_quarter_turn_gyro_unit_mistakes_named(factor: float, unit: str, hint: s
                                 units=("m/s^2", unit))
 
 
+@pytest.fixture(scope="module")
+def psins19() -> tuple[np.ndarray, ...]:
+    """The whole 19-position stream (982 s at 100 Hz) and its calibration by the pose method."""
+    t, acc, gyro, true_acc, true_gyr = quarter_turn_log(np.random.default_rng(0))
+    result = calibrate.calibrate_log(t, acc, gyro, gravity_mps2=9.79, latitude_deg=34.0)
+    return t, acc, result, true_acc, true_gyr
+
+
+def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
+    """The accelerometer's direction parameters, free in the gyro's residuals, come from the
+    motions too: its misalignment sigma drops from 8-11" (norms of near-axis poses) to a
+    quarter of an arcsec, and the gyro no longer absorbs its error (M12, M13 were 32-38" off,
+    the gyro chi-square 53,496 for 72)."""
+    from sysid.model.units import ARCSEC
+
+    t, acc, result, true_acc, true_gyr = psins19
+    for res, truth, n in ((result.accel, true_acc, 9), (result.gyro, true_gyr, 12)):
+        err = (res.model.vector() - truth.vector())[:n] / res.sigma[:n]
+        assert np.all(np.abs(err) < 3.5), err
+    assert result.accel.check.consistent and result.gyro.check.consistent
+    assert result.accel.check.scale == 1.0 and result.gyro.check.scale == 1.0
+    sig_mis = result.accel.sigma[3:6] / ARCSEC
+    assert np.all((0.08 < sig_mis) & (sig_mis < 0.8)), sig_mis
+    alone = calibrate.calibrate_log(t, acc, None, gravity_mps2=9.79, latitude_deg=34.0)
+    sig_alone = alone.accel.sigma[3:6] / ARCSEC
+    assert np.all((4.0 < sig_alone) & (sig_alone < 30.0)), sig_alone
+    M, M_true = result.gyro.model.matrix, true_gyr.matrix
+    sig_m = np.array([result.calibration.sigma[f"body.{k}"] for k in ("m12", "m13")])
+    err_m = np.array([M[0, 1] - M_true[0, 1], M[0, 2] - M_true[0, 2]])
+    assert np.all(sig_m < 1.0 * ARCSEC) and np.all(np.abs(err_m) < 3.5 * sig_m)
+
+
 # ---------------------------------------------------------------------------------- clock, units
 
 
