@@ -20,6 +20,7 @@ import copy
 import math
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -43,6 +44,9 @@ from sysid.model.sensors import AccelExtras, ImuModel, PulseScale, TriadModel
 from sysid.model.turntable import Turntable, TurntableErrors, ideal_gimbal_angles
 from sysid.model.units import ARCMIN, ARCSEC, DEG, DEG_PER_H, HOUR, MICRO_G_FRACTION
 from sysid.stream.noise import NoiseSource, NoiseSpec
+
+if TYPE_CHECKING:
+    from sysid.io.calibration import Calibration
 
 __all__ = ["NoiseSpec", "SimConfig", "Simulator", "paper2018_config", "paper2018_simulator",
            "paper2018_truth", "psins19_config", "psins19_extras", "psins19_simulator",
@@ -201,6 +205,14 @@ class Simulator:
                 "noise": asdict(c.noise), "quantise": c.quantise,
                 "lever_arm_k_m": list(c.lever_arm_k_m),
                 "turntable_errors_rad": vars(self.turntable.errors).copy()}})
+
+    def truth_calibration(self, **diagnostics: object) -> Calibration:
+        """The simulated truth as a calibration document (what ``NAME.truth.json`` holds), the
+        outer-axis tilt from the turntable's errors."""
+        from sysid.io.calibration import Calibration
+
+        e = self.turntable.errors
+        return Calibration.from_truth(self.truth, self.g, (e.tilt_x0, e.tilt_y0), **diagnostics)
 
     def run(self) -> Chunk:
         return concat_chunks(self.chunks())
