@@ -1,0 +1,155 @@
+"""sysid.lab.label: simulated sessions stripped of their labels and perturbed (each tolerance
+of the matching alone and all together) are labelled back: the original kinds on >= 99 % of
+the dwell and rate-run rows, a calibration within 0.1 sigma of the truly labelled session's,
+and a refusal of what is ambiguous that says what to do."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sysid.estimators import make_estimator
+from sysid.estimators.runner import run_estimator
+from sysid.io.calibration import Calibration
+from sysid.lab.label import LabelConfig, label
+from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
+from sysid.model.errors import SessionError
+from sysid.model.plans import Plan, Step, load_plan
+from sysid.stream.simulate import NoiseSpec, paper2018_simulator
+
+PLAN = load_plan("paper2018")
+#: An attitude no step of the plan has (its up is 30 deg or more from every step's).
+ODD = Step("static", alpha_deg=45.0, beta_deg=17.0, gamma_deg=0.0)
+
+
+def simulate(steps: list[Step], seed: int = 3, jitter_s: float = 0.0
+             ) -> tuple[SessionMeta, Chunk]:
+    """A session of ``steps`` (the plan as run) with its true labels."""
+    kw = {}
+    if jitter_s:
+        g = 9.80619776937321
+        kw["noise"] = NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, g, sample_jitter_s=jitter_s)
+    sim = paper2018_simulator(np.random.default_rng(seed),
+                              plan=Plan("as-run", tuple(steps)), **kw)
+    return sim.meta, sim.run()
+
+
+def rig_of(meta: SessionMeta) -> SessionMeta:
+    """The rig's sidecar: the session's without its plan."""
+    return replace(meta, plan=None, description="")
+
+
+def unplanned_to_move(chunk: Chunk, steps: list[Step]) -> Chunk:
+    """The truly labelled session with the rows of steps that are not the plan's relabelled
+    move: what a labelling should give."""
+    bad = [k for k, s in enumerate(steps) if s.alpha_deg == ODD.alpha_deg]
+    out = chunk[np.arange(len(chunk))]
+    rows = np.isin(out.segment, bad)
+    out.mode[rows], out.segment[rows] = MOVE, -1
+    return out
+
+
+def calibrate(meta: SessionMeta, chunk: Chunk) -> Calibration:
+    est = make_estimator("norm-exact", meta, unification="auto", noise="auto")
+    return run_estimator(est, [chunk]).calibration
+
+
+def kinds_kept(original: Chunk, labelled: Chunk, whole: np.ndarray | None = None) -> float:
+    """Share of the original's dwell and rate-run rows (of whole steps, when given) labelled
+    with the same kind."""
+    rows = np.isin(original.mode, (STATIC, RATE))
+    if whole is not None:
+        rows &= np.isin(original.segment, whole)
+    return float(np.mean(labelled.mode[rows] == original.mode[rows]))
+
+
+def assert_same_calibration(a: Calibration, b: Calibration, k: float = 0.1) -> None:
+    va, vb, sb = a.values(), b.values(), b.sigmas()
+    worst = max(abs(va[n] - vb[n]) / sb[n] for n in vb if np.isfinite(sb[n]) and sb[n] > 0)
+    assert worst < k, worst
+
+
+def perturbed_steps(rng: np.random.Generator, which: set[str]) -> list[Step]:
+    """The plan as a lab may have run it: the named tolerances applied."""
+    steps = list(PLAN.steps)
+    if "repeat" in which:  # step 2 run again after a move away and back, and rate run 18
+        steps[18:18] = [steps[17]]
+        steps[2:2] = [replace(ODD, dwell_s=1.0), steps[1]]
+    if "missing" in which:  # steps 7 (static) and 25 (rate) never ran
+        steps = [s for s in steps if s not in (PLAN.steps[6], PLAN.steps[24])]
+    if "extra" in which:  # an unplanned dwell after step 4
+        steps.insert(steps.index(PLAN.steps[3]) + 1, ODD)
+    if "dwell" in which:  # dwells 0.7 to 1.5 times as long as planned
+        steps = [replace(s, dwell_s=s.dwell_s * rng.uniform(0.7, 1.5))
+                 if s.mode == "static" and s.dwell_s > 1.0 else s for s in steps]
+    return steps
+
+
+#: With sample-time jitter a dwell's edge can land one sample off the simulator's (when the
+#: motion's end falls within the ramp fit's error of a half-sample tie), and one sample moves
+#: the estimate by up to 0.4 sigma through the counter's carried fraction (measured 0.37).
+JITTER_K = 0.5
+
+CASES = ["clean", "dwell", "repeat", "missing", "extra", "origin", "jitter"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_each_tolerance_alone(case: str) -> None:
+    steps = perturbed_steps(np.random.default_rng(5), {case})
+    meta, chunk = simulate(steps, jitter_s=1e-4 if case == "jitter" else 0.0)
+    truth = unplanned_to_move(chunk, steps)
+    t = chunk.t_s + (1.7e9 if case == "origin" else 0.0)
+    out = label(t, chunk.acc, chunk.gyro, rig_of(meta), PLAN)
+    assert kinds_kept(truth, out.chunk) >= 0.99
+    statuses = out.report.counts()
+    expected = {"repeat": {"repeat": 2}, "missing": {"missing": 2},
+                "extra": {"unplanned": 1}}.get(case, {})
+    for status, count in expected.items():
+        assert statuses.get(status) == count, out.report.format()
+    assert statuses["matched"] == len(PLAN.steps) - statuses.get("missing", 0)
+    assert_same_calibration(calibrate(out.meta, out.chunk), calibrate(meta, truth),
+                            JITTER_K if case == "jitter" else 0.1)
+
+
+def test_all_tolerances_together_and_a_run_stopped_part_way() -> None:
+    steps = perturbed_steps(np.random.default_rng(6), {"dwell", "repeat", "missing", "extra"})
+    meta, chunk = simulate(steps, seed=4, jitter_s=1e-4)
+    truth = unplanned_to_move(chunk, steps)
+    # stopped 60 % into the last rate run
+    stop = int(np.flatnonzero(chunk.segment == len(steps) - 1)[0]) + int(0.6 * 3600)
+    truth, chunk = truth[:stop], chunk[:stop]
+    out = label(chunk.t_s + 1.7e9, chunk.acc, chunk.gyro, rig_of(meta), PLAN)
+    assert kinds_kept(truth, out.chunk, np.arange(len(steps) - 1)) >= 0.99
+    c = out.report.counts()
+    assert (c["missing"], c["repeat"], c["unplanned"], c["cut short"]) == (3, 2, 1, 1), \
+        out.report.format()
+    assert_same_calibration(calibrate(out.meta, out.chunk), calibrate(meta, truth), JITTER_K)
+
+
+def test_an_ambiguous_match_is_refused_with_the_candidates_and_what_to_do() -> None:
+    # steps 13 and 15 (attitude statics at gamma 0 and 180) have the same 'up', and so do 14
+    # and 16: with 14 and 15 missing, the Earth rate tells them apart, but not through a gyro
+    # biased past it
+    steps = [s for k, s in enumerate(PLAN.steps) if k not in (13, 14)]
+    sim = paper2018_simulator(np.random.default_rng(2), plan=Plan("as-run", tuple(steps)))
+    chunk = sim.run()
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN)
+    assert out.report.counts() == {"matched": 28, "missing": 2}
+    sim = paper2018_simulator(np.random.default_rng(2), plan=Plan("as-run", tuple(steps)))
+    sim.truth = replace(sim.truth, gyro=replace(sim.truth.gyro, bias=np.full(3, 2e-4)))
+    chunk = sim.run()
+    with pytest.raises(SessionError, match=r"ambiguous match: the static at .* fits step \d+ "
+                       r".*step \d+ .*Say which plan steps did not run with --skip STEP"):
+        label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN)
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN,
+                LabelConfig(skip=(14, 15)))
+    assert out.report.counts() == {"matched": 28, "skipped": 2}
+    assert kinds_kept(chunk, out.chunk) >= 0.99
+
+
+def test_a_stream_of_another_plan_is_refused() -> None:
+    meta, chunk = simulate([ODD, replace(ODD, alpha_deg=-45.0)])
+    with pytest.raises(SessionError, match="no dwell or rate run of the stream matches"):
+        label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(meta), PLAN)
