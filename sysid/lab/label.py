@@ -39,7 +39,7 @@ from sysid.model.errors import SessionError
 from sysid.model.frames import Array
 from sysid.model.plans import Plan, Step
 from sysid.model.turntable import Turntable, ideal_outer_axis_k, ideal_up_k
-from sysid.model.units import DEG, DEG_PER_H, EARTH_RATE_RADPS
+from sysid.model.units import DEG, EARTH_RATE_RADPS
 
 #: Alignment costs, in units of a match at the attitude tolerance.
 MISS_COST = 1.0
