@@ -548,10 +548,9 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
     done: dict[int, int] = {}
     entries: list[Entry] = []
     for c, j in zip(usable, assignment, strict=True):
-        span = {"t_start_s": c.t_start_s - origin, "t_end_s": c.t_end_s - origin,
-                "rows": c.stop - c.start}
+        span = (c.t_start_s - origin, c.t_end_s - origin, c.stop - c.start)
         if j is None:
-            entries.append(Entry(None, MODE_NAMES[c.mode], "unplanned", **span,
+            entries.append(Entry(None, MODE_NAMES[c.mode], "unplanned", *span,
                                  note="matches no step: labelled move"))
             continue
         step = plan.steps[j]
@@ -570,7 +569,7 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
             note = f"{c.revolutions} revolution(s), the plan's {step.revolutions}"
         elif c.mode == STATIC and abs(c.duration_s - planned) > 0.05 * planned:
             note = f"dwell {c.duration_s / planned:.0%} of the plan's"
-        entries.append(Entry(j + 1, step.mode, "repeat" if j in done else "matched", **span,
+        entries.append(Entry(j + 1, step.mode, "repeat" if j in done else "matched", *span,
                              planned_s=planned, error_deg=float(err[usable.index(c), j]),
                              score=float(cost[usable.index(c), j]), note=note))
         done[j] = done.get(j, 0) + 1
