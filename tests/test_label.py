@@ -5,6 +5,8 @@ and a refusal of what is ambiguous that says what to do."""
 
 from __future__ import annotations
 
+import gzip
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -153,3 +155,36 @@ def test_a_stream_of_another_plan_is_refused() -> None:
     meta, chunk = simulate([ODD, replace(ODD, alpha_deg=-45.0)])
     with pytest.raises(SessionError, match="no dwell or rate run of the stream matches"):
         label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(meta), PLAN)
+
+
+def test_label_then_calibrate_equals_calibrate_with_plan(tmp_path, capsys) -> None:
+    """The CLI on a lab's log of rates in SI units (t, named columns, a Unix time origin):
+    ``sysid label`` then ``sysid calibrate`` gives the document ``sysid calibrate LOG --plan``
+    gives."""
+    from sysid.cli.app import main
+    from sysid.io.logs import write_log
+    from sysid.io.session import meta_to_dict
+
+    meta, chunk = simulate(list(PLAN.steps))
+    dt = np.diff(chunk.t_s, prepend=0.0)[:, None]
+    rates = np.column_stack([chunk.acc / (dt * meta.scale.accel_pulses_per_mps2_s(
+        meta.gravity_mps2)), chunk.gyro / (dt * meta.scale.gyro_pulses_per_rad())])
+    log = tmp_path / "run.csv.gz"
+    write_log(log.with_suffix(""), chunk.t_s + 1.7e9, rates, ",", "time,ax,ay,az,gx,gy,gz")
+    log.write_bytes(gzip.compress(log.with_suffix("").read_bytes()))
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    session = tmp_path / "labelled.csv"
+    assert main(["label", str(log), "--plan", "paper2018", "--sidecar", str(rig),
+                 "--out", str(session)]) == 0
+    printed = capsys.readouterr().out
+    assert "plan paper2018: 30 matched; 83990 samples" in printed
+    assert main(["calibrate", str(session), "--out", str(tmp_path / "a.json")]) == 0
+    assert main(["calibrate", str(log), "--plan", "paper2018", "--sidecar", str(rig),
+                 "--out", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / n).read_text()) for n in ("a.json", "b.json"))
+    assert (a["accel"], a["gyro"], a["body"]) == (b["accel"], b["gyro"], b["body"])
+    side = json.loads(session.with_suffix(".json").read_text())
+    assert side["label"]["time_origin_s"] == pytest.approx(1.7e9, abs=1.0)
+    assert [s["plan_step"] for s in side["plan"]["steps"]] == list(range(1, 31))
+    assert_same_calibration(Calibration.load(tmp_path / "a.json"), calibrate(meta, chunk))
