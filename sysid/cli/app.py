@@ -14,8 +14,8 @@ from typing import Any
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 #: Command modules, in the order ``sysid --help`` lists them.
-COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "noise",
-            "export", "import_", "demo")
+COMMANDS = ("simulate", "plan", "label", "calibrate", "compare", "montecarlo", "review", "logs",
+            "noise", "export", "import_", "demo")
 
 
 class _HelpFormatter(argparse.HelpFormatter):
