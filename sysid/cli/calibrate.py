@@ -32,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sidecar", default=None, metavar="FILE.json",
                    help="the session's sidecar (default: NAME.json beside NAME.csv; required "
                    "for - and tcp://); FILE.truth.json beside it is read when present")
+    from sysid.cli.label import add_label_arguments
+
+    add_label_arguments(p, sidecar=False)  # --plan: SESSION is a lab's log, labelled first
     p.add_argument("--follow", action="store_true",
                    help="read NAME.csv while it is being written; the stream ends when the file "
                    "has not grown for --idle-s seconds")
@@ -81,12 +84,18 @@ def run(args: argparse.Namespace) -> int:
     from sysid.stream.source import follow_lines, is_live, open_live, open_stream, peek
 
     live = is_live(args.session)
-    if live and args.sidecar is None:
+    labelled = None
+    if args.plan is not None:  # a lab's log, labelled first as sysid label does
+        from sysid.cli.label import label_input
+
+        labelled = label_input(args, args.session)
+        print(labelled.report.format())
+    elif live and args.sidecar is None:
         raise SessionError(f"{args.session}: a live source carries no sidecar: give it with "
                            "--sidecar FILE.json")
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
-    if not (live or args.follow):  # a folder, a missing file or sidecar: said before its NAME
+    if not (live or args.follow or labelled):  # a folder, a missing file or sidecar: said first
         check_session_path(args.session)
         file_meta = read_sidecar(args.sidecar) if args.sidecar else read_meta(args.session)
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
@@ -98,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
         check_output(args.rrd)
     if args.estimates and args.estimates != "-":
         check_output(args.estimates)
-    if live or args.follow:  # a writer puts the sidecar down before its first row
+    if labelled is not None:
+        meta, chunks = labelled.meta, iter([labelled.chunk])
+    elif live or args.follow:  # a writer puts the sidecar down before its first row
         chunks = peek(open_live(args.session) if live else
                       follow_lines(args.session, args.idle_s))
         meta = read_sidecar(args.sidecar or sidecar_path(args.session))
