@@ -15,11 +15,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sysid.cli import main
-from sysid.fieldlogs import calibrate, detect, document, forms, motions, simulate
+from sysid.fieldlogs import calibrate, detect, document, forms, methods, motions, simulate
 from sysid.io import logs
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE
-from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.errors import CalibrationError, ConfigError, SessionError
 
 #: the Xsens MTi recording shipped with the tests (gzipped; origin and licence in its README)
 XSENS = Path(__file__).parent / "data" / "xsens-mti"
@@ -317,6 +317,135 @@ def test_log_must_start_at_rest(simulated: simulate.SimulatedLog) -> None:
                              detect.StaticConfig(rest_s=30.0))
 
 
+# ---------------------------------------------------------------------------------- quarter turns
+
+#: PSINS's 19-position sequence (demos/test_system_calibration_19pos.m): 18 turns of 90 deg
+#: about IMU axes (axis in b, angle deg), from the attitude pitch 1, roll -91, yaw -91 deg.
+SEQ19 = [((0, 1, 0), 90)] * 3 + [((0, 1, 0), -90)] * 3 + [((0, 0, 1), 90)] \
+    + [((1, 0, 0), 90)] * 3 + [((-1, 0, 0), 90)] * 3 + [((0, 0, 1), 90)] * 2 \
+    + [((0, 0, -1), 90)] * 3
+UG = 9.80665e-6  # m/s^2
+
+
+def quarter_turn_log(rng: np.random.Generator, turn_s: float = 9.0,
+                     rest_s: tuple[float, float] = (70.0, 40.0), rate_hz: float = 100.0,
+                     latitude_deg: float = 34.0, gravity_mps2: float = 9.79
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, forms.CountsTriad,
+                                forms.CountsTriad]:
+    """An unlabelled SI log of the 19-position sequence: a first rest, then each turn (a
+    constant rate with 0.3 s raised-cosine ramps) and a rest (the last one 20 s); PSINS's
+    injected errors (ppm scale errors, arcsec misalignments, ug and deg/h biases) and white
+    noise ARW 0.001 deg/sqrt(h), VRW 10 ug/sqrt(Hz). Returns t_s (n,), the accelerometer
+    (m/s^2) and gyro (rad/s) sample means (n, 3) and the true triads (b: the accel frame)."""
+    from sysid.model.earth import earth_rate_n
+    from sysid.model.units import ARCSEC, DEG, DEG_PER_H
+
+    dt, ramp = 1.0 / rate_hz, 0.3
+    C = Rotation.from_euler("ZXY", [-91.0, 1.0, -91.0], degrees=True).as_matrix()  # C_n_b
+    w_ie, g_n = earth_rate_n(np.radians(latitude_deg)), np.array([0.0, 0.0, gravity_mps2])
+    gl = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])  # Gauss-Legendre
+    glw = np.array([5.0, 8.0, 5.0]) / 18.0
+    f, w = [], []
+    pieces = [(rest_s[0], None, 0.0)]
+    for k, (axis, angle) in enumerate(SEQ19):
+        pieces += [(turn_s, np.array(axis, float), np.radians(angle)),
+                   (rest_s[1] if k < len(SEQ19) - 1 else 20.0, None, 0.0)]
+    for span, axis, angle in pieces:
+        n = int(round(span * rate_hz))
+        if axis is None:
+            f.append(np.tile(C.T @ g_n, (n, 1)))
+            w.append(np.tile(C.T @ w_ie, (n, 1)))
+            continue
+        rate = angle / (span - ramp)
+
+        def theta(t: np.ndarray, span: float = span, rate: float = rate) -> np.ndarray:
+            t = np.clip(t, 0.0, span)
+            def ramp_in(x: np.ndarray) -> np.ndarray:
+                x = np.minimum(x, ramp)
+                return rate * (x / 2 - ramp / (2 * np.pi) * np.sin(np.pi * x / ramp))
+            return ramp_in(t) + rate * np.clip(t - ramp, 0.0, span - 2 * ramp) \
+                + ramp_in(np.maximum(t - (span - ramp), 0.0))
+
+        edges = np.arange(n + 1) * dt
+        sub = edges[:-1, None] + dt * gl[None, :]
+        C_t = C @ Rotation.from_rotvec(theta(sub).reshape(-1, 1) * axis).as_matrix()
+        f.append(np.einsum("s,nsji,j->ni", glw, C_t.reshape(n, 3, 3, 3), g_n))
+        w.append(np.diff(theta(edges))[:, None] / dt * axis
+                 + np.einsum("s,nsji,j->ni", glw, C_t.reshape(n, 3, 3, 3), w_ie))
+        C = C @ Rotation.from_rotvec(axis * angle).as_matrix()
+    f_b, w_b = np.concatenate(f), np.concatenate(w)
+    T_a = np.eye(3) - np.diag([10e-6, 20e-6, 30e-6]) \
+        + np.array([[0, 0, 0], [10, 0, 0], [20, 30, 0]]) * ARCSEC
+    M_g = np.eye(3) - np.diag([10e-6, 20e-6, 30e-6]) \
+        + np.array([[0, 10, 20], [30, 0, 40], [50, 60, 0]]) * ARCSEC
+    b_a, b_g = np.array([100.0, 200.0, 300.0]) * UG, np.array([0.1, 0.2, 0.3]) * DEG_PER_H
+    vrw, arw = 10.0 * UG * np.sqrt(rate_hz), 0.001 * DEG / 60.0 * np.sqrt(rate_hz)
+    acc = f_b @ T_a.T + b_a + vrw * rng.standard_normal(f_b.shape)
+    gyro = w_b @ M_g.T + b_g + arw * rng.standard_normal(w_b.shape)
+    return (dt * np.arange(1, len(f_b) + 1), acc, gyro, forms.CountsTriad.from_matrix(T_a, b_a),
+            forms.CountsTriad.from_matrix(M_g, b_g))
+
+
+@pytest.mark.parametrize("turn_s", [9.0, 11.0, 12.0])
+def test_quarter_turns_pass_the_unit_check(turn_s: float) -> None:
+    """The end directions of quarter turns read 5, 9, ... 25 times too far land where the right
+    ones do (1/25 and 1/5 were picked at these turn times); the gravity track through the
+    motions tells them apart."""
+    t, acc, gyro, _, _ = quarter_turn_log(np.random.default_rng(2), turn_s, (20.0, 10.0))
+    result = calibrate.calibrate_log(t, acc, gyro, gravity_mps2=9.79, latitude_deg=34.0)
+    assert result.gyro is not None
+    assert result.gyro.stats["nominal_scale"] == 1.0
+    np.testing.assert_allclose(result.gyro.model.scale, 1.0, atol=1e-4)
+
+
+@pytest.mark.parametrize(("factor", "unit", "hint"), [
+    (180.0 / np.pi, "rad/s", r"57\.\d times too far .* looks like deg/s \(give --gyro-unit "
+                             r"deg/s\)"),
+    (np.pi / 180.0, "deg/s", r"0\.0175 times too far .* looks like rad/s read as deg/s \(give "
+                             r"--gyro-unit rad/s\)"),
+    (4778.0, "rad/s", r"looks like raw counts \(give --gyro-unit counts, or --counts\)"),
+])
+def test_quarter_turn_gyro_unit_mistakes_named(factor: float, unit: str, hint: str) -> None:
+    """A quarter-turn log in deg/s given as rad/s, one in rad/s given as deg/s (the reader
+    converts: the rates come 57 times too small) and raw counts given as rad/s are refused."""
+    t, acc, gyro, _, _ = quarter_turn_log(np.random.default_rng(3), 9.0, (20.0, 10.0))
+    with pytest.raises(CalibrationError, match=f"gyro: the rates as read in {unit} turn.*{hint}"):
+        calibrate.calibrate_log(t, acc, gyro * factor, gravity_mps2=9.79, latitude_deg=34.0,
+                                units=("m/s^2", unit))
+
+
+@pytest.fixture(scope="module")
+def psins19() -> tuple[np.ndarray, ...]:
+    """The whole 19-position stream (982 s at 100 Hz) and its calibration by the pose method."""
+    t, acc, gyro, true_acc, true_gyr = quarter_turn_log(np.random.default_rng(0))
+    result = calibrate.calibrate_log(t, acc, gyro, gravity_mps2=9.79, latitude_deg=34.0)
+    return t, acc, result, true_acc, true_gyr
+
+
+def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
+    """The accelerometer's direction parameters, free in the gyro's residuals, come from the
+    motions too: its misalignment sigma drops from 8-11" (norms of near-axis poses) to a
+    quarter of an arcsec, and the gyro no longer absorbs its error (M12, M13 were 32-38" off,
+    the gyro chi-square 53,496 for 72)."""
+    from sysid.model.units import ARCSEC
+
+    t, acc, result, true_acc, true_gyr = psins19
+    for res, truth, n in ((result.accel, true_acc, 9), (result.gyro, true_gyr, 12)):
+        err = (res.model.vector() - truth.vector())[:n] / res.sigma[:n]
+        assert np.all(np.abs(err) < 3.5), err
+    assert result.accel.check.consistent and result.gyro.check.consistent
+    assert result.accel.check.scale == 1.0 and result.gyro.check.scale == 1.0
+    sig_mis = result.accel.sigma[3:6] / ARCSEC
+    assert np.all((0.08 < sig_mis) & (sig_mis < 0.8)), sig_mis
+    alone = calibrate.calibrate_log(t, acc, None, gravity_mps2=9.79, latitude_deg=34.0)
+    sig_alone = alone.accel.sigma[3:6] / ARCSEC
+    assert np.all((4.0 < sig_alone) & (sig_alone < 30.0)), sig_alone
+    M, M_true = result.gyro.model.matrix, true_gyr.matrix
+    sig_m = np.array([result.calibration.sigma[f"body.{k}"] for k in ("m12", "m13")])
+    err_m = np.array([M[0, 1] - M_true[0, 1], M[0, 2] - M_true[0, 2]])
+    assert np.all(sig_m < 1.0 * ARCSEC) and np.all(np.abs(err_m) < 3.5 * sig_m)
+
+
 # ---------------------------------------------------------------------------------- clock, units
 
 
@@ -454,3 +583,44 @@ def test_a_turntable_session_given_as_a_log_is_named(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match=r"s\.csv: a sysid turntable session \(header "
                                            r"t_s,segment,mode,\.\.\.\): `sysid calibrate` reads"):
         logs.read_table(path)
+
+
+# ---------------------------------------------------------------------------------- methods
+
+
+def _echo_method(data: methods.LogData) -> Calibration:
+    """A registered method that reports what it was given."""
+    from sysid.model.sensors import TriadModel
+
+    return Calibration("echo", TriadModel(), TriadModel(), gravity_mps2=data.gravity_mps2,
+                       diagnostics={"given": {
+                           "samples": len(data.t_s), "poses": len(data.intervals),
+                           "gyro_rms": float(np.sqrt(np.mean(data.gyro ** 2))),
+                           "latitude_deg": data.latitude_deg, "gaps": int(data.gaps.sum()),
+                           "fixes": data.fixes, "units": data.units}})
+
+
+def test_a_registered_method_gets_the_log_and_the_static_intervals(
+        simulated: simulate.SimulatedLog, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture) -> None:
+    sim = simulated
+    monkeypatch.setitem(methods.METHODS, "echo", f"{__name__}:_echo_method")
+    gyro = sim.gyro / sim.gyro_scale
+    result = calibrate.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, gyro,
+                                     gravity_mps2=sim.sim.g, latitude_deg=30.0,
+                                     fixes={"accel.bias.x": 0.0}, method="echo")
+    cal = result.calibration
+    assert cal.method == "echo" and result.accel is None and result.gyro is None
+    assert cal.diagnostics["given"] == {
+        "samples": len(sim.t_s), "poses": 17, "gyro_rms": pytest.approx(
+            float(np.sqrt(np.mean(gyro ** 2)))), "latitude_deg": 30.0, "gaps": 0,
+        "fixes": {"accel.bias.x": 0.0}, "units": ("m/s^2", "rad/s")}
+    assert len(cal.diagnostics["static_intervals"]) == 17  # the detector's record goes along
+    assert cal.diagnostics["gravity_source"] == "given"
+    assert "method: echo" in result.summary()
+    with pytest.raises(ConfigError, match=r"unknown calibrate-log method 'nope'; "
+                       r"choose from pose, echo"):
+        calibrate.calibrate_log(sim.t_s, sim.acc, sim.gyro, counts=True, method="nope")
+    with pytest.raises(SystemExit):
+        main(["calibrate-log", "--help"])
+    assert "--method {pose,echo}" in capsys.readouterr().out
