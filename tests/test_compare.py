@@ -136,3 +136,36 @@ def test_terminal_cells_never_touch():
     v, t = cal.values()["accel.bx"], truth.values()["accel.bx"]
     assert row.split()[2:] == [f"{v:.6g}", "-", f"{t:.6g}", f"{v - t:.6g}", "-"], row
     assert f"{v - t:.6g}" == "-5.30271e-06"
+
+
+def _refuse_or_break(monkeypatch, exc: Exception, method: str = "norm-linear") -> None:
+    """``method``'s batch solver raises ``exc``; the other methods run as ever."""
+    from sysid.estimators.norm import batch
+
+    solve = batch.calibrate_segments
+
+    def patched(segments, meta, method_="norm-exact", *args, **kwargs):
+        if method_ == method:
+            raise exc
+        return solve(segments, meta, method_, *args, **kwargs)
+
+    monkeypatch.setattr(batch, "calibrate_segments", patched)
+
+
+def test_a_refusal_is_counted_and_named_and_the_others_run(session: Path, monkeypatch):
+    from sysid.model.errors import CalibrationError
+
+    _refuse_or_break(monkeypatch, CalibrationError("gyro: rank-deficient plan"))
+    res = run_compare(session, BATCH)
+    assert res.refused == {"norm-linear": "CalibrationError: gyro: rank-deficient plan"}
+    assert [r.calibration is not None for r in res.runs] == [True, False, True]
+    text = res.format()
+    assert ("refused: 1 of 3 methods: norm-linear (CalibrationError: gyro: rank-deficient "
+            "plan)") in text
+    assert "refused: 1 of 3 methods" in res.markdown()
+
+
+def test_a_bug_in_a_method_propagates(session: Path, monkeypatch):
+    _refuse_or_break(monkeypatch, np.linalg.LinAlgError("Singular matrix"))
+    with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+        run_compare(session, BATCH)

@@ -237,15 +237,15 @@ def test_the_sweep_help_names_every_sweep():
     assert cli.SWEEPS == montecarlo.SWEEPS
 
 
-def _crb_table(scale: float, runs: int = 200, raised: int = 0) -> tuple[dict, list]:
-    """Errors of every sensor parameter ``scale`` x a unit CRB, ``raised`` trials raised."""
+def _crb_table(scale: float, runs: int = 200, refused: int = 0) -> tuple[dict, list]:
+    """Errors of every sensor parameter ``scale`` x a unit CRB, ``refused`` trials refused."""
     rng = np.random.default_rng(5)
     n = runs * len(SENSOR_PARAMETERS)
     err = rng.standard_normal(n) * scale
     status = np.full(n, "ok", object)
     trial = np.repeat(np.arange(runs), len(SENSOR_PARAMETERS))
-    err[trial < raised] = math.nan
-    status[trial < raised] = "failed: LinAlgError: singular"
+    err[trial < refused] = math.nan
+    status[trial < refused] = "refused: CalibrationError: gyro: rank-deficient plan"
     table = {"point": np.zeros(n, np.int32), "trial": trial.astype(np.int32),
              "method": np.full(n, "norm-exact", object),
              "parameter": np.tile(np.array(SENSOR_PARAMETERS, object), runs),
@@ -254,16 +254,49 @@ def _crb_table(scale: float, runs: int = 200, raised: int = 0) -> tuple[dict, li
     return table, [dict.fromkeys(SENSOR_PARAMETERS, 1.0)]
 
 
-def test_efficiency_check_is_two_sided_and_refuses_raised_trials():
+def test_efficiency_check_is_two_sided_and_fails_on_refused_trials():
     from sysid.analysis.compare import check_crb
 
     assert check_crb(summarise(*_crb_table(1.0)), 0, "x").passed
     assert not check_crb(summarise(*_crb_table(1.3)), 0, "x").passed  # above the bound
     low = check_crb(summarise(*_crb_table(0.8)), 0, "x")  # below the bound: impossible
     assert not low.passed and "outside" in low.detail
-    table, bounds = _crb_table(1.0, raised=2)
+    table, bounds = _crb_table(1.0, refused=2)
     s = summarise(table, bounds)
-    assert s.get(0, "norm-exact", "accel.dKx")["raised"] == 2
+    assert s.get(0, "norm-exact", "accel.dKx")["refused"] == 2
     assert s.get(0, "norm-exact", "accel.dKx")["n"] == 198
     c = check_crb(s, 0, "x")
-    assert not c.passed and "2 trial(s) raised" in c.detail
+    assert not c.passed and "2 trial(s) refused" in c.detail
+
+
+def _refuse_or_break(monkeypatch, exc: Exception, method: str = "norm-linear") -> None:
+    """``method``'s batch solver raises ``exc``; the other methods run as ever."""
+    from sysid.estimators.norm import batch
+
+    solve = batch.calibrate_segments
+
+    def patched(segments, meta, method_="norm-exact", *args, **kwargs):
+        if method_ == method:
+            raise exc
+        return solve(segments, meta, method_, *args, **kwargs)
+
+    monkeypatch.setattr(batch, "calibrate_segments", patched)
+
+
+def test_a_refused_trial_is_counted_by_name_and_a_bug_propagates(points, monkeypatch):
+    from sysid.model.errors import CalibrationError
+
+    spec = TrialSpec(SEED, 0, 0, points[0], tuple(METHODS))
+    _refuse_or_break(monkeypatch, CalibrationError("gyro: rank-deficient plan"))
+    t = run_trial(spec)
+    lin = t["method"] == "norm-linear"
+    assert set(t["status"][lin]) == {"refused: CalibrationError: gyro: rank-deficient plan"}
+    assert np.all(np.isnan(t["estimate"][lin]))
+    assert set(t["status"][(t["method"] == "norm-exact")
+                           & np.isin(t["parameter"], SENSOR_PARAMETERS)]) == {"ok"}
+    s = summarise(t)
+    assert s.get(0, "norm-linear", "accel.dKx")["refused"] == 1
+    assert s.get(0, "norm-exact", "accel.dKx")["refused"] == 0
+    _refuse_or_break(monkeypatch, ZeroDivisionError("a bug"))
+    with pytest.raises(ZeroDivisionError, match="a bug"):
+        run_trial(spec)

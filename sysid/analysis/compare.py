@@ -29,7 +29,7 @@ from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
-from sysid.model.errors import ConfigError
+from sysid.model.errors import ConfigError, SysidError
 from sysid.stream.segments import SegmentStats
 
 if TYPE_CHECKING:
@@ -39,8 +39,6 @@ UNITS = dict(PARAMETERS)
 #: The baseline method, whose errors do not set the figure's scale.
 BASELINE = "traditional"
 SIGMA_GUIDE = 3.0
-#: exceptions a method may end in without stopping the comparison (the message is shown)
-METHOD_FAILURES = (ValueError, ArithmeticError, RuntimeError)
 
 
 class ResultRow(TypedDict):
@@ -82,11 +80,18 @@ def format_skipped(skipped: dict[str, str]) -> str:
     return "skipped (not importable yet): " + "; ".join(f"{k} ({v})" for k, v in skipped.items())
 
 
+def format_refused(refused: dict[str, str], methods: int) -> str:
+    """One line: how many of ``methods`` refused, and each with its refusal."""
+    return (f"refused: {len(refused)} of {methods} methods: "
+            + "; ".join(f"{k} ({v})" for k, v in refused.items()))
+
+
 @dataclass
 class MethodRun:
     """One method on the session. ``seconds``: estimator time (reading excluded);
-    ``read_seconds``: time spent reading the file; ``error``: why it failed (then no
-    calibration)."""
+    ``read_seconds``: time spent reading the file; ``error``: the refusal that ended it, the
+    ``SysidError``'s class and message (then no calibration). Any other exception is a bug and
+    propagates."""
 
     method: str
     calibration: Calibration | None
@@ -98,7 +103,7 @@ class MethodRun:
     @property
     def notes(self) -> str:
         if self.error:
-            return f"failed: {self.error}"
+            return f"refused: {self.error}"
         why = self.calibration.unobservable if self.calibration else []
         return "; ".join(f"{u.what} unobservable: {u.reason}" for u in why)
 
@@ -119,6 +124,11 @@ class CompareResult:
     runs: list[MethodRun]
     skipped: dict[str, str] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def refused(self) -> dict[str, str]:
+        """The methods that refused the session: method -> the refusal."""
+        return {r.method: r.error for r in self.runs if r.error is not None}
 
     def rows(self) -> list[ResultRow]:
         """Long-format rows: method, parameter, unit, value, sigma, truth, error, normalised,
@@ -211,6 +221,8 @@ class CompareResult:
                  for method, speed, zs, variant, notes in self._method_lines()]
         if self.runs:
             lines.append(f"reading the file: {self.runs[0].read_seconds:.3f} s per pass")
+        if self.refused:
+            lines.append(format_refused(self.refused, len(self.runs)))
         if self.skipped:
             lines.append(format_skipped(self.skipped))
         return "\n".join(lines)
@@ -249,6 +261,8 @@ class CompareResult:
         lines += ["", "| method | time | error/sigma (18 sensor parameters) | unification | "
                   "notes |", "|---|---|---|---|---|"]
         lines += ["| " + " | ".join(x or "" for x in ml) + " |" for ml in self._method_lines()]
+        if self.refused:
+            lines += ["", format_refused(self.refused, len(self.runs))]
         if self.skipped:
             lines += ["", format_skipped(self.skipped)]
         return "\n".join(lines) + "\n"
@@ -416,9 +430,9 @@ def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = 
 
         try:  # one pass (reading, guard, segment statistics) serves every method
             shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
-        except METHOD_FAILURES as exc:
-            failed = f"{type(exc).__name__}: {exc}"
-            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, failed)
+        except SysidError as exc:  # the session refused: every method with it
+            refused = f"{type(exc).__name__}: {exc}"
+            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, refused)
                     for m in names]
         else:
             runs = [_run_one(m, shared, meta, observers.get(m), chunks.seconds) for m in names]
@@ -433,13 +447,14 @@ def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = 
 
 
 def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
-    """``method`` on the shared pass; its time is the estimator's own (the pass is shared)."""
+    """``method`` on the shared pass; its time is the estimator's own (the pass is shared). A
+    refusal (``SysidError``) is this method's result; anything else propagates."""
     est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
         res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
                               final=False)
-    except METHOD_FAILURES as exc:
+    except SysidError as exc:
         return MethodRun(method, None, time.perf_counter() - t0, read_seconds,
                          shared.samples, f"{type(exc).__name__}: {exc}")
     if obs is not None:
@@ -525,12 +540,12 @@ def check_crb(summary, point: int, label: str, method: str = "norm-exact",
     """``method``'s RMS error within the CRB's band for all 18 sensor parameters: at most
     ``factor`` x the CRB, and no lower than an efficient estimator's RMS over n runs goes but
     with probability ``p_low`` (``sqrt(chi2_n(p_low) / n)`` x the CRB): an RMS below the bound
-    means a wrong bound or a wrong error. Fails when any trial of ``method`` raised."""
+    means a wrong bound or a wrong error. Fails when any trial of ``method`` refused."""
     from scipy.stats import chi2
 
     rows = {n: summary.get(point, method, n) for n in SENSOR_PARAMETERS}
     ratios = {n: r["rms_over_crb"] for n, r in rows.items()}
-    raised = max(r.get("raised", 0) for r in rows.values())
+    refused = max(r.get("refused", 0) for r in rows.values())
     runs = min(r["n"] for r in rows.values())
     low = float(np.sqrt(chi2.ppf(p_low, runs) / runs)) if runs else math.inf
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
@@ -538,8 +553,8 @@ def check_crb(summary, point: int, label: str, method: str = "norm-exact",
     detail = (f"{method} RMS/CRB in [{low:.3f}, {factor}] for the 18 sensor parameters at "
               f"{label}: worst {worst} {ratios[worst]:.3f}, lowest "
               f"{min(ratios.values()):.3f}" + (f"; outside: {', '.join(bad)}" if bad else "")
-              + (f"; {raised} trial(s) raised" if raised else ""))
-    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not raised,
+              + (f"; {refused} trial(s) refused" if refused else ""))
+    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not refused,
                  detail)
 
 

@@ -41,7 +41,7 @@ from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
-from sysid.model.errors import ConfigError, InputError
+from sysid.model.errors import ConfigError, InputError, SysidError
 from sysid.model.plans import Plan, load_plan
 from sysid.model.units import ARCSEC, DEG
 from sysid.stream.simulate import NoiseSpec, Simulator, paper2018_simulator
@@ -52,6 +52,8 @@ SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "r
 #: of a position's mean); the density stays fixed, so a longer dwell averages more
 NOISE_DWELL_S, NOISE_RUN_S = 10.0, 36.0
 FORMAT = "sysid-montecarlo/1"
+#: how a trial's ``status`` begins when its method refused (a ``SysidError``)
+REFUSED = "refused: "
 UNITS = dict(PARAMETERS)
 NEES_DOF = len(SENSOR_PARAMETERS)
 
@@ -170,7 +172,8 @@ def nees(cal: Calibration, truth: Calibration) -> float:
 
 def run_trial(spec: TrialSpec) -> Columns:
     """Simulate the trial's session and run every method on it. One row per (method,
-    parameter); a method that fails leaves NaN and its message in ``status``."""
+    parameter); a method that refuses (``SysidError``) leaves NaN and ``"refused: "`` with the
+    refusal's class and message in ``status``. Any other exception is a bug and propagates."""
     sim = spec.scenario.simulator(spec.rng())
     # one pass (guard and segment statistics) serves every method: the same data for all
     shared = segment_pass(sim.meta, sim.chunks())
@@ -183,9 +186,9 @@ def run_trial(spec: TrialSpec) -> Columns:
         t0 = time.perf_counter()
         try:
             res = run_on_segments(est, shared, final=False)
-        except Exception as exc:  # one bad trial must not end a long sweep: record it
+        except SysidError as exc:  # a refused trial is a result: counted, by name
             cal, seconds = None, time.perf_counter() - t0
-            status, variant = f"failed: {type(exc).__name__}: {exc}", ""
+            status, variant = f"{REFUSED}{type(exc).__name__}: {exc}", ""
         else:
             cal, seconds = res.calibration, res.seconds
             why = cal.unobservable
@@ -533,8 +536,8 @@ def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS)
 
 @dataclass
 class Summary:
-    """``rows``: per (point, method, parameter): n, failed (NaN errors: raised or unobservable),
-    raised (trials whose method raised: they fail every check), rms, bias, std, sigma_rms (RMS of
+    """``rows``: per (point, method, parameter): n, failed (NaN errors: refused or
+    unobservable), refused (trials whose method refused: they fail every check), rms, bias, std, sigma_rms (RMS of
     the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
     time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
     mean of n chi-square(18) draws), consistent."""
@@ -558,7 +561,7 @@ class Summary:
 def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) -> Summary:
     """Statistics of a trial table (see ``Summary``). Errors that are NaN (a failed trial or an
     unobservable parameter) are left out of the statistics and counted in ``failed``; trials
-    that raised are also counted in ``raised``, so that a check can refuse them."""
+    that refused are also counted in ``refused``, so that a check can refuse them."""
     rows, nees_rows = [], []
     points = np.unique(table["point"])
     methods = list(dict.fromkeys(table["method"].tolist()))
@@ -585,8 +588,8 @@ def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) 
                 rows.append({
                     "point": int(p), "method": m, "parameter": name, "unit": UNITS.get(name, ""),
                     "n": n, "failed": int((~ok).sum()),
-                    "raised": int(np.sum(np.char.startswith(
-                        table["status"][sel][k].astype(str), "failed"))), "rms": rms,
+                    "refused": int(np.sum(np.char.startswith(
+                        table["status"][sel][k].astype(str), REFUSED))), "rms": rms,
                     "bias": float(np.mean(e)) if n else math.nan,
                     "std": float(np.std(e, ddof=1)) if n > 1 else math.nan,
                     "sigma_rms": float(np.sqrt(np.mean(sf**2))) if len(sf) else math.nan,
