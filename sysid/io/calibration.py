@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.io.atomic import atomic_write_text
-from sysid.model.errors import CalibrationFormatError
+from sysid.model.errors import CalibrationFormatError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.sensors import (
     MISALIGNMENT_KEYS,
@@ -276,13 +276,15 @@ class Calibration:
     def apply(self, acc_pulses: ArrayLike, gyro_pulses: ArrayLike, dt_s: ArrayLike,
               scale: PulseScale) -> tuple[Array, Array]:
         """Compensate pulse increments: specific force f_b (m/s^2) and rate w_b (rad/s) in the
-        body frame, shape (n, 3). ``dt_s``: sample intervals, shape (n,) or scalar."""
+        body frame, shape (n, 3). ``dt_s``: sample intervals, shape (n,) or scalar. A
+        calibration without the body-frame gyro matrix (NaN: unobservable) raises ConfigError."""
         dt = np.asarray(dt_s, float)
         dt = dt[:, None] if dt.ndim else dt
         N_a = np.asarray(acc_pulses, float) / dt * self.gravity_mps2 / scale.accel_pps_per_g
         N_g = np.asarray(gyro_pulses, float) / dt * ARCSEC / scale.gyro_pulses_per_arcsec
         if not np.all(np.isfinite(self.gyro_matrix)):
-            raise ValueError(f"calibration {self.method!r} has no body-frame gyro matrix")
+            raise ConfigError(f"calibration {self.method!r} has no body-frame gyro matrix: it "
+                              "cannot compensate the gyro")
         f_b = self.accel.compensate(N_a)
         N_g = N_g - self.gyro.bias
         if self.gyro_g_sensitivity is not None:
