@@ -231,3 +231,20 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     r = R @ rng.normal(size=3 * n)
     dense = r @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r
     assert projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
+
+
+def test_bad_options_and_an_unusable_calibration_are_config_errors():
+    from sysid.estimators import make_estimator
+    from sysid.estimators.shared.partial import nan_calibration
+    from sysid.model.errors import ConfigError
+
+    meta, segs = _segs(_plan_subset(12, 12))
+    with pytest.raises(ConfigError, match=r"^method 'norm-exact' takes no option 'robust'; its "
+                                          r"options: unification, noise, block_samples$"):
+        make_estimator("norm-exact", meta, robust=True)
+    with pytest.raises(ConfigError, match="unification must be one of"):
+        make_estimator("norm-exact", meta, unification="none")
+    cal = nan_calibration("norm-exact", meta, {}, {"body": "why"})
+    with pytest.raises(ConfigError, match=r"^calibration 'norm-exact' has no body-frame gyro "
+                                          r"matrix: it cannot compensate the gyro$"):
+        cal.apply(np.ones((2, 3)), np.ones((2, 3)), 0.01, meta.scale)

@@ -537,10 +537,10 @@ def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS)
 @dataclass
 class Summary:
     """``rows``: per (point, method, parameter): n, failed (NaN errors: refused or
-    unobservable), refused (trials whose method refused: they fail every check), rms, bias, std, sigma_rms (RMS of
-    the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
-    time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
-    mean of n chi-square(18) draws), consistent."""
+    unobservable), refused (trials whose method refused: they fail every check), rms, bias,
+    std, sigma_rms (RMS of the reported sigmas), z_rms (RMS of error / sigma), crb,
+    rms_over_crb, efficiency, time_s (mean per trial). ``nees``: per (point, method): n, mean,
+    lo, hi (95% interval of the mean of n chi-square(18) draws), consistent."""
 
     rows: list[dict[str, Any]]
     nees: list[dict[str, Any]]

@@ -6,6 +6,7 @@ Each depends on models, measurement and data only; never on the CLI, the viewer 
 
 from __future__ import annotations
 
+import inspect
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
@@ -36,8 +37,17 @@ def estimator_class(method: str) -> Any:
 
 
 def make_estimator(method: str, meta: SessionMeta, **options: Any):
-    """A streaming estimator for ``method`` on a session with sidecar ``meta``."""
+    """A streaming estimator for ``method`` on a session with sidecar ``meta``. An option the
+    method does not take is a ConfigError naming the ones it takes (a bad value of one it
+    takes is the method's own ConfigError)."""
     cls = estimator_class(method)
+    taken = [n for n in inspect.signature(cls).parameters if n not in ("meta", "method")]
+    unknown = [k for k in options if k not in taken]
+    if unknown:
+        from sysid.model.errors import ConfigError
+
+        raise ConfigError(f"method {method!r} takes no option {', '.join(map(repr, unknown))}; "
+                          f"its options: {', '.join(taken)}")
     if method in BATCH:
         return cls(meta, method=method, **options)
     return cls(meta, **options)
