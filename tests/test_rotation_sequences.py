@@ -169,13 +169,19 @@ def test_turns_on_a_table_with_errors_reach_the_attitude_they_turn_to():
 
 
 def test_chunks_replay_the_same_session():
-    sim = paper2018_simulator(np.random.default_rng(5), plan="table2")
+    """Issue 22 item 8: two methods opened on one simulator see the same session; the first
+    pass still advances the caller's generator past it (as a caller drawing on expects)."""
+    rng = np.random.default_rng(5)
+    sim = paper2018_simulator(rng, plan="table2")
     a = sim.run()
+    after_first = rng.uniform()
     b = concat_chunks(sim.chunks(777))
     for name in ("t_s", "acc", "gyro", "outer_deg"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     one, two = sim.chunks(500), sim.chunks(500)  # two passes open at once
     np.testing.assert_array_equal(next(one).acc, next(two).acc)
+    np.testing.assert_array_equal(next(two).gyro, next(one).gyro)
+    assert after_first != np.random.default_rng(5).uniform()  # advanced past the session
     assert not np.array_equal(paper2018_simulator(np.random.default_rng(6),
                                                   plan="table2").run().acc, a.acc)
 
@@ -343,3 +349,36 @@ def test_psins19_simulator_streams_the_sequence():
     assert ch.segment[0] == 0 and len(_moves(ch)) == 18
     # PSINS's 982 s, each turn longer by its ramps (10 / 30 s) rounded up to whole samples
     assert ch.t_s[-1] == pytest.approx(982.0 + 18 * 0.34)
+
+
+def test_turns_take_every_noise_model_and_stream_independently_of_the_chunk_size():
+    from sysid.stream.noise import NoiseSpec
+
+    every = NoiseSpec(accel_density=2e-4, gyro_density=3e-7, accel_bias_instability_mps2=2e-5,
+                      gyro_bias_instability_radps=5e-8, accel_bias_rw_mps2_per_sqrt_s=1e-6,
+                      gyro_bias_rw_radps_per_sqrt_s=1e-9, temperature_rate_K_per_h=5.0,
+                      accel_temp_coeff_mps2_per_K=1e-5, sample_jitter_s=1e-4, student_t_dof=5.0)
+    sim = psins19_simulator(np.random.default_rng(4), plan=Plan.from_dict(SHORT), noise=every,
+                            truth=psins19_truth(9.8, psins19_extras(9.8)))
+    whole = sim.run()
+    parts = concat_chunks(sim.chunks(333))
+    for name in ("t_s", "acc", "gyro", "inner_deg"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    assert len(_moves(whole)) == 6
+
+
+def test_psins19_rest_means_scatter_by_the_stated_noise():
+    """PSINS's VRW 10 ug/sqrt(Hz): each rest's accelerometer mean is off the model by
+    N / sqrt(dwell) (chi-square over 19 rests x 3 axes)."""
+    sim = psins19_simulator(np.random.default_rng(7))
+    ch = sim.run()
+    f, _ = _si(sim, ch)
+    t = sim.truth
+    z = []
+    for k, step in enumerate(sim.plan.steps):
+        m = ch.segment == k
+        model = t.accel.apply(step.C_n_k.T @ [0.0, 0.0, sim.g])
+        z.append((f[m].mean(axis=0) - model) / (sim.config.noise.accel_density
+                                                 / np.sqrt(step.dwell_s)))
+    z = np.concatenate(z)
+    assert 0.55 < np.mean(z**2) < 1.6 and np.max(np.abs(z)) < 4.0

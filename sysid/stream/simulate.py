@@ -149,8 +149,10 @@ class Simulator:
     """Simulates a session of ``plan`` for the SIMU ``truth`` on ``turntable``.
 
     ``chunks()`` streams it; ``run()`` returns it whole; ``meta`` is its sidecar. Randomness
-    comes only from ``rng``, whose state at construction each pass starts from: every call of
-    ``chunks()`` replays the same session, and the same seed gives the same session.
+    comes only from ``rng``, and every pass (each call of ``chunks()``) starts from its state
+    at construction, so every pass replays the same session: a pass draws from ``rng`` itself
+    while that is still in this state (it leaves ``rng`` advanced past the session, for a
+    caller that goes on drawing from it), else from a copy of the state.
 
     Turn steps: an IMU-axis turn is an ideal rotation of the fixture about its own axis from
     the true attitude it starts at (the turntable's errors enter through that attitude only);
@@ -225,7 +227,9 @@ class Simulator:
     # -- schedule ---------------------------------------------------------------------------
     def _pieces(self) -> Iterator[Chunk]:
         c = self.config
-        rng = self._rng = copy.deepcopy(self._rng_start)
+        rng = self.rng if self.rng.bit_generator.state == self._rng_start.bit_generator.state \
+            else copy.deepcopy(self._rng_start)
+        self._rng = rng
         self._t = 0.0  # nominal time of the last sample boundary, s
         self._noise = NoiseSource(c.noise, self.dt, rng)
         self._carry = {"acc": rng.uniform(size=3), "gyro": rng.uniform(size=3)}
@@ -265,9 +269,11 @@ class Simulator:
 
     def _times(self, duration: float, whole: bool = False) -> Array:
         """True sample boundaries over ``duration`` from the last one, s, shape (n+1,): n the
-        nearest whole number of samples, or with ``whole`` enough to cover the duration; their
-        nominal times (the stamps) are kept for ``_chunk``."""
-        n = max(int(math.ceil(duration / self.dt - 1e-9) if whole
+        nearest whole number of samples, or with ``whole`` enough to cover the duration
+        whatever the jitter (clipped at 3 sigma); their nominal times (the stamps) are kept for
+        ``_chunk``."""
+        cover = duration + 3.0 * self.config.noise.sample_jitter_s
+        n = max(int(math.ceil(cover / self.dt - 1e-9) if whole
                     else round(duration / self.dt)), 0)
         self._nominal = self._t + self.dt * np.arange(n + 1, dtype=np.float64)
         return self._noise.boundaries(self._nominal)
