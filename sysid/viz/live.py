@@ -76,7 +76,7 @@ def plan_bounds(meta: SessionMeta) -> dict[str, float] | None:
     """One-sigma Cramer-Rao bounds (document units) of the 18 sensor parameters that the
     session's plan reaches at its stated noise densities, at the paper's nominal sensor errors
     (the bound barely depends on errors this small); None when the sidecar lacks the plan table
-    or the noise densities."""
+    or the noise densities, or the plan lacks static steps or rate runs (a rotation sequence)."""
     from sysid.analysis.bounds import simulator_bounds
     from sysid.model.turntable import Turntable
     from sysid.stream.simulate import NoiseSpec, SimConfig, Simulator, paper2018_truth
@@ -87,6 +87,8 @@ def plan_bounds(meta: SessionMeta) -> dict[str, float] | None:
     try:
         plan = Plan.from_dict(meta.plan, "<session sidecar>")
     except SysidError:
+        return None
+    if not (plan.rate_steps and plan.static_steps):  # the norm bound needs both (no turns)
         return None
     config = SimConfig(sample_rate_hz=meta.sample_rate_hz, latitude_deg=meta.latitude_deg,
                        noise=NoiseSpec(*noise), scale=meta.scale)
