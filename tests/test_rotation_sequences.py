@@ -382,3 +382,12 @@ def test_psins19_rest_means_scatter_by_the_stated_noise():
                                                  / np.sqrt(step.dwell_s)))
     z = np.concatenate(z)
     assert 0.55 < np.mean(z**2) < 1.6 and np.max(np.abs(z)) < 4.0
+
+
+def test_the_live_progress_takes_no_norm_bound_on_a_rotation_sequence():
+    """``sysid calibrate`` on a terminal asks for the plan's norm-observation bound: a
+    sequence without rate runs has none (it was a LinAlgError)."""
+    from sysid.viz.live import plan_bounds
+
+    assert plan_bounds(psins19_simulator(np.random.default_rng(0)).meta) is None
+    assert plan_bounds(paper2018_simulator(np.random.default_rng(0)).meta)
