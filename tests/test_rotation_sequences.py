@@ -81,12 +81,13 @@ def test_turn_gyro_increments_integrate_to_the_commanded_angle():
 
 
 def test_turn_gyro_increments_match_a_direct_quadrature():
-    """Every sample of an IMU-axis turn against scipy's quad of the angular rate
-    theta'(t) u + R_u(theta)^T C_k_n(0) w_ie over it (trapezoid written out here), 1e-12 rad."""
+    """Every sample of an IMU-axis turn against scipy's quad over it (trapezoid written out
+    here) of the angular rate theta'(t) u + R_u(theta)^T C_k_n(0) w_ie, 1e-12 rad, and of the
+    specific force R_u(theta)^T C_k_n(0) (0, 0, g), 1e-12 m/s."""
     plan = Plan.from_dict(SHORT)
     sim = _quiet(plan, ImuModel())
     ch = sim.run()
-    _, w = _si(sim, ch)
+    f, w = _si(sim, ch)
     rows = _moves(ch)[0]
     u, C0 = np.array([0.0, 1.0, 0.0]), plan.steps[0].C_n_k
     a, v = 30.0 * DEG, 10.0 * DEG
@@ -108,11 +109,16 @@ def test_turn_gyro_increments_match_a_direct_quadrature():
         C = C0 @ Turntable().C_n_k(0.0, 0.0, theta(t))  # R_y(theta)
         return rate(t) * u[i] + (C.T @ sim.w_ie_n)[i]
 
+    def force(t, i):
+        C = C0 @ Turntable().C_n_k(0.0, 0.0, theta(t))
+        return sim.g * C[2, i]
+
     for k in (0, 20, 40, 500, 910, len(rows) - 1):
         t0, t1 = k * sim.dt, (k + 1) * sim.dt
-        ref = [quad(omega, t0, t1, args=(i,), points=[ta, T - ta, T], epsabs=1e-16,
-                    epsrel=1e-13)[0] for i in range(3)]
-        np.testing.assert_allclose(w[rows[k]] * sim.dt, ref, rtol=0, atol=1e-12)
+        for out, fn, tol in ((w, omega, 1e-12), (f, force, 1e-12)):
+            ref = [quad(fn, t0, t1, args=(i,), points=[ta, T - ta, T], epsabs=1e-16,
+                        epsrel=1e-14)[0] for i in range(3)]
+            np.testing.assert_allclose(out[rows[k]] * sim.dt, ref, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("truth", [paper2018_truth(), psins19_truth(9.8)], ids=["paper", "psins"])

@@ -160,8 +160,9 @@ class Simulator:
     Both are single-axis rotations ``C_n_k(t) = C_n_k(0) R_u(theta(t))``, u fixed in k,
     integrated exactly: the gyro increment is the exact angle turned plus the Earth rate's
     integral, and every other integral (gravity in k, Earth rate, the centripetal terms) is
-    Simpson's rule on pieces split where the acceleration jumps (fourth order: 1e-13 relative
-    at 10 deg/s, 100 Hz). The rate profile is a trapezoid at ``slew_accel_dps2``.
+    Simpson's rule on pieces split where the acceleration jumps (fourth order: against
+    quadrature, 3e-13 m/s per sample in the ramps at 30 deg/s^2, 100 Hz, rounding at cruise;
+    the gyro's 5e-16 rad). The rate profile is a trapezoid at ``slew_accel_dps2``.
     """
 
     def __init__(self, plan: Plan, truth: ImuModel, turntable: Turntable, config: SimConfig,
