@@ -80,10 +80,11 @@ def test_turn_gyro_increments_integrate_to_the_commanded_angle():
         assert len(rows) == int(np.ceil((abs(step.angle_deg) / 10.0 + 10.0 / 30.0) / sim.dt))
 
 
-def test_turn_gyro_increments_match_a_direct_quadrature():
-    """Every sample of an IMU-axis turn against scipy's quad over it (trapezoid written out
-    here) of the angular rate theta'(t) u + R_u(theta)^T C_k_n(0) w_ie, 1e-12 rad, and of the
-    specific force R_u(theta)^T C_k_n(0) (0, 0, g), 1e-12 m/s."""
+def test_turn_samples_match_a_direct_quadrature():
+    """Every sample of an IMU-axis turn against 40-point Gauss-Legendre on its pieces between
+    the ramp's corners (the trapezoid written out here), of the angular rate theta'(t) u +
+    R_u(theta)^T C_k_n(0) w_ie (measured 5e-16 rad) and of the specific force R_u(theta)^T
+    C_k_n(0) (0, 0, g) (measured 3e-13 m/s in the ramps, Simpson's fourth-order term)."""
     plan = Plan.from_dict(SHORT)
     sim = _quiet(plan, ImuModel())
     ch = sim.run()
@@ -92,33 +93,22 @@ def test_turn_gyro_increments_match_a_direct_quadrature():
     u, C0 = np.array([0.0, 1.0, 0.0]), plan.steps[0].C_n_k
     a, v = 30.0 * DEG, 10.0 * DEG
     ta, T = v / a, np.pi / 2 / v + v / a
-
-    def theta(t):
-        t = min(max(t, 0.0), T)
-        if t < ta:
-            return 0.5 * a * t * t
-        if t > T - ta:
-            return np.pi / 2 - 0.5 * a * (T - t) ** 2
-        return 0.5 * a * ta * ta + v * (t - ta)
-
-    def rate(t):
-        t = min(max(t, 0.0), T)
-        return a * t if t < ta else (a * (T - t) if t > T - ta else v)
-
-    def omega(t, i):
-        C = C0 @ Turntable().C_n_k(0.0, 0.0, theta(t))  # R_y(theta)
-        return rate(t) * u[i] + (C.T @ sim.w_ie_n)[i]
-
-    def force(t, i):
-        C = C0 @ Turntable().C_n_k(0.0, 0.0, theta(t))
-        return sim.g * C[2, i]
-
-    for k in (0, 20, 40, 500, 910, len(rows) - 1):
+    x, weights = np.polynomial.legendre.leggauss(40)
+    for k in range(len(rows)):
         t0, t1 = k * sim.dt, (k + 1) * sim.dt
-        for out, fn, tol in ((w, omega, 1e-12), (f, force, 1e-12)):
-            ref = [quad(fn, t0, t1, args=(i,), points=[ta, T - ta, T], epsabs=1e-16,
-                        epsrel=1e-14)[0] for i in range(3)]
-            np.testing.assert_allclose(out[rows[k]] * sim.dt, ref, rtol=0, atol=tol)
+        edges = sorted({t0, t1} | {p for p in (ta, T - ta, T) if t0 < p < t1})
+        ref_w, ref_f = np.zeros(3), np.zeros(3)
+        for p0, p1 in zip(edges[:-1], edges[1:], strict=True):
+            t = np.clip(0.5 * (p1 - p0) * x + 0.5 * (p1 + p0), 0.0, T)
+            theta = np.where(t < ta, 0.5 * a * t**2, np.where(
+                t > T - ta, np.pi / 2 - 0.5 * a * (T - t) ** 2, 0.5 * a * ta**2 + v * (t - ta)))
+            rate = np.where(t < ta, a * t, np.where(t > T - ta, a * (T - t), v))
+            C_k_n = np.swapaxes(C0 @ Turntable().C_n_k(0.0 * t, 0.0 * t, theta), 1, 2)  # R_y
+            half = 0.5 * (p1 - p0) * weights[:, None]
+            ref_w += (half * (rate[:, None] * u + C_k_n @ sim.w_ie_n)).sum(axis=0)
+            ref_f += (half * sim.g * C_k_n[:, :, 2]).sum(axis=0)
+        np.testing.assert_allclose(w[rows[k]] * sim.dt, ref_w, rtol=0, atol=2e-15)
+        np.testing.assert_allclose(f[rows[k]] * sim.dt, ref_f, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("truth", [paper2018_truth(), psins19_truth(9.8)], ids=["paper", "psins"])
