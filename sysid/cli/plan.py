@@ -11,12 +11,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     show = ps.add_parser("show", help="directions, distance to the icosahedron, information")
     show.add_argument("plan", help="plan name (sysid plan list) or a TOML path")
     ps.add_parser("list", help="the plans shipped in plans/")
+    from sysid.cli import schedule
+
+    schedule.add_parser(ps)
     p.set_defaults(entry="sysid.cli.plan:run")
 
 
 def run(args: argparse.Namespace) -> int:
     from sysid.model.plans import available_plans, check_plan, load_plan
 
+    if args.plan_cmd == "schedule":
+        from sysid.cli import schedule
+
+        return schedule.run(args)
     if args.plan_cmd == "list":
         for name in available_plans():
             p = load_plan(name)
