@@ -1,7 +1,10 @@
-"""sysid.lab.label: simulated sessions stripped of their labels and perturbed (each tolerance
-of the matching alone and all together) are labelled back: the original kinds on >= 99 % of
-the dwell and rate-run rows, a calibration within 0.1 sigma of the truly labelled session's,
-and a refusal of what is ambiguous that says what to do."""
+"""sysid.lab: simulated sessions stripped of their labels and perturbed (each tolerance of the
+matching alone and all together) are labelled back: the original kinds on >= 99 % of the dwell
+and rate-run rows, a calibration within 0.1 sigma of the truly labelled session's, and a
+refusal of what is ambiguous that says what to do. The same with the turntable's own log (50
+Hz, on a clock of its own): the clock offset recovered, a gyro too biased to tell gamma = 0
+from 180 no longer ambiguous, and an ambiguity even the table cannot resolve (two identical
+steps, one missing) refused."""
 
 from __future__ import annotations
 
@@ -12,10 +15,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from sysid.cli.app import main
 from sysid.estimators import make_estimator
 from sysid.estimators.runner import run_estimator
 from sysid.io.calibration import Calibration
+from sysid.io.logs import write_log
+from sysid.io.session import meta_to_dict, read_session
 from sysid.lab.label import LabelConfig, label
+from sysid.lab.table import TableLog, label_with_table, read_table_log
 from sysid.model.chunk import MOVE, RATE, STATIC, Chunk, SessionMeta
 from sysid.model.errors import SessionError
 from sysid.model.plans import Plan, Step, load_plan
@@ -161,10 +168,6 @@ def test_label_then_calibrate_equals_calibrate_with_plan(tmp_path, capsys) -> No
     """The CLI on a lab's log of rates in SI units (t, named columns, a Unix time origin):
     ``sysid label`` then ``sysid calibrate`` gives the document ``sysid calibrate LOG --plan``
     gives."""
-    from sysid.cli.app import main
-    from sysid.io.logs import write_log
-    from sysid.io.session import meta_to_dict
-
     meta, chunk = simulate(list(PLAN.steps))
     dt = np.diff(chunk.t_s, prepend=0.0)[:, None]
     rates = np.column_stack([chunk.acc / (dt * meta.scale.accel_pulses_per_mps2_s(
@@ -188,3 +191,75 @@ def test_label_then_calibrate_equals_calibrate_with_plan(tmp_path, capsys) -> No
     assert side["label"]["time_origin_s"] == pytest.approx(1.7e9, abs=1.0)
     assert [s["plan_step"] for s in side["plan"]["steps"]] == list(range(1, 31))
     assert_same_calibration(Calibration.load(tmp_path / "a.json"), calibrate(meta, chunk))
+
+
+OFFSET_S = 3.217
+
+
+def table_log(chunk: Chunk, offset_s: float = OFFSET_S) -> TableLog:
+    """The commanded angles and rate of a simulated session at half its rate, stamped on a
+    clock ``offset_s`` ahead of the IMU's."""
+    k = slice(1, None, 2)
+    return TableLog(chunk.t_s[k] + offset_s, chunk.outer_deg[k], chunk.middle_deg[k],
+                    chunk.inner_deg[k], chunk.outer_rate_dps[k], "table.csv")
+
+
+def test_every_tolerance_with_a_table_log_and_a_clock_offset() -> None:
+    steps = perturbed_steps(np.random.default_rng(6), {"dwell", "repeat", "missing", "extra"})
+    meta, chunk = simulate(steps, seed=4, jitter_s=1e-4)
+    truth = unplanned_to_move(chunk, steps)
+    out = label_with_table(chunk.t_s + 1.7e9, chunk.acc, chunk.gyro, rig_of(meta), PLAN,
+                           table_log(chunk))
+    # a 50 Hz table: its speed between samples against the gyro's mean over each sample
+    assert out.report.clock_offset_s == pytest.approx(OFFSET_S - 1.7e9, abs=2e-3)
+    assert kinds_kept(truth, out.chunk) >= 0.99
+    c = out.report.counts()
+    assert (c["missing"], c["repeat"], c["unplanned"]) == (2, 2, 1), out.report.format()
+    assert "table clock offset" in out.report.format()
+    assert_same_calibration(calibrate(out.meta, out.chunk), calibrate(meta, truth), JITTER_K)
+
+
+def test_the_table_resolves_what_the_gyro_cannot() -> None:
+    steps = [s for k, s in enumerate(PLAN.steps) if k not in (13, 14)]
+    sim = paper2018_simulator(np.random.default_rng(2), plan=Plan("as-run", tuple(steps)))
+    sim.truth = replace(sim.truth, gyro=replace(sim.truth.gyro, bias=np.full(3, 2e-4)))
+    chunk = sim.run()
+    with pytest.raises(SessionError, match="ambiguous match"):
+        label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN)
+    out = label_with_table(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN,
+                           table_log(chunk, -40.0))
+    assert out.report.counts() == {"matched": 28, "missing": 2}
+    assert [e.step for e in out.report.entries if e.status == "missing"] == [14, 15]
+    assert out.report.clock_offset_s == pytest.approx(-40.0, abs=2e-3)
+
+
+def test_two_identical_steps_one_missing_is_ambiguous_even_with_the_table() -> None:
+    plan = Plan("twice", PLAN.steps[:1] + PLAN.steps)  # step 1 listed twice
+    meta, chunk = simulate(list(PLAN.steps))
+    with pytest.raises(SessionError, match=r"fits step 1 .*step 2 .*--skip STEP"):
+        label_with_table(chunk.t_s, chunk.acc, chunk.gyro, rig_of(meta), plan,
+                         table_log(chunk))
+
+
+def test_sysid_label_with_a_table_log_file(tmp_path, capsys) -> None:
+    meta, chunk = simulate(list(PLAN.steps))
+    imu = tmp_path / "imu.csv"
+    write_log(imu, chunk.t_s, np.column_stack([chunk.acc, chunk.gyro]), ",",
+              "t,ax,ay,az,gx,gy,gz")
+    tab = table_log(chunk)
+    table = tmp_path / "table.txt"  # no header: --table-columns names them, one skipped
+    write_log(table, tab.t_s, np.column_stack([tab.inner_deg, tab.middle_deg, tab.outer_deg,
+                                               tab.outer_rate_dps, tab.t_s]))
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    out = tmp_path / "s.csv"
+    args = ["label", str(imu), "--plan", "paper2018", "--sidecar", str(rig), "--counts",
+            "--increments", "--table-log", str(table), "--out", str(out)]
+    assert main(args) == 2
+    assert "no header line to name the columns: give --table-columns" in capsys.readouterr().err
+    assert main([*args, "--table-columns", "t,inner,middle,outer,rate,-"]) == 0
+    assert "table clock offset +3.21" in capsys.readouterr().out
+    meta2, labelled = read_session(out)
+    assert kinds_kept(chunk, labelled) >= 0.99
+    assert meta2.extra["label"]["clock_offset_s"] == pytest.approx(OFFSET_S, abs=2e-3)
+    assert read_table_log(table, "t,inner,middle,outer,rate,-").source == str(table)

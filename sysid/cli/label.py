@@ -38,6 +38,14 @@ def add_label_arguments(p: argparse.ArgumentParser, sidecar: bool) -> None:
         g.add_argument("--sidecar", required=True, metavar="RIG.json",
                        help="the rig: a sysid-session/1 sidecar without a plan (sample rate, "
                        "pulse scale factors, latitude, gravity, optional noise densities)")
+    g.add_argument("--table-log", default=None, metavar="TABLE.csv",
+                   help="the turntable controller's log (time, outer, middle, inner angle, "
+                   "outer rate): it identifies the segments by its angles, and its clock "
+                   "offset to the IMU's is estimated and reported")
+    g.add_argument("--table-columns", default=None, metavar="ROLES",
+                   help="the table log's columns in order, e.g. t,outer,middle,inner,rate "
+                   "(- to skip one); default: from its header (t_s, outer_deg, middle_deg, "
+                   "inner_deg, outer_rate_dps as in a session)")
     g.add_argument("--increments", action="store_true",
                    help="the log's values are increments over each sample (pulses, or m/s "
                    "and rad), not rates")
@@ -59,6 +67,7 @@ def label_input(args: argparse.Namespace, log: str | None):
     them: a ``sysid.lab.label.Labelled``."""
     from sysid.io.session import read_sidecar
     from sysid.lab.label import LabelConfig, label_log
+    from sysid.lab.table import read_table_log
     from sysid.model.errors import ConfigError, SessionError
     from sysid.model.plans import load_plan
 
@@ -72,8 +81,9 @@ def label_input(args: argparse.Namespace, log: str | None):
     plan = load_plan(args.plan)
     config = LabelConfig(rest_dps=args.rest_dps, settle_s=args.settle_s,
                          angle_tol_deg=args.angle_tol_deg, skip=tuple(args.skip or ()))
+    table = read_table_log(args.table_log, args.table_columns) if args.table_log else None
     log_args = argparse.Namespace(**{**vars(args), "accel": log})
-    return label_log(read_input(log_args), rig, plan, config, args.increments)
+    return label_log(read_input(log_args), rig, plan, config, args.increments, table)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -77,7 +77,10 @@ class Candidate:
     span (s, the time before its first row to its last row's), ``direction`` the unit specific
     force (dwell) or the unit mean rate (rate run) in the sensor frame, shape (3,); ``rate``
     the mean gyro output, rad/s, (3,); revolutions of a rate run; ``cut``: a rate plateau too
-    short for a whole revolution (reported, never matched)."""
+    short for a whole revolution (reported, never matched); ``table_angles``: the outer angle
+    at its start, the middle and inner angles (deg) and the outer rate (deg/s) a table log
+    gives (``sysid.lab.table``), then its ``direction`` and ``rate`` are what they imply in k
+    (up or the signed outer axis; the Earth rate)."""
 
     mode: int
     start: int
@@ -89,6 +92,7 @@ class Candidate:
     rate_class: int = -1
     revolutions: int = 0
     cut: bool = False
+    table_angles: tuple[float, float, float, float] | None = None
 
     @property
     def duration_s(self) -> float:
@@ -192,8 +196,9 @@ def log_pulses(log: ImuLog, rig: SessionMeta, increments: bool = False
     return log.t_s, acc, gyro
 
 
-def _si_rates(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta) -> tuple[Array, Array]:
-    """Specific force (m/s^2) and rate (rad/s), (n, 3), from pulse increments."""
+def si_rates(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta) -> tuple[Array, Array]:
+    """Specific force (m/s^2) and rate (rad/s), (n, 3), from pulse increments (n, 3) at times
+    t_s (n,) s."""
     dt = sample_intervals(t_s)[:, None]
     return (acc / (dt * rig.scale.accel_pulses_per_mps2_s(rig.gravity_mps2)),
             gyro / (dt * rig.scale.gyro_pulses_per_rad()))
@@ -202,7 +207,8 @@ def _si_rates(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta) -> tuple[Ar
 # ------------------------------------------------------------------------------ detection
 
 
-def _rest_radps(config: LabelConfig, plan: Plan) -> float:
+def rest_threshold_radps(config: LabelConfig, plan: Plan) -> float:
+    """The gyro-norm threshold of rest, rad/s (``LabelConfig.rest_dps``)."""
     if config.rest_dps is not None:
         return config.rest_dps * DEG
     rates = [abs(s.rate_dps) for s in plan.rate_steps]
@@ -222,13 +228,13 @@ def detect(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
     if n < 2:
         raise SessionError(f"{n} samples: nothing to label")
     rate_hz = 1.0 / float(np.median(np.diff(t_s)))
-    f, w = _si_rates(t_s, acc, gyro, rig)
+    f, w = si_rates(t_s, acc, gyro, rig)
     width = max(1, int(round(config.smooth_s * rate_hz)))
     half = width // 2
     speed = np.linalg.norm(moving_mean(w, width), axis=1)
     rates = plan_rates_radps(plan)
     code = np.full(n, -1)
-    code[speed < _rest_radps(config, plan)] = 0
+    code[speed < rest_threshold_radps(config, plan)] = 0
     for k, r in enumerate(rates):
         code[np.abs(speed - r) < config.rate_tolerance * r] = k + 1
     starts, stops, codes = _runs(code, width)
@@ -559,10 +565,12 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
                       **({"revolutions": c.revolutions} if c.mode == RATE else {})})
         rows = slice(c.start, c.stop)
         segment[rows], mode[rows] = seg, c.mode
-        angles[rows] = (step.gamma_deg, step.alpha_deg, step.beta_deg)
+        outer, middle, inner, w = c.table_angles or (step.gamma_deg, step.alpha_deg,
+                                                     step.beta_deg, step.rate_dps)
+        angles[rows] = (outer, middle, inner)
         if c.mode == RATE:
-            rate[rows] = step.rate_dps
-            angles[rows, 0] = step.gamma_deg + step.rate_dps * (t_s[rows] - c.t_start_s)
+            rate[rows] = w
+            angles[rows, 0] = outer + w * (t_s[rows] - c.t_start_s)
         planned = step.duration_s
         note = ""
         if c.mode == RATE and c.revolutions != step.revolutions:
@@ -627,13 +635,18 @@ def _hold(angles: Array) -> None:
 
 
 def label_log(log: ImuLog, rig: SessionMeta, plan: Plan, config: LabelConfig = LabelConfig(),
-              increments: bool = False) -> Labelled:
-    """``label`` of an ``ImuLog`` (any reader of ``sysid.io.logs`` or ``sysid.io.bags``)."""
+              increments: bool = False, table: Any = None) -> Labelled:
+    """``label`` of an ``ImuLog`` (any reader of ``sysid.io.logs`` or ``sysid.io.bags``);
+    with a ``sysid.lab.table.TableLog``, ``label_with_table``."""
     t, acc, gyro = log_pulses(log, rig, increments)
     notes = [f"clock: {log.clock.note}"] if log.clock is not None and log.clock.note else []
+    if table is not None:
+        from sysid.lab.table import label_with_table
+
+        return label_with_table(t, acc, gyro, rig, plan, table, config, log.source, notes)
     return label(t, acc, gyro, rig, plan, config, log.source, notes=notes)
 
 
 __all__ = ["EXTRA_COST", "LABEL_KEY", "MISS_COST", "REPEAT_COST", "Candidate", "Entry",
            "LabelConfig", "LabelReport", "Labelled", "detect", "label", "label_log",
-           "log_pulses", "match", "plan_rates_radps"]
+           "log_pulses", "match", "plan_rates_radps", "rest_threshold_radps", "si_rates"]
