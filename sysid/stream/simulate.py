@@ -190,7 +190,7 @@ class Simulator:
         self._A_gyro = (truth.gyro.T @ truth.C_d_k).T
         ex = truth.accel_extras
         self._ka2 = ex.quadratic_per_mps2 if np.any(ex.quadratic_per_mps2) else None
-        self._levers = np.any(ex.lever_arms_b_m)
+        self._levers = bool(np.any(ex.lever_arms_b_m))
         self._tau = ex.time_offset_s
 
     @property
@@ -301,12 +301,9 @@ class Simulator:
         gyr = gyr * c.scale.gyro_pulses_per_rad()
         return self._quantise("acc", acc), self._quantise("gyro", gyr)
 
-    def _lever_u(self, d_omega_k: Array, S_k: Array) -> Array | None:
+    def _lever_u(self, d_omega_k: Array, S_k: Array) -> Array:
         """The accelerometers' lever-arm term of u (``AccelExtras.lever_arm_outputs``) from the
-        k-frame ``Delta w`` (n, 3) and integral of w w^T (n, 3, 3) over each sample; None
-        without lever arms."""
-        if not self._levers:
-            return None
+        k-frame ``Delta w`` (n, 3) and integral of w w^T (n, 3, 3) over each sample."""
         C = self.truth.C_b_k
         return self.truth.accel_extras.lever_arm_outputs(self.truth.accel.T, d_omega_k @ C.T,
                                                          C @ S_k @ C.T)
@@ -360,8 +357,9 @@ class Simulator:
             int_w = int_w + np.outer(dt, w * u_k)
             centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
             int_f = int_f + np.outer(dt, centripetal)
-            lever_u = self._lever_u(np.zeros((len(dt), 3)),
-                                    dt[:, None, None] * np.outer(w * u_k, w * u_k))
+            if self._levers:
+                lever_u = self._lever_u(np.zeros((len(dt), 3)),
+                                        dt[:, None, None] * np.outer(w * u_k, w * u_k))
             if self._tau:  # -tau times the change of gravity in k over each sample
                 g_k = np.column_stack([np.cos(gam) * g_o[0] + np.sin(gam) * g_o[1],
                                        np.cos(gam) * g_o[1] - np.sin(gam) * g_o[0],
@@ -422,8 +420,8 @@ class Simulator:
         int_f = (up + lever) * dt[:, None]
         if self._tau:
             int_f = int_f - self._tau * self.g * np.diff(C[:, 2, :], axis=0)
-        lever_u = self._lever_u(wdot * dt[:, None],
-                                dt[:, None, None] * w_k[:, :, None] * w_k[:, None, :])
+        lever_u = self._lever_u(wdot * dt[:, None], dt[:, None, None] * w_k[:, :, None]
+                                * w_k[:, None, :]) if self._levers else None
         acc, gyr = self._sensor(int_f, int_w, tb, lever_u)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
                            if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)
@@ -525,7 +523,8 @@ class Simulator:
             - tr * self.lever_k
         if self._tau:
             int_f = int_f - self._tau * np.diff(g_k[at], axis=0)
-        acc, gyr = self._sensor(int_f, int_w, tb, self._lever_u(d_omega, S))
+        acc, gyr = self._sensor(int_f, int_w, tb,
+                                self._lever_u(d_omega, S) if self._levers else None)
         cmd, outer_rate = commanded(s[1:])
         return self._chunk(tb, -1, MOVE, cmd, outer_rate / DEG, acc, gyr)
 
