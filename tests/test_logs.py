@@ -319,80 +319,35 @@ def test_log_must_start_at_rest(simulated: simulate.SimulatedLog) -> None:
 
 # ---------------------------------------------------------------------------------- quarter turns
 
-#: PSINS's 19-position sequence (demos/test_system_calibration_19pos.m): 18 turns of 90 deg
-#: about IMU axes (axis in b, angle deg), from the attitude pitch 1, roll -91, yaw -91 deg.
-SEQ19 = [((0, 1, 0), 90)] * 3 + [((0, 1, 0), -90)] * 3 + [((0, 0, 1), 90)] \
-    + [((1, 0, 0), 90)] * 3 + [((-1, 0, 0), 90)] * 3 + [((0, 0, 1), 90)] * 2 \
-    + [((0, 0, -1), 90)] * 3
-UG = 9.80665e-6  # m/s^2
+
+def psins19_log(rng: np.random.Generator, rate_dps: float | None = None,
+                dwell_s: float | None = None) -> simulate.SimulatedLog:
+    """An unlabelled log of PSINS's 19-position sequence (``sysid simulate --preset psins19``:
+    lat 34, 100 Hz, ARW 0.001 deg/sqrt(h), VRW 10 ug/sqrt(Hz)); with rate_dps and dwell_s,
+    its turns at that rate, a first rest of 20 s and rests of dwell_s between the turns."""
+    from dataclasses import replace
+
+    from sysid.model.plans import Plan, load_plan
+    from sysid.stream.simulate import psins19_simulator
+
+    plan = load_plan("psins19")
+    if rate_dps is not None:
+        plan = Plan(plan.name, (replace(plan.steps[0], dwell_s=20.0), *(
+            replace(st, rate_dps=rate_dps, dwell_s=dwell_s) for st in plan.steps[1:])))
+    return simulate.unlabelled_log(psins19_simulator(rng, plan=plan))
 
 
-def quarter_turn_log(rng: np.random.Generator, turn_s: float = 9.0,
-                     rest_s: tuple[float, float] = (70.0, 40.0), rate_hz: float = 100.0,
-                     latitude_deg: float = 34.0, gravity_mps2: float = 9.79
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, forms.CountsTriad,
-                                forms.CountsTriad]:
-    """An unlabelled SI log of the 19-position sequence: a first rest, then each turn (a
-    constant rate with 0.3 s raised-cosine ramps) and a rest (the last one 20 s); PSINS's
-    injected errors (ppm scale errors, arcsec misalignments, ug and deg/h biases) and white
-    noise ARW 0.001 deg/sqrt(h), VRW 10 ug/sqrt(Hz). Returns t_s (n,), the accelerometer
-    (m/s^2) and gyro (rad/s) sample means (n, 3) and the true triads (b: the accel frame)."""
-    from sysid.model.earth import earth_rate_n
-    from sysid.model.units import ARCSEC, DEG, DEG_PER_H
-
-    dt, ramp = 1.0 / rate_hz, 0.3
-    C = Rotation.from_euler("ZXY", [-91.0, 1.0, -91.0], degrees=True).as_matrix()  # C_n_b
-    w_ie, g_n = earth_rate_n(np.radians(latitude_deg)), np.array([0.0, 0.0, gravity_mps2])
-    gl = 0.5 + 0.5 * np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])  # Gauss-Legendre
-    glw = np.array([5.0, 8.0, 5.0]) / 18.0
-    f, w = [], []
-    pieces = [(rest_s[0], None, 0.0)]
-    for k, (axis, angle) in enumerate(SEQ19):
-        pieces += [(turn_s, np.array(axis, float), np.radians(angle)),
-                   (rest_s[1] if k < len(SEQ19) - 1 else 20.0, None, 0.0)]
-    for span, axis, angle in pieces:
-        n = int(round(span * rate_hz))
-        if axis is None:
-            f.append(np.tile(C.T @ g_n, (n, 1)))
-            w.append(np.tile(C.T @ w_ie, (n, 1)))
-            continue
-        rate = angle / (span - ramp)
-
-        def theta(t: np.ndarray, span: float = span, rate: float = rate) -> np.ndarray:
-            t = np.clip(t, 0.0, span)
-            def ramp_in(x: np.ndarray) -> np.ndarray:
-                x = np.minimum(x, ramp)
-                return rate * (x / 2 - ramp / (2 * np.pi) * np.sin(np.pi * x / ramp))
-            return ramp_in(t) + rate * np.clip(t - ramp, 0.0, span - 2 * ramp) \
-                + ramp_in(np.maximum(t - (span - ramp), 0.0))
-
-        edges = np.arange(n + 1) * dt
-        sub = edges[:-1, None] + dt * gl[None, :]
-        C_t = C @ Rotation.from_rotvec(theta(sub).reshape(-1, 1) * axis).as_matrix()
-        f.append(np.einsum("s,nsji,j->ni", glw, C_t.reshape(n, 3, 3, 3), g_n))
-        w.append(np.diff(theta(edges))[:, None] / dt * axis
-                 + np.einsum("s,nsji,j->ni", glw, C_t.reshape(n, 3, 3, 3), w_ie))
-        C = C @ Rotation.from_rotvec(axis * angle).as_matrix()
-    f_b, w_b = np.concatenate(f), np.concatenate(w)
-    T_a = np.eye(3) - np.diag([10e-6, 20e-6, 30e-6]) \
-        + np.array([[0, 0, 0], [10, 0, 0], [20, 30, 0]]) * ARCSEC
-    M_g = np.eye(3) - np.diag([10e-6, 20e-6, 30e-6]) \
-        + np.array([[0, 10, 20], [30, 0, 40], [50, 60, 0]]) * ARCSEC
-    b_a, b_g = np.array([100.0, 200.0, 300.0]) * UG, np.array([0.1, 0.2, 0.3]) * DEG_PER_H
-    vrw, arw = 10.0 * UG * np.sqrt(rate_hz), 0.001 * DEG / 60.0 * np.sqrt(rate_hz)
-    acc = f_b @ T_a.T + b_a + vrw * rng.standard_normal(f_b.shape)
-    gyro = w_b @ M_g.T + b_g + arw * rng.standard_normal(w_b.shape)
-    return (dt * np.arange(1, len(f_b) + 1), acc, gyro, forms.CountsTriad.from_matrix(T_a, b_a),
-            forms.CountsTriad.from_matrix(M_g, b_g))
+def _si(log: simulate.SimulatedLog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return log.t_s, log.acc / log.accel_scale, log.gyro / log.gyro_scale
 
 
-@pytest.mark.parametrize("turn_s", [9.0, 11.0, 12.0])
-def test_quarter_turns_pass_the_unit_check(turn_s: float) -> None:
-    """The end directions of quarter turns read 5, 9, ... 25 times too far land where the right
-    ones do (1/25 and 1/5 were picked at these turn times); the gravity track through the
+@pytest.mark.parametrize("rate_dps", [10.0, 12.0, 14.0])
+def test_quarter_turns_pass_the_unit_check(rate_dps: float) -> None:
+    """The end directions of quarter turns read 5, 9, ... 21 times too far land where the right
+    ones do (1/21, 1/13 and 1/5 were picked at these rates); the gravity track through the
     motions tells them apart."""
-    t, acc, gyro, _, _ = quarter_turn_log(np.random.default_rng(2), turn_s, (20.0, 10.0))
-    result = calibrate.calibrate_log(t, acc, gyro, gravity_mps2=9.79, latitude_deg=34.0)
+    log = psins19_log(np.random.default_rng(2), rate_dps, 10.0)
+    result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
     assert result.gyro is not None
     assert result.gyro.stats["nominal_scale"] == 1.0
     np.testing.assert_allclose(result.gyro.model.scale, 1.0, atol=1e-4)
@@ -408,18 +363,19 @@ def test_quarter_turns_pass_the_unit_check(turn_s: float) -> None:
 def test_quarter_turn_gyro_unit_mistakes_named(factor: float, unit: str, hint: str) -> None:
     """A quarter-turn log in deg/s given as rad/s, one in rad/s given as deg/s (the reader
     converts: the rates come 57 times too small) and raw counts given as rad/s are refused."""
-    t, acc, gyro, _, _ = quarter_turn_log(np.random.default_rng(3), 9.0, (20.0, 10.0))
+    log = psins19_log(np.random.default_rng(3), 10.0, 10.0)
+    t, acc, gyro = _si(log)
     with pytest.raises(CalibrationError, match=f"gyro: the rates as read in {unit} turn.*{hint}"):
-        calibrate.calibrate_log(t, acc, gyro * factor, gravity_mps2=9.79, latitude_deg=34.0,
+        calibrate.calibrate_log(t, acc, gyro * factor, gravity_mps2=log.sim.g, latitude_deg=34.0,
                                 units=("m/s^2", unit))
 
 
 @pytest.fixture(scope="module")
-def psins19() -> tuple[np.ndarray, ...]:
-    """The whole 19-position stream (982 s at 100 Hz) and its calibration by the pose method."""
-    t, acc, gyro, true_acc, true_gyr = quarter_turn_log(np.random.default_rng(0))
-    result = calibrate.calibrate_log(t, acc, gyro, gravity_mps2=9.79, latitude_deg=34.0)
-    return t, acc, result, true_acc, true_gyr
+def psins19() -> tuple:
+    """The whole 19-position stream (988 s at 100 Hz) and its calibration by the pose method."""
+    log = psins19_log(np.random.default_rng(0))
+    result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
+    return log, result
 
 
 def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
@@ -429,18 +385,17 @@ def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
     the gyro chi-square 53,496 for 72)."""
     from sysid.model.units import ARCSEC
 
-    t, acc, result, true_acc, true_gyr = psins19
-    for res, truth, n in ((result.accel, true_acc, 9), (result.gyro, true_gyr, 12)):
-        err = (res.model.vector() - truth.vector())[:n] / res.sigma[:n]
-        assert np.all(np.abs(err) < 3.5), err
+    log, result = psins19
+    _assert_within(result, log, counts=False, k=3.5)
     assert result.accel.check.consistent and result.gyro.check.consistent
     assert result.accel.check.scale == 1.0 and result.gyro.check.scale == 1.0
     sig_mis = result.accel.sigma[3:6] / ARCSEC
     assert np.all((0.08 < sig_mis) & (sig_mis < 0.8)), sig_mis
-    alone = calibrate.calibrate_log(t, acc, None, gravity_mps2=9.79, latitude_deg=34.0)
+    t, acc, _ = _si(log)
+    alone = calibrate.calibrate_log(t, acc, None, gravity_mps2=log.sim.g, latitude_deg=34.0)
     sig_alone = alone.accel.sigma[3:6] / ARCSEC
     assert np.all((4.0 < sig_alone) & (sig_alone < 30.0)), sig_alone
-    M, M_true = result.gyro.model.matrix, true_gyr.matrix
+    M, M_true = result.gyro.model.matrix, log.truth(counts=False)[1].matrix
     sig_m = np.array([result.calibration.sigma[f"body.{k}"] for k in ("m12", "m13")])
     err_m = np.array([M[0, 1] - M_true[0, 1], M[0, 2] - M_true[0, 2]])
     assert np.all(sig_m < 1.0 * ARCSEC) and np.all(np.abs(err_m) < 3.5 * sig_m)

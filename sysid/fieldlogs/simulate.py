@@ -41,6 +41,15 @@ class SimulatedLog:
                 CountsTriad.from_matrix(np.diag(kg) @ tr.gyro_matrix, kg * tr.gyro.bias))
 
 
+def unlabelled_log(sim: Any) -> SimulatedLog:
+    """The unlabelled log of a simulator's session (a ``stream.simulate.Simulator``: every
+    plan, e.g. ``psins19_simulator``): the pulse increments over each sample interval as pulses
+    per second, the labels dropped."""
+    run = sim.run()
+    dt = np.diff(run.t_s, prepend=0.0)
+    return SimulatedLog(run.t_s, run.acc / dt[:, None], run.gyro / dt[:, None], run.mode, sim)
+
+
 def simulated_log(rng: np.random.Generator, rest_s: float = 30.0, **sim_overrides: Any
                   ) -> SimulatedLog:
     """An unlabelled log from the paper2018 simulator: an initial rest of ``rest_s``, then the
@@ -52,10 +61,7 @@ def simulated_log(rng: np.random.Generator, rest_s: float = 30.0, **sim_override
     plan = load_plan("paper2018")
     plan = Plan(plan.name + "+rest", (Step("static", 0.0, 0.0, 0.0, dwell_s=rest_s),
                                       *plan.steps), plan.description)
-    sim = paper2018_simulator(rng, plan=plan, **sim_overrides)
-    run = sim.run()
-    dt = np.diff(run.t_s, prepend=0.0)
-    return SimulatedLog(run.t_s, run.acc / dt[:, None], run.gyro / dt[:, None], run.mode, sim)
+    return unlabelled_log(paper2018_simulator(rng, plan=plan, **sim_overrides))
 
 
-__all__ = ["SimulatedLog", "simulated_log"]
+__all__ = ["SimulatedLog", "simulated_log", "unlabelled_log"]
