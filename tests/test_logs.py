@@ -579,3 +579,33 @@ def test_a_registered_method_gets_the_log_and_the_static_intervals(
     with pytest.raises(SystemExit):
         main(["calibrate-log", "--help"])
     assert "--method {pose,echo}" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------- convergence
+
+
+def test_fits_record_their_convergence_and_refuse_at_the_cap(
+        psins19: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every iterative fit of the pose method stops by the toolkit's rule (a step in sigma
+    units) and leaves its record in the document; one that reaches its cap is refused, named."""
+    from sysid.estimators.shared import convergence
+    from sysid.fieldlogs import accel as accel_fit
+    from sysid.fieldlogs import gyro as gyro_fit
+
+    log, result = psins19
+    records = result.document()["diagnostics"]["convergence"]
+    assert [r["solver"] for r in records] == [
+        "accel: norm fit (Gauss-Newton)", "gyro: start (Levenberg-Marquardt)",
+        "gyro: alone (Levenberg-Marquardt)", "pose: accel and gyro, pass 1 (Levenberg-Marquardt)",
+        "pose: accel and gyro, pass 2 (Levenberg-Marquardt)"]
+    assert all(r["converged"] and r["last_step_sigma"] <= r["tolerance_sigma"] for r in records)
+
+    def capped(what: str, rule: convergence.StoppingRule | None = None) -> convergence.Iterations:
+        return convergence.Iterations(what, convergence.StoppingRule(1e-12, 1))
+
+    for module, name in ((gyro_fit, r"pose: accel and gyro, pass 2 \(Levenberg-Marquardt\)"),
+                         (accel_fit, r"accel: norm fit \(Gauss-Newton\)")):
+        monkeypatch.setattr(module, "Iterations", capped)
+        with pytest.raises(CalibrationError, match=f"^{name} did not converge in 1 iterations "
+                           r"\(pending step .* sigma, tolerance 1e-12\)$"):
+            calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)

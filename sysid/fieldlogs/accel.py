@@ -18,10 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sysid.estimators.norm.triad import exact_initial
+from sysid.estimators.shared.convergence import Iterations, refusal, step_sigma
 from sysid.fieldlogs.detect import StaticInterval
 from sysid.fieldlogs.forms import CountsTriad
 from sysid.fieldlogs.params import check_determined
-from sysid.io.calibration import FitCheck
+from sysid.io.calibration import Convergence, FitCheck
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 from sysid.model.observation import jacobians, residual, residual_variance
@@ -37,13 +38,15 @@ class SensorResult:
     """A calibrated triad: the raw-count (or SI) model, the covariance of ``model.vector()``
     (12x12, SI / counts), the residuals (accelerometer: the norm residual of each position, mg;
     gyro: the up-direction miss after each motion, deg), the chi-square test of the residuals
-    against the noise model and the fit's other statistics."""
+    against the noise model, the fit's other statistics and the convergence records of the
+    fits that made it."""
 
     model: CountsTriad
     covariance: Array
     residuals: Array
     check: FitCheck
     stats: dict[str, Any] = field(default_factory=dict)
+    convergence: list[Convergence] = field(default_factory=list)
 
     @property
     def sigma(self) -> Array:
@@ -54,7 +57,8 @@ class SensorResult:
 class AccelFit:
     """The triad in normalised units x = (c - c0) / s0: parameters p (9,), their covariance
     (9, 9; zero rows and columns for the fixed entries), the free indices, the position means
-    x (m, 3) and their variances, gravity (m/s^2), the norm fit's check and iterations."""
+    x (m, 3) and their variances, gravity (m/s^2), the norm fit's check and its convergence
+    record."""
 
     p: Array
     covariance: Array
@@ -65,7 +69,7 @@ class AccelFit:
     free: NDArray[np.int_]
     gravity_mps2: float
     check: FitCheck
-    iterations: int = 0
+    convergence: Convergence
 
     @property
     def model(self) -> TriadModel:
@@ -135,11 +139,13 @@ def check_unit(norm_mps2: float, gravity_mps2: float, unit: str = "m/s^2") -> No
                            f"looks like {guess}")
 
 
-def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_iter: int = 50,
-              tol: float = 1e-10) -> tuple[Array, Array, NDArray[np.int_], int]:
+def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float]
+              ) -> tuple[Array, Array, NDArray[np.int_], Convergence]:
     """Maximum-likelihood triad (9,) with the ``fixed`` entries held: Gauss-Newton on the
-    norm residual weighted by its first-order variance. Returns p, the covariance of the free
-    entries (inf where the information is singular), the free indices and the iterations."""
+    norm residual weighted by its first-order variance, under the toolkit's stopping rule
+    (``convergence``). Returns p, the covariance of the free entries (inf where the
+    information is singular), the free indices and the convergence record (not refused
+    here: the caller first names what the poses leave undetermined)."""
     free = np.array([i for i in range(9) if i not in fixed])
     try:
         p = exact_initial(x, np.full(len(x), g)).to_vector()
@@ -147,15 +153,16 @@ def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_ite
         p = np.zeros(9)
     for i, value in fixed.items():
         p[i] = value
-    for it in range(1, max_iter + 1):  # noqa: B007 - the count is reported
+    it = Iterations("accel: norm fit (Gauss-Newton)")
+    while it.running():
         h, J, _ = jacobians(p, x)
         w = 1.0 / residual_variance(p, x, var_x)
         Jf = J[:, free]
         info = (Jf * w[:, None]).T @ Jf
         step = np.linalg.lstsq(info, -(Jf * w[:, None]).T @ (h - g), rcond=None)[0]
         p[free] += step
-        if np.all(np.abs(step) <= tol * (np.abs(p[free]) + 1e-6)):
-            break
+        sigma = np.sqrt(np.abs(np.diag(np.linalg.pinv(info))))
+        it.step(step_sigma(step, sigma, 1e-15 * (np.abs(p[free]) + 1.0)))
     _, J, _ = jacobians(p, x)
     w = 1.0 / residual_variance(p, x, var_x)
     info = (J[:, free] * w[:, None]).T @ J[:, free]
@@ -165,7 +172,7 @@ def _fit_norm(x: Array, g: float, var_x: Array, fixed: dict[int, float], max_ite
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
         cov = np.full((len(free), len(free)), np.inf)
-    return p, cov, free, it
+    return p, cov, free, it.record(refuse=False)
 
 
 def _accel_counts(p: Array, c0: Array, s0: float) -> Array:
@@ -207,7 +214,7 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
     hint = ("fix them with --fix (for example accel.misalignment=0 for axis-aligned poses) or "
             "add poses")
     try:
-        p, cov_free, free, iters = _fit_norm(x, gravity_mps2, var_x, fixed)
+        p, cov_free, free, record = _fit_norm(x, gravity_mps2, var_x, fixed)
     except (ValueError, np.linalg.LinAlgError):  # diverged: name what the poses leave open
         p0 = np.zeros(9)
         for i, value in fixed.items():
@@ -224,9 +231,11 @@ def calibrate_accel(acc: Array, intervals: list[StaticInterval], gravity_mps2: f
     factor, check = noise_check(chi2, dof)
     cov_free = cov_free * factor
     check_determined("accel", free, np.sqrt(np.diag(cov_free)), len(x), hint)
+    if not record.converged:
+        raise refusal(record)
     cov_p = np.zeros((9, 9))
     cov_p[np.ix_(free, free)] = cov_free
-    fit = AccelFit(p, cov_p, x, var_x, c0, s0, free, gravity_mps2, check, iters)
+    fit = AccelFit(p, cov_p, x, var_x, c0, s0, free, gravity_mps2, check, record)
     return accel_result(fit), fit
 
 
@@ -240,11 +249,12 @@ def accel_result(fit: AccelFit) -> SensorResult:
     g = fit.gravity_mps2
     res_mg = fit.norm_residuals(fit.p) / g * 1e3
     stats = {"positions": len(fit.x), "free_parameters": len(fit.free),
-             "iterations": fit.iterations,
+             "iterations": fit.convergence.iterations,
              "norm_residual_rms_mg": float(np.sqrt(np.mean(res_mg**2))),
              "norm_residual_max_mg": float(np.max(np.abs(res_mg))),
              "norm_residual_mg": res_mg.tolist(), "gravity_mps2": g}
-    return SensorResult(CountsTriad(v[0:3], v[3:6], v[6:9]), cov, res_mg, fit.check, stats)
+    return SensorResult(CountsTriad(v[0:3], v[3:6], v[6:9]), cov, res_mg, fit.check, stats,
+                        [fit.convergence])
 
 
 def up_directions(p: Array, x: Array, var_x: Array) -> tuple[Array, Array]:

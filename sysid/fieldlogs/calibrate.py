@@ -52,7 +52,9 @@ def fit_pose(data: LogData) -> PoseFit:
             math.radians(data.latitude_deg), fixed_indices(data.fixes, "gyro"), data.gaps,
             data.units[1])
     start = float(data.t_s[0])
-    diag: dict[str, Any] = {"accel_fit": accel.check, "accel_stats": accel.stats}
+    diag: dict[str, Any] = {"accel_fit": accel.check, "accel_stats": accel.stats,
+                            "convergence": accel.convergence
+                            + ([] if gyr is None else gyr.convergence)}
     if gyr is not None:
         for m in gyr.stats["per_motion"]:
             m["t_start_s"] -= start

@@ -36,6 +36,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, refusal, step_sigma
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.fieldlogs.accel import (
     AccelFit,
@@ -59,6 +60,7 @@ from sysid.fieldlogs.motions import (
     rotvec_quat,
 )
 from sysid.fieldlogs.params import check_determined
+from sysid.io.calibration import Convergence
 from sysid.model.earth import earth_rate_n
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, rot_z
@@ -418,17 +420,19 @@ class _Residuals(Protocol):
     def jacobian(self, q: Array) -> tuple[Array, Array, Array, Array]: ...
 
 
-def _levenberg_marquardt(fit: _Residuals, q: Array, free: np.ndarray, max_iter: int = 30,
-                         tol: float = 0.05) -> tuple[Array, int]:
+def _levenberg_marquardt(fit: _Residuals, q: Array, free: np.ndarray, what: str,
+                         rule: StoppingRule | None = None) -> tuple[Array, int, Convergence]:
     """Minimise |r(q)|^2 over q[free] with the analytic Jacobian (trial steps cost a residual
-    only); stops when an accepted step moves every parameter by less than tol of its sigma
-    (from the Gauss-Newton information): along a direction the data barely see (the heading
-    of a MEMS log) Gauss-Newton converges only linearly (by about half a step each time on
-    the Xsens recording), so the last step bounds the remaining error to about tol sigma.
-    Returns q and the evaluations."""
+    only), under the toolkit's stopping rule (``convergence``: each accepted step measured in
+    the sigmas of the Gauss-Newton information). Along a direction the data barely see (the
+    heading of a MEMS log) Gauss-Newton converges only linearly, by about half a step each
+    time on the Xsens recording, so the last step bounds the error left to about that step. A
+    step that no damping makes downhill leaves q at the minimum to rounding (a step of 0).
+    Returns q, the evaluations and the convergence record (not refused: ``refusal``)."""
+    it = Iterations(what, rule)
     r, J, _, _ = fit.jacobian(q)
     cost, lam, nfev = float(r @ r), 1e-6, 1
-    for _ in range(max_iter):
+    while it.running():
         Jf = J[:, free]
         A, g = Jf.T @ Jf, Jf.T @ r
         d = np.diag(A).copy()
@@ -443,14 +447,13 @@ def _levenberg_marquardt(fit: _Residuals, q: Array, free: np.ndarray, max_iter: 
                 break
             lam *= 4.0
         else:
-            return q, nfev
-        sigma = np.sqrt(np.abs(np.diag(np.linalg.pinv(A))))
-        done = bool(np.all(np.abs(step) <= tol * sigma))
-        q, cost, lam = qn, cn, max(lam / 4.0, 1e-9)
-        if done:
+            it.step(0.0)
             break
-        r, J, _, _ = fit.jacobian(q)
-    return q, nfev
+        it.step(step_sigma(step, np.sqrt(np.abs(np.diag(np.linalg.pinv(A))))))
+        q, cost, lam = qn, cn, max(lam / 4.0, 1e-9)
+        if it.running():
+            r, J, _, _ = fit.jacobian(q)
+    return q, nfev, it.record(refuse=False)
 
 
 #: Samples summed into one increment of the coarse scale search.
@@ -582,22 +585,26 @@ def calibrate_pose(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     # separate fits (upper bounds: each sees the other's errors as its own), then those of
     # the first joint pass, reweighted at its solution.
     est = np.append(free, _HEADING)
-    q, nfev = _levenberg_marquardt(fit, q, est, tol=1.0)
+    q, nfev, start = _levenberg_marquardt(fit, q, est, "gyro: start (Levenberg-Marquardt)",
+                                          StoppingRule(1.0, 30))
     fit.reweight(q)
-    q, n = _levenberg_marquardt(fit, q, est)
+    q, n, alone = _levenberg_marquardt(fit, q, est, "gyro: alone (Levenberg-Marquardt)")
     nfev += n
+    records = [start, alone]
     r_g = fit.residual(q)[fit.observed()]
     z = np.concatenate([accel.p, q])
     z_free = np.concatenate([accel.free, 9 + est])
     n_a = len(accel.free)
     factors = (accel.check.scale**2, noise_check(float(r_g @ r_g), len(r_g) - len(free))[0])
-    for _ in range(2):
+    for k in (1, 2):
         used = factors
         fit.set_accel(z[:9])
         fit.reweight(z[9:])
         pose = _PoseFit(fit, accel, z[:9], used)
-        z, n = _levenberg_marquardt(pose, z, z_free)
+        z, n, record = _levenberg_marquardt(
+            pose, z, z_free, f"pose: accel and gyro, pass {k} (Levenberg-Marquardt)")
         nfev += n
+        records.append(record)
         res, J, R, wsum = pose.jacobian(z)
         # each group's chi-square against its own noise model, on its share of the degrees
         # of freedom (its count less its leverages: both groups see the accelerometer)
@@ -622,6 +629,8 @@ def calibrate_pose(t: Array, gyro: Array, intervals: list[StaticInterval], accel
                      "about other axes")
     cov_p = np.zeros((9, 9))
     cov_p[np.ix_(accel.free, accel.free)] = cov_z[:n_a, :n_a]
+    if not records[-1].converged:
+        raise refusal(records[-1])
     accel_out = replace(accel, p=z[:9], covariance=cov_p, check=check_a)
     cov_q = cov_z[n_a:, n_a:]
 
@@ -670,8 +679,8 @@ def calibrate_pose(t: Array, gyro: Array, intervals: list[StaticInterval], accel
     if stats["g_sensitivity"]:  # in the log's unit (counts or rad/s) per m/s^2
         stats["g_sensitivity_per_mps2"] = v[12:21].reshape(3, 3).tolist()
         stats["g_sensitivity_sigma_per_mps2"] = sig[12:21].reshape(3, 3).tolist()
-    return (accel_result(accel_out), SensorResult(model, cov[:12, :12], miss, check_g, stats),
-            motions)
+    return (accel_result(accel_out),
+            SensorResult(model, cov[:12, :12], miss, check_g, stats, records), motions)
 
 
 __all__ = ["HEADING_PRIOR_RAD", "TURN_SIGMA_DEG", "calibrate_pose", "check_gyro_unit",
