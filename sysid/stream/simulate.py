@@ -149,8 +149,10 @@ class Simulator:
     """Simulates a session of ``plan`` for the SIMU ``truth`` on ``turntable``.
 
     ``chunks()`` streams it; ``run()`` returns it whole; ``meta`` is its sidecar. Randomness
-    comes only from ``rng``, whose state at construction each pass starts from: every call of
-    ``chunks()`` replays the same session, and the same seed gives the same session.
+    comes only from ``rng``, and every pass (each call of ``chunks()``) starts from its state
+    at construction, so every pass replays the same session: a pass draws from ``rng`` itself
+    while that is still in this state (it leaves ``rng`` advanced past the session, for a
+    caller that goes on drawing from it), else from a copy of the state.
 
     Turn steps: an IMU-axis turn is an ideal rotation of the fixture about its own axis from
     the true attitude it starts at (the turntable's errors enter through that attitude only);
@@ -158,8 +160,9 @@ class Simulator:
     Both are single-axis rotations ``C_n_k(t) = C_n_k(0) R_u(theta(t))``, u fixed in k,
     integrated exactly: the gyro increment is the exact angle turned plus the Earth rate's
     integral, and every other integral (gravity in k, Earth rate, the centripetal terms) is
-    Simpson's rule on pieces split where the acceleration jumps (fourth order: 1e-13 relative
-    at 10 deg/s, 100 Hz). The rate profile is a trapezoid at ``slew_accel_dps2``.
+    Simpson's rule on pieces split where the acceleration jumps (fourth order: against
+    quadrature, 3e-13 m/s per sample in the ramps at 30 deg/s^2, 100 Hz, rounding at cruise;
+    the gyro's 5e-16 rad). The rate profile is a trapezoid at ``slew_accel_dps2``.
     """
 
     def __init__(self, plan: Plan, truth: ImuModel, turntable: Turntable, config: SimConfig,
@@ -187,7 +190,7 @@ class Simulator:
         self._A_gyro = (truth.gyro.T @ truth.C_d_k).T
         ex = truth.accel_extras
         self._ka2 = ex.quadratic_per_mps2 if np.any(ex.quadratic_per_mps2) else None
-        self._levers = np.any(ex.lever_arms_b_m)
+        self._levers = bool(np.any(ex.lever_arms_b_m))
         self._tau = ex.time_offset_s
 
     @property
@@ -225,7 +228,9 @@ class Simulator:
     # -- schedule ---------------------------------------------------------------------------
     def _pieces(self) -> Iterator[Chunk]:
         c = self.config
-        rng = self._rng = copy.deepcopy(self._rng_start)
+        rng = self.rng if self.rng.bit_generator.state == self._rng_start.bit_generator.state \
+            else copy.deepcopy(self._rng_start)
+        self._rng = rng
         self._t = 0.0  # nominal time of the last sample boundary, s
         self._noise = NoiseSource(c.noise, self.dt, rng)
         self._carry = {"acc": rng.uniform(size=3), "gyro": rng.uniform(size=3)}
@@ -265,9 +270,11 @@ class Simulator:
 
     def _times(self, duration: float, whole: bool = False) -> Array:
         """True sample boundaries over ``duration`` from the last one, s, shape (n+1,): n the
-        nearest whole number of samples, or with ``whole`` enough to cover the duration; their
-        nominal times (the stamps) are kept for ``_chunk``."""
-        n = max(int(math.ceil(duration / self.dt - 1e-9) if whole
+        nearest whole number of samples, or with ``whole`` enough to cover the duration
+        whatever the jitter (clipped at 3 sigma); their nominal times (the stamps) are kept for
+        ``_chunk``."""
+        cover = duration + 3.0 * self.config.noise.sample_jitter_s
+        n = max(int(math.ceil(cover / self.dt - 1e-9) if whole
                     else round(duration / self.dt)), 0)
         self._nominal = self._t + self.dt * np.arange(n + 1, dtype=np.float64)
         return self._noise.boundaries(self._nominal)
@@ -294,12 +301,9 @@ class Simulator:
         gyr = gyr * c.scale.gyro_pulses_per_rad()
         return self._quantise("acc", acc), self._quantise("gyro", gyr)
 
-    def _lever_u(self, d_omega_k: Array, S_k: Array) -> Array | None:
+    def _lever_u(self, d_omega_k: Array, S_k: Array) -> Array:
         """The accelerometers' lever-arm term of u (``AccelExtras.lever_arm_outputs``) from the
-        k-frame ``Delta w`` (n, 3) and integral of w w^T (n, 3, 3) over each sample; None
-        without lever arms."""
-        if not self._levers:
-            return None
+        k-frame ``Delta w`` (n, 3) and integral of w w^T (n, 3, 3) over each sample."""
         C = self.truth.C_b_k
         return self.truth.accel_extras.lever_arm_outputs(self.truth.accel.T, d_omega_k @ C.T,
                                                          C @ S_k @ C.T)
@@ -353,8 +357,9 @@ class Simulator:
             int_w = int_w + np.outer(dt, w * u_k)
             centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
             int_f = int_f + np.outer(dt, centripetal)
-            lever_u = self._lever_u(np.zeros((len(dt), 3)),
-                                    dt[:, None, None] * np.outer(w * u_k, w * u_k))
+            if self._levers:
+                lever_u = self._lever_u(np.zeros((len(dt), 3)),
+                                        dt[:, None, None] * np.outer(w * u_k, w * u_k))
             if self._tau:  # -tau times the change of gravity in k over each sample
                 g_k = np.column_stack([np.cos(gam) * g_o[0] + np.sin(gam) * g_o[1],
                                        np.cos(gam) * g_o[1] - np.sin(gam) * g_o[0],
@@ -415,8 +420,8 @@ class Simulator:
         int_f = (up + lever) * dt[:, None]
         if self._tau:
             int_f = int_f - self._tau * self.g * np.diff(C[:, 2, :], axis=0)
-        lever_u = self._lever_u(wdot * dt[:, None],
-                                dt[:, None, None] * w_k[:, :, None] * w_k[:, None, :])
+        lever_u = self._lever_u(wdot * dt[:, None], dt[:, None, None] * w_k[:, :, None]
+                                * w_k[:, None, :]) if self._levers else None
         acc, gyr = self._sensor(int_f, int_w, tb, lever_u)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
                            if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)
@@ -518,7 +523,8 @@ class Simulator:
             - tr * self.lever_k
         if self._tau:
             int_f = int_f - self._tau * np.diff(g_k[at], axis=0)
-        acc, gyr = self._sensor(int_f, int_w, tb, self._lever_u(d_omega, S))
+        acc, gyr = self._sensor(int_f, int_w, tb,
+                                self._lever_u(d_omega, S) if self._levers else None)
         cmd, outer_rate = commanded(s[1:])
         return self._chunk(tb, -1, MOVE, cmd, outer_rate / DEG, acc, gyr)
 
