@@ -248,3 +248,34 @@ def test_bad_options_and_an_unusable_calibration_are_config_errors():
     with pytest.raises(ConfigError, match=r"^calibration 'norm-exact' has no body-frame gyro "
                                           r"matrix: it cannot compensate the gyro$"):
         cal.apply(np.ones((2, 3)), np.ones((2, 3)), 0.01, meta.scale)
+
+
+def test_pooled_noise_dof_is_the_dof_of_the_mixed_variance():
+    from sysid.estimators.shared.fitcheck import pooled_noise_dof
+
+    rng = np.random.default_rng(3)
+    w, d = np.array([0.7, 0.3]), np.array([20, 400])
+    mix = w @ (rng.chisquare(d[:, None], (2, 200_000)) / d[:, None])  # mean 1
+    dof = pooled_noise_dof(w, d)
+    assert dof == 40  # (sum w)^2 / sum(w^2 / d) = 40.4
+    assert 2.0 / np.var(mix) == pytest.approx(dof, rel=0.03)  # var of chi2(n)/n is 2/n
+    assert pooled_noise_dof([1.0, 0.0], [144, 462]) == 144
+    assert pooled_noise_dof([0.5, 0.5], [0, 0]) == 0  # stated noise: chi-square
+    assert pooled_noise_dof([0.5, 0.5], [0, 100]) == 400  # stated share: no estimation error
+
+
+def test_the_joint_angle_free_f_test_takes_both_triads_noise_dof(paper_session):
+    from sysid.estimators.shared.fitcheck import pooled_noise_dof
+    from sysid.estimators.shared.noise import noise_for
+
+    sim, segs = paper_session
+    nm = noise_for(segs, sim.meta, "data")
+    u = calibrate_segments(segs, sim.meta, noise="data").diagnostics["unification"]
+    shares = u["noise_shares"]
+    assert shares["accel"] + shares["gyro"] == pytest.approx(1.0)
+    # the rate runs' specific force carries most of the residuals' noise, so its estimate's
+    # dof (from the dwells, far fewer than the gyro's from the rate runs) rules the test
+    assert 0.9 < shares["accel"] < 1.0 and nm.acc_dof < nm.gyro_dof
+    expected = pooled_noise_dof([shares["accel"], shares["gyro"]], [nm.acc_dof, nm.gyro_dof])
+    assert u["fit"].noise_dof == expected
+    assert nm.acc_dof <= expected < 1.1 * nm.acc_dof

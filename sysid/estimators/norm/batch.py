@@ -21,7 +21,7 @@ from sysid.estimators.shared.body import (
     set_body,
     unify_segments,
 )
-from sysid.estimators.shared.fitcheck import chi2_check, scaled_covariance
+from sysid.estimators.shared.fitcheck import chi2_check, pooled_noise_dof, scaled_covariance
 from sysid.estimators.shared.noise import (
     check_noise_source,
     noise_diagnostics,
@@ -130,11 +130,16 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
 def _joint_misfit(cal: Calibration, u: unify.Unification, fa: TriadFit, fg: TriadFit,
                   nm: NoiseEstimate) -> tuple[TriadFit, TriadFit]:
     """The angle-free rotation fit (3 per rate run - 6 dof, accelerometer and gyro outputs
-    together) tests the noise model far more sharply than a triad's own positions - 9: a bias
+    together; its residuals carry both triads' noise, so with the noise estimated from the data
+    its F-test takes the two estimates' degrees of freedom pooled by their shares of the
+    residual variance, ``fitcheck.pooled_noise_dof``) tests the noise model far more sharply
+    than a triad's own positions - 9: a bias
     that drifts through the session is mostly absorbed by the triad's parameters, so its own
     Birge ratio understates the harm. When this test fails, neither triad's sigmas are trusted:
     both are scaled by at least its Birge ratio, and so is C_d_b."""
-    check = chi2_check(u.diagnostics["fit"], nm.gyro_dof)
+    shares = u.diagnostics["noise_shares"]
+    noise_dof = pooled_noise_dof([shares["accel"], shares["gyro"]], [nm.acc_dof, nm.gyro_dof])
+    check = chi2_check(u.diagnostics["fit"], noise_dof)
     u.diagnostics["fit"] = check
     k = check.scale
     if k == 1.0:

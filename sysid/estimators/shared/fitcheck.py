@@ -1,6 +1,8 @@
 """Fit checks: do a fit's residuals agree with the noise model? ``chi2_check`` is the one test
 (chi-square with the noise stated, F with the noise estimated from the data) and gives the
-Birge ratio by which the fit's sigmas are scaled when the data scatter more than the model says.
+Birge ratio by which the fit's sigmas are scaled when the data scatter more than the model says;
+``pooled_noise_dof`` is the noise's degrees of freedom for a fit whose residuals carry several
+noise estimates.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.stats import chi2 as chi2_dist
 from scipy.stats import f as f_dist
 
@@ -56,6 +59,20 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
             f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for {dof} dof (p = "
             f"{1.0 - p:.2g} low tail); the stated noise may be too large"))
     return check
+
+
+def pooled_noise_dof(shares: ArrayLike, dofs: ArrayLike) -> int:
+    """Degrees of freedom of a residual variance that mixes several noise estimates (the
+    Welch-Satterthwaite approximation): ``shares`` (k,) the fraction of the variance each
+    noise contributes, ``dofs`` (k,) each estimate's degrees of freedom (0: stated, exact).
+    ``(sum w)^2 / sum(w^2 / dof)`` over the estimated ones, ``round``ed; 0 (stated) when none
+    is estimated or every share is zero. A share of stated noise adds variance without
+    estimation error, so it raises the dof."""
+    w, d = np.asarray(shares, float), np.asarray(dofs, float)
+    est = (d > 0) & (w > 0)
+    if not np.any(est):
+        return 0
+    return max(1, round(float(np.sum(w) ** 2 / np.sum(w[est] ** 2 / d[est]))))
 
 
 def scaled_covariance(cov: Array, check: FitCheck) -> Array:

@@ -489,8 +489,13 @@ def angle_free(seg: SegmentArrays, accel: TriadFit, gyro: TriadFit, gravity: flo
     # common to all runs, after the fit's projection (the weights above are approximate)
     blocks = np.einsum("nrm,nm,nsm->nrs", J_blocks, var_blocks, J_blocks)
     chi2 = projected_chi2(r.reshape(-1), Jf, blocks, J_shared, cov_shared)
-    # the test of this chi2 against the noise model is the caller's (batch._joint_misfit)
-    diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k))}
+    # the test of this chi2 against the noise model is the caller's: its residuals carry both
+    # triads' output noise, in these shares of their variance (fitcheck.pooled_noise_dof)
+    part = [np.einsum("nrm,nm,nrm->", J_blocks[:, :, i], var_blocks[:, i], J_blocks[:, :, i])
+            for i in (slice(0, 3), slice(3, 6))]
+    diag: dict[str, Any] = {"rate_runs": n, "fit": FitCheck(chi2, int(3 * n - k)),
+                            "noise_shares": {"accel": float(part[0] / sum(part)),
+                                             "gyro": float(part[1] / sum(part))}}
     try:
         ts = _resolve(seg, accel, gravity, turntable or TurntableSigma(), records)
         theta4, tilt, cov_tt, D_a, conv = solve_attitude(seg, accel, gravity, ts)
