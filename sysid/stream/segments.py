@@ -434,8 +434,9 @@ class SegmentArrays:
     @classmethod
     def from_stats(cls, segs: list[SegmentStats], meta: SessionMeta,
                    noise: NoiseEstimate) -> SegmentArrays:
-        def arr(f):
-            return np.array([f(s) for s in segs], float).reshape(len(segs), -1)
+        def arr(f):  # (n, 3) or (n, 1); no segment yet: (0, 3), read as either
+            return (np.array([f(s) for s in segs], float).reshape(len(segs), -1) if segs
+                    else np.empty((0, 3)))
 
         return cls(
             segment=np.array([s.segment for s in segs], np.int64),
