@@ -279,3 +279,34 @@ def test_the_joint_angle_free_f_test_takes_both_triads_noise_dof(paper_session):
     expected = pooled_noise_dof([shares["accel"], shares["gyro"]], [nm.acc_dof, nm.gyro_dof])
     assert u["fit"].noise_dof == expected
     assert nm.acc_dof <= expected < 1.1 * nm.acc_dof
+
+
+@pytest.mark.parametrize("method", ["norm-exact", "graph"])
+def test_estimate_solves_once_per_completed_segment_not_per_call(method, monkeypatch):
+    """A per-chunk estimate loop solves once per completed segment (linear in the chunks);
+    every call still gets its own calibration, equal to a fresh solve."""
+    from sysid.estimators import make_estimator
+    from sysid.estimators.norm import batch
+    from sysid.estimators.norm.graph import batch as graph_batch
+
+    module, name = (batch, "calibrate_segments") if method == "norm-exact" else \
+        (graph_batch, "calibrate_graph")
+    solve, calls = getattr(module, name), []
+    monkeypatch.setattr(module, name, lambda *a, **k: calls.append(len(a[0])) or solve(*a, **k))
+    sim = paper2018_simulator(np.random.default_rng(0))
+    est = make_estimator(method, sim.meta)
+    chunks = 0
+    for chunk in sim.chunks(500):
+        est.update(chunk)
+        cal = est.estimate(body=False)
+        chunks += 1
+    assert chunks > 5 * len(est.segments)  # many chunks per segment
+    assert calls == sorted(set(calls)) and len(calls) <= len(est.segments) + 1
+    again = est.estimate(body=False)
+    fresh = solve(est.segments, sim.meta, *(("norm-exact",) if method == "norm-exact" else ()),
+                  partial=True, body=False)
+    assert again is not cal and np.isfinite(cal.values()["gyro.bz"])
+    for other in (again, fresh):
+        np.testing.assert_array_equal(list(other.values().values()), list(cal.values().values()))
+    cal.diagnostics["mutated"] = True
+    assert "mutated" not in est.estimate(body=False).diagnostics

@@ -12,6 +12,8 @@ is the completion of segments (and the partial sums of the open one).
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 from sysid.io.calibration import Calibration
@@ -54,6 +56,17 @@ class SegmentStreamMixin:
         self._acc = SegmentAccumulator(meta.sample_rate_hz, block_samples)
         self._segments: list[SegmentStats] = []
         self.samples_seen = 0
+        self._solved: tuple[tuple, Calibration] | None = None
+
+    def _solve_once(self, key: tuple, solve: Callable[[], Calibration]) -> Calibration:
+        """``solve()`` on the completed segments, once per (segments completed, ``key``): an
+        estimator that solves on demand costs a copy, not a solve, when it is asked again
+        before another segment completes (a per-chunk loop stays linear in the chunks). Each
+        call returns its own copy; a refusal is not kept (it is raised again)."""
+        stamp = (len(self._segments), *key)
+        if self._solved is None or self._solved[0] != stamp:
+            self._solved = (stamp, solve())
+        return copy.deepcopy(self._solved[1])
 
     @property
     def segments(self) -> list[SegmentStats]:
@@ -94,3 +107,4 @@ class SegmentStreamMixin:
         self._acc = SegmentAccumulator.from_state(state["accumulator"])
         self._segments = [SegmentStats.from_dict(d) for d in state["segments"]]
         self.samples_seen = int(state["samples_seen"])
+        self._solved = None

@@ -244,9 +244,15 @@ class BatchEstimator(SegmentStreamMixin):
         pass  # the batch solver keeps the statistics and solves on demand
 
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
+        """``calibrate_segments`` on the completed segments, solved once per segment completed
+        (``_solve_once``)."""
         o = self.options
-        return calibrate_segments(self._segments, self.meta, o.method, o.unification, o.noise,
-                                  partial=partial, body=body)
+
+        def solve() -> Calibration:
+            return calibrate_segments(self._segments, self.meta, o.method, o.unification,
+                                      o.noise, partial=partial, body=body)
+
+        return self._solve_once((body, partial), solve)
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict

@@ -239,10 +239,16 @@ class GraphEstimator(SegmentStreamMixin):
         pass  # the graph is built from the stored statistics on demand
 
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
-        cal = calibrate_graph(self._segments, self.meta, self.noise, self.huber_k, self.joint,
-                              self.prior, body, partial, self.name)
-        cal.diagnostics["graph"]["options"] = self.options.to_dict()
-        return cal
+        """``calibrate_graph`` on the completed segments, solved once per segment completed
+        (``_solve_once``)."""
+
+        def solve() -> Calibration:
+            cal = calibrate_graph(self._segments, self.meta, self.noise, self.huber_k,
+                                  self.joint, self.prior, body, partial, self.name)
+            cal.diagnostics["graph"]["options"] = self.options.to_dict()
+            return cal
+
+        return self._solve_once((body, partial), solve)
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict
