@@ -1,4 +1,5 @@
-"""The gyro of an unlabelled log, without a rate table.
+"""The gyro of an unlabelled log, without a rate table, fitted together with the
+accelerometer (the pose method's joint fit, ``calibrate_pose``).
 
 Model ``x = M w_b + b + G f_b``: M full (``= T_g C_d_b``, eq 24), G the g-sensitivity (on by
 default: a MEMS gyro's bias moves with attitude, by up to 0.16 (deg/s)/g on the Xsens
@@ -6,8 +7,8 @@ recording, which alone turns 0.13 deg of direction residual into 0.5 deg). The r
 compensated with (M, b, G; f from the calibrated accelerometer) is integrated over each motion
 between consecutive static poses (``motions``); each motion contributes what it carries:
 - its rotation must carry pose i's calibrated gravity (up) direction into pose i+1's (two
-  residuals, whitened by the accelerometer's direction noise at both poses and the angle random
-  walk over the motion);
+  residuals; the accelerometer's direction noise at both poses and the angle random walk over
+  the motion, consecutive motions correlated through the pose they share, whitened together);
 - a whole turn about the vertical (``Motion.turns``) must turn by that whole number of turns
   about the vertical (one residual, sigma ``TURN_SIGMA_DEG``: how well a hand turn returns to
   its start), the Ferraris protocol's constraint on the scale.
@@ -15,16 +16,27 @@ The static gyro means (the longest, usually the first, weighs most) fix b and G.
 is modelled at ``latitude`` (each pose's attitude is chained through the motions and
 re-levelled on its gravity direction; the initial heading is a nuisance parameter).
 
-Solver: Levenberg-Marquardt with analytic Jacobians. A perturbation dw_j of sample j's rate
-turns the motion's rotation R = P_L by ``R^T P_j J_r(phi_j) dt_j dw_j`` (right perturbation;
-P_j the running product, J_r the right Jacobian of exp, to first order), and w = M^-1 (x - b -
-G f) is linear in b, G and in M^-1; the chained attitude of each pose enters only through the
-Earth rate and is held fixed in the Jacobian (its effect is the Earth rate times the motion's
-duration, 1e-4 of the terms kept). The heading's column is a difference of the cheap chain
-with the rotations integrated once. For raw counts the nominal scale comes from a
-one-dimensional search first (which also catches a rate in the wrong unit). The covariance
-includes the accelerometer calibration's; both are scaled by chi2/dof when the residuals
-reject the noise model.
+Joint fit: the up directions and the static forces come from the accelerometer triad, so its
+direction parameters are seen by the motions too; fitted with the gyro alone held, an error in
+them lands in M (on PSINS's 19-position sequence the norms of near-axis poses give the
+accelerometer misalignment to 8-11", and the gyro's M12, M13 took as much). So both are solved
+in one least squares (``_PoseFit``): the norm residuals of the poses (eq 3) and the gyro
+residuals above, the accelerometer's parameters free in both. Each group is weighted by its
+variance factor (1, or chi2/dof when its residuals reject the noise model: a MEMS log's hand
+motions): first those of the separate fits, then those of the first joint pass; each group's
+chi-square is tested on its share of the degrees of freedom (its count less its leverages).
+The accelerometer fit alone still decides what the norms leave undetermined (``params``).
+
+Solver: Levenberg-Marquardt with analytic Jacobians, stopped by the toolkit's rule
+(``estimators.shared.convergence``). A perturbation dw_j of sample j's rate turns the motion's
+rotation R = P_L by ``R^T P_j J_r(phi_j) dt_j dw_j`` (right perturbation; P_j the running
+product, J_r the right Jacobian of exp, to first order), and w = M^-1 (x - b - G f) is linear in
+b, G and in M^-1; the chained attitude of each pose enters only through the Earth rate and is
+held fixed in the Jacobian (its effect is the Earth rate times the motion's duration, 1e-4 of
+the terms kept). The heading's column is a difference of the cheap chain with the rotations
+integrated once; the accelerometer's columns are central differences through the up
+directions and static forces. For raw counts the nominal scale comes from a one-dimensional
+search first (which also catches a rate in the wrong unit, ``_scale_search``).
 """
 
 from __future__ import annotations
