@@ -51,10 +51,11 @@ def skew(v: ArrayLike) -> Array:
     if v.shape == (3,):  # the common case, without the stacking
         x, y, z = v
         return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    zero = np.zeros_like(x)
-    return np.stack([np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1),
-                     np.stack([-y, x, zero], -1)], -2)
+    out = np.zeros(v.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
 
 
 def exp_so3(phi: ArrayLike) -> Array:

@@ -1,0 +1,142 @@
+"""The streaming plumbing the systematic estimators share: chunks in, rests and motions out,
+the noise densities, options, and checkpoints (the chunks seen, replayed on restore)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from sysid.estimators.base import SegmentStreamMixin
+from sysid.estimators.batch import NOISE_SOURCES, noise_for
+from sysid.estimators.systematic.sequence import RestMotionStream, Run, Sequence, Site
+from sysid.model.chunk import Chunk, SessionMeta
+from sysid.model.errors import ConfigError
+from sysid.model.frames import Array
+from sysid.model.strapdown import EXTRAS, Layout
+from sysid.model.units import ARCSEC
+from sysid.stream.segments import NoiseEstimate, SegmentStats
+
+#: Convergence of the iterative fits: a step below this many sigmas of the estimate.
+TOLERANCE_SIGMA = 1e-3
+MAX_ITERATIONS = 30
+
+
+@dataclass(frozen=True)
+class Chi2:
+    """A fit's chi-square of whitened residuals and its degrees of freedom (``chi2_check``)."""
+
+    chi2: float
+    dof: int
+
+
+@dataclass(frozen=True)
+class SystematicOptions:
+    """extras: the extra parameters estimated, by name (``sysid.model.strapdown.EXTRAS``);
+    noise: where the white-noise densities come from (``auto``: the sidecar's when it states
+    them, else the rests' scatter; ``data``; ``stated``)."""
+
+    extras: tuple[str, ...] = ()
+    noise: str = "auto"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "extras", Layout(tuple(self.extras)).extras)
+        if self.noise not in NOISE_SOURCES:
+            raise ConfigError(f"noise source must be one of {', '.join(NOISE_SOURCES)}, got "
+                              f"{self.noise!r}")
+
+    @property
+    def layout(self) -> Layout:
+        return Layout(self.extras)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "extras": list(self.extras)}
+
+
+def parse_extras(text: str | None) -> tuple[str, ...]:
+    """``quadratic,lever_arms`` -> ('quadratic', 'lever_arms'); '-' for '_' is accepted."""
+    if not text:
+        return ()
+    names = tuple(x.strip().replace("-", "_") for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in EXTRAS]
+    if bad:
+        raise ConfigError(f"unknown extra(s) {', '.join(map(repr, bad))}; choose from "
+                          f"{', '.join(EXTRAS)}")
+    return names
+
+
+def densities(noise: NoiseEstimate, meta: SessionMeta) -> tuple[Array, Array]:
+    """(ARW rad/sqrt(s), VRW m/s/sqrt(s)) per axis from a per-sample noise in counts^2."""
+    dt = 1.0 / meta.sample_rate_hz
+    k_a = meta.scale.accel_pps_per_g / meta.gravity_mps2
+    k_g = meta.scale.gyro_pulses_per_arcsec / ARCSEC
+    return (np.sqrt(noise.gyro_var) / k_g / np.sqrt(dt),
+            np.sqrt(noise.acc_var) / k_a / np.sqrt(dt))
+
+
+class SystematicStream(SegmentStreamMixin):
+    """Chunks -> runs of rest and motion samples (``on_run``, by subclasses) and the
+    completed segments' statistics (for the noise and the plausibility checks)."""
+
+    name = "systematic"
+
+    def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto") -> None:
+        self.options = SystematicOptions(tuple(extras), noise)
+        self.layout = self.options.layout
+        self._init_stream(meta)
+        self._runs = RestMotionStream(meta)
+        self.sequence = Sequence()
+        self._chunks: list[dict[str, list]] = []
+
+    def update(self, chunk: Chunk) -> list[SegmentStats]:
+        self._chunks.append({k: np.asarray(getattr(chunk, k)).tolist() for k in CHUNK_FIELDS})
+        done = super().update(chunk)
+        for run in self._runs.update(chunk):
+            self._feed(run)
+        return done
+
+    def finish(self) -> list[SegmentStats]:
+        done = super().finish()
+        for run in self._runs.finish():
+            self._feed(run)
+        return done
+
+    def update_segment(self, seg: SegmentStats) -> None:
+        raise ConfigError(f"{self.name} needs the samples, not a segment's statistics")
+
+    def _on_segment(self, seg: SegmentStats) -> None:
+        """Segment statistics only feed the noise estimate and the checks."""
+
+    def _feed(self, run: Run) -> None:
+        self.sequence.add(run)
+        self.on_run(run)
+
+    def on_run(self, run: Run) -> None:
+        """A run of ready samples (the filter steps through them as they come)."""
+
+    def site(self) -> Site:
+        """Gravity, Earth rate and the noise densities (``options.noise``)."""
+        arw, vrw = densities(noise_for(self.segments, self.meta, self.options.noise), self.meta)
+        return Site.of(self.meta, arw, vrw)
+
+    def get_state(self) -> dict[str, Any]:
+        from sysid.io.session import meta_to_dict
+
+        return {"method": self.name, "meta": meta_to_dict(self.meta),
+                "options": self.options.to_dict(), "chunks": self._chunks}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> Any:
+        from sysid.io.session import meta_from_dict
+
+        o = state["options"]
+        est = cls(meta_from_dict(state["meta"], "<state>"), tuple(o["extras"]), o["noise"])
+        for c in state["chunks"]:
+            est.update(Chunk(**{k: np.asarray(v) for k, v in c.items()}))
+        return est
+
+
+CHUNK_FIELDS = ("t_s", "segment", "mode", "outer_deg", "middle_deg", "inner_deg",
+                "outer_rate_dps", "acc", "gyro")

@@ -1,0 +1,136 @@
+"""``systematic-batch``: one joint Gauss-Newton fit of the strapdown solution through every
+motion and of every rest (``sequence.Problem``), accelerometer and gyro together, the rests'
+attitudes as nuisance unknowns (left perturbations in n).
+
+Unknowns: x = [dp (P), psi_0 .. psi_K-1 (3 each)]; every residual whitened by its noise
+covariance; the step and its convergence measured in sigmas of the estimate. The covariance of
+p is the inverse normal matrix's block, scaled by the Birge ratio when the residuals scatter
+more than the noise model says (``chi2_check``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sysid.estimators.batch import chi2_check
+from sysid.estimators.systematic.base import (
+    MAX_ITERATIONS,
+    TOLERANCE_SIGMA,
+    Chi2,
+    SystematicStream,
+)
+from sysid.estimators.systematic.result import calibration_from
+from sysid.estimators.systematic.sequence import Problem, retract, sequence_summary, whiten
+from sysid.io.calibration import Calibration, Convergence, FitCheck
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array
+
+
+@dataclass(frozen=True)
+class Solution:
+    """p (P,), the rests' attitudes C_n_b, the covariance of every unknown (P + 3 K square,
+    unscaled), the fit check, the convergence record."""
+
+    p: Array
+    attitudes: list[Array]
+    covariance: Array
+    check: FitCheck
+    convergence: Convergence
+
+    @property
+    def scaled_p_covariance(self) -> Array:
+        n = len(self.p)
+        return self.covariance[:n, :n] * self.check.scale**2
+
+
+def normal_equations(problem: Problem, p: Array, C: list[Array]) -> tuple[Array, Array, float,
+                                                                           int]:
+    """(J^T J, J^T r, chi2, residual count) of the whitened residuals at (p, C)."""
+    P, K = len(p), len(C)
+    n = P + 3 * K
+    N, g = np.zeros((n, n)), np.zeros(n)
+    chi2, m = 0.0, 0
+    for res, rests in problem.residuals(p, C):
+        r, Jp, Ja = whiten(res)
+        J = np.zeros((len(r), n))
+        J[:, :P] = Jp
+        for k, Jk in zip(rests, Ja, strict=True):
+            J[:, P + 3 * k:P + 3 * k + 3] = Jk
+        N += J.T @ J
+        g += J.T @ r
+        chi2 += float(r @ r)
+        m += len(r)
+    return N, g, chi2, m
+
+
+def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
+          max_iterations: int = MAX_ITERATIONS, tolerance_sigma: float = TOLERANCE_SIGMA,
+          what: str = "systematic-batch") -> Solution:
+    """Gauss-Newton from p0 (and the attitudes, or those carried from the first rest)."""
+    p = np.array(p0, float)
+    C = problem.initial_attitudes(p) if attitudes is None else list(attitudes)
+    P = len(p)
+    step_sigma, iterations = np.inf, 0
+    while step_sigma >= tolerance_sigma:
+        if iterations == max_iterations:
+            raise CalibrationError(Convergence(f"{what}: Gauss-Newton", False, iterations,
+                                               step_sigma, tolerance_sigma).message())
+        iterations += 1
+        N, g, _, _ = normal_equations(problem, p, C)
+        cov = _inverse(N, what)
+        dx = -cov @ g
+        step_sigma = float(np.max(np.abs(dx) / np.sqrt(np.diag(cov))))
+        p = p + dx[:P]
+        C = retract(C, dx[P:])
+    N, g, chi2, m = normal_equations(problem, p, C)
+    cov = _inverse(N, what)
+    check = chi2_check(Chi2(chi2, m - len(g)))
+    return Solution(p, C, cov, check, Convergence(f"{what}: Gauss-Newton", True, iterations,
+                                                   step_sigma, tolerance_sigma))
+
+
+def _inverse(N: Array, what: str) -> Array:
+    """N^-1, refused when the sequence leaves a direction of the unknowns unseen."""
+    d = np.sqrt(np.diag(N))
+    if np.any(d == 0):
+        raise CalibrationError(f"{what}: some parameters do not enter any residual")
+    Ns = N / np.outer(d, d)
+    w = np.linalg.eigvalsh(Ns)
+    if w[0] <= w[-1] * 1e-13:
+        raise CalibrationError(f"{what}: the sequence does not determine every parameter "
+                               f"(normal matrix condition {w[-1] / max(w[0], 1e-300):.2g})")
+    return np.linalg.inv(Ns) / np.outer(d, d)
+
+
+class SystematicBatchEstimator(SystematicStream):
+    """The batch fit in the streaming protocol: samples are kept as rests and motions; the
+    fit runs at ``estimate()`` over the rests completed so far (cached until another rest
+    completes)."""
+
+    name = "systematic-batch"
+
+    def __init__(self, meta: Any, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto") -> None:
+        super().__init__(meta, extras, noise)
+        self._cache: tuple[int, Calibration] | None = None
+
+    def estimate(self, body: bool = True) -> Calibration:
+        key = len(self.sequence.rests)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        problem = Problem(self.sequence, self.layout, self.site())
+        sol = solve(problem, np.zeros(self.layout.size), what=self.name)
+        cal = calibration_from(self.name, sol.p, sol.scaled_p_covariance, self.layout,
+                               self.meta.gravity_mps2, self._diagnostics(problem, sol))
+        self._cache = (key, cal)
+        return cal
+
+    def _diagnostics(self, problem: Problem, sol: Solution) -> dict[str, Any]:
+        return {"fit": sol.check, "convergence": [sol.convergence],
+                "systematic": {"sequence": sequence_summary(problem.seq),
+                               "noise_density": {"arw_rad_sqrt_s": problem.site.arw.tolist(),
+                                                 "vrw_mps_sqrt_s": problem.site.vrw.tolist(),
+                                                 "source": self.options.noise}}}

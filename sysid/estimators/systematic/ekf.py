@@ -1,0 +1,263 @@
+"""``systematic-ekf``: a navigation-error-state Kalman filter through the stream (the form of
+PSINS ``sysclbt``), with zero-velocity updates at rest through filterpy.
+
+Error state x = [psi (3, rad: C_n_b = exp([psi x]) C_hat, in n), dv (3, m/s: v - v_hat, in
+n), dp (P: p - p_hat)]. The nominal solution integrates the stream with the current
+calibration p_hat; every ``block_samples`` samples the error state moves by the interval's
+first-order model and its white-noise covariance (``sysid.model.strapdown.integrate``: the
+same model the batch fit and the graph use), and at rest the velocity is observed to be zero.
+After every update psi and dv go back into the nominal solution; dp goes into p_hat only
+between passes, so that a pass is linearised about one calibration (feeding back an early,
+poorly determined dp moves the next motion's linearisation point away from the truth, and its
+second-order terms then exceed the noise). The first rest aligns the filter and is then
+filtered itself.
+
+The live pass linearises about the calibration it starts from (none: the nominal sensor), so
+at the end of the stream the filter runs ``passes - 1`` more times over the stored rests and
+motions, each linearised about the previous pass's estimate: a Gauss-Newton iteration each
+(as PSINS ``sysclbt`` iterates), from the previous covariance inflated by
+``PRIOR_INFLATION``. A broad prior would let the attitude fed back after each update follow
+transients of poorly determined parameters (a tilt traded for a horizontal bias at the first
+rest: 1e-2 rad), whose second-order terms exceed the noise in the next motion.
+
+The estimate after each rest is p_hat with the filter's covariance of dp; a parameter whose
+sigma is still above ``UNSEEN_FRACTION`` of its prior is reported unobservable (NaN).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from sysid.estimators.batch import chi2_check
+from sysid.estimators.systematic.base import Chi2, SystematicStream
+from sysid.estimators.systematic.result import calibration_from
+from sysid.estimators.systematic.sequence import Run, Site, align, concat_raw, sequence_summary
+from sysid.io.calibration import Calibration, TriadModel
+from sysid.model.chunk import SessionMeta
+from sysid.model.errors import ConfigError
+from sysid.model.frames import Array, exp_so3
+from sysid.model.strapdown import Interval, Layout, Raw, compensate, integrate, motion_residual
+from sysid.stream.segments import SegmentStats
+
+#: Zero-velocity measurement noise at the end of a motion, m/s: far below the VRW over a
+#: block, so the velocity is as exactly zero as the batch fit takes it.
+ZUPT_SIGMA_MPS = 1e-6
+#: A parameter whose sigma is above this fraction of its prior sigma is not yet observed.
+UNSEEN_FRACTION = 0.5
+#: A later pass starts from the previous pass's covariance times this (at most the broad
+#: prior), as PSINS's last iteration does: its transients stay within 100 sigma, so the
+#: attitude fed back through them stays where its first-order model holds, and the prior adds
+#: 1e-4 of the data's information.
+PRIOR_INFLATION = 1e4
+#: Prior one-sigma of psi: tilt, tilt, heading (rad) after the coarse alignment.
+ATTITUDE_PRIOR_RAD = (1e-2, 1e-2, 0.1)
+
+
+def prior_sigma(layout: Layout) -> Array:
+    """Broad one-sigma prior of the calibration p (SI): 1% scale and misalignment, 0.5 m/s^2
+    and 0.6 deg/s of bias, 1e-4 /(m/s^2) of ka2, 0.2 m of lever arm, 50 ms of time offset."""
+    s = np.concatenate([np.full(6, 1e-2), np.full(3, 0.5), np.full(9, 1e-2), np.full(3, 1e-2)])
+    extra = {"quadratic": np.full(3, 1e-4), "lever_arms": np.full(6, 0.2),
+             "time_offset": np.full(1, 0.05)}
+    return np.concatenate([s, *[extra[e] for e in layout.extras]])
+
+
+class SystematicEkfEstimator(SystematicStream):
+    """The filter in the streaming protocol; ``block_s``: time per propagation (and between
+    zero-velocity updates at rest), s; ``passes``: passes over the stream (the live one and
+    ``passes - 1`` at the end)."""
+
+    name = "systematic-ekf"
+
+    def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto", block_s: float = 0.5, passes: int = 3) -> None:
+        super().__init__(meta, extras, noise)
+        if not block_s > 0 or int(passes) < 1:
+            raise ConfigError(f"{self.name}: block_s must be > 0 and passes >= 1, got "
+                              f"{block_s!r} and {passes!r}")
+        self.block_s, self.passes = float(block_s), int(passes)
+        self.block_samples = max(1, int(round(block_s * meta.sample_rate_hz)))
+        P = self.layout.size
+        self.kf = ExtendedKalmanFilter(dim_x=6 + P, dim_z=3)
+        self._prior = prior_sigma(self.layout)
+        # the filter's state is x / scale (its prior sigma, 1 m/s for dv): parameters spread
+        # over eight decades would otherwise lose the Joseph form's precision in P
+        self._scale = np.concatenate([ATTITUDE_PRIOR_RAD, np.ones(3), self._prior])
+        self._H_v = np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, P))])
+        self._pending: list[Run] = []  # runs before the filter starts (the first rest)
+        self._site: Site | None = None
+        self.passes_done = 0
+        self._reset(np.zeros(P))
+
+    def _reset(self, p_hat: Array) -> None:
+        """A new pass from calibration p_hat: not started until the first rest aligns it."""
+        self.p_hat = np.array(p_hat, float)
+        self.C_hat: Array | None = None
+        self.v_hat = np.zeros(3)
+        self._left: Raw | None = None  # samples short of a block, of the current kind
+        self._nis, self._dims, self._rests_done = 0.0, 0, 0
+        self._moving = False
+
+    # -- stream ---------------------------------------------------------------------------
+    def on_run(self, run: Run) -> None:
+        if self.C_hat is None:
+            self._pending.append(run)
+            if run.kind == "rest" and run.closes and self.sequence.rests:
+                self._start()
+            return
+        self._step(run)
+
+    def _start(self) -> None:
+        """Align on the first rest, then filter it: its runs since it began (the samples
+        before it are unused: no rest ties them)."""
+        runs, self._pending = self._pending, []
+        k = max((i + 1 for i, r in enumerate(runs) if r.kind != "rest"), default=0)
+        self._site = self.site()
+        self._align(concat_raw([r.raw for r in runs[k:]]))
+        for r in runs[k:]:
+            self._step(r)
+
+    def _align(self, rest: Raw) -> None:
+        assert self._site is not None
+        self.C_hat = align(rest, self.p_hat, self.layout, self._site)
+        P0 = np.eye(6 + self.layout.size)
+        P0[3:6, 3:6] = 0.0  # at rest: no velocity
+        self.kf.x = np.zeros(6 + self.layout.size)
+        self.kf.P = P0
+
+    def finish(self) -> list[SegmentStats]:
+        done = super().finish()
+        seq = self.sequence
+        while self.passes_done < self.passes - 1 and self.C_hat is not None and seq.motions:
+            P_prev = self.kf.P[6:, 6:] * PRIOR_INFLATION  # scaled: 1 is the broad prior
+            d = np.sqrt(np.minimum(1.0, 1.0 / np.diag(P_prev)))
+            self._reset(self._p_estimate())
+            self._align(seq.rests[0].raw)
+            self.kf.P[6:, 6:] = P_prev * np.outer(d, d)
+            for k, rest in enumerate(seq.rests):
+                self._step(Run("rest", rest.raw, True, rest.segment))
+                if k < len(seq.motions):
+                    self._step(Run("motion", seq.motions[k].raw, True))
+            self.passes_done += 1
+        return done
+
+    def _step(self, run: Run) -> None:
+        raw = run.raw if self._left is None else concat_raw([self._left, run.raw])
+        self._left = None
+        n, b = len(raw), self.block_samples
+        end = n if run.closes else n - n % b
+        for a in range(0, end, b):
+            if run.kind == "rest":
+                self._rest_block(raw[a:min(a + b, end)])
+            else:
+                self._motion_block(raw[a:min(a + b, end)])
+        if end < n:
+            self._left = raw[end:]
+        if run.closes and run.kind == "rest":
+            self._rests_done += 1
+
+    def _interval(self, raw: Raw) -> Interval:
+        assert self.C_hat is not None and self._site is not None
+        site = self._site
+        return integrate(compensate(self.p_hat, raw, self.layout), self.C_hat, site.w_ie_n,
+                         raw.dt_s, site.arw, site.vrw)
+
+    def _motion_block(self, raw: Raw) -> None:
+        """Propagate the nominal solution and the error state through a block of a motion."""
+        assert self._site is not None and self.C_hat is not None
+        kf, it = self.kf, self._interval(raw)
+        self.C_hat = it.E_end @ self.C_hat @ it.A_end
+        self.v_hat = self.v_hat + it.dV + self._site.gravity_n * it.duration_s
+        F = np.eye(kf.dim_x)
+        F[:3, :3] = it.E_end
+        F[:3, 6:] = self.C_hat @ it.eps_p
+        F[3:6, :3] = it.dV_psi
+        F[3:6, 6:] = it.dV_p
+        T6 = np.eye(6)
+        T6[:3, :3] = self.C_hat
+        assert it.cov is not None
+        Q = np.zeros_like(F)
+        Q[:6, :6] = T6 @ it.cov @ T6.T
+        sc = self._scale
+        kf.F, kf.Q = F * sc[None, :] / sc[:, None], Q / np.outer(sc, sc)
+        kf.predict()
+        self._moving = True
+
+    def _rest_block(self, raw: Raw) -> None:
+        """At rest the attitude and the velocity stay as they are: the velocity a motion left
+        is observed to be zero (once), and each block's attitude and velocity change is
+        observed against the Earth rate and gravity (``motion_residual`` from and to the
+        same attitude)."""
+        assert self._site is not None and self.C_hat is not None
+        kf = self.kf
+        if self._moving:
+            H = self._H_v
+            self._update(-self.v_hat, H, np.eye(3) * ZUPT_SIGMA_MPS**2)
+            self.v_hat = np.zeros(3)
+            kf.P[3:6, :] = 0.0
+            kf.P[:, 3:6] = 0.0
+            self._moving = False
+        it = self._interval(raw)
+        res = motion_residual(it, self.C_hat, self.C_hat, self._site.gravity_n)
+        H = np.zeros((6, kf.dim_x))
+        H[:, :3] = res.J_att[0] + res.J_att[1]
+        H[:, 6:] = res.J_p
+        self._update(-res.r, H, res.cov)
+
+    def _update(self, z: Array, H: Array, R: Array) -> None:
+        """A filterpy update, its normalised innovation counted, psi and dv fed back."""
+        assert self.C_hat is not None
+        kf = self.kf
+        Hs = H * self._scale[None, :]
+        kf.update(z, lambda x: Hs, lambda x: Hs @ x, R=R)
+        self._nis += float(kf.y @ np.linalg.solve(kf.S, kf.y))
+        self._dims += len(z)
+        dx = kf.x[:6] * self._scale[:6]
+        self.C_hat = exp_so3(dx[:3]) @ self.C_hat
+        self.v_hat = self.v_hat + dx[3:6]
+        kf.x[:6] = 0.0
+
+    def _p_estimate(self) -> Array:
+        return self.p_hat + self.kf.x[6:] * self._scale[6:]
+
+    # -- estimate -------------------------------------------------------------------------
+    def estimate(self, body: bool = True) -> Calibration:
+        P = self.layout.size
+        if self.C_hat is None:
+            cal = Calibration(self.name, TriadModel.unknown(), TriadModel.unknown(),
+                              gravity_mps2=self.meta.gravity_mps2)
+            cal.set_unobservable({"sensors": "no rest completed yet: the filter has not "
+                                             "started"})
+            return cal
+        p = self._p_estimate()
+        cov = self.kf.P[6:, 6:] * np.outer(self._scale[6:], self._scale[6:])
+        check = chi2_check(Chi2(self._nis, self._dims - P - 3))
+        cal = calibration_from(self.name, p, cov * check.scale**2, self.layout,
+                               self.meta.gravity_mps2,
+                               {"fit": check,
+                                "systematic": {"sequence": sequence_summary(self.sequence),
+                                               "rests_filtered": self._rests_done,
+                                               "passes": 1 + self.passes_done,
+                                               "block_s": self.block_s}})
+        unseen = np.sqrt(np.diag(cov)) > UNSEEN_FRACTION * self._prior
+        if np.any(unseen):
+            names = [n for n, u in zip(self.layout.names(), unseen, strict=True) if u]
+            cal.set_unobservable({n: "the rests so far do not determine it (sigma above "
+                                     f"{UNSEEN_FRACTION:g} of its prior)" for n in names})
+            _blank(cal, names)
+        return cal
+
+
+def _blank(cal: Calibration, names: list[str]) -> None:
+    """NaN for the triad values of the unseen parameters' sensors (a provisional estimate
+    says only what the data determine)."""
+    if any(n.startswith("accel.") and "ka2" not in n and ".r" not in n and "tau" not in n
+           for n in names):
+        cal.accel = TriadModel.unknown()
+    if any(n.startswith("gyro.") for n in names):
+        cal.gyro = TriadModel.unknown()
+        cal.gyro_matrix = np.full((3, 3), np.nan)
+
+
+__all__ = ["SystematicEkfEstimator", "prior_sigma"]

@@ -1,0 +1,287 @@
+"""A rotation sequence as the systematic estimators see it: the raw stream cut into rests (the
+IMU still) and the motions between them, in SI increments, and the problem they pose: one
+residual per rest and one per motion (``sysid.model.strapdown``) in the calibration p and the
+rests' attitudes.
+
+Rests are the stream's ``static`` samples: a sysid session labels them (its dwells), and an
+unlabelled log gets them from the static-interval detector (``sysid.fieldlogs.detect``) before
+it reaches an estimator. Rate runs and moves are motions. Samples before the first rest and
+after the last one are not used (no zero velocity ties them); their time is reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sysid.model.chunk import STATIC, Chunk, SessionMeta
+from sysid.model.earth import earth_rate_n
+from sysid.model.errors import CalibrationError
+from sysid.model.frames import Array, exp_so3
+from sysid.model.strapdown import (
+    Layout,
+    Raw,
+    Residual,
+    compensate,
+    integrate,
+    motion_residual,
+    rest_residual,
+)
+from sysid.model.units import DEG
+
+
+@dataclass
+class Run:
+    """Consecutive ready samples of one kind (``rest`` or ``motion``); ``closes``: the piece it
+    belongs to ends with it; ``segment``: the session segment of a rest (-1 for motions)."""
+
+    kind: str
+    raw: Raw
+    closes: bool
+    segment: int = -1
+
+
+@dataclass
+class Piece:
+    """A whole rest or motion: its samples and where it lies in the stream (s)."""
+
+    kind: str
+    raw: Raw
+    t_start_s: float
+    t_end_s: float
+    segment: int = -1
+
+
+class RestMotionStream:
+    """Cuts a stream of chunks into runs of rest and motion samples in SI increments.
+
+    One sample is held back until the next arrives, so that the raw rate's derivative (the
+    lever-arm term) is a central difference across chunk boundaries; ``finish()`` releases it.
+    """
+
+    def __init__(self, meta: SessionMeta) -> None:
+        self.meta = meta
+        self._k_acc = meta.scale.accel_pulses_per_mps2_s(meta.gravity_mps2)
+        self._k_gyro = meta.scale.gyro_pulses_per_rad()
+        self._dt0 = 1.0 / meta.sample_rate_hz
+        self._held: dict[str, Array] | None = None
+        self._w_before: Array | None = None  # raw rate of the sample before the held one
+        self._t_last: float | None = None
+        self._kind: str | None = None
+        self._segment = -1
+
+    def _arrays(self, chunk: Chunk) -> dict[str, Array]:
+        t = np.asarray(chunk.t_s, float)
+        prev = self._t_last if self._t_last is not None else t[0] - self._dt0
+        dt = np.diff(t, prepend=prev)
+        self._t_last = float(t[-1])
+        return {"t": t, "dt": dt, "dtheta": chunk.gyro / self._k_gyro,
+                "dv": chunk.acc / self._k_acc, "rest": chunk.mode == STATIC,
+                "segment": np.asarray(chunk.segment)}
+
+    def update(self, chunk: Chunk) -> list[Run]:
+        if not len(chunk):
+            return []
+        new = self._arrays(chunk)
+        cur = new if self._held is None else {k: np.concatenate([self._held[k], v])
+                                             for k, v in new.items()}
+        self._held = {k: v[-1:] for k, v in cur.items()}
+        return self._release(cur, len(cur["t"]) - 1, after=cur["dtheta"][-1] / cur["dt"][-1])
+
+    def finish(self) -> list[Run]:
+        if self._held is None:
+            return []
+        cur, self._held = self._held, None
+        runs = self._release(cur, 1, after=None)
+        if runs:
+            runs[-1].closes = True
+        return runs
+
+    def _release(self, cur: dict[str, Array], m: int, after: Array | None) -> list[Run]:
+        """Runs of the first m samples of ``cur``; ``after``: the raw rate of the sample after
+        them (None: the stream ends)."""
+        if m <= 0:
+            return []
+        w = cur["dtheta"][:m] / cur["dt"][:m, None]
+        t = cur["t"][:m]
+        before = self._w_before if self._w_before is not None else None
+        w_ext = np.vstack([w[:1] if before is None else before[None], w,
+                           w[-1:] if after is None else after[None]])
+        t_ext = np.concatenate([[t[0] - cur["dt"][0]], t, [t[-1] + (cur["dt"][m] if after
+                                                                     is not None else
+                                                                     cur["dt"][m - 1])]])
+        dw = (w_ext[2:] - w_ext[:-2]) / (t_ext[2:] - t_ext[:-2])[:, None]
+        if before is None:
+            dw[0] = (w_ext[2] - w_ext[1]) / (t_ext[2] - t_ext[1])
+        if after is None:
+            dw[-1] = (w_ext[-2] - w_ext[-3]) / (t_ext[-2] - t_ext[-3])
+        self._w_before = w[-1]
+        raw = Raw(cur["dtheta"][:m], cur["dv"][:m], cur["dt"][:m], dw)
+        rest, seg = cur["rest"][:m], cur["segment"][:m]
+        cuts = np.flatnonzero(np.diff(rest.astype(np.int8))) + 1
+        bounds = [0, *cuts.tolist(), m]
+        runs: list[Run] = []
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            kind = "rest" if rest[a] else "motion"
+            if self._kind is not None and kind != self._kind and runs:
+                runs[-1].closes = True
+            elif self._kind is not None and kind != self._kind:
+                runs.append(Run(self._kind, raw[a:a], True, self._segment))
+            self._kind = kind
+            self._segment = int(seg[a]) if kind == "rest" else -1
+            runs.append(Run(kind, raw[a:b], False, self._segment))
+        return runs
+
+
+@dataclass
+class Sequence:
+    """Rests and the motions between them: ``motions[k]`` runs from ``rests[k]`` to
+    ``rests[k + 1]``; ``unused_s``: the time before the first rest; ``trailing``: a motion
+    after the last rest (no rest closes it yet)."""
+
+    rests: list[Piece] = field(default_factory=list)
+    motions: list[Piece] = field(default_factory=list)
+    unused_s: float = 0.0
+    trailing: Piece | None = None
+    _open: list[Raw] = field(default_factory=list)
+    _t: float = 0.0
+
+    def add(self, run: Run) -> Piece | None:
+        """Append a run; return the piece it completes (a rest or a motion), if any."""
+        if len(run.raw):
+            self._open.append(run.raw)
+        if not run.closes:
+            return None
+        raw = concat_raw(self._open) if self._open else None
+        self._open = []
+        if raw is None or not len(raw):
+            return None
+        t0, self._t = self._t, self._t + float(raw.dt_s.sum())
+        piece = Piece(run.kind, raw, t0, self._t, run.segment)
+        if piece.kind == "motion":
+            if self.rests:
+                self.trailing = piece
+            else:
+                self.unused_s += piece.t_end_s - piece.t_start_s
+            return piece
+        if self.trailing is not None:
+            self.motions.append(self.trailing)
+            self.trailing = None
+        elif self.rests:  # two rests back to back (another segment, no move): one attitude
+            last = self.rests.pop()
+            piece = Piece("rest", concat_raw([last.raw, raw]), last.t_start_s, piece.t_end_s,
+                          last.segment)
+        self.rests.append(piece)
+        return piece
+
+    @property
+    def trailing_s(self) -> float:
+        """Time after the last rest (a motion no rest closes)."""
+        p = self.trailing
+        return p.t_end_s - p.t_start_s if p is not None else 0.0
+
+
+def concat_raw(parts: list[Raw]) -> Raw:
+    return Raw(*(np.concatenate([getattr(p, f) for p in parts])
+                 for f in ("dtheta", "dv", "dt_s", "dw_dt")))
+
+
+@dataclass(frozen=True)
+class Site:
+    """Where the rotation sequence ran: gravity in n (m/s^2, (3,)), the Earth rate in n
+    (rad/s, (3,)), and the white-noise densities per axis: ARW rad/sqrt(s), VRW m/s/sqrt(s),
+    shape (3,)."""
+
+    gravity_n: Array
+    w_ie_n: Array
+    arw: Array
+    vrw: Array
+
+    @classmethod
+    def of(cls, meta: SessionMeta, arw: Array, vrw: Array) -> Site:
+        return cls(np.array([0.0, 0.0, -meta.gravity_mps2]),
+                   earth_rate_n(meta.latitude_deg * DEG), np.asarray(arw, float),
+                   np.asarray(vrw, float))
+
+
+def align(raw: Raw, p: Array, layout: Layout, site: Site) -> Array:
+    """Coarse alignment C_n_b on a rest: up from the mean specific force, north from the
+    horizontal part of the mean rate (where the gyro resolves the Earth rate above its noise
+    and bias, else the heading is that of body x: it only enters through the Earth rate)."""
+    c = compensate(p, raw, layout)
+    T = float(raw.dt_s.sum())
+    up = (c.f_b * raw.dt_s[:, None]).sum(axis=0)
+    up /= np.linalg.norm(up)
+    w = c.phi.sum(axis=0) / T
+    north = w - (w @ up) * up
+    w_h = np.linalg.norm(site.w_ie_n[:2])
+    noise = float(np.max(site.arw)) / np.sqrt(T)
+    if np.linalg.norm(north) < 0.5 * w_h or noise > 0.1 * w_h:
+        x = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        north = np.cross(up, x)
+    north /= np.linalg.norm(north)
+    east = np.cross(north, up)
+    return np.column_stack([east, north, up]).T
+
+
+@dataclass
+class Problem:
+    """The rests and motions of a sequence with their residuals (``residuals``)."""
+
+    seq: Sequence
+    layout: Layout
+    site: Site
+
+    def initial_attitudes(self, p: Array) -> list[Array]:
+        """The rests' attitudes C_n_b: the first aligned, the others carried through the
+        motions with calibration p."""
+        if not self.seq.rests:
+            raise CalibrationError("systematic: no rest in the stream")
+        C = [align(self.seq.rests[0].raw, p, self.layout, self.site)]
+        for m in self.seq.motions:
+            it = integrate(compensate(p, m.raw, self.layout), C[-1], self.site.w_ie_n,
+                           m.raw.dt_s)
+            C.append(it.E_end @ C[-1] @ it.A_end)
+        return C
+
+    def rest(self, k: int, p: Array, C_k: Array) -> Residual:
+        raw = self.seq.rests[k].raw
+        return rest_residual(compensate(p, raw, self.layout), raw.dt_s, C_k,
+                             self.site.gravity_n, self.site.w_ie_n, self.site.arw,
+                             self.site.vrw)
+
+    def motion(self, k: int, p: Array, C_k: Array, C_k1: Array) -> Residual:
+        raw = self.seq.motions[k].raw
+        it = integrate(compensate(p, raw, self.layout), C_k, self.site.w_ie_n, raw.dt_s,
+                       self.site.arw, self.site.vrw)
+        return motion_residual(it, C_k, C_k1, self.site.gravity_n)
+
+    def residuals(self, p: Array, C: list[Array]) -> list[tuple[Residual, tuple[int, ...]]]:
+        """Every residual with the rests it ties (rest k: (k,); motion k: (k, k + 1))."""
+        out: list[tuple[Residual, tuple[int, ...]]] = [
+            (self.rest(k, p, C[k]), (k,)) for k in range(len(self.seq.rests))]
+        out += [(self.motion(k, p, C[k], C[k + 1]), (k, k + 1))
+                for k in range(len(self.seq.motions))]
+        return out
+
+
+def whiten(res: Residual) -> tuple[Array, Array, tuple[Array, ...]]:
+    """The residual and its Jacobians multiplied by L^-1, cov = L L^T."""
+    L = np.linalg.cholesky(res.cov)
+    Li = np.linalg.inv(L)
+    return Li @ res.r, Li @ res.J_p, tuple(Li @ J for J in res.J_att)
+
+
+def retract(C: list[Array], psi: Array) -> list[Array]:
+    """The attitudes moved by left perturbations psi (rad, in n), shape (3 K,)."""
+    return [exp_so3(psi[3 * k:3 * k + 3]) @ Ck for k, Ck in enumerate(C)]
+
+
+def sequence_summary(seq: Sequence) -> dict[str, Any]:
+    """What the sequence held, for the document's diagnostics."""
+    return {"rests": len(seq.rests), "motions": len(seq.motions),
+            "rest_s": round(sum(r.t_end_s - r.t_start_s for r in seq.rests), 3),
+            "motion_s": round(sum(m.t_end_s - m.t_start_s for m in seq.motions), 3),
+            "unused_s": round(seq.unused_s + seq.trailing_s, 3)}
