@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from conftest import ideal_simulator
 
-from sysid.estimators.batch import BatchEstimator, calibrate_segments
-from sysid.estimators.triad import fit_norm_exact
+from sysid.estimators.norm.batch import BatchEstimator, calibrate_segments
+from sysid.estimators.norm.triad import fit_norm_exact
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC
 from sysid.model.errors import CalibrationError
@@ -119,15 +119,43 @@ def test_refuses_non_convergence(paper_session):
     sim, segs = paper_session
     st = [s for s in segs if s.mode == STATIC]
     x = np.array([s.acc_mean_mps2(sim.meta) for s in st])
-    with pytest.raises(CalibrationError, match="did not converge in 1 iterations"):
+    with pytest.raises(CalibrationError, match=r"^norm-exact: Gauss-Newton did not converge in 1 "
+                                               r"iterations \(pending step [0-9.e+-]+ sigma, "
+                                               r"tolerance 1e-06\)$"):
         fit_norm_exact(x, np.full(len(x), sim.meta.gravity_mps2), np.full_like(x, 1e-10),
                        max_iter=1)
     cal = calibrate_segments(segs, sim.meta)
     conv = cal.diagnostics["convergence"]
     assert [c.solver for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
-                                        "gyro norm-exact: Gauss-Newton"]
-    assert all(c.converged and c.last_step_sigma < c.tolerance_sigma == 1e-6
+                                        "gyro norm-exact: Gauss-Newton",
+                                        "frame unification: angle-free Gauss-Newton",
+                                        "frame unification: Table 2 attitude Gauss-Newton"]
+    assert all(c.converged and c.last_step_sigma <= c.tolerance_sigma
                and 1 <= c.iterations <= 5 for c in conv), conv
+    assert [c.tolerance_sigma for c in conv] == [1e-6, 1e-6, 1e-3, 1e-3]
+    # the records are in the document and read back
+    doc = cal.to_document()
+    assert [c["solver"] for c in doc["diagnostics"]["convergence"]] == [c.solver for c in conv]
+    assert Calibration.from_document(doc).diagnostics["convergence"] == conv
+
+
+def test_angle_free_unification_that_cannot_converge_in_its_cap_is_refused(paper_session):
+    from sysid.estimators.norm.batch import fit_triads
+    from sysid.estimators.shared import unify
+    from sysid.estimators.shared.convergence import StoppingRule
+    from sysid.estimators.shared.noise import noise_for
+    from sysid.stream.segments import SegmentArrays
+
+    sim, segs = paper_session
+    seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta))
+    fa, fg = fit_triads(seg, sim.meta, "norm-exact")
+    g, lat = sim.meta.gravity_mps2, sim.meta.latitude_rad
+    with pytest.raises(CalibrationError, match=r"^frame unification: angle-free Gauss-Newton did "
+                                               r"not converge in 1 iterations \(pending step "
+                                               r"[0-9.e+-]+ sigma, tolerance 0.001\)$"):
+        unify.angle_free(seg, fa, fg, g, lat, rule=StoppingRule(max_iterations=1))
+    u = unify.angle_free(seg, fa, fg, g, lat)
+    assert u.convergence[0].converged and 2 <= u.convergence[0].iterations <= 5
 
 
 def test_partial_estimate_says_what_is_unobservable():
@@ -159,7 +187,7 @@ def test_batch_options_are_typed_validated_and_old_checkpoints_load():
     import json
 
     from sysid.estimators import restore_estimator
-    from sysid.estimators.batch import BatchOptions
+    from sysid.estimators.norm.batch import BatchOptions
 
     with pytest.raises(ValueError, match="method must be one of .* got 'norm'"):
         BatchEstimator(ideal_simulator(noise=TINY).meta, method="norm")
@@ -188,7 +216,7 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     """The angle-free fit's O(n) chi-square (Woodbury) against r^T (R V R)^+ r built densely."""
     from scipy.linalg import block_diag
 
-    from sysid.estimators.unify import _projected_chi2
+    from sysid.estimators.shared.unify import projected_chi2
 
     rng = np.random.default_rng(8)
     n, k = 15, 6
@@ -202,4 +230,4 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     R = np.eye(3 * n) - J @ np.linalg.solve(J.T @ J, J.T)
     r = R @ rng.normal(size=3 * n)
     dense = r @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r
-    assert _projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
+    assert projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)

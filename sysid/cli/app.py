@@ -14,8 +14,8 @@ from typing import Any
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 #: Command modules, in the order ``sysid --help`` lists them.
-COMMANDS = ("simulate", "plan", "calibrate", "compare", "montecarlo", "review", "logs", "noise",
-            "export", "import_", "demo")
+COMMANDS = ("simulate", "plan", "label", "calibrate", "compare", "montecarlo", "review", "logs",
+            "noise", "export", "import_", "demo")
 
 
 class _HelpFormatter(argparse.HelpFormatter):
@@ -23,8 +23,9 @@ class _HelpFormatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
-        if "default" in text or action.default in (None, False, argparse.SUPPRESS) \
-                or not action.option_strings:
+        # identity, not ==: a default of 0 is shown (0 == False)
+        if "default" in text or action.default is None or action.default is False \
+                or action.default == argparse.SUPPRESS or not action.option_strings:
             return text
         return f"{text} (default: %(default)s)"
 
