@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from sysid.estimators.base import SegmentStreamMixin
-from sysid.estimators.batch import NOISE_SOURCES, noise_for
+from sysid.estimators.shared.noise import NOISE_SOURCES, noise_for
 from sysid.estimators.systematic.sequence import RestMotionStream, Run, Sequence, Site
 from sysid.model.chunk import Chunk, SessionMeta
 from sysid.model.errors import ConfigError
@@ -17,10 +17,6 @@ from sysid.model.frames import Array
 from sysid.model.strapdown import EXTRAS, Layout
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import NoiseEstimate, SegmentStats
-
-#: Convergence of the iterative fits: a step below this many sigmas of the estimate.
-TOLERANCE_SIGMA = 1e-3
-MAX_ITERATIONS = 30
 
 
 @dataclass(frozen=True)

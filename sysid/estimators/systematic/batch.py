@@ -15,13 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from sysid.estimators.batch import chi2_check
-from sysid.estimators.systematic.base import (
-    MAX_ITERATIONS,
-    TOLERANCE_SIGMA,
-    Chi2,
-    SystematicStream,
-)
+from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
+from sysid.estimators.shared.fitcheck import chi2_check
+from sysid.estimators.systematic.base import Chi2, SystematicStream
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import Problem, retract, sequence_summary, whiten
 from sysid.io.calibration import Calibration, Convergence, FitCheck
@@ -67,29 +63,24 @@ def normal_equations(problem: Problem, p: Array, C: list[Array]) -> tuple[Array,
 
 
 def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
-          max_iterations: int = MAX_ITERATIONS, tolerance_sigma: float = TOLERANCE_SIGMA,
-          what: str = "systematic-batch") -> Solution:
-    """Gauss-Newton from p0 (and the attitudes, or those carried from the first rest)."""
+          rule: StoppingRule | None = None, what: str = "systematic-batch") -> Solution:
+    """Gauss-Newton from p0 (and the attitudes, or those carried from the first rest); the
+    shared stopping rule (``shared.convergence``), a CalibrationError at its cap."""
     p = np.array(p0, float)
     C = problem.initial_attitudes(p) if attitudes is None else list(attitudes)
     P = len(p)
-    step_sigma, iterations = np.inf, 0
-    while step_sigma >= tolerance_sigma:
-        if iterations == max_iterations:
-            raise CalibrationError(Convergence(f"{what}: Gauss-Newton", False, iterations,
-                                               step_sigma, tolerance_sigma).message())
-        iterations += 1
+    it = Iterations(f"{what}: Gauss-Newton", rule)
+    while it.running():
         N, g, _, _ = normal_equations(problem, p, C)
         cov = _inverse(N, what)
         dx = -cov @ g
-        step_sigma = float(np.max(np.abs(dx) / np.sqrt(np.diag(cov))))
         p = p + dx[:P]
         C = retract(C, dx[P:])
+        it.step(step_sigma(dx, np.sqrt(np.diag(cov))))
+    record = it.record()
     N, g, chi2, m = normal_equations(problem, p, C)
     cov = _inverse(N, what)
-    check = chi2_check(Chi2(chi2, m - len(g)))
-    return Solution(p, C, cov, check, Convergence(f"{what}: Gauss-Newton", True, iterations,
-                                                   step_sigma, tolerance_sigma))
+    return Solution(p, C, cov, chi2_check(Chi2(chi2, m - len(g))), record)
 
 
 def _inverse(N: Array, what: str) -> Array:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from sysid.estimators.batch import chi2_check
+from sysid.estimators.shared.fitcheck import chi2_check
 from sysid.estimators.systematic.base import Chi2, SystematicStream
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import Run, Site, align, concat_raw, sequence_summary

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from sysid.estimators.lsq import numeric_jacobian
+from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
 from sysid.model.frames import Array, lower_times_rotation
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
