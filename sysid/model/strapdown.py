@@ -12,7 +12,7 @@ Model (frames and rotations as docs/conventions.md; n = ENU, fixed to the Earth)
   point of the velocity): component i of dw/dt x r_i + w x (w x r_i). ``tau``: the
   accelerometer samples lag the gyro's by tau, f(t - tau) = f(t) + tau w x f to first order.
   The quadratic term is inverted to first order in ka2 (the next term is ka2^2 u^3, below
-  1e-8 g at 30 ug/g^2).
+  1e-8 g at 30 ug/g^2). At rest the lever-arm and time-offset terms vanish (``at_rest``).
 - Attitude C_n_b and velocity v_n per sample of length dt (``integrate``):
       C_n_b(k+1) = E(dt) C_n_b(k) exp([w_b dt x]),  E(t) = exp(-[w_ie^n t x])
       v_n(k+1)   = v_n(k) + C_n_b(mid) f_b dt + g_n dt,  C_n_b(mid) = E C_n_b(k) exp([w_b dt/2 x])
@@ -152,9 +152,12 @@ def _unpack(p: Array, layout: Layout) -> tuple[Array, Array, Array, Array, Array
     return T, a[6:9], M, p[layout.slice("gyro_bias")], ka2, arms, tau
 
 
-def compensate(p: Array, raw: Raw, layout: Layout) -> Compensated:
+def compensate(p: Array, raw: Raw, layout: Layout, at_rest: bool = False) -> Compensated:
     """The compensated body increments and specific force of each sample and their
-    derivatives by p (module docstring)."""
+    derivatives by p (module docstring). ``at_rest``: the samples of a rest, where the lever
+    arms and the time offset have no effect (the body does not turn relative to the Earth:
+    taking the gyro's inertial rate there would put tau w_ie x g, 0.4 ug at 5 ms, into the
+    rest; while turning, w_ie is below 1e-3 of the rate)."""
     T, b_a, M, b_g, ka2, arms, tau = _unpack(p, layout)
     n, P = len(raw), layout.size
     dt = raw.dt_s[:, None]
@@ -180,15 +183,16 @@ def compensate(p: Array, raw: Raw, layout: Layout) -> Compensated:
     if sq is not None:
         df[:, :, sq] = -Ti[None] * (a0**2)[:, None, :]
     f_b = f_m.copy()
+    if at_rest:
+        tau, sl, st = 0.0, None, None
+    else:
+        sl, st = layout.slice("lever_arms"), layout.slice("time_offset")
     if tau != 0.0:  # d(w x f_m) = dw x f_m + w x df_m, before the lever and tau columns
         wxf = np.cross(w, f_m)
         f_b -= tau * wxf
-        df -= tau * (np.cross(dphi / dt[:, :, None], f_m[:, :, None], axis=1)
-                     + np.cross(w[:, :, None], df, axis=1))
-    st = layout.slice("time_offset")
+        df -= tau * (skew(w) @ df - skew(f_m) @ (dphi / dt[:, :, None]))
     if st is not None:
         df[:, :, st.start] = -np.cross(w, f_m)
-    sl = layout.slice("lever_arms")
     if sl is not None:
         dw = raw.dw_dt @ Mi.T
         W = skew(dw) + skew(w) @ skew(w)  # (n, 3, 3): the acceleration of r relative to 0
@@ -201,11 +205,10 @@ def compensate(p: Array, raw: Raw, layout: Layout) -> Compensated:
         dw_p = dphi / dt[:, :, None]
         ddw_p = np.zeros_like(dw_p)
         ddw_p[:, :, sg] = (-Mi[None, :, :, None] * dw[:, None, None, :]).reshape(n, 3, 9)
+        Wx = skew(w)
         for i in (0, 1):
-            r = np.broadcast_to(arms[i][None, :, None], dw_p.shape)
-            wr = np.cross(w, arms[i])[:, :, None]
-            dl = (np.cross(ddw_p, r, axis=1) + np.cross(dw_p, wr, axis=1)
-                  + np.cross(w[:, :, None], np.cross(dw_p, r, axis=1), axis=1))
+            rx = skew(arms[i])
+            dl = -(rx @ ddw_p) - skew(np.cross(w, arms[i])) @ dw_p - Wx @ (rx @ dw_p)
             df[:, i, :] -= dl[:, i, :]
     return Compensated(w * dt, f_b, dphi, df)
 

@@ -32,7 +32,14 @@ from filterpy.kalman import ExtendedKalmanFilter
 from sysid.estimators.shared.fitcheck import chi2_check
 from sysid.estimators.systematic.base import Chi2, SystematicStream
 from sysid.estimators.systematic.result import calibration_from
-from sysid.estimators.systematic.sequence import Run, Site, align, concat_raw, sequence_summary
+from sysid.estimators.systematic.sequence import (
+    Run,
+    Site,
+    align,
+    concat_raw,
+    rest_sample,
+    sequence_summary,
+)
 from sysid.io.calibration import Calibration, TriadModel
 from sysid.model.chunk import SessionMeta
 from sysid.model.errors import ConfigError
@@ -157,16 +164,17 @@ class SystematicEkfEstimator(SystematicStream):
         if run.closes and run.kind == "rest":
             self._rests_done += 1
 
-    def _interval(self, raw: Raw) -> Interval:
+    def _interval(self, raw: Raw, at_rest: bool) -> Interval:
         assert self.C_hat is not None and self._site is not None
         site = self._site
-        return integrate(compensate(self.p_hat, raw, self.layout), self.C_hat, site.w_ie_n,
+        return integrate(compensate(self.p_hat, raw, self.layout, at_rest), self.C_hat,
+                         site.w_ie_n,
                          raw.dt_s, site.arw, site.vrw)
 
     def _motion_block(self, raw: Raw) -> None:
         """Propagate the nominal solution and the error state through a block of a motion."""
         assert self._site is not None and self.C_hat is not None
-        kf, it = self.kf, self._interval(raw)
+        kf, it = self.kf, self._interval(raw, at_rest=False)
         self.C_hat = it.E_end @ self.C_hat @ it.A_end
         self.v_hat = self.v_hat + it.dV + self._site.gravity_n * it.duration_s
         F = np.eye(kf.dim_x)
@@ -198,7 +206,7 @@ class SystematicEkfEstimator(SystematicStream):
             kf.P[3:6, :] = 0.0
             kf.P[:, 3:6] = 0.0
             self._moving = False
-        it = self._interval(raw)
+        it = self._interval(rest_sample(raw), at_rest=True)
         res = motion_residual(it, self.C_hat, self.C_hat, self._site.gravity_n)
         H = np.zeros((6, kf.dim_x))
         H[:, :3] = res.J_att[0] + res.J_att[1]

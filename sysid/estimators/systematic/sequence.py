@@ -183,6 +183,15 @@ class Sequence:
         return p.t_end_s - p.t_start_s if p is not None else 0.0
 
 
+def rest_sample(raw: Raw) -> Raw:
+    """A rest's samples as one: the sums of the increments over the whole duration. The
+    residual of a rest needs only the means; its quadratic term then takes the square of the
+    mean instead of the mean square, which differs by the noise variance times ka2 (1e-12
+    m/s^2 at 30 ug/g^2)."""
+    return Raw(raw.dtheta.sum(axis=0)[None], raw.dv.sum(axis=0)[None],
+               np.array([raw.dt_s.sum()]), np.zeros((1, 3)))
+
+
 def concat_raw(parts: list[Raw]) -> Raw:
     return Raw(*(np.concatenate([getattr(p, f) for p in parts])
                  for f in ("dtheta", "dv", "dt_s", "dw_dt")))
@@ -210,9 +219,9 @@ def align(raw: Raw, p: Array, layout: Layout, site: Site) -> Array:
     """Coarse alignment C_n_b on a rest: up from the mean specific force, north from the
     horizontal part of the mean rate (where the gyro resolves the Earth rate above its noise
     and bias, else the heading is that of body x: it only enters through the Earth rate)."""
-    c = compensate(p, raw, layout)
+    c = compensate(p, rest_sample(raw), layout, at_rest=True)
     T = float(raw.dt_s.sum())
-    up = (c.f_b * raw.dt_s[:, None]).sum(axis=0)
+    up = c.f_b[0].copy()
     up /= np.linalg.norm(up)
     w = c.phi.sum(axis=0) / T
     north = w - (w @ up) * up
@@ -247,8 +256,8 @@ class Problem:
         return C
 
     def rest(self, k: int, p: Array, C_k: Array) -> Residual:
-        raw = self.seq.rests[k].raw
-        return rest_residual(compensate(p, raw, self.layout), raw.dt_s, C_k,
+        raw = rest_sample(self.seq.rests[k].raw)
+        return rest_residual(compensate(p, raw, self.layout, at_rest=True), raw.dt_s, C_k,
                              self.site.gravity_n, self.site.w_ie_n, self.site.arw,
                              self.site.vrw)
 
