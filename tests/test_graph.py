@@ -15,9 +15,10 @@ from scipy.stats import chi2
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.norm import graph as G  # noqa: N812
 from sysid.estimators.norm.batch import calibrate_segments
-from sysid.estimators.norm.graph import factors, unification
+from sysid.estimators.norm.graph import unification
 from sysid.estimators.norm.triad import MIN_POSITIONS
 from sysid.estimators.runner import run_estimator
+from sysid.estimators.shared import graphs
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.noise import noise_for
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
@@ -194,7 +195,7 @@ def test_nine_dwells_lm_runs_to_convergence_and_incremental_agrees():
 def test_lm_that_does_not_converge_is_refused(monkeypatch):
     meta, chunks = _nine_dwell_session(2)
     segs = segment_stats(chunks, meta.sample_rate_hz)
-    monkeypatch.setattr(factors, "LM_MAX_ITERATIONS", 10)
+    monkeypatch.setattr(graphs, "LM_MAX_ITERATIONS", 10)
     cal = G.calibrate_graph(segs, meta, body=False)
     (conv,) = cal.diagnostics["convergence"]
     assert not conv.converged and conv.iterations == 10

@@ -73,12 +73,17 @@ class Layout:
     def size(self) -> int:
         return CORE_SIZE + sum(EXTRAS[e] for e in self.extras)
 
+    @staticmethod
+    def core(group: str) -> slice:
+        """The slice of a core group: ``accel``, ``gyro_matrix`` or ``gyro_bias``."""
+        return {"accel": slice(0, 9), "gyro_matrix": slice(9, 18),
+                "gyro_bias": slice(18, 21)}[group]
+
     def slice(self, group: str) -> slice | None:
-        """The slice of ``group`` (``accel``, ``gyro_matrix``, ``gyro_bias`` or an extra), None
-        for an extra that is off."""
-        core = {"accel": slice(0, 9), "gyro_matrix": slice(9, 18), "gyro_bias": slice(18, 21)}
-        if group in core:
-            return core[group]
+        """The slice of ``group`` (a core group or an extra), None for an extra that is
+        off."""
+        if group in ("accel", "gyro_matrix", "gyro_bias"):
+            return self.core(group)
         start = CORE_SIZE
         for e in self.extras:
             if e == group:
@@ -140,16 +145,16 @@ class Compensated:
 
 
 def _unpack(p: Array, layout: Layout) -> tuple[Array, Array, Array, Array, Array, Array, float]:
-    a = p[layout.slice("accel")]
+    a = p[layout.core("accel")]
     T = np.diag(1.0 + a[0:3])
     for (i, j), m in zip(MISALIGNMENT_INDEX, a[3:6], strict=True):
         T[i, j] = m
-    M = np.eye(3) + p[layout.slice("gyro_matrix")].reshape(3, 3)
+    M = np.eye(3) + p[layout.core("gyro_matrix")].reshape(3, 3)
     sq, sl, st = layout.slice("quadratic"), layout.slice("lever_arms"), layout.slice("time_offset")
     ka2 = p[sq] if sq is not None else np.zeros(3)
     arms = p[sl].reshape(2, 3) if sl is not None else np.zeros((2, 3))
     tau = float(p[st][0]) if st is not None else 0.0
-    return T, a[6:9], M, p[layout.slice("gyro_bias")], ka2, arms, tau
+    return T, a[6:9], M, p[layout.core("gyro_bias")], ka2, arms, tau
 
 
 def compensate(p: Array, raw: Raw, layout: Layout, at_rest: bool = False) -> Compensated:
@@ -167,13 +172,13 @@ def compensate(p: Array, raw: Raw, layout: Layout, at_rest: bool = False) -> Com
     u = a0 - ka2 * a0**2
     f_m = u @ Ti.T
     dphi = np.zeros((n, 3, P))
-    sg = layout.slice("gyro_matrix")
+    sg = layout.core("gyro_matrix")
     # d(M^-1 x)/dM_ab = -M^-1[:, a] w_b: column (a, b) of the row-major block
     dw_dM = -Mi[None, :, :, None] * w[:, None, None, :]  # (n, 3, a, b)
     dphi[:, :, sg] = dw_dM.reshape(n, 3, 9) * dt[:, :, None]
-    dphi[:, :, layout.slice("gyro_bias")] = -Mi[None] * dt[:, :, None]
+    dphi[:, :, layout.core("gyro_bias")] = -Mi[None] * dt[:, :, None]
     df = np.zeros((n, 3, P))
-    sa = layout.slice("accel")
+    sa = layout.core("accel")
     cols = np.zeros((n, 3, 9))
     for k, (i, j) in enumerate(((0, 0), (1, 1), (2, 2), *MISALIGNMENT_INDEX)):
         cols[:, :, k] = -Ti[None, :, i] * f_m[:, j:j + 1]  # d(T^-1 u)/dT_ij

@@ -50,7 +50,7 @@ def extras_document(p: Array, cov: Array, layout: Layout, gravity_mps2: float) -
 def calibration_from(method: str, p: Array, cov: Array, layout: Layout, gravity_mps2: float,
                      diagnostics: dict[str, Any]) -> Calibration:
     """The ``Calibration`` of parameter vector p with covariance ``cov`` (SI, (P, P))."""
-    sa, sm, sb = layout.slice("accel"), layout.slice("gyro_matrix"), layout.slice("gyro_bias")
+    sa, sm, sb = layout.core("accel"), layout.core("gyro_matrix"), layout.core("gyro_bias")
     accel = TriadModel.from_vector(p[sa])
     m, b_g = p[sm], p[sb]
     M = np.eye(3) + m.reshape(3, 3)

@@ -19,20 +19,15 @@ from sysid.estimators.norm.graph.batch import (
     calibrate_graph,
 )
 from sysid.estimators.norm.graph.factors import (
-    CONVERGED_SIGMA,
     HUBER_K,
     KEYS,
     LABEL,
-    LM_MAX_ITERATIONS,
     SENSORS,
     UNITS,
-    custom_factor,
     datasheet_prior,
     huber_weight,
     norm_factor,
     norm_observations,
-    pending_step_sigma,
-    prior_factor,
 )
 from sysid.estimators.norm.graph.incremental import (
     ESTIMATE_STEPS,
@@ -49,6 +44,13 @@ from sysid.estimators.norm.graph.unification import (
     angle_free_error,
     attitude_error,
     right_jacobian,
+)
+from sysid.estimators.shared.graphs import (
+    CONVERGED_SIGMA,
+    LM_MAX_ITERATIONS,
+    custom_factor,
+    pending_step_sigma,
+    prior_factor,
 )
 
 __all__ = ["ATTITUDE_KEY", "ATTITUDE_UNIT", "CONVERGED_SIGMA", "ESTIMATE_STEPS", "FOLD_ERROR",

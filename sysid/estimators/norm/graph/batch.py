@@ -25,8 +25,6 @@ from sysid.estimators.norm.graph.factors import (
     huber_weight,
     norm_factor,
     norm_observations,
-    optimize,
-    prior_factor,
     scaled_cov,
 )
 from sysid.estimators.norm.graph.unification import (
@@ -37,6 +35,7 @@ from sysid.estimators.norm.graph.unification import (
 from sysid.estimators.norm.triad import MIN_POSITIONS, check_information, exact_initial
 from sysid.estimators.shared.body import set_body
 from sysid.estimators.shared.fitcheck import chi2_check
+from sysid.estimators.shared.graphs import optimize, prior_factor
 from sysid.estimators.shared.noise import check_noise_source, noise_or_reason
 from sysid.estimators.shared.partial import finish_partial, nan_calibration
 from sysid.estimators.shared.triadfit import TriadFit

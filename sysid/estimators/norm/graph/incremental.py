@@ -33,7 +33,6 @@ import numpy as np
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.norm.graph.batch import NEEDS_TRIADS, GraphOptions, assemble_calibration
 from sysid.estimators.norm.graph.factors import (
-    CONVERGED_SIGMA,
     KEYS,
     LABEL,
     SENSORS,
@@ -44,13 +43,13 @@ from sysid.estimators.norm.graph.factors import (
     huber_weight,
     norm_factor,
     norm_observations,
-    prior_factor,
     scaled_cov,
 )
 from sysid.estimators.norm.graph.unification import two_stage_unification
 from sysid.estimators.norm.triad import MIN_POSITIONS, check_information
 from sysid.estimators.shared.body import set_body
 from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
+from sysid.estimators.shared.graphs import CONVERGED_SIGMA, prior_factor
 from sysid.estimators.shared.noise import noise_or_reason
 from sysid.estimators.shared.partial import finish_partial
 from sysid.estimators.shared.triadfit import TriadFit

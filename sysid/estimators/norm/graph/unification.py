@@ -44,9 +44,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import block_diag
 
-from sysid.estimators.norm.graph.factors import KEYS, UNITS, custom_factor, joint_cov, optimize
+from sysid.estimators.norm.graph.factors import KEYS, UNITS
 from sysid.estimators.shared import unify
 from sysid.estimators.shared.convergence import refusal
+from sysid.estimators.shared.graphs import custom_factor, joint_cov, optimize
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import Convergence, FitCheck
