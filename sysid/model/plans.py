@@ -103,13 +103,8 @@ class Step:
         return tuple(float(a) / DEG for a in ideal_gimbal_angles(C0))  # type: ignore[return-value]
 
     def to_dict(self) -> dict:
-        """The step's TOML/JSON fields: those of its mode (a turn keeps its computed angles,
-        which parsing checks)."""
-        d = vars(self).copy()
-        unused = {"static": ("rate_dps", "revolutions", "axis", "angle_deg"),
-                  "rate": ("dwell_s", "axis", "angle_deg"),
-                  "turn": ("revolutions",)}[self.mode]
-        return {k: v for k, v in d.items() if k not in unused}
+        """The step's fields (a turn's computed angles among them, which parsing checks)."""
+        return vars(self).copy()
 
 
 @dataclass(frozen=True)
