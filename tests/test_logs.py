@@ -199,7 +199,8 @@ def test_xsens_scale_factors_near_factory(xsens: tuple[dict, str]) -> None:
     assert doc["diagnostics"]["gyro_stats"]["direction_residual_rms_deg"] < 0.3
     n = len(doc["diagnostics"]["static_intervals"])
     assert 36 <= n <= 40 and fit["positions"] == n
-    assert f"{n} static intervals:" in text
+    assert f"{n} static intervals;" in text  # the tables of intervals and motions: --verbose
+    assert "warning: accel fit: residuals " in text and "sigmas are scaled by" in text
     assert "norm residual RMS" in text and " mg" in text
 
 

@@ -142,10 +142,8 @@ def run(args: argparse.Namespace) -> int:
         obs.finish(est, cal)
         obs.logger.close()
     print(format_table(cal, truth))
-    for sensor in ("accel", "gyro"):
-        check = cal.fit_check(sensor)
-        if check is not None and check.warning:
-            print(f"warning: {sensor}: {check.warning}")
+    for note in fit_notes(cal):
+        print(note)
     for flag in cal.diagnostics.get("plausibility", []):
         print(f"warning: {flag}")
     if result.faults:
@@ -157,6 +155,17 @@ def run(args: argparse.Namespace) -> int:
           f"{time.perf_counter() - t0:.3f} s; wrote "
           + outputs.said(out, *([args.rrd] if args.rrd else [])))
     return 0
+
+
+def fit_notes(cal) -> list[str]:
+    """The warnings of a calibration's fit checks (triads, then the frame unification), each
+    said the one way (``FitCheck.note``)."""
+    from sysid.io.calibration import FitCheck
+
+    checks = [(f"{sensor} fit", cal.fit_check(sensor)) for sensor in ("accel", "gyro")]
+    checks.append(("frame unification fit", cal.diagnostics.get("unification", {}).get("fit")))
+    notes = [c.note(what) for what, c in checks if isinstance(c, FitCheck)]
+    return [n for n in notes if n]
 
 
 def _watchers(args: argparse.Namespace, meta, truth):

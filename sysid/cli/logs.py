@@ -48,6 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "NAME.cal.json in the working folder, NAME of the accelerometer log)")
     p.add_argument("--rrd", default=None, help="write a rerun log of the static intervals "
                    "(default: none)")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="also print the static intervals and the motions between them (they "
+                   "are in the document's diagnostics)")
     p.set_defaults(entry="sysid.cli.logs:run")
 
 
@@ -99,6 +102,7 @@ def read_input(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     """``sysid calibrate-log``: read, detect, calibrate, print, write the document (and with
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
+    from sysid.cli.calibrate import fit_notes
     from sysid.cli.output import Outputs, here
     from sysid.fieldlogs.calibrate import calibrate_imu_log
     from sysid.fieldlogs.detect import StaticConfig, format_intervals
@@ -129,13 +133,16 @@ def run(args: argparse.Namespace) -> int:
     print(f"detector: window {d['window_s']:g} s ({d['window_samples']} samples), thresholds "
           f"{th}, margin {d['margin_s']:g} s, poses of {d['min_static_s']:g} s "
           f"or more; noise from the {d['noise_reference']}")
-    print(format_intervals([type(iv)(iv.start, iv.stop, iv.t_start_s - diag["t0_s"],
-                                     iv.t_end_s - diag["t0_s"]) for iv in result.intervals]))
-    if result.gyro is not None:
-        print(_motions_table(result.gyro.stats["per_motion"]))
+    if args.verbose:
+        print(format_intervals([type(iv)(iv.start, iv.stop, iv.t_start_s - diag["t0_s"],
+                                         iv.t_end_s - diag["t0_s"]) for iv in result.intervals]))
+        if result.gyro is not None:
+            print(_motions_table(result.gyro.stats["per_motion"]))
     if fixes:
         print("fixed: " + ", ".join(f"{k}={v:g}" for k, v in fixes.items()))
     print(result.summary())
+    for note in fit_notes(result.calibration):
+        print(note)
     if noise is not None:
         result.calibration.diagnostics["allan_noise"] = noise
         print(f"noise: {args.noise} (accel {noise['accel_noise_density_mps2_sqrt_s']:.3g} "
@@ -160,7 +167,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _motions_table(motions: list[dict]) -> str:
-    lines = [f"{len(motions)} motions:", f"{'#':>4}{'start s':>10}{'end s':>10}{'kind':>11}"
+    lines = [f"{len(motions)} motions (tilt: the gravity direction's turn in the sensor frame; "
+             "vert: the turn about the vertical; miss: the gravity direction the gyro carries "
+             "to the next pose against the one measured there; turn res: a whole turn's "
+             "angle against the nearest whole number of turns):",
+             f"{'#':>4}{'start s':>10}{'end s':>10}{'kind':>11}"
              f"{'tilt deg':>10}{'vert deg':>10}{'miss deg':>10}{'turn res deg':>14}"]
     for k, m in enumerate(motions):
         miss = "-" if m["direction_miss_deg"] is None else f"{m['direction_miss_deg']:.3f}"

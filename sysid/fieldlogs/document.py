@@ -85,7 +85,6 @@ class LogCalibration:
         calibration's table for a method without the pose fits)."""
         if self.accel is None:
             return format_table(self.calibration)
-        unit = "counts" if self.counts else "SI"
         lines = [f"{'parameter':<28}{'x':>14}{'y':>14}{'z':>14}"]
 
         def row(name: str, v: Array, s: Array, fmt: str = ".6g") -> None:
@@ -100,6 +99,7 @@ class LogCalibration:
                 else "1 + dK"
             row(f"{name} scale {su}", m.scale, s[0:3])
             row(f"{name} misalign yx zx zy rad", m.misalignment, s[3:6], ".3e")
+            unit = "counts" if self.counts else "m/s^2" if name == "accel" else "rad/s"
             row(f"{name} bias {unit}", m.bias, s[6:9], ".7g")
             if name == "gyro":
                 row("gyro C_d_b rotvec rad", matrix_rotvec(m.rotation),
@@ -130,9 +130,7 @@ class LogCalibration:
 
 
 def _chi2_dof(check: FitCheck) -> str:
-    scaled = (f" (sigmas scaled by sqrt(chi2/dof) = {check.scale:.2f})" if check.scale > 1
-              else "")
-    return f"{check.chi2:.1f}/{check.dof}{scaled}"
+    return f"{check.chi2:.1f}/{check.dof}"
 
 
 def make_calibration(accel: SensorResult, gyro: SensorResult | None, counts: bool,

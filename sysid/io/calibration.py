@@ -125,6 +125,24 @@ class FitCheck:
     noise_dof: int = 0
     warning: str | None = None
 
+    def note(self, what: str) -> str | None:
+        """The one way every command says a failed fit check (None when the fit agrees with
+        its noise model): what it found and what it means for the result. what: the fit
+        (``accel fit``)."""
+        if self.chi2 is None or self.dof <= 0:
+            return None
+        stat = f"chi2/dof {self.chi2:.1f}/{self.dof}"
+        if self.scale > 1.0:
+            return (f"warning: {what}: residuals {self.scale:.3g}x the noise model's RMS "
+                    f"({stat}): the data hold something the model lacks (a drifting bias, "
+                    "motion in a pose, unmodelled errors); its sigmas are scaled by "
+                    f"{self.scale:.3g} to cover it")
+        if self.consistent is False and self.chi2 < self.dof:
+            return (f"warning: {what}: the residuals scatter less than the noise model says "
+                    f"({stat}): the stated noise is likely too large, so the sigmas are too "
+                    "(not reduced)")
+        return None
+
 
 @dataclass(frozen=True)
 class Unobservable:
