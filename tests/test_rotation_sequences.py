@@ -80,39 +80,35 @@ def test_turn_gyro_increments_integrate_to_the_commanded_angle():
         assert len(rows) == int(np.ceil((abs(step.angle_deg) / 10.0 + 10.0 / 30.0) / sim.dt))
 
 
-def test_turn_gyro_increments_match_a_direct_quadrature():
-    """Every sample of an IMU-axis turn against scipy's quad of the angular rate
-    theta'(t) u + R_u(theta)^T C_k_n(0) w_ie over it (trapezoid written out here), 1e-12 rad."""
+def test_turn_samples_match_a_direct_quadrature():
+    """Every sample of an IMU-axis turn against 40-point Gauss-Legendre on its pieces between
+    the ramp's corners (the trapezoid written out here), of the angular rate theta'(t) u +
+    R_u(theta)^T C_k_n(0) w_ie (measured 5e-16 rad) and of the specific force R_u(theta)^T
+    C_k_n(0) (0, 0, g) (measured 3e-13 m/s in the ramps, Simpson's fourth-order term)."""
     plan = Plan.from_dict(SHORT)
     sim = _quiet(plan, ImuModel())
     ch = sim.run()
-    _, w = _si(sim, ch)
+    f, w = _si(sim, ch)
     rows = _moves(ch)[0]
     u, C0 = np.array([0.0, 1.0, 0.0]), plan.steps[0].C_n_k
     a, v = 30.0 * DEG, 10.0 * DEG
     ta, T = v / a, np.pi / 2 / v + v / a
-
-    def theta(t):
-        t = min(max(t, 0.0), T)
-        if t < ta:
-            return 0.5 * a * t * t
-        if t > T - ta:
-            return np.pi / 2 - 0.5 * a * (T - t) ** 2
-        return 0.5 * a * ta * ta + v * (t - ta)
-
-    def rate(t):
-        t = min(max(t, 0.0), T)
-        return a * t if t < ta else (a * (T - t) if t > T - ta else v)
-
-    def omega(t, i):
-        C = C0 @ Turntable().C_n_k(0.0, 0.0, theta(t))  # R_y(theta)
-        return rate(t) * u[i] + (C.T @ sim.w_ie_n)[i]
-
-    for k in (0, 20, 40, 500, 910, len(rows) - 1):
+    x, weights = np.polynomial.legendre.leggauss(40)
+    for k in range(len(rows)):
         t0, t1 = k * sim.dt, (k + 1) * sim.dt
-        ref = [quad(omega, t0, t1, args=(i,), points=[ta, T - ta, T], epsabs=1e-16,
-                    epsrel=1e-13)[0] for i in range(3)]
-        np.testing.assert_allclose(w[rows[k]] * sim.dt, ref, rtol=0, atol=1e-12)
+        edges = sorted({t0, t1} | {p for p in (ta, T - ta, T) if t0 < p < t1})
+        ref_w, ref_f = np.zeros(3), np.zeros(3)
+        for p0, p1 in zip(edges[:-1], edges[1:], strict=True):
+            t = np.clip(0.5 * (p1 - p0) * x + 0.5 * (p1 + p0), 0.0, T)
+            theta = np.where(t < ta, 0.5 * a * t**2, np.where(
+                t > T - ta, np.pi / 2 - 0.5 * a * (T - t) ** 2, 0.5 * a * ta**2 + v * (t - ta)))
+            rate = np.where(t < ta, a * t, np.where(t > T - ta, a * (T - t), v))
+            C_k_n = np.swapaxes(C0 @ Turntable().C_n_k(0.0 * t, 0.0 * t, theta), 1, 2)  # R_y
+            half = 0.5 * (p1 - p0) * weights[:, None]
+            ref_w += (half * (rate[:, None] * u + C_k_n @ sim.w_ie_n)).sum(axis=0)
+            ref_f += (half * sim.g * C_k_n[:, :, 2]).sum(axis=0)
+        np.testing.assert_allclose(w[rows[k]] * sim.dt, ref_w, rtol=0, atol=2e-15)
+        np.testing.assert_allclose(f[rows[k]] * sim.dt, ref_f, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("truth", [paper2018_truth(), psins19_truth(9.8)], ids=["paper", "psins"])
@@ -169,13 +165,19 @@ def test_turns_on_a_table_with_errors_reach_the_attitude_they_turn_to():
 
 
 def test_chunks_replay_the_same_session():
-    sim = paper2018_simulator(np.random.default_rng(5), plan="table2")
+    """Issue 22 item 8: two methods opened on one simulator see the same session; the first
+    pass still advances the caller's generator past it (as a caller drawing on expects)."""
+    rng = np.random.default_rng(5)
+    sim = paper2018_simulator(rng, plan="table2")
     a = sim.run()
+    after_first = rng.uniform()
     b = concat_chunks(sim.chunks(777))
     for name in ("t_s", "acc", "gyro", "outer_deg"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     one, two = sim.chunks(500), sim.chunks(500)  # two passes open at once
     np.testing.assert_array_equal(next(one).acc, next(two).acc)
+    np.testing.assert_array_equal(next(two).gyro, next(one).gyro)
+    assert after_first != np.random.default_rng(5).uniform()  # advanced past the session
     assert not np.array_equal(paper2018_simulator(np.random.default_rng(6),
                                                   plan="table2").run().acc, a.acc)
 
@@ -343,3 +345,45 @@ def test_psins19_simulator_streams_the_sequence():
     assert ch.segment[0] == 0 and len(_moves(ch)) == 18
     # PSINS's 982 s, each turn longer by its ramps (10 / 30 s) rounded up to whole samples
     assert ch.t_s[-1] == pytest.approx(982.0 + 18 * 0.34)
+
+
+def test_turns_take_every_noise_model_and_stream_independently_of_the_chunk_size():
+    from sysid.stream.noise import NoiseSpec
+
+    every = NoiseSpec(accel_density=2e-4, gyro_density=3e-7, accel_bias_instability_mps2=2e-5,
+                      gyro_bias_instability_radps=5e-8, accel_bias_rw_mps2_per_sqrt_s=1e-6,
+                      gyro_bias_rw_radps_per_sqrt_s=1e-9, temperature_rate_K_per_h=5.0,
+                      accel_temp_coeff_mps2_per_K=1e-5, sample_jitter_s=1e-4, student_t_dof=5.0)
+    sim = psins19_simulator(np.random.default_rng(4), plan=Plan.from_dict(SHORT), noise=every,
+                            truth=psins19_truth(9.8, psins19_extras(9.8)))
+    whole = sim.run()
+    parts = concat_chunks(sim.chunks(333))
+    for name in ("t_s", "acc", "gyro", "inner_deg"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    assert len(_moves(whole)) == 6
+
+
+def test_psins19_rest_means_scatter_by_the_stated_noise():
+    """PSINS's VRW 10 ug/sqrt(Hz): each rest's accelerometer mean is off the model by
+    N / sqrt(dwell) (chi-square over 19 rests x 3 axes)."""
+    sim = psins19_simulator(np.random.default_rng(7))
+    ch = sim.run()
+    f, _ = _si(sim, ch)
+    t = sim.truth
+    z = []
+    for k, step in enumerate(sim.plan.steps):
+        m = ch.segment == k
+        model = t.accel.apply(step.C_n_k.T @ [0.0, 0.0, sim.g])
+        z.append((f[m].mean(axis=0) - model) / (sim.config.noise.accel_density
+                                                 / np.sqrt(step.dwell_s)))
+    z = np.concatenate(z)
+    assert 0.55 < np.mean(z**2) < 1.6 and np.max(np.abs(z)) < 4.0
+
+
+def test_the_live_progress_takes_no_norm_bound_on_a_rotation_sequence():
+    """``sysid calibrate`` on a terminal asks for the plan's norm-observation bound: a
+    sequence without rate runs has none (it was a LinAlgError)."""
+    from sysid.viz.live import plan_bounds
+
+    assert plan_bounds(psins19_simulator(np.random.default_rng(0)).meta) is None
+    assert plan_bounds(paper2018_simulator(np.random.default_rng(0)).meta)
