@@ -402,6 +402,22 @@ def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
     assert np.all(sig_m < 1.0 * ARCSEC) and np.all(np.abs(err_m) < 3.5 * sig_m)
 
 
+def test_pose_fit_sigmas_consistent_over_seeds() -> None:
+    """Over seeded quarter-turn logs the errors over sigma scatter as N(0, 1) (RMS 1.04 over
+    30 seeds, 630 values; here 3 seeds, 63 values, whose RMS is 1 +- 0.09)."""
+    z, chi2 = [], []
+    for seed in range(3):
+        log = psins19_log(np.random.default_rng(100 + seed), 10.0, 10.0)
+        result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
+        for res, truth, n in zip((result.accel, result.gyro), log.truth(counts=False), (9, 12),
+                                 strict=True):
+            z.append((res.model.vector() - truth.vector())[:n] / res.sigma[:n])
+            chi2.append(res.check.chi2 / res.check.dof)
+    rms = float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
+    assert 0.7 < rms < 1.35, rms
+    assert 0.5 < np.mean(chi2) < 1.5, chi2
+
+
 # ---------------------------------------------------------------------------------- clock, units
 
 
