@@ -574,7 +574,7 @@ def _echo_method(data: methods.LogData) -> Calibration:
 
 def test_a_registered_method_gets_the_log_and_the_static_intervals(
         simulated: simulate.SimulatedLog, monkeypatch: pytest.MonkeyPatch,
-        capsys: pytest.CaptureFixture) -> None:
+        capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
     sim = simulated
     monkeypatch.setitem(methods.METHODS, "echo", f"{__name__}:_echo_method")
     gyro = sim.gyro / sim.gyro_scale
@@ -596,6 +596,14 @@ def test_a_registered_method_gets_the_log_and_the_static_intervals(
     with pytest.raises(SystemExit):
         main(["calibrate-log", "--help"])
     assert "--method {pose,echo}" in capsys.readouterr().out
+    acc_path, gyr_path, out = tmp_path / "acc.txt", tmp_path / "gyro.txt", tmp_path / "cal.json"
+    logs.write_log(acc_path, sim.t_s, sim.acc / sim.accel_scale)
+    logs.write_log(gyr_path, sim.t_s, gyro)
+    assert main(["calibrate-log", "--accel", str(acc_path), "--gyro", str(gyr_path),
+                 "--method", "echo", "--out", str(out)]) == 0
+    assert "method: echo" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "echo" and doc["diagnostics"]["given"]["poses"] == 17
 
 
 # ---------------------------------------------------------------------------------- convergence
