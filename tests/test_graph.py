@@ -383,6 +383,25 @@ def test_checkpoint_and_resume_mid_stream_gives_the_same_result(session, method)
         {n: 1.0 for n in PARAMETER_NAMES}, rel=1e-6)
 
 
+@pytest.mark.parametrize("noise", ["stated", "data"])
+def test_checkpoints_and_observers_do_not_change_the_incremental_run(session, noise):
+    """get_state() and estimate() after every segment leave the iSAM2 as it was: the run
+    ends bit for bit where an unobserved run ends."""
+    meta, chunks, segs = session
+    plain = make_estimator("graph-incremental", meta, noise=noise)
+    watched = make_estimator("graph-incremental", meta, noise=noise)
+    for est in (plain, watched):
+        for seg in segs:
+            est.update_segment(seg)
+            if est is watched:
+                est.get_state()
+                est.estimate(body=seg.segment % 10 == 0)
+        est.finish()
+    a, b = plain.estimate(), watched.estimate()
+    np.testing.assert_array_equal(list(b.values().values()), list(a.values().values()))
+    np.testing.assert_array_equal(list(b.sigmas().values()), list(a.sigmas().values()))
+
+
 @pytest.mark.parametrize("method", ["graph", "graph-incremental"])
 def test_registry_and_pipeline_run_the_graph(session, method):
     meta, chunks, _ = session

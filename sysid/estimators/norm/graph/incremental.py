@@ -17,13 +17,14 @@ prior is loose), so the first factors stay live until then; a triad that the dat
 observable (a degenerate plan) folds anyway beyond ``MAX_LIVE`` live factors, counted in
 ``diagnostics["graph"]["forced_folds"]``. Each update is one ISAM2 update plus Gauss-Newton
 re-updates while the step exceeds ``tol`` key units (iSAM2 takes one step per update);
-``estimate()`` converges fully. The unification (stage 2, ``graph.unification``) is solved on
-demand in ``estimate(body=True)`` from the stored segment statistics, never per segment.
+``estimate()`` converges fully on a copy of the graph, leaving the iSAM2 as it is, so that
+neither an observer nor a checkpoint (``get_state``) changes the run. The unification
+(stage 2, ``graph.unification``) is solved on demand in ``estimate(body=True)`` from the stored
+segment statistics, never per segment.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -293,9 +294,11 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
 
     # -- estimate -------------------------------------------------------------------------
     def estimate(self, body: bool = True, partial: bool = True) -> Calibration:
-        """Converge the iSAM2 solution, read the triads and their marginal covariances, and
-        (``body=True``) solve the unification on the stored statistics."""
-        conv = self._converge_fully()
+        """The converged solution of the current graph, read without changing the iSAM2 (an
+        observer or a checkpoint does not change the run it observes): the summaries and the
+        live factors copied into a graph and solved from the iSAM2 estimate to the stopping
+        rule (``_solve_copy``), the triads' covariances at the solution, and (``body=True``)
+        the unification solved on the stored statistics."""
         nm, reason = noise_or_reason(list(self._pool.values()), self.meta, self.noise)
         diag: dict[str, Any] = {"graph": {"formulation": "two-stage", "incremental": True,
                                           "options": self.options.to_dict(),
@@ -312,11 +315,12 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
                          if nm.source == "stated" or self._final_weights
                          else NOISE_WEIGHTS_PROVISIONAL}
-        diag["convergence"] = [conv]
-        if not conv.converged:
-            why["convergence"] = conv.message()
+        values, covs, conv = self._solve_copy(*self._graph_copy(nm))
+        if conv is not None:
+            diag["convergence"] = [conv]
+            if not conv.converged:
+                why["convergence"] = conv.message()
         fits, rows = {}, []
-        values = self._isam.calculateEstimate()
         for sensor in SENSORS:
             tr, unit = self._tracks[sensor], UNITS[sensor]
             if not self._in_graph(sensor):
@@ -342,7 +346,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             if bad:
                 why[sensor] = bad
                 continue
-            cov = scaled_cov(self._isam.marginalCovariance(KEYS[sensor]), unit)
+            cov = scaled_cov(covs[KEYS[sensor]], unit)
             fits[sensor] = TriadFit(TriadModel.from_vector(p), cov, np.zeros(0), chi2,
                                     tr.n_data - MIN_POSITIONS)
         if self.huber_k is not None:
@@ -357,6 +361,48 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         elif body:
             why.setdefault("body", NEEDS_TRIADS)
         return finish_partial(cal, why, partial)
+
+    def _graph_copy(self, nm: NoiseEstimate) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The iSAM2's factors (each triad's summary and live norm factors) as a new graph, and
+        the iSAM2 estimate of its keys: the iSAM2 itself is left as it is."""
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        estimate = self._isam.calculateEstimate()
+        for sensor in SENSORS:
+            if not self._in_graph(sensor):
+                continue
+            tr = self._tracks[sensor]
+            values.insert(KEYS[sensor], estimate.atVector(KEYS[sensor]))
+            graph.add(tr.summary)
+            for _, pos, sigma in tr.live:
+                graph.add(self._factor(pos, sigma, nm))
+        return graph, values
+
+    def _solve_copy(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+                    ) -> tuple[gtsam.Values, dict[int, Array], Convergence | None]:
+        """Gauss-Newton on a copy of the graph (``_graph_copy``) under
+        ``StoppingRule(CONVERGED_SIGMA, ESTIMATE_STEPS)``, dense (at most 18 unknowns; solved
+        in numpy: the datasheet prior is 1e-8 of the data's information, too ill-conditioned
+        for GTSAM's Cholesky, which is why the iSAM2 factorises by QR). Returns the values, each
+        key's covariance (key units) at them, and the record (None: an empty graph)."""
+        keys = [int(k) for k in values.keys()]
+        if not keys:
+            return values, {}, None
+        order = gtsam.Ordering()
+        for k in keys:
+            order.push_back(k)
+        edges = np.cumsum([0] + [values.atVector(k).size for k in keys])
+        it = Iterations(f"{self.name}: Gauss-Newton", StoppingRule(CONVERGED_SIGMA, ESTIMATE_STEPS))
+        while it.running():
+            H, eta = graph.linearize(values).hessian(order)  # J^T W J and J^T W b
+            d = np.linalg.solve(H, eta)
+            step = gtsam.VectorValues()
+            for k, a, b in zip(keys, edges[:-1], edges[1:], strict=True):
+                step.insert(k, d[a:b])
+            values = values.retract(step)
+            it.step(step_sigma(d, np.sqrt(np.diag(np.linalg.inv(H)))))
+        cov = np.linalg.inv(graph.linearize(values).hessian(order)[0])
+        return values, {k: cov[a:b, a:b] for k, a, b in zip(keys, edges[:-1], edges[1:],
+                                                            strict=True)}, it.record(refuse=False)
 
     def _pending_step_sigma(self) -> float:
         """The iSAM2 solution's pending Gauss-Newton step in sigma units (``getDelta`` over the
@@ -392,21 +438,21 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
 
     # -- state ----------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
+        """The checkpoint: summaries, live factors, the estimate, the pooled noise statistics
+        and the stream. Reading it leaves the run as it is; ``from_state`` rebuilds the iSAM2
+        at the saved estimate, so a resumed run continues from the same graph but its own
+        linearisation points (iSAM2 keeps them, a checkpoint does not): it agrees with the
+        uninterrupted run to rounding (not necessarily bit for bit)."""
         from sysid.io.session import meta_to_dict
 
         values = self._isam.calculateEstimate()
         est = {s: values.atVector(KEYS[s]).tolist() for s in SENSORS if self._in_graph(s)}
-        state = {"estimator": "graph-incremental", "method": self.name,
+        return {"estimator": "graph-incremental", "method": self.name,
                 "options": self.options.to_dict(), "meta": meta_to_dict(self.meta),
                 "tracks": {s: t.to_dict() for s, t in self._tracks.items()}, "estimate": est,
                 "pending": list(self._pending), "final_weights": self._final_weights,
                 "pool": {str(k): v.to_dict() for k, v in self._pool.items()},
                 **self._stream_state()}
-        # re-base this iSAM2 at the saved estimate as from_state does, so that the run and a
-        # run resumed from the checkpoint continue bit for bit alike (iSAM2 keeps its own
-        # linearisation points, which a checkpoint does not hold)
-        self._rebuild(json.loads(json.dumps(state)))
-        return state
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> IncrementalGraphEstimator:
