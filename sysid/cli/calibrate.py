@@ -21,6 +21,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "two need --sidecar")
     p.add_argument("--method", default="norm-exact", choices=list(METHODS), metavar="METHOD",
                    help="estimator: " + ", ".join(METHODS) + " (default %(default)s)")
+    p.add_argument("--extras", default=None, metavar="NAME,...",
+                   help="systematic methods: extra parameters to estimate, of quadratic (the "
+                        "accelerometers' ka2), lever_arms (their inner lever arms), "
+                        "time_offset (gyro-accelerometer); default none")
     p.add_argument("--unification", default="auto",
                    choices=["auto", "table2-linear", "table2-exact", "angle-free"],
                    help="frame unification (batch methods): auto takes angle-free when the rate "
@@ -71,8 +75,9 @@ def _load_truth(session: Path):
 
 def run(args: argparse.Namespace) -> int:
     from sysid.cli.output import Outputs
-    from sysid.estimators import BATCH, make_estimator
+    from sysid.estimators import BATCH, SYSTEMATIC_METHODS, make_estimator
     from sysid.estimators.runner import run_estimator
+    from sysid.estimators.systematic.base import parse_extras
     from sysid.io.calibration import format_table
     from sysid.io.session import (
         check_session_path,
@@ -81,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         session_base,
         sidecar_path,
     )
-    from sysid.model.errors import SessionError
+    from sysid.model.errors import ConfigError, SessionError
     from sysid.stream.source import follow_lines, is_live, open_live, open_stream, peek
 
     live = is_live(args.session)
@@ -124,9 +129,14 @@ def run(args: argparse.Namespace) -> int:
         ndoc = read_noise_document(noise)
         meta.extra.update({k: ndoc[k] for k in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY)})
         noise = "stated"
-    opts = {"unification": args.unification, "noise": noise}
-    est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
-                                                {"noise": noise}))
+    opts: dict = {"noise": noise}
+    if args.method in BATCH:
+        opts["unification"] = args.unification
+    if args.method in SYSTEMATIC_METHODS:
+        opts["extras"] = parse_extras(args.extras)
+    elif args.extras:
+        raise ConfigError(f"--extras is for the systematic methods, not {args.method}")
+    est = make_estimator(args.method, meta, **opts)
     truth = _load_truth(csv_name)
     on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
     t0 = time.perf_counter()

@@ -25,6 +25,18 @@ METHODS: dict[str, str] = {
     "graph-incremental": "sysid.estimators.norm.graph:IncrementalGraphEstimator",
 }
 BATCH = ("norm-exact", "norm-linear", "traditional")
+#: the norm-observation family (segment statistics) and the systematic family (samples:
+#: the strapdown solution through the motions between rests, ``estimators.systematic``)
+NORM_METHODS = tuple(METHODS)
+SYSTEMATIC_METHODS = ("systematic-batch", "systematic-ekf", "systematic-graph",
+                      "systematic-graph-incremental")
+METHODS.update({
+    "systematic-batch": "sysid.estimators.systematic.batch:SystematicBatchEstimator",
+    "systematic-ekf": "sysid.estimators.systematic.ekf:SystematicEkfEstimator",
+    "systematic-graph": "sysid.estimators.systematic.graph:SystematicGraphEstimator",
+    "systematic-graph-incremental":
+        "sysid.estimators.systematic.graph:SystematicIncrementalGraphEstimator",
+})
 
 
 def estimator_class(method: str) -> Any:

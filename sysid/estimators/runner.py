@@ -15,7 +15,7 @@ from sysid.estimators import make_estimator
 from sysid.estimators.shared.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import MOVE, Chunk, SessionMeta
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.stream.faults import FaultReport
 from sysid.stream.guard import StreamGuard
 from sysid.stream.segments import SegmentAccumulator, SegmentStats
@@ -51,6 +51,13 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
     g = StreamGuard(est.meta) if guard is True else (guard or None)
     if g is not None:
         chunks = g.filter(chunks)
+    _feed(est, chunks, on_segment, on_chunk, g)
+    return _conclude(est, g.report() if g is not None else None, final, t0)
+
+
+def _feed(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback | None,
+          on_chunk: ChunkCallback | None, g: StreamGuard | None) -> None:
+    """The chunks into ``est`` (cut at segment changes for ``on_segment``), then the end."""
     prev_key = None
     for chunk in chunks:
         if on_segment is None:
@@ -72,7 +79,6 @@ def run_estimator(est: Any, chunks: Iterable[Chunk], on_segment: SegmentCallback
             seg.rejected_samples = g.rejected_samples(seg.segment)
         if on_segment is not None:
             on_segment(est, seg)
-    return _conclude(est, g.report() if g is not None else None, final, t0)
 
 
 def _conclude(est: Any, report: FaultReport | None, final: bool, t0: float) -> RunResult:
@@ -112,11 +118,14 @@ class SessionPass:
     faults: FaultReport | None
     samples: int
     seconds: float
+    #: the chunks that passed the guard, kept when a method needs the samples
+    #: (``needs_samples``: the systematic family)
+    chunks: list[Chunk] | None = None
 
 
 def segment_pass(meta: SessionMeta, chunks: Iterable[Chunk], guard: StreamGuard | bool = True,
                  on_chunk: Callable[[Chunk], None] | None = None,
-                 block_samples: int = 100) -> SessionPass:
+                 block_samples: int = 100, keep_chunks: bool = False) -> SessionPass:
     """The guard and the segment statistics of a stream, computed once (what
     ``run_estimator`` computes per estimator); ``on_chunk`` sees every chunk that passed."""
     t0 = time.perf_counter()
@@ -125,10 +134,13 @@ def segment_pass(meta: SessionMeta, chunks: Iterable[Chunk], guard: StreamGuard 
         chunks = g.filter(chunks)
     acc = SegmentAccumulator(meta.sample_rate_hz, block_samples)
     segments: list[SegmentStats] = []
+    kept: list[Chunk] | None = [] if keep_chunks else None
     samples = 0
     for chunk in chunks:
         samples += len(chunk)
         segments += acc.update(chunk)
+        if kept is not None:
+            kept.append(chunk)
         if on_chunk is not None:
             on_chunk(chunk)
     segments += acc.finish()
@@ -136,19 +148,27 @@ def segment_pass(meta: SessionMeta, chunks: Iterable[Chunk], guard: StreamGuard 
         for seg in segments:
             seg.rejected_samples = g.rejected_samples(seg.segment)
     return SessionPass(segments, g.report() if g is not None else None, samples,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, kept)
 
 
 def run_on_segments(est: Any, shared: SessionPass, on_segment: SegmentCallback | None = None,
                     final: bool = True) -> RunResult:
     """``run_estimator`` on a shared pass: the segments go to ``est.update_segment`` one by one
     (``on_segment`` sees the estimator after each), then the same final estimate and checks.
-    Same result as streaming the samples through ``est``; the time excludes the pass."""
+    Same result as streaming the samples through ``est``; the time excludes the pass. An
+    estimator that ``needs_samples`` gets the pass's guarded chunks instead (the pass must
+    have kept them)."""
     t0 = time.perf_counter()
-    for seg in shared.segments:
-        est.update_segment(seg)
-        if on_segment is not None:
-            on_segment(est, seg)
+    if getattr(est, "needs_samples", False):
+        if shared.chunks is None:
+            raise ConfigError(f"{est.name} needs the samples: the shared pass did not keep them "
+                              "(segment_pass(..., keep_chunks=True))")
+        _feed(est, shared.chunks, on_segment, None, None)
+    else:
+        for seg in shared.segments:
+            est.update_segment(seg)
+            if on_segment is not None:
+                on_segment(est, seg)
     res = _conclude(est, shared.faults, final, t0)
     res.samples = shared.samples
     return res

@@ -50,6 +50,22 @@ class SystematicOptions:
         return {**asdict(self), "extras": list(self.extras)}
 
 
+#: Prior one-sigma of the first rest's attitude after the coarse alignment: tilt, tilt,
+#: heading (rad), for the same estimators.
+ATTITUDE_PRIOR_RAD = (1e-2, 1e-2, 0.1)
+
+
+def prior_sigma(layout: Layout) -> Array:
+    """Broad one-sigma prior of the calibration p (SI) for the estimators that start before
+    the data determine everything (the filter, iSAM2): 1% scale and misalignment, 0.5 m/s^2
+    and 0.6 deg/s of bias, 1e-4 /(m/s^2) of ka2, 0.2 m of lever arm, 50 ms of time offset. Its
+    information is 1e-8 of what a navigation-grade sequence gives."""
+    s = np.concatenate([np.full(6, 1e-2), np.full(3, 0.5), np.full(9, 1e-2), np.full(3, 1e-2)])
+    extra = {"quadratic": np.full(3, 1e-4), "lever_arms": np.full(6, 0.2),
+             "time_offset": np.full(1, 0.05)}
+    return np.concatenate([s, *[extra[e] for e in layout.extras]])
+
+
 def parse_extras(text: str | None) -> tuple[str, ...]:
     """``quadratic,lever_arms`` -> ('quadratic', 'lever_arms'); '-' for '_' is accepted."""
     if not text:
@@ -76,6 +92,8 @@ class SystematicStream(SegmentStreamMixin):
     completed segments' statistics (for the noise and the plausibility checks)."""
 
     name = "systematic"
+    #: the runner feeds the samples (``runner.run_on_segments``), not segment statistics
+    needs_samples = True
 
     def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
                  noise: str = "auto") -> None:

@@ -30,7 +30,12 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
 from sysid.estimators.shared.fitcheck import chi2_check
-from sysid.estimators.systematic.base import Chi2, SystematicStream
+from sysid.estimators.systematic.base import (
+    ATTITUDE_PRIOR_RAD,
+    Chi2,
+    SystematicStream,
+    prior_sigma,
+)
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import (
     Run,
@@ -44,7 +49,7 @@ from sysid.io.calibration import Calibration, TriadModel
 from sysid.model.chunk import SessionMeta
 from sysid.model.errors import ConfigError
 from sysid.model.frames import Array, exp_so3
-from sysid.model.strapdown import Interval, Layout, Raw, compensate, integrate, motion_residual
+from sysid.model.strapdown import Interval, Raw, compensate, integrate, motion_residual
 from sysid.stream.segments import SegmentStats
 
 #: Zero-velocity measurement noise at the end of a motion, m/s: far below the VRW over a
@@ -57,17 +62,6 @@ UNSEEN_FRACTION = 0.5
 #: attitude fed back through them stays where its first-order model holds, and the prior adds
 #: 1e-4 of the data's information.
 PRIOR_INFLATION = 1e4
-#: Prior one-sigma of psi: tilt, tilt, heading (rad) after the coarse alignment.
-ATTITUDE_PRIOR_RAD = (1e-2, 1e-2, 0.1)
-
-
-def prior_sigma(layout: Layout) -> Array:
-    """Broad one-sigma prior of the calibration p (SI): 1% scale and misalignment, 0.5 m/s^2
-    and 0.6 deg/s of bias, 1e-4 /(m/s^2) of ka2, 0.2 m of lever arm, 50 ms of time offset."""
-    s = np.concatenate([np.full(6, 1e-2), np.full(3, 0.5), np.full(9, 1e-2), np.full(3, 1e-2)])
-    extra = {"quadratic": np.full(3, 1e-4), "lever_arms": np.full(6, 0.2),
-             "time_offset": np.full(1, 0.05)}
-    return np.concatenate([s, *[extra[e] for e in layout.extras]])
 
 
 class SystematicEkfEstimator(SystematicStream):
@@ -268,4 +262,4 @@ def _blank(cal: Calibration, names: list[str]) -> None:
         cal.gyro_matrix = np.full((3, 3), np.nan)
 
 
-__all__ = ["SystematicEkfEstimator", "prior_sigma"]
+__all__ = ["SystematicEkfEstimator"]

@@ -249,11 +249,15 @@ class Problem:
         if not self.seq.rests:
             raise CalibrationError("systematic: no rest in the stream")
         C = [align(self.seq.rests[0].raw, p, self.layout, self.site)]
-        for m in self.seq.motions:
-            it = integrate(compensate(p, m.raw, self.layout), C[-1], self.site.w_ie_n,
-                           m.raw.dt_s)
-            C.append(it.E_end @ C[-1] @ it.A_end)
+        for k in range(len(self.seq.motions)):
+            C.append(self.carry(k, p, C[-1]))
         return C
+
+    def carry(self, k: int, p: Array, C_k: Array) -> Array:
+        """Rest k + 1's attitude carried through motion k from rest k's, C_n_b."""
+        raw = self.seq.motions[k].raw
+        it = integrate(compensate(p, raw, self.layout), C_k, self.site.w_ie_n, raw.dt_s)
+        return it.E_end @ C_k @ it.A_end
 
     def rest(self, k: int, p: Array, C_k: Array) -> Residual:
         raw = rest_sample(self.seq.rests[k].raw)
