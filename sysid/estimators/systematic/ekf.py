@@ -6,19 +6,20 @@ n), dp (P: p - p_hat)]. The nominal solution integrates the stream with the curr
 calibration p_hat; every ``block_samples`` samples the error state moves by the interval's
 first-order model and its white-noise covariance (``sysid.model.strapdown.integrate``: the
 same model the batch fit and the graph use), and at rest the velocity is observed to be zero.
-After every update psi and dv go back into the nominal solution; dp goes into p_hat only
-between passes, so that a pass is linearised about one calibration (feeding back an early,
-poorly determined dp moves the next motion's linearisation point away from the truth, and its
-second-order terms then exceed the noise). The first rest aligns the filter and is then
-filtered itself.
+In the live pass psi and dv go back into the nominal solution after every update, and dp
+into p_hat never within a pass: a pass is linearised about one calibration (feeding back an
+early, poorly determined dp moves the next motion's linearisation point away from the truth,
+and its second-order terms then exceed the noise). The first rest aligns the filter and is
+then filtered itself.
 
 The live pass linearises about the calibration it starts from (none: the nominal sensor), so
 at the end of the stream the filter runs ``passes - 1`` more times over the stored rests and
-motions, each linearised about the previous pass's estimate: a Gauss-Newton iteration each
-(as PSINS ``sysclbt`` iterates), from the previous covariance inflated by
-``PRIOR_INFLATION``. A broad prior would let the attitude fed back after each update follow
+motions, each linearised about the previous pass's estimate with the broad prior: a
+Gauss-Newton iteration each (as PSINS ``sysclbt`` iterates). Those passes feed nothing back:
+their nominal solution, carried with a calibration already within a few sigmas, stays where
+the first-order model holds, while feeding back the estimate of the moment would follow the
 transients of poorly determined parameters (a tilt traded for a horizontal bias at the first
-rest: 1e-2 rad), whose second-order terms exceed the noise in the next motion.
+rest, up to the prior's 1e-2 rad), whose second-order terms exceed the noise.
 
 The estimate after each rest is p_hat with the filter's covariance of dp; a parameter whose
 sigma is still above ``UNSEEN_FRACTION`` of its prior is reported unobservable (NaN).
@@ -57,11 +58,6 @@ from sysid.stream.segments import SegmentStats
 ZUPT_SIGMA_MPS = 1e-6
 #: A parameter whose sigma is above this fraction of its prior sigma is not yet observed.
 UNSEEN_FRACTION = 0.5
-#: A later pass starts from the previous pass's covariance times this (at most the broad
-#: prior), as PSINS's last iteration does: its transients stay within 100 sigma, so the
-#: attitude fed back through them stays where its first-order model holds, and the prior adds
-#: 1e-4 of the data's information.
-PRIOR_INFLATION = 1e4
 
 
 class SystematicEkfEstimator(SystematicStream):
@@ -72,7 +68,7 @@ class SystematicEkfEstimator(SystematicStream):
     name = "systematic-ekf"
 
     def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
-                 noise: str = "auto", block_s: float = 0.5, passes: int = 3) -> None:
+                 noise: str = "auto", block_s: float = 2.0, passes: int = 3) -> None:
         super().__init__(meta, extras, noise)
         if not block_s > 0 or int(passes) < 1:
             raise ConfigError(f"{self.name}: block_s must be > 0 and passes >= 1, got "
@@ -131,11 +127,8 @@ class SystematicEkfEstimator(SystematicStream):
         done = super().finish()
         seq = self.sequence
         while self.passes_done < self.passes - 1 and self.C_hat is not None and seq.motions:
-            P_prev = self.kf.P[6:, 6:] * PRIOR_INFLATION  # scaled: 1 is the broad prior
-            d = np.sqrt(np.minimum(1.0, 1.0 / np.diag(P_prev)))
             self._reset(self._p_estimate())
             self._align(seq.rests[0].raw)
-            self.kf.P[6:, 6:] = P_prev * np.outer(d, d)
             for k, rest in enumerate(seq.rests):
                 self._step(Run("rest", rest.raw, True, rest.segment))
                 if k < len(seq.motions):
@@ -194,9 +187,10 @@ class SystematicEkfEstimator(SystematicStream):
         assert self._site is not None and self.C_hat is not None
         kf = self.kf
         if self._moving:
-            H = self._H_v
-            self._update(-self.v_hat, H, np.eye(3) * ZUPT_SIGMA_MPS**2)
+            self._update(-self.v_hat, self._H_v, np.eye(3) * ZUPT_SIGMA_MPS**2)
+            # the velocity is zero: the nominal's and the error state's
             self.v_hat = np.zeros(3)
+            kf.x[3:6] = 0.0
             kf.P[3:6, :] = 0.0
             kf.P[:, 3:6] = 0.0
             self._moving = False
@@ -208,13 +202,16 @@ class SystematicEkfEstimator(SystematicStream):
         self._update(-res.r, H, res.cov)
 
     def _update(self, z: Array, H: Array, R: Array) -> None:
-        """A filterpy update, its normalised innovation counted, psi and dv fed back."""
+        """A filterpy update, its normalised innovation counted; in the live pass psi and dv
+        go back into the nominal solution."""
         assert self.C_hat is not None
         kf = self.kf
         Hs = H * self._scale[None, :]
         kf.update(z, lambda x: Hs, lambda x: Hs @ x, R=R)
         self._nis += float(kf.y @ np.linalg.solve(kf.S, kf.y))
         self._dims += len(z)
+        if self.passes_done:
+            return
         dx = kf.x[:6] * self._scale[:6]
         self.C_hat = exp_so3(dx[:3]) @ self.C_hat
         self.v_hat = self.v_hat + dx[3:6]
