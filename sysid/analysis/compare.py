@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Protocol, TypedDict
 
 import numpy as np
 
-from sysid.estimators import METHODS, estimator_class, make_estimator
+from sysid.estimators import METHODS, estimator_class, make_estimator, needs_samples
 from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
@@ -429,7 +429,8 @@ def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = 
                 obs.on_chunk(None, chunk)
 
         try:  # one pass (reading, guard, segment statistics) serves every method
-            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
+            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None,
+                                  keep_chunks=any(map(needs_samples, names)))
         except SysidError as exc:  # the session refused: every method with it
             refused = f"{type(exc).__name__}: {exc}"
             runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, refused)

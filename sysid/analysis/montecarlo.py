@@ -37,7 +37,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from sysid.analysis.compare import available_methods, format_skipped
-from sysid.estimators import make_estimator
+from sysid.estimators import NORM_METHODS, make_estimator, needs_samples
 from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
@@ -176,7 +176,8 @@ def run_trial(spec: TrialSpec) -> Columns:
     refusal's class and message in ``status``. Any other exception is a bug and propagates."""
     sim = spec.scenario.simulator(spec.rng())
     # one pass (guard and segment statistics) serves every method: the same data for all
-    shared = segment_pass(sim.meta, sim.chunks())
+    shared = segment_pass(sim.meta, sim.chunks(),
+                          keep_chunks=any(map(needs_samples, spec.methods)))
     truth = _truth_of(sim)
     tv = truth.values()
     n = len(PARAMETER_NAMES)
@@ -443,12 +444,13 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
                    seed: int = 0, client: Any = None, batch_size: int | None = None,
                    progress: bool = True, bound_draws: int = 8,
                    sweep: str | None = None) -> MonteCarloResult:
-    """``runs`` trials at every scenario of ``points`` for ``methods`` (default: every importable
-    method). ``client``: a ``distributed.Client`` (None: serial, in this process).
+    """``runs`` trials at every scenario of ``points`` for ``methods`` (default: the
+    norm-observation family, ``NORM_METHODS``; the systematic family reads every sample and
+    costs 10-100x more a trial: ask for it by name). ``client``: a ``distributed.Client`` (None: serial, in this process).
     The table's row order is (point, trial, method, parameter) whatever the execution order."""
     if runs < 1:
         raise ConfigError(f"runs must be >= 1, got {runs}")
-    names, skipped = available_methods(methods)
+    names, skipped = available_methods(NORM_METHODS if methods is None else methods)
     if not names:
         raise ConfigError("no method to run")
     specs = [TrialSpec(seed, p, i, sc, tuple(names)) for p, sc in enumerate(points)
@@ -496,7 +498,7 @@ def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str
     start-up and worker imports excluded), ``repeats`` times in alternating order (1, 2, 2, 1,
     ...) so that a change in the machine's other load hits both sizes alike; checks that every
     run's results are identical."""
-    names, _ = available_methods(methods)
+    names, _ = available_methods(NORM_METHODS if methods is None else methods)
     times: dict[int, list[float]] = {w: [] for w in workers}
     reference = None
     for r in range(repeats):

@@ -48,6 +48,12 @@ def estimator_class(method: str) -> Any:
     return getattr(import_module(module), cls)
 
 
+def needs_samples(method: str) -> bool:
+    """Does ``method`` read the samples (the systematic family) rather than the segment
+    statistics? A shared pass must then keep its chunks (``runner.segment_pass``)."""
+    return bool(getattr(estimator_class(method), "needs_samples", False))
+
+
 def make_estimator(method: str, meta: SessionMeta, **options: Any):
     """A streaming estimator for ``method`` on a session with sidecar ``meta``. An option the
     method does not take is a ConfigError naming the ones it takes (a bad value of one it
