@@ -446,7 +446,8 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
                    sweep: str | None = None) -> MonteCarloResult:
     """``runs`` trials at every scenario of ``points`` for ``methods`` (default: the
     norm-observation family, ``NORM_METHODS``; the systematic family reads every sample and
-    costs 10-100x more a trial: ask for it by name). ``client``: a ``distributed.Client`` (None: serial, in this process).
+    costs 10-100x more a trial: ask for it by name). ``client``: a ``distributed.Client``
+    (None: serial, in this process).
     The table's row order is (point, trial, method, parameter) whatever the execution order."""
     if runs < 1:
         raise ConfigError(f"runs must be >= 1, got {runs}")
