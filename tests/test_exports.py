@@ -260,3 +260,37 @@ def test_the_cli_offers_every_format() -> None:
     from sysid.io.exports import FORMATS
 
     assert tuple(SUFFIXES) == FORMATS
+
+
+def test_a_turntable_calibration_exports_the_noise_its_sidecar_states(tmp_path, capsys) -> None:
+    """``sysid export`` of a session's calibration: Kalibr and OpenVINS get the sidecar's
+    densities and bias random walks (found through diagnostics.session, or --sidecar); without
+    random walks the refusal names the keys to add."""
+    from sysid.io.exports import ACCEL_RANDOM_WALK_KEY, GYRO_RANDOM_WALK_KEY
+    from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+
+    session = tmp_path / "s.csv"
+    assert main(["simulate", "--seed", "1", "--out", str(session)]) == 0
+    cal = tmp_path / "s.cal.json"
+    assert main(["calibrate", str(session), "--out", str(cal)]) == 0
+    capsys.readouterr()
+    assert main(["export", str(cal), "--format", "kalibr"]) == 2
+    err = capsys.readouterr().err
+    assert f"no bias random walk: add {ACCEL_RANDOM_WALK_KEY} and {GYRO_RANDOM_WALK_KEY}" in err
+    side = json.loads(session.with_suffix(".json").read_text())
+    side.update({ACCEL_RANDOM_WALK_KEY: 2e-5, GYRO_RANDOM_WALK_KEY: 3e-7})
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(side))
+    for fmt in ("kalibr", "openvins"):
+        out = tmp_path / f"imu.{fmt}.yaml"
+        assert main(["export", str(cal), "--format", fmt, "--sidecar", str(rig),
+                     "--out", str(out)]) == 0
+        text = out.read_text()
+    y = yaml.safe_load((tmp_path / "imu.kalibr.yaml").read_text())
+    assert (y["accelerometer_noise_density"], y["gyroscope_noise_density"]) == (
+        side[ACCEL_NOISE_KEY], side[GYRO_NOISE_KEY])
+    assert (y["accelerometer_random_walk"], y["gyroscope_random_walk"], y["update_rate"]) == (
+        2e-5, 3e-7, 100.0)
+    assert f"{side[GYRO_NOISE_KEY]:.17g}" in text  # the OpenVINS file
+    session.with_suffix(".json").write_text(json.dumps(side))  # the session's own sidecar
+    assert main(["export", str(cal), "--format", "kalibr"]) == 0

@@ -27,6 +27,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", default=None, metavar="FILE",
                    help="sysid-noise/1 document (sysid noise) for the kalibr and openvins noise "
                    "figures; default: the calibration's diagnostics.allan_noise")
+    p.add_argument("--sidecar", default=None, metavar="NAME.json",
+                   help="a session's sidecar whose noise densities and bias random walks the "
+                   "kalibr and openvins files get (default, when the document has no "
+                   "diagnostics.allan_noise: the sidecar of the session it was calibrated "
+                   "from, diagnostics.session)")
     p.add_argument("--rate", type=float, default=None,
                    help="update rate, Hz (default: the noise document's sample rate)")
     p.add_argument("--topic", default="/imu0", help="ROS topic written into kalibr / openvins")
@@ -47,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         noise_figures,
         read_json,
         read_noise_document,
+        sidecar_noise,
         write_imucal,
         write_imutk,
         write_kalibr,
@@ -70,16 +76,20 @@ def run(args: argparse.Namespace) -> int:
                  else [out]):
         outputs.check(path)
     if args.format in ("kalibr", "openvins"):
+        allan = doc.get("diagnostics", {}).get("allan_noise")
+        side = _sidecar_of(src, doc, args.sidecar)
         if args.noise:
-            ndoc, nsrc = read_noise_document(args.noise), args.noise
+            noise = noise_figures(read_noise_document(args.noise), args.noise)
+        elif isinstance(allan, dict) and allan.get("format") == NOISE_FORMAT:
+            noise = noise_figures(allan, f"{src} diagnostics.allan_noise")
+        elif side is not None:
+            from sysid.io.session import read_sidecar
+
+            noise = sidecar_noise(read_sidecar(side), str(side))
         else:
-            ndoc = doc.get("diagnostics", {}).get("allan_noise")
-            nsrc = f"{src} diagnostics.allan_noise"
-            if not isinstance(ndoc, dict) or ndoc.get("format") != NOISE_FORMAT:
-                raise CalibrationFormatError(f"{src}: no noise figures in the document: run "
-                                             "sysid noise LOG --cal CAL.json, or pass --noise "
-                                             "FILE")
-        noise = noise_figures(ndoc, nsrc)
+            raise CalibrationFormatError(f"{src}: no noise figures in the document: run "
+                                         "sysid noise LOG --cal CAL.json, or pass --noise "
+                                         "FILE (or --sidecar NAME.json stating the densities)")
         if args.rate is not None:
             noise = replace(noise, update_rate_hz=args.rate)
         write = write_kalibr if args.format == "kalibr" else write_openvins
@@ -98,3 +108,19 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.format}: raw {ua} (accel), {ug} (gyro); frame: sysid body frame b; wrote "
           + outputs.said(*written))
     return 0
+
+
+def _sidecar_of(src: Path, doc: dict, given: str | None) -> Path | None:
+    """The sidecar named by --sidecar, else that of the session the document names
+    (diagnostics.session, as given on the command line or beside the document), if found."""
+    from sysid.io.session import sidecar_path
+
+    if given is not None:
+        return Path(given)
+    session = doc.get("diagnostics", {}).get("session")
+    if not isinstance(session, str) or session in ("-",) or "://" in session:
+        return None
+    for p in (Path(session), src.parent / Path(session).name):
+        if sidecar_path(p).is_file():
+            return sidecar_path(p)
+    return None

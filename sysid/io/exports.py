@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.io.calibration import Calibration
-from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY, SessionMeta
 from sysid.model.errors import CalibrationFormatError
 from sysid.model.frames import Array, lower_times_rotation
 from sysid.model.sensors import TriadModel
@@ -255,6 +255,32 @@ def noise_figures(doc: dict[str, Any], source: str = "") -> NoiseFigures:
         raise CalibrationFormatError(f"{source or 'noise document'}: missing key {exc}") from None
 
 
+def sidecar_noise(meta: SessionMeta, source: str = "sidecar") -> NoiseFigures:
+    """Kalibr's figures from a session's sidecar (a turntable calibration's): its white-noise
+    densities (``ACCEL_NOISE_KEY``, ``GYRO_NOISE_KEY``) and bias random walks (the noise
+    document's ``ACCEL_RANDOM_WALK_KEY``, ``GYRO_RANDOM_WALK_KEY``, the datasheet's when no
+    Allan analysis gave them), at its sample rate; ``CalibrationFormatError`` naming the keys
+    it lacks."""
+    extra = meta.extra
+    lacking = [k for k in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY) if k not in extra]
+    if lacking:
+        raise CalibrationFormatError(f"{source}: no noise densities ({', '.join(lacking)})")
+    walks = (ACCEL_RANDOM_WALK_KEY, GYRO_RANDOM_WALK_KEY)
+    lacking = [k for k in walks if not (_is_positive(extra.get(k)))]
+    if lacking:
+        raise CalibrationFormatError(
+            f"{source}: states the noise densities but no bias random walk: add "
+            f"{' and '.join(lacking)} (m/s^3/sqrt(Hz), rad/s^2/sqrt(Hz): the datasheet's), or "
+            "pass --noise FILE from sysid noise")
+    return NoiseFigures(float(extra[ACCEL_NOISE_KEY]), float(extra[ACCEL_RANDOM_WALK_KEY]),
+                        float(extra[GYRO_NOISE_KEY]), float(extra[GYRO_RANDOM_WALK_KEY]),
+                        meta.sample_rate_hz, source)
+
+
+def _is_positive(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
 # ------------------------------------------------------------------------------- text helpers
 
 
@@ -372,7 +398,7 @@ def write_imutk(model: RawModel) -> tuple[str, str]:
     out = []
     for M, b in ((model.A, model.a0), (model.G, model.g0)):
         Mi = np.linalg.inv(M)
-        K = np.diag(Mi).copy()
+        K: Array = np.diag(Mi).astype(float)
         out.append(_imutk_text(Mi / K[None, :], K, b))
     return out[0], out[1]
 
