@@ -15,7 +15,7 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 #: Command modules, in the order ``sysid --help`` lists them.
 COMMANDS = ("simulate", "plan", "label", "calibrate", "compare", "montecarlo", "review", "logs",
-            "noise", "export", "import_", "demo")
+            "noise", "export", "import_", "report", "demo")
 
 
 class _HelpFormatter(argparse.HelpFormatter):
