@@ -158,6 +158,24 @@ def test_an_ambiguous_match_is_refused_with_the_candidates_and_what_to_do() -> N
     assert kinds_kept(chunk, out.chunk) >= 0.99
 
 
+def test_a_rotation_sequence_of_turns_with_one_missing() -> None:
+    """PSINS's 19 positions (turns about the IMU's axes, each rest starting when its turn
+    stops): the rests labelled to the sample, a turn after a missing step written as a
+    static rest in the plan as run."""
+    plan = load_plan("psins19")
+    steps = [s for k, s in enumerate(plan.steps) if k != 5]
+    sim = paper2018_simulator(np.random.default_rng(1),
+                              plan=Plan("as-run", tuple(steps), starts_at_rest=True))
+    chunk = sim.run()
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), plan)
+    assert out.report.counts() == {"matched": 18, "missing": 1}
+    assert np.array_equal(out.chunk.mode, chunk.mode)
+    assert np.array_equal(out.chunk.segment, chunk.segment)
+    as_run = Plan.from_dict(out.meta.plan)
+    assert [s.mode for s in as_run.steps] == ["static"] + ["turn"] * 4 + ["static"] + \
+        ["turn"] * 12
+
+
 def test_a_stream_of_another_plan_is_refused() -> None:
     meta, chunk = simulate([ODD, replace(ODD, alpha_deg=-45.0)])
     with pytest.raises(SessionError, match="no dwell or rate run of the stream matches"):

@@ -22,8 +22,9 @@ def test_rest_to_rest_is_a_trapezoid_or_a_triangle() -> None:
     assert rest_to_rest_s(0.0, 30.0, 30.0) == 0.0
 
 
-def test_the_schedule_is_the_simulated_motion() -> None:
-    sim = paper2018_simulator(np.random.default_rng(1))
+@pytest.mark.parametrize("plan", ["paper2018", "psins19"])
+def test_the_schedule_is_the_simulated_motion(plan: str) -> None:
+    sim = paper2018_simulator(np.random.default_rng(1), plan=plan)
     chunk = sim.run()
     rows = schedule(sim.plan)
     dt = 1.0 / sim.config.sample_rate_hz
@@ -32,6 +33,7 @@ def test_the_schedule_is_the_simulated_motion() -> None:
         # every move is rounded to whole samples (half a sample each, four moves a step)
         assert abs(r.start_s - (chunk.t_s[first] - dt)) < 2 * dt * (k + 1)
         assert r.duration_s == pytest.approx(np.sum(chunk.segment == k) * dt, abs=dt)
+        assert (r.turn != "") == (sim.plan.steps[k].mode == "turn")
         assert (r.middle_deg, r.inner_deg) == pytest.approx(
             (chunk.middle_deg[first], chunk.inner_deg[first]), abs=1e-9)
         # the simulator's spin-up is rounded to samples too: 0.1 deg at 10 deg/s, 30 deg/s^2

@@ -56,7 +56,7 @@ def segment_residuals(cal: Calibration, segs: list[SegmentStats], meta: SessionM
             r0, unit = meta.gravity_mps2, meta.gravity_mps2 * MICRO_G
         else:
             x, var, triad = s.gyro_mean_radps(meta), noise.gyro_mean_var(s, meta), cal.gyro
-            r0, unit = float(rate_norm(s.rate_dps * DEG, meta.latitude_rad)), DEG_PER_H
+            r0, unit = float(rate_norm(np.array(s.rate_dps * DEG), meta.latitude_rad)), DEG_PER_H
         p = triad.to_vector()
         res[k] = (np.linalg.norm(triad.compensate(x)) - r0) / unit
         sig[k] = float(np.sqrt(residual_variance(p, x[None], var[None])[0])) / unit

@@ -18,6 +18,7 @@ import base64
 import html
 import io
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -251,7 +252,7 @@ def _fits(cal: Calibration) -> str:
                           "warning"], rows, left=1, text_last=True)
 
 
-def _fit_row(label: str, f: dict[str, Any]) -> list[str]:
+def _fit_row(label: str, f: Mapping[str, Any]) -> list[str]:
     ok = f.get("consistent")
     verdict = ("&ndash;" if ok is None else "<span class=ok>yes</span>" if ok else
                "<span class=bad>no</span>")

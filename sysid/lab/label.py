@@ -77,7 +77,9 @@ class Candidate:
     span (s, the time before its first row to its last row's), ``direction`` the unit specific
     force (dwell) or the unit mean rate (rate run) in the sensor frame, shape (3,); ``rate``
     the mean gyro output, rad/s, (3,); revolutions of a rate run; ``cut``: a rate plateau too
-    short for a whole revolution (reported, never matched); ``table_angles``: the outer angle
+    short for a whole revolution (reported, never matched); ``settle_rows``: the rows trimmed
+    from a dwell's head as the table's settle (a turn's rest keeps them: the plan's rest
+    begins when its turn stops); ``table_angles``: the outer angle
     at its start, the middle and inner angles (deg) and the outer rate (deg/s) a table log
     gives (``sysid.lab.table``), then its ``direction`` and ``rate`` are what they imply in k
     (up or the signed outer axis; the Earth rate)."""
@@ -93,6 +95,7 @@ class Candidate:
     revolutions: int = 0
     cut: bool = False
     table_angles: tuple[float, float, float, float] | None = None
+    settle_rows: int = 0
 
     @property
     def duration_s(self) -> float:
@@ -251,21 +254,22 @@ def detect(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
             continue
         lo, hi = _edges(w, a, b, half + 1, quantum, c > 0)
         if c == 0:
-            lo, hi = _dwell_rows(t_s, speed_raw, lo, hi, config.settle_s)
+            lo, hi, stopped = _dwell_rows(t_s, speed_raw, lo, hi, config.settle_s)
             if hi <= lo or (hi - lo) / rate_hz < min_dwell:
                 continue
-            mode, revs, cut = STATIC, 0, False
+            mode, revs, cut, settled = STATIC, 0, False, lo - stopped
         else:
             per_rev = 2 * math.pi / rates[c - 1] * rate_hz
             if (hi - lo) < 0.5 * per_rev:
                 continue  # a slew passing through the rate
             lo, hi, revs = _rate_rows(t_s, speed_raw, lo, hi, per_rev)
-            mode, cut = RATE, revs < 1
+            mode, cut, settled = RATE, revs < 1, 0
         mean_f, mean_w = f[lo:hi].mean(axis=0), w[lo:hi].mean(axis=0)
         vec = mean_f if mode == STATIC else mean_w
         t_before = float(t_s[lo - 1]) if lo > 0 else float(t_s[0]) - dt0
         out.append(Candidate(mode, lo, hi, t_before, float(t_s[hi - 1]),
-                             vec / np.linalg.norm(vec), mean_w, c - 1, revs, cut))
+                             vec / np.linalg.norm(vec), mean_w, c - 1, revs, cut,
+                             settle_rows=settled))
     return out
 
 
@@ -277,20 +281,26 @@ SPIN_SAMPLES = 10
 
 
 def _dwell_rows(t_s: Array, speed: Array, lo: int, hi: int, settle_s: float
-                ) -> tuple[int, int]:
-    """The rows of a dwell whose raw rest is rows [lo, hi): from the sample boundary nearest
-    ``settle_s`` after the motion before it stopped, to the boundary nearest the time the
-    motion after it started. Those times are where a line through the ramp's speeds (rad/s,
-    (n,), at the samples' mid-times) reaches zero: a table's slews and spins end and start
-    at a constant acceleration. Without a ramp to fit, the rest's own edges."""
+                ) -> tuple[int, int, int]:
+    """The rows [first, last) of a dwell whose raw rest is rows [lo, hi): from the sample
+    boundary nearest ``settle_s`` after the motion before it stopped, to the boundary nearest
+    the time the motion after it started; and the first row wholly after the stop (a turn's
+    rest, which has no settle). Those times are where a line through the ramp's speeds (rad/s,
+    (n,), at the samples' mid-times) reaches zero: a table's slews and spins end and start at
+    a constant acceleration. Without a ramp to fit, the rest's own edges; a rest from the
+    stream's first sample is not trimmed (no motion came before)."""
     mid = t_s - 0.5 * np.diff(t_s, prepend=2 * t_s[0] - t_s[1])
     start = _ramp_zero(mid, speed, lo - 1 - SLEW_SAMPLES, lo - 1, -1)
     stop = _ramp_zero(mid, speed, hi + 1, hi + 1 + SLEW_SAMPLES, +1)
     bounds = np.concatenate(([2 * t_s[0] - t_s[1]], t_s))  # bounds[j]: where row j begins
-    t_from = (start if start is not None else float(bounds[lo])) + settle_s
-    first = int(np.argmin(np.abs(bounds - t_from)))
+    if start is None and lo == 0:
+        first = stopped = 0
+    else:
+        t_stop = start if start is not None else float(bounds[lo])
+        first = int(np.argmin(np.abs(bounds - t_stop - settle_s)))
+        stopped = int(np.searchsorted(bounds, t_stop - 1e-9 * (t_s[1] - t_s[0])))
     last = hi if stop is None else int(np.argmin(np.abs(bounds - stop)))
-    return max(first, lo), min(last, hi)
+    return max(first, lo), min(last, hi), max(stopped, lo)
 
 
 def _rate_rows(t_s: Array, speed: Array, lo: int, hi: int, per_rev: float
@@ -404,7 +414,7 @@ class _Expected:
 
 def _expected(step: Step, rates: Array, latitude_rad: float) -> _Expected:
     a, b, g = step.alpha_deg * DEG, step.beta_deg * DEG, step.gamma_deg * DEG
-    if step.mode == "static":
+    if step.mode in ("static", "turn"):  # a turn's rest
         C_n_k = Turntable().C_n_k(g, a, b)
         return _Expected(STATIC, ideal_up_k(a, b), C_n_k.T @ earth_rate_n(latitude_rad), -1)
     k = int(np.argmin(np.abs(rates - abs(step.rate_dps) * DEG)))
@@ -553,16 +563,19 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
     steps: list[dict[str, Any]] = []
     done: dict[int, int] = {}
     entries: list[Entry] = []
-    for c, j in zip(usable, assignment, strict=True):
+    for i, (c, j) in enumerate(zip(usable, assignment, strict=True)):
         span = (c.t_start_s - origin, c.t_end_s - origin, c.stop - c.start)
         if j is None:
             entries.append(Entry(None, MODE_NAMES[c.mode], "unplanned", *span,
                                  note="matches no step: labelled move"))
             continue
         step = plan.steps[j]
+        if step.mode == "turn" and c.settle_rows:
+            c = replace(c, start=c.start - c.settle_rows, settle_rows=0,
+                        t_start_s=float(t_s[c.start - c.settle_rows - 1]))
+            span = (c.t_start_s - origin, c.t_end_s - origin, c.stop - c.start)
         seg = len(steps)
-        steps.append({**vars(step), "plan_step": j + 1,
-                      **({"revolutions": c.revolutions} if c.mode == RATE else {})})
+        steps.append(_as_run(step, j, steps, c))
         rows = slice(c.start, c.stop)
         segment[rows], mode[rows] = seg, c.mode
         outer, middle, inner, w = c.table_angles or (step.gamma_deg, step.alpha_deg,
@@ -571,15 +584,15 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
         if c.mode == RATE:
             rate[rows] = w
             angles[rows, 0] = outer + w * (t_s[rows] - c.t_start_s)
-        planned = step.duration_s
+        planned = step.dwell_s if step.mode == "turn" else step.duration_s
         note = ""
         if c.mode == RATE and c.revolutions != step.revolutions:
             note = f"{c.revolutions} revolution(s), the plan's {step.revolutions}"
         elif c.mode == STATIC and abs(c.duration_s - planned) > 0.05 * planned:
             note = f"dwell {c.duration_s / planned:.0%} of the plan's"
         entries.append(Entry(j + 1, step.mode, "repeat" if j in done else "matched", *span,
-                             planned_s=planned, error_deg=float(err[usable.index(c), j]),
-                             score=float(cost[usable.index(c), j]), note=note))
+                             planned_s=planned, error_deg=float(err[i, j]),
+                             score=float(cost[i, j]), note=note))
         done[j] = done.get(j, 0) + 1
     for c in cands:
         if c.cut:
@@ -599,12 +612,29 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
                   acc=np.asarray(acc, float), gyro=np.asarray(gyro, float))
     report = LabelReport(plan.name, entries, origin, n, clock_offset_s, list(source or []),
                          list(notes or []))
-    meta = replace(rig, plan={"name": f"{plan.name} (as run)", "description": plan.description,
-                              "steps": steps},
+    as_run: dict[str, Any] = {"name": f"{plan.name} (as run)",
+                              "description": plan.description, "steps": steps}
+    if plan.starts_at_rest and steps[0]["plan_step"] == 1:
+        as_run["starts_at_rest"] = True
+    meta = replace(rig, plan=as_run,
                    description=f"labelled from {', '.join(source or ['a stream'])} with plan "
                                f"{plan.name}",
                    extra={**rig.extra, LABEL_KEY: report.to_dict()})
     return Labelled(meta, chunk, report)
+
+
+def _as_run(step: Step, j: int, before: list[dict[str, Any]], c: Candidate) -> dict[str, Any]:
+    """The as-run plan's step for plan step j (0-based) matched to ``c``, after the as-run
+    steps ``before``: the plan's, with its ``plan_step`` number and a rate run's revolutions
+    as run. A turn whose plan predecessor did not run just before it (a step missing or
+    repeated) did not start where the plan says: its rest is written as a static step
+    (``"turned": false``)."""
+    d = {**step.to_dict(), "plan_step": j + 1}
+    if c.mode == RATE:
+        d["revolutions"] = c.revolutions
+    if step.mode == "turn" and not (before[-1]["plan_step"] == j if before else j == 0):
+        d.update(mode="static", axis="", angle_deg=0.0, rate_dps=0.0, turned=False)
+    return d
 
 
 def _insert_missing(entries: list[Entry], plan: Plan, done: dict[int, int],
@@ -620,7 +650,8 @@ def _insert_missing(entries: list[Entry], plan: Plan, done: dict[int, int],
             if e.step is not None and e.step - 1 < j and e.status in ("matched", "repeat"):
                 at = k + 1
         entries.insert(at, Entry(j + 1, step.mode, "skipped" if j + 1 in skip else "missing",
-                                 planned_s=step.duration_s))
+                                 planned_s=step.dwell_s if step.mode == "turn"
+                                 else step.duration_s))
 
 
 def _hold(angles: Array) -> None:

@@ -4,7 +4,10 @@ Each row is one plan step: before it the table spins the outer axis down from a 
 every axis at once (rest to rest, trapezoidal at ``slew_dps`` and ``accel_dps2``; the outer
 axis the shorter way round) to the step's start, settles ``settle_s`` and, for a rate run,
 spins up at ``accel_dps2``; the start attitude of a rate run lies the spin-up's angle before
-its ``gamma_deg``, so the run proper starts there. ``slew_s`` is all of that motion; the step
+its ``gamma_deg``, so the run proper starts there. A turn turns its axis by its angle at its
+rate (trapezoidal at ``accel_dps2``) from where the step before left the table (slewing to
+its start first when that is elsewhere), then rests; a plan that ``starts_at_rest`` makes
+no move into its first step. ``slew_s`` is all of that motion; the step
 itself (the dwell, or the whole revolutions at constant rate) starts at ``start_s`` and lasts
 ``duration_s``. This is the motion ``sysid simulate`` makes (``SimConfig``'s slew settings).
 """
@@ -23,7 +26,9 @@ from sysid.model.plans import Plan
 @dataclass(frozen=True)
 class ScheduleRow:
     """One step of the schedule: times in s, angles in deg (outer gamma in [0, 360), middle
-    alpha, inner beta: the targets at the step's start), rate in deg/s."""
+    alpha, inner beta: the targets at the step's start, a turn's rest), rate in deg/s (a rate
+    run's, or a turn's); slew_s: the motion before the step (a turn's included); turn: its
+    axis and angle ("y +90"), empty for other steps."""
 
     step: int
     mode: str
@@ -37,6 +42,7 @@ class ScheduleRow:
     rate_dps: float
     revolutions: int
     slew_s: float
+    turn: str = ""
 
 
 def rest_to_rest_s(distance_deg: float, rate_dps: float, accel_dps2: float) -> float:
@@ -67,16 +73,30 @@ def schedule(plan: Plan, slew_dps: float = 30.0, accel_dps2: float = 30.0,
         at[0] += rate * abs(rate) / (2 * accel_dps2)
         w = s.rate_dps if s.mode == "rate" else 0.0
         spin = w * abs(w) / (2 * accel_dps2)
-        start = [s.gamma_deg - spin, s.alpha_deg, s.beta_deg]
+        if s.mode == "turn":
+            g0, a0, b0 = s.turn_start_deg()
+            start = [g0, a0, b0]
+        else:
+            start = [s.gamma_deg - spin, s.alpha_deg, s.beta_deg]
         start[0] = at[0] + (start[0] - at[0] + 180.0) % 360.0 - 180.0
-        motion += max(rest_to_rest_s(b - a, slew_dps, accel_dps2)
-                      for a, b in zip(at, start, strict=True)) + settle_s
+        far = max(abs(b - a) for a, b in zip(at, start, strict=True))
+        if not (k == 1 and plan.starts_at_rest) and (s.mode != "turn" or far > 1e-6):
+            motion += max(rest_to_rest_s(b - a, slew_dps, accel_dps2)
+                          for a, b in zip(at, start, strict=True)) + settle_s
+        turn = ""
+        if s.mode == "turn":
+            motion += rest_to_rest_s(s.angle_deg, s.rate_dps, accel_dps2)
+            turn = f"{s.axis} {s.angle_deg:+g}"
+            start = [start[0] + (s.gamma_deg - start[0] + 180.0) % 360.0 - 180.0,
+                     s.alpha_deg, s.beta_deg]
         motion += abs(w) / accel_dps2
         t += motion
-        rows.append(ScheduleRow(k, s.mode, s.role, t, s.duration_s, t + s.duration_s,
-                                (start[0] + spin) % 360.0, s.alpha_deg, s.beta_deg, w,
-                                s.revolutions, motion))
-        t += s.duration_s
+        held = s.dwell_s if s.mode == "turn" else s.duration_s
+        rows.append(ScheduleRow(k, s.mode, s.role, t, held, t + held,
+                                (start[0] + spin) % 360.0, s.alpha_deg, s.beta_deg,
+                                s.rate_dps if s.mode == "turn" else w, s.revolutions, motion,
+                                turn))
+        t += held
         at = [start[0] + spin + w * s.duration_s, s.alpha_deg, s.beta_deg]
         rate = w
     return rows
@@ -95,11 +115,11 @@ def schedule_csv(rows: list[ScheduleRow]) -> str:
 def format_schedule(rows: list[ScheduleRow]) -> str:
     """The schedule as a table for a terminal, with its total time."""
     lines = [f"{'step':>4} {'mode':6} {'role':8} {'start s':>9} {'dur s':>7} {'outer':>9} "
-             f"{'middle':>9} {'inner':>9} {'rate':>6} {'revs':>4} {'slew s':>7}"]
+             f"{'middle':>9} {'inner':>9} {'rate':>6} {'revs':>4} {'slew s':>7}  turn"]
     for r in rows:
         lines.append(f"{r.step:>4} {r.mode:6} {r.role:8} {r.start_s:>9.2f} {r.duration_s:>7.2f} "
                      f"{r.outer_deg:>9.4f} {r.middle_deg:>9.4f} {r.inner_deg:>9.4f} "
-                     f"{r.rate_dps:>6g} {r.revolutions:>4} {r.slew_s:>7.2f}")
+                     f"{r.rate_dps:>6g} {r.revolutions:>4} {r.slew_s:>7.2f}  {r.turn}")
     if rows:
         lines.append(f"{len(rows)} steps, {rows[-1].end_s:.1f} s until the last ends")
     return "\n".join(lines)
