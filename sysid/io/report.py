@@ -92,8 +92,8 @@ def _table(head: list[str], rows: list[list[str]], left: int = 1, text_last: boo
     last column wrapped text (a reason, a warning); cells are HTML already."""
     def row(cells: list[str], tag: str) -> str:
         def cls(i: int) -> str:
-            if text_last and i == len(cells) - 1 and tag == "td":
-                return " class=w"
+            if text_last and i == len(cells) - 1:
+                return " class=w" if tag == "td" else " class=l"
             return " class=l" if i < left else ""
 
         return "<tr>" + "".join(f"<{tag}{cls(i)}>{c}</{tag}>" for i, c in enumerate(cells)) \
@@ -121,6 +121,12 @@ def _summary(r: ReportInput) -> str:
             verdict = ("<span class=ok>consistent</span>" if c.consistent else
                        "<span class=bad>not consistent</span>")
             checks.append(f"{sensor} {verdict}")
+    uni = diag.get("unification")
+    fit = uni.get("fit") if isinstance(uni, dict) else None
+    ok = (fit.get("consistent") if isinstance(fit, dict) else getattr(fit, "consistent", None))
+    if ok is not None:
+        checks.append("frame unification " + ("<span class=ok>consistent</span>" if ok else
+                                              "<span class=bad>not consistent</span>"))
     faults = diag.get("faults", {}) if isinstance(diag.get("faults"), dict) else {}
     events = sum(v for v in faults.get("events", {}).values() if isinstance(v, int | float))
     segs = diag.get("segments", {})
@@ -227,7 +233,8 @@ def _parameters(r: ReportInput) -> str:
                     else _num(z, "+.2f")]
         rows.append(row)
     note = ("<p class=note>sigma: the estimator's one-sigma, after the fit checks' scaling; "
-            "bound: the Cramer-Rao bound of the plan at the stated noise "
+            "bound: the Cramer-Rao bound of the plan's steps at the stated white noise "
+            "(sample-time jitter, drifts and dwells longer than planned are not in it) "
             + ("(not available: the sidecar lacks the plan table or the noise densities)"
                if not r.bounds else "(sensor parameters)") + ".</p>")
     return note + _table(head, rows, left=2)

@@ -153,7 +153,9 @@ class LabelReport:
         head = (f"plan {self.plan}: " + ", ".join(f"{v} {k}" for k, v in c.items())
                 + f"; {self.samples} samples")
         if self.clock_offset_s is not None:
-            head += f"; table clock offset {self.clock_offset_s:+.4f} s (table minus IMU)"
+            head += (f"; table clock offset {self.clock_offset_s:+.4f} s (table minus IMU"
+                     + (f"; {self.clock_offset_s + self.time_origin_s:+.4f} s on the "
+                        "session's clock)" if abs(self.time_origin_s) > 1.0 else ")"))
         lines = [head, f"{'step':>5} {'mode':6} {'status':10} {'start s':>9} {'end s':>9} "
                        f"{'dur s':>8} {'plan s':>7} {'err deg':>8} {'score':>6}  note"]
 
@@ -617,8 +619,8 @@ def label(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta, plan: Plan,
     if plan.starts_at_rest and steps[0]["plan_step"] == 1:
         as_run["starts_at_rest"] = True
     meta = replace(rig, plan=as_run,
-                   description=f"labelled from {', '.join(source or ['a stream'])} with plan "
-                               f"{plan.name}",
+                   description=rig.description or f"labelled from "
+                   f"{', '.join(source or ['a stream'])} with plan {plan.name}",
                    extra={**rig.extra, LABEL_KEY: report.to_dict()})
     return Labelled(meta, chunk, report)
 
