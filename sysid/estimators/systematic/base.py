@@ -10,9 +10,17 @@ import numpy as np
 
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.shared.noise import NOISE_SOURCES, noise_for
-from sysid.estimators.systematic.sequence import RestMotionStream, Run, Sequence, Site
+from sysid.estimators.shared.partial import nan_calibration
+from sysid.estimators.systematic.sequence import (
+    RestMotionStream,
+    Run,
+    Sequence,
+    Site,
+    sequence_summary,
+)
+from sysid.io.calibration import Calibration
 from sysid.model.chunk import Chunk, SessionMeta
-from sysid.model.errors import ConfigError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.strapdown import EXTRAS, Layout
 from sysid.model.units import ARCSEC
@@ -134,6 +142,12 @@ class SystematicStream(SegmentStreamMixin):
         """Gravity, Earth rate and the noise densities (``options.noise``)."""
         arw, vrw = densities(noise_for(self.segments, self.meta, self.options.noise), self.meta)
         return Site.of(self.meta, arw, vrw)
+
+    def not_determined(self, exc: CalibrationError) -> Calibration:
+        """The estimate while the rests so far do not determine every parameter (or a fit
+        refused): NaN, the refusal as the reason; the runner refuses a final estimate with it."""
+        return nan_calibration(self.name, self.meta, {"systematic": {"sequence": sequence_summary(
+            self.sequence)}}, {"sensors": str(exc)})
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict

@@ -19,7 +19,14 @@ from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_s
 from sysid.estimators.shared.fitcheck import chi2_check
 from sysid.estimators.systematic.base import Chi2, SystematicStream
 from sysid.estimators.systematic.result import calibration_from
-from sysid.estimators.systematic.sequence import Problem, retract, sequence_summary, whiten
+from sysid.estimators.systematic.sequence import (
+    Problem,
+    determined_inverse,
+    normal_equations,
+    retract,
+    sequence_summary,
+    unknown_names,
+)
 from sysid.io.calibration import Calibration, Convergence, FitCheck
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
@@ -42,26 +49,6 @@ class Solution:
         return self.covariance[:n, :n] * self.check.scale**2
 
 
-def normal_equations(problem: Problem, p: Array, C: list[Array]) -> tuple[Array, Array, float,
-                                                                           int]:
-    """(J^T J, J^T r, chi2, residual count) of the whitened residuals at (p, C)."""
-    P, K = len(p), len(C)
-    n = P + 3 * K
-    N, g = np.zeros((n, n)), np.zeros(n)
-    chi2, m = 0.0, 0
-    for res, rests in problem.residuals(p, C):
-        r, Jp, Ja = whiten(res)
-        J = np.zeros((len(r), n))
-        J[:, :P] = Jp
-        for k, Jk in zip(rests, Ja, strict=True):
-            J[:, P + 3 * k:P + 3 * k + 3] = Jk
-        N += J.T @ J
-        g += J.T @ r
-        chi2 += float(r @ r)
-        m += len(r)
-    return N, g, chi2, m
-
-
 def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
           rule: StoppingRule | None = None, what: str = "systematic-batch") -> Solution:
     """Gauss-Newton from p0 (and the attitudes, or those carried from the first rest); the
@@ -70,30 +57,18 @@ def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
     C = problem.initial_attitudes(p) if attitudes is None else list(attitudes)
     P = len(p)
     it = Iterations(f"{what}: Gauss-Newton", rule)
+    names = unknown_names(problem.layout, len(C))
     while it.running():
         N, g, _, _ = normal_equations(problem, p, C)
-        cov = _inverse(N, what)
+        cov = determined_inverse(N, what, names)
         dx = -cov @ g
         p = p + dx[:P]
         C = retract(C, dx[P:])
         it.step(step_sigma(dx, np.sqrt(np.diag(cov))))
     record = it.record()
     N, g, chi2, m = normal_equations(problem, p, C)
-    cov = _inverse(N, what)
+    cov = determined_inverse(N, what, names)
     return Solution(p, C, cov, chi2_check(Chi2(chi2, m - len(g))), record)
-
-
-def _inverse(N: Array, what: str) -> Array:
-    """N^-1, refused when the sequence leaves a direction of the unknowns unseen."""
-    d = np.sqrt(np.diag(N))
-    if np.any(d == 0):
-        raise CalibrationError(f"{what}: some parameters do not enter any residual")
-    Ns = N / np.outer(d, d)
-    w = np.linalg.eigvalsh(Ns)
-    if w[0] <= w[-1] * 1e-13:
-        raise CalibrationError(f"{what}: the sequence does not determine every parameter "
-                               f"(normal matrix condition {w[-1] / max(w[0], 1e-300):.2g})")
-    return np.linalg.inv(Ns) / np.outer(d, d)
 
 
 class SystematicBatchEstimator(SystematicStream):
@@ -112,8 +87,11 @@ class SystematicBatchEstimator(SystematicStream):
         key = len(self.sequence.rests)
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
-        problem = Problem(self.sequence, self.layout, self.site())
-        sol = solve(problem, np.zeros(self.layout.size), what=self.name)
+        try:
+            problem = Problem(self.sequence, self.layout, self.site())
+            sol = solve(problem, np.zeros(self.layout.size), what=self.name)
+        except CalibrationError as exc:
+            return self.not_determined(exc)
         cal = calibration_from(self.name, sol.p, sol.scaled_p_covariance, self.layout,
                                self.meta.gravity_mps2, self._diagnostics(problem, sol))
         self._cache = (key, cal)

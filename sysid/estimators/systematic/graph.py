@@ -35,6 +35,7 @@ from sysid.estimators.systematic.base import (
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import Problem, Run, sequence_summary, whiten
 from sysid.io.calibration import Calibration, Convergence, TriadModel
+from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3
 from sysid.model.strapdown import Layout, Residual, right_jacobian
 
@@ -131,8 +132,14 @@ class SystematicGraphEstimator(SystematicStream):
         key = len(self.sequence.rests)
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
-        problem = Problem(self.sequence, self.layout, self.site())
-        model = GraphModel(problem, problem.initial_attitudes(np.zeros(self.layout.size)))
+        try:
+            problem = Problem(self.sequence, self.layout, self.site())
+            p0 = np.zeros(self.layout.size)
+            C0 = problem.initial_attitudes(p0)
+            problem.require_determined(p0, C0, self.name)  # before GTSAM meets a singular one
+        except CalibrationError as exc:
+            return self.not_determined(exc)
+        model = GraphModel(problem, C0)
         graph = gtsam.NonlinearFactorGraph()
         for k in range(len(self.sequence.rests)):
             graph.push_back(model.factors_of_rest(k))

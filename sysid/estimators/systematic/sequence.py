@@ -271,6 +271,11 @@ class Problem:
                        self.site.arw, self.site.vrw)
         return motion_residual(it, C_k, C_k1, self.site.gravity_n)
 
+    def require_determined(self, p: Array, C: list[Array], what: str) -> None:
+        """Refuse (``CalibrationError`` naming them) what the sequence does not determine."""
+        determined_inverse(normal_equations(self, p, C)[0], what,
+                           unknown_names(self.layout, len(C)))
+
     def residuals(self, p: Array, C: list[Array]) -> list[tuple[Residual, tuple[int, ...]]]:
         """Every residual with the rests it ties (rest k: (k,); motion k: (k, k + 1))."""
         out: list[tuple[Residual, tuple[int, ...]]] = [
@@ -278,6 +283,55 @@ class Problem:
         out += [(self.motion(k, p, C[k], C[k + 1]), (k, k + 1))
                 for k in range(len(self.seq.motions))]
         return out
+
+
+#: a direction of the unknowns with less than this fraction of the best-determined one's
+#: information (normalised normal matrix) is not determined by the sequence
+UNSEEN_EIGENVALUE = 1e-12
+
+
+def normal_equations(problem: Problem, p: Array, C: list[Array]) -> tuple[Array, Array, float,
+                                                                           int]:
+    """(J^T J, J^T r, chi2, residual count) of the whitened residuals at (p, C)."""
+    P, K = len(p), len(C)
+    n = P + 3 * K
+    N, g = np.zeros((n, n)), np.zeros(n)
+    chi2, m = 0.0, 0
+    for res, rests in problem.residuals(p, C):
+        r, Jp, Ja = whiten(res)
+        J = np.zeros((len(r), n))
+        J[:, :P] = Jp
+        for k, Jk in zip(rests, Ja, strict=True):
+            J[:, P + 3 * k:P + 3 * k + 3] = Jk
+        N += J.T @ J
+        g += J.T @ r
+        chi2 += float(r @ r)
+        m += len(r)
+    return N, g, chi2, m
+
+
+def unknown_names(layout: Layout, rests: int) -> list[str]:
+    """A name per unknown: the calibration's, then each rest's attitude correction."""
+    return layout.names() + [f"rest {k + 1} attitude {a}" for k in range(rests) for a in "xyz"]
+
+
+def determined_inverse(N: Array, what: str, names: list[str]) -> Array:
+    """N^-1, refused when the sequence leaves a direction of the unknowns unseen: the
+    refusal names the unknowns that direction is made of (``names``, one per unknown)."""
+    d = np.sqrt(np.diag(N))
+    d = np.where(d > 0, d, 1.0)
+    Ns = N / np.outer(d, d)
+    w, V = np.linalg.eigh(Ns)
+    weak = w <= w[-1] * UNSEEN_EIGENVALUE
+    if np.any(weak):
+        involved = np.max(np.abs(V[:, weak]), axis=1) > 0.3
+        listed = [n for n, k in zip(names, involved, strict=True) if k]
+        raise CalibrationError(
+            f"{what}: the sequence does not determine {', '.join(listed[:8])}"
+            f"{' and more' if len(listed) > 8 else ''} (normal matrix condition "
+            f"{w[-1] / max(w[0], 1e-300):.2g}): leave out the extras it cannot see, or use a "
+            "sequence that turns about more axes")
+    return (V / w) @ V.T / np.outer(d, d)
 
 
 def whiten(res: Residual) -> tuple[Array, Array, tuple[Array, ...]]:
