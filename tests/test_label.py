@@ -137,6 +137,21 @@ def test_all_tolerances_together_and_a_run_stopped_part_way() -> None:
     assert_same_calibration(calibrate(out.meta, out.chunk), calibrate(meta, truth), JITTER_K)
 
 
+def test_a_mems_grade_sensor_with_every_tolerance() -> None:
+    """300 times the paper's noise (3e-3 g over a 10 s dwell, 3 deg/h over a rate run) and a
+    gyro biased by 41 deg/h, past the Earth rate: the kinds still come back."""
+    steps = perturbed_steps(np.random.default_rng(6), {"dwell", "repeat", "missing", "extra"})
+    noise = NoiseSpec.position_sigma(3e-3, 10.0, 3.0, 36.0, 9.80619776937321,
+                                     sample_jitter_s=1e-4)
+    sim = paper2018_simulator(np.random.default_rng(4), plan=Plan("as-run", tuple(steps)),
+                              noise=noise)
+    sim.truth = replace(sim.truth, gyro=replace(sim.truth.gyro, bias=np.full(3, 2e-4)))
+    chunk = sim.run()
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN)
+    assert kinds_kept(unplanned_to_move(chunk, steps), out.chunk) >= 0.99
+    assert out.report.counts() == {"matched": 28, "repeat": 2, "unplanned": 1, "missing": 2}
+
+
 def test_an_ambiguous_match_is_refused_with_the_candidates_and_what_to_do() -> None:
     # steps 13 and 15 (attitude statics at gamma 0 and 180) have the same 'up', and so do 14
     # and 16: with 14 and 15 missing, the Earth rate tells them apart, but not through a gyro

@@ -11,7 +11,8 @@ ramps are alike, so the centre is the run's), or is reported cut short.
 Matching (``match``): a dwell is scored against a static step by the angle between its
 specific force and the step's ``up`` in k (``ideal_up_k``), over ``angle_tol_deg``, plus the
 distance of its mean gyro output from the step's Earth rate in k over half the Earth rate
-(capped at 1: a gyro biased beyond it leaves the order to decide); a rate run against a rate
+(capped at 1: a gyro biased beyond it leaves the order to decide), less the least such
+distance over the steps it fits (the term tells those apart, and a gyro bias moves them all); a rate run against a rate
 step by the angle between its mean rate and the step's signed outer axis in k. In-order
 alignment (dynamic programming over the steps) allows a step missing (cost ``MISS_COST``), a
 detected segment matching no step (``EXTRA_COST``: labelled move) and a step run again
@@ -436,6 +437,7 @@ def _costs(cands: list[Candidate], plan: Plan, rig: SessionMeta, config: LabelCo
     exp = [_expected(s, rates, rig.latitude_rad) for s in plan.steps]
     cost = np.full((len(cands), len(exp)), np.inf)
     err = np.full_like(cost, np.nan)
+    earth = np.full_like(cost, np.nan)
     skip = set(config.skip)
     for i, c in enumerate(cands):
         for j, e in enumerate(exp):
@@ -446,8 +448,13 @@ def _costs(cands: list[Candidate], plan: Plan, rig: SessionMeta, config: LabelCo
                 continue
             cost[i, j] = ang / config.angle_tol_deg
             if c.mode == STATIC:
-                cost[i, j] += min(float(np.linalg.norm(c.rate - e.earth))
+                earth[i, j] = min(float(np.linalg.norm(c.rate - e.earth))
                                   / (0.5 * EARTH_RATE_RADPS), 1.0)
+    # the Earth-rate term only tells the steps a dwell fits apart: relative to the best of
+    # them, so a gyro bias (which moves every distance alike) costs no match anything
+    fits = np.isfinite(cost) & np.isfinite(earth)
+    best = np.min(np.where(fits, earth, np.inf), axis=1, keepdims=True)
+    cost = np.where(fits, cost + earth - np.where(np.isfinite(best), best, 0.0), cost)
     return cost, err
 
 
