@@ -14,10 +14,9 @@ distance of its mean gyro output from the step's Earth rate in k over half the E
 (capped at 1: a gyro biased beyond it leaves the order to decide), less the least such
 distance over the steps it fits (the term tells those apart, and a gyro bias moves them all);
 a rate run against a rate step by the angle between its mean rate and the step's signed outer
-axis in k. In-order
-alignment (dynamic programming over the steps) allows a step missing (cost ``MISS_COST``), a
-detected segment matching no step (``EXTRA_COST``: labelled move) and a step run again
-(``REPEAT_COST``: kept as a second segment of the same step). A segment whose best
+axis in k. In-order alignment (dynamic programming over the steps) allows a step missing (cost
+``MISS_COST``), a detected segment matching no step (``EXTRA_COST``: labelled move) and a step
+run again (``REPEAT_COST``: kept as a second segment of the same step). A segment whose best
 alternative assignment costs within ``ambiguity_margin`` of the best is ambiguous: refused,
 with the candidates and what to do.
 
