@@ -296,3 +296,18 @@ def test_sysid_label_with_a_table_log_file(tmp_path, capsys) -> None:
     assert kinds_kept(chunk, labelled) >= 0.99
     assert meta2.extra["label"]["clock_offset_s"] == pytest.approx(OFFSET_S, abs=2e-3)
     assert read_table_log(table, "t,inner,middle,outer,rate,-").source == str(table)
+
+
+def test_sysid_noise_reads_a_session(tmp_path, capsys) -> None:
+    """``sysid noise`` takes a session (its longest rest, in SI through the sidecar's scale
+    factors): on unquantised outputs its white-noise densities are the sidecar's."""
+    from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+
+    session = tmp_path / "s.csv"
+    assert main(["simulate", "--seed", "2", "--no-quantise", "--out", str(session)]) == 0
+    out = tmp_path / "s.noise.json"
+    assert main(["noise", str(session), "--out", str(out), "--png",
+                 str(tmp_path / "s.png")]) == 0
+    doc, side = (json.loads(p.read_text()) for p in (out, session.with_suffix(".json")))
+    for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY):  # a 10 s rest: 1,000 samples an axis
+        assert doc[key] == pytest.approx(side[key], rel=0.15)

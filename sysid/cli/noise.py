@@ -12,8 +12,9 @@ from sysid.cli.logs import add_input_arguments, read_input
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("noise", help="noise identification (Allan deviation) from a rest")
     p.add_argument("accel", nargs="?", default=None, metavar="LOG",
-                   help="accelerometer text log, t x y z per line, or one CSV with named "
-                   "columns (or use --bag)")
+                   help="accelerometer text log, t x y z per line, one CSV with named "
+                   "columns, or a sysid session NAME.csv (its sidecar's scale factors give SI) "
+                   "(or use --bag)")
     add_input_arguments(p)
     p.add_argument("--cal", default=None, metavar="CAL.json",
                    help="apply this calibration first (noise in SI in its body frame b) and "
@@ -60,7 +61,13 @@ def run(args: argparse.Namespace) -> int:
     from sysid.io.atomic import atomic_write_text
     from sysid.io.exports import RawModel, read_json
 
-    log = read_input(args)
+    if args.accel and not args.bag and _is_session(args.accel):
+        from sysid.io.session import read_session
+        from sysid.lab.label import session_log
+
+        log = session_log(*read_session(args.accel), args.accel)
+    else:
+        log = read_input(args)
     src = Path(log.source[0])
     t, acc, gyr = log.t_s, log.acc, log.gyro
     sel = _span(args.span, t, acc, gyr)
@@ -97,3 +104,21 @@ def run(args: argparse.Namespace) -> int:
     print(report.summary())
     print("wrote " + ", ".join(wrote))
     return 0
+
+
+def _is_session(path: str) -> bool:
+    """Does the file begin with a session's header (``t_s,segment,mode,...``)?"""
+    import gzip
+
+    from sysid.model.chunk import COLUMNS
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+        if head[:2] == b"\x1f\x8b":
+            with gzip.open(path, "rb") as g:
+                head = g.read(4096)
+    except OSError:
+        return False  # the reader says what is wrong with the file
+    first = head.split(b"\n", 1)[0].decode("utf-8", "replace").lstrip("\ufeff").strip()
+    return [n.strip() for n in first.split(",")][:3] == list(COLUMNS[:3])

@@ -202,6 +202,13 @@ def log_pulses(log: ImuLog, rig: SessionMeta, increments: bool = False
     return log.t_s, acc, gyro
 
 
+def session_log(meta: SessionMeta, chunk: Chunk, source: str) -> ImuLog:
+    """A session's rows as a log of SI rates (the inverse of ``log_pulses``), for what reads
+    logs (``sysid noise``); the labels are dropped."""
+    f, w = si_rates(chunk.t_s, chunk.acc, chunk.gyro, meta)
+    return ImuLog(chunk.t_s, f, w, source=[source])
+
+
 def si_rates(t_s: Array, acc: Array, gyro: Array, rig: SessionMeta) -> tuple[Array, Array]:
     """Specific force (m/s^2) and rate (rad/s), (n, 3), from pulse increments (n, 3) at times
     t_s (n,) s."""
@@ -689,4 +696,5 @@ def label_log(log: ImuLog, rig: SessionMeta, plan: Plan, config: LabelConfig = L
 
 __all__ = ["EXTRA_COST", "LABEL_KEY", "MISS_COST", "REPEAT_COST", "Candidate", "Entry",
            "LabelConfig", "LabelReport", "Labelled", "detect", "label", "label_log",
-           "log_pulses", "match", "plan_rates_radps", "rest_threshold_radps", "si_rates"]
+           "log_pulses", "match", "plan_rates_radps", "rest_threshold_radps", "session_log",
+           "si_rates"]
