@@ -311,3 +311,19 @@ def test_sysid_noise_reads_a_session(tmp_path, capsys) -> None:
     doc, side = (json.loads(p.read_text()) for p in (out, session.with_suffix(".json")))
     for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY):  # a 10 s rest: 1,000 samples an axis
         assert doc[key] == pytest.approx(side[key], rel=0.15)
+
+
+def test_sysid_label_reads_two_text_files_of_pulses(tmp_path, capsys) -> None:
+    """Two ``t x y z`` files (accelerometer and gyro) of pulse increments: the same labels."""
+    meta, chunk = simulate(list(PLAN.steps))
+    acc, gyro, rig = tmp_path / "acc.txt", tmp_path / "gyro.txt", tmp_path / "rig.json"
+    write_log(acc, chunk.t_s, chunk.acc)
+    write_log(gyro, chunk.t_s, chunk.gyro)
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    out = tmp_path / "s.csv"
+    assert main(["label", str(acc), "--gyro", str(gyro), "--counts", "--increments", "--plan",
+                 "paper2018", "--sidecar", str(rig), "--out", str(out)]) == 0
+    assert "plan paper2018: 30 matched" in capsys.readouterr().out
+    _, labelled = read_session(out)
+    assert np.array_equal(labelled.segment, chunk.segment)
+    assert np.array_equal(labelled.acc, chunk.acc) and np.array_equal(labelled.gyro, chunk.gyro)
