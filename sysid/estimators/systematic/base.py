@@ -10,9 +10,17 @@ import numpy as np
 
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.shared.noise import NOISE_SOURCES, noise_for
-from sysid.estimators.systematic.sequence import RestMotionStream, Run, Sequence, Site
+from sysid.estimators.shared.partial import nan_calibration
+from sysid.estimators.systematic.sequence import (
+    RestMotionStream,
+    Run,
+    Sequence,
+    Site,
+    sequence_summary,
+)
+from sysid.io.calibration import Calibration
 from sysid.model.chunk import Chunk, SessionMeta
-from sysid.model.errors import ConfigError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.strapdown import EXTRAS, Layout
 from sysid.model.units import ARCSEC
@@ -50,6 +58,22 @@ class SystematicOptions:
         return {**asdict(self), "extras": list(self.extras)}
 
 
+#: Prior one-sigma of the first rest's attitude after the coarse alignment: tilt, tilt,
+#: heading (rad), for the same estimators.
+ATTITUDE_PRIOR_RAD = (1e-2, 1e-2, 0.1)
+
+
+def prior_sigma(layout: Layout) -> Array:
+    """Broad one-sigma prior of the calibration p (SI) for the estimators that start before
+    the data determine everything (the filter, iSAM2): 1% scale and misalignment, 0.5 m/s^2
+    and 0.6 deg/s of bias, 1e-4 /(m/s^2) of ka2, 0.2 m of lever arm, 50 ms of time offset. Its
+    information is 1e-8 of what a navigation-grade sequence gives."""
+    s = np.concatenate([np.full(6, 1e-2), np.full(3, 0.5), np.full(9, 1e-2), np.full(3, 1e-2)])
+    extra = {"quadratic": np.full(3, 1e-4), "lever_arms": np.full(6, 0.2),
+             "time_offset": np.full(1, 0.05)}
+    return np.concatenate([s, *[extra[e] for e in layout.extras]])
+
+
 def parse_extras(text: str | None) -> tuple[str, ...]:
     """``quadratic,lever_arms`` -> ('quadratic', 'lever_arms'); '-' for '_' is accepted."""
     if not text:
@@ -76,6 +100,8 @@ class SystematicStream(SegmentStreamMixin):
     completed segments' statistics (for the noise and the plausibility checks)."""
 
     name = "systematic"
+    #: the runner feeds the samples (``runner.run_on_segments``), not segment statistics
+    needs_samples = True
 
     def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
                  noise: str = "auto") -> None:
@@ -116,6 +142,12 @@ class SystematicStream(SegmentStreamMixin):
         """Gravity, Earth rate and the noise densities (``options.noise``)."""
         arw, vrw = densities(noise_for(self.segments, self.meta, self.options.noise), self.meta)
         return Site.of(self.meta, arw, vrw)
+
+    def not_determined(self, exc: CalibrationError) -> Calibration:
+        """The estimate while the rests so far do not determine every parameter (or a fit
+        refused): NaN, the refusal as the reason; the runner refuses a final estimate with it."""
+        return nan_calibration(self.name, self.meta, {"systematic": {"sequence": sequence_summary(
+            self.sequence)}}, {"sensors": str(exc)})
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict
