@@ -240,7 +240,8 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
     def _add(self, pos: int, nm: NoiseEstimate) -> None:
         sensor, x, r0, var = self._observation(pos, nm)
         tr, key = self._tracks[sensor], KEYS[sensor]
-        new, values, remove = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        new, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        remove: list[int] = []
         z = self._current(sensor)
         if not self._in_graph(sensor):
             values.insert(key, z)
@@ -252,6 +253,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             fold = tr.live[:len(tr.live) + 1 - self.window]
             tr.live = tr.live[len(fold):]
             self._fold(sensor, [p for _, p, _ in fold], z, nm)
+            assert tr.prior_index is not None  # the triad is in the graph
             remove = [tr.prior_index] + [i for i, _, _ in fold]
             new.add(tr.summary)
         sigma = float(np.sqrt(residual_variance(z * UNITS[sensor], x[None], var[None])[0]))
@@ -400,7 +402,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
                 step.insert(k, d[a:b])
             values = values.retract(step)
             it.step(step_sigma(d, np.sqrt(np.diag(np.linalg.inv(H)))))
-        cov = np.linalg.inv(graph.linearize(values).hessian(order)[0])
+        cov = np.asarray(np.linalg.inv(graph.linearize(values).hessian(order)[0]), np.float64)
         return values, {k: cov[a:b, a:b] for k, a, b in zip(keys, edges[:-1], edges[1:],
                                                             strict=True)}, it.record(refuse=False)
 

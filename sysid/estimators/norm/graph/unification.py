@@ -218,7 +218,7 @@ class Unifier:
         if all(m.any() for m in masks):
             self.dwells.append(self._attitude(seg, masks, pa, g))
 
-    def _attitude(self, seg: SegmentArrays, masks: list[Array], pa: Array,
+    def _attitude(self, seg: SegmentArrays, masks: list[np.ndarray], pa: Array,
                   g: float) -> _Observation:
         """One attitude observation of the four Table 2 dwell means (residual (12,), in g),
         with the noise and the turntable's errors as they act (``unify.turntable_covariance``:
