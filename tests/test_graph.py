@@ -23,7 +23,7 @@ from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.noise import noise_for
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.model.chunk import RATE, STATIC, Chunk, concat_chunks
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import exp_so3
 from sysid.model.plans import load_plan
 from sysid.stream.segments import SegmentArrays, segment_stats
@@ -439,6 +439,10 @@ def test_options_are_typed_validated_and_old_checkpoints_load(session):
         G.IncrementalGraphEstimator(meta, window=0)
     with pytest.raises(ValueError, match="huber_k must be positive, got -1"):
         G.GraphEstimator(meta, huber_k=-1.0)
+    with pytest.raises(ConfigError, match="tol must be finite and > 0, got 0"):
+        G.IncrementalGraphEstimator(meta, tol=0.0)
+    with pytest.raises(ConfigError, match="noise source must be one of .* got 'loud'"):
+        G.GraphEstimator(meta, noise="loud")
     est = G.IncrementalGraphEstimator(meta, robust=True, tol=1e-5)
     assert (est.options.window, est.options.huber_k) == (2 * MIN_POSITIONS, G.HUBER_K)
     cal = stream(est, chunks[:6]).estimate(body=False)

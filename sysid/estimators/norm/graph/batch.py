@@ -7,6 +7,7 @@ incremental graph shares (NaN where unobservable, the reason in ``diagnostics``)
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -199,6 +200,10 @@ class GraphOptions:
             object.__setattr__(self, "window", window)
         if window < 1:
             raise ConfigError(f"window must be >= 1, got {window}")
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ConfigError(f"tol must be finite and > 0, got {self.tol}")
+        if int(self.max_steps) < 0:
+            raise ConfigError(f"max_steps must be >= 0, got {self.max_steps}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
