@@ -106,10 +106,13 @@ def test_the_page_in_a_headless_browser(report: Path, tmp_path: Path) -> None:
                                 "paperHeight": 11.69})["data"])
         assert pdf.startswith(b"%PDF")
         assert 3 <= len(re.findall(rb"/Type\s*/Page[^s]", pdf)) <= 20
-        height = driver.execute_script("return document.documentElement.scrollHeight")
-        driver.set_window_size(1100, height + 40)
+        size = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})["cssContentSize"]
+        png = base64.b64decode(driver.execute_cdp_cmd("Page.captureScreenshot", {
+            "format": "png", "captureBeyondViewport": True,
+            "clip": {"x": 0, "y": 0, "width": size["width"], "height": size["height"],
+                     "scale": 1}})["data"])
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
         shot = Path(os.environ.get("SYSID_REPORT_SCREENSHOT") or tmp_path / "report.png")
-        assert driver.save_screenshot(str(shot))
-        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        shot.write_bytes(png)  # the whole page, as a user scrolls through it
     finally:
         driver.quit()

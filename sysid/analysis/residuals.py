@@ -23,7 +23,7 @@ from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 from sysid.model.observation import residual_variance
 from sysid.model.units import DEG, DEG_PER_H
-from sysid.stream.segments import NoiseEstimate, SegmentStats, estimate_noise, segment_stats
+from sysid.stream.segments import SegmentStats, segment_stats
 
 MICRO_G = 1e-6
 
@@ -44,10 +44,12 @@ class SegmentResiduals:
 def segment_residuals(cal: Calibration, segs: list[SegmentStats], meta: SessionMeta
                       ) -> SegmentResiduals:
     """The norm residuals of ``segs`` (dwells and rate runs) under ``cal`` (module docstring);
-    the noise is the sidecar's stated densities when it has them, else the segments' own."""
-    stated = meta.stated_noise
-    noise = (NoiseEstimate.from_densities(*stated, meta) if stated is not None
-             else estimate_noise(segs))
+    the noise is the estimators' (``noise_for``, source ``auto``): the sidecar's stated
+    densities when it has them, else the segments' own, with the sample-time jitter the
+    segments show."""
+    from sysid.estimators.shared.noise import noise_for
+
+    noise = noise_for(segs, meta, "auto")
     keep = [s for s in segs if s.mode in (STATIC, RATE)]
     res, sig = np.zeros(len(keep)), np.zeros(len(keep))
     for k, s in enumerate(keep):

@@ -313,7 +313,7 @@ def _figures(r: ReportInput) -> str:
     out = []
     res = r.residuals
     if res is not None and len(res.segment):
-        fig = Figure(figsize=(9, 3.2))
+        fig = Figure(figsize=(9, 3.2), layout="constrained")
         axes = fig.subplots(1, 2)
         for ax, mode, unit, name in (
                 (axes[0], STATIC, "\u00b5g", "dwells: |f| - 1 g"),
@@ -336,7 +336,7 @@ def _figures(r: ReportInput) -> str:
                    "zero within the bars).</figcaption></figure>")
     conv = r.convergence
     if conv is not None and len(conv.segment):
-        fig = Figure(figsize=(9, 3.4))
+        fig = Figure(figsize=(9, 3.4), layout="constrained")
         axes = fig.subplots(1, 2, sharey=True)
         for ax, sensor in zip(axes, ("accel", "gyro"), strict=True):
             for name in SENSOR_PARAMETERS:
@@ -348,6 +348,7 @@ def _figures(r: ReportInput) -> str:
                     ax.semilogy(np.arange(1, len(s) + 1), s / final, lw=1.2,
                                 label=name.split(".")[1])
             ax.axhline(1.0, color="#777", lw=0.8)
+            ax.set_xlim(0.5, len(conv.segment) + 0.5)
             ax.set_title(f"{sensor}: sigma over its final value", fontsize=10)
             ax.set_xlabel("completed segments")
             ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -356,12 +357,22 @@ def _figures(r: ReportInput) -> str:
         out.append(f"<figure><img alt='convergence of the sigmas' src='{_png(fig)}'>"
                    f"<figcaption>Convergence: {_e(r.calibration.method)} run again on the "
                    "session, every sensor parameter's sigma after each completed segment over "
-                   "its final sigma (absent while the parameter is not yet observable)."
-                   "</figcaption></figure>")
+                   f"its final sigma; {_first_estimate(conv)}.</figcaption></figure>")
     if not out:
         return ("<p class=note>No session given (--session): the residual and convergence "
                 "figures need its segments.</p>")
     return "".join(out)
+
+
+def _first_estimate(conv: Convergence) -> str:
+    """When the method first gave every sensor parameter, for the caption."""
+    have = np.all([np.isfinite(conv.values[n]) for n in SENSOR_PARAMETERS], axis=0)
+    if not have.any():
+        return "the method gave no estimate of every sensor parameter before the end"
+    k = int(np.argmax(have))
+    return ("it estimated every sensor parameter from the first segment" if k == 0 else
+            f"it gave its first estimate of them all after {k + 1} of {len(have)} segments "
+            "(before, it leaves every parameter unestimated)")
 
 
 def render(r: ReportInput) -> str:
