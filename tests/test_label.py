@@ -327,3 +327,22 @@ def test_sysid_label_reads_two_text_files_of_pulses(tmp_path, capsys) -> None:
     _, labelled = read_session(out)
     assert np.array_equal(labelled.segment, chunk.segment)
     assert np.array_equal(labelled.acc, chunk.acc) and np.array_equal(labelled.gyro, chunk.gyro)
+
+
+def test_calibrate_a_ros_bag_with_its_plan(tmp_path, capsys) -> None:
+    """``sysid calibrate RUN.bag --plan PLAN --sidecar RIG.json``: a ROS 1 bag of the IMU's
+    rates (sensor_msgs/Imu, SI) labels and calibrates as the session it came from."""
+    from sysid.io.bags import write_bag
+
+    meta, chunk = simulate(list(PLAN.steps))
+    dt = np.diff(chunk.t_s, prepend=0.0)[:, None]
+    bag = write_bag(tmp_path / "run.bag", chunk.t_s + 1.7e9,
+                    chunk.acc / (dt * meta.scale.accel_pulses_per_mps2_s(meta.gravity_mps2)),
+                    chunk.gyro / (dt * meta.scale.gyro_pulses_per_rad()), ros=1)
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    cal = tmp_path / "run.cal.json"
+    assert main(["calibrate", str(bag), "--plan", "paper2018", "--sidecar", str(rig),
+                 "--out", str(cal)]) == 0
+    assert "plan paper2018: 30 matched" in capsys.readouterr().out
+    assert_same_calibration(Calibration.load(cal), calibrate(meta, chunk))

@@ -58,6 +58,18 @@ def test_the_page_is_complete_and_self_contained(report: Path) -> None:
     assert not re.search(r"<script|<link|(src|href)=['\"]?(https?:|//|file:)", text, re.I)
 
 
+def test_without_its_session_the_page_says_what_is_missing(report: Path, tmp_path) -> None:
+    cal = report.with_name("run.cal.json")
+    alone = tmp_path / "alone.cal.json"
+    alone.write_text(cal.read_text().replace(str(report.with_name("run.csv")), "gone.csv"))
+    page = tmp_path / "alone.html"
+    assert main(["report", str(alone), "--out", str(page)]) == 0
+    text = page.read_text()
+    assert "No session given (--session)" in text and "<img" not in text
+    for name in PARAMETER_NAMES:
+        assert f"<code>{name}</code>" in text
+
+
 def _browser():
     """A headless Chromium through Selenium and the system chromedriver (nothing is
     downloaded), or a skip (a failure when SYSID_REQUIRE_BROWSER is set)."""

@@ -5,6 +5,7 @@ and ``label_input`` serve ``sysid calibrate LOG --plan PLAN --sidecar RIG.json``
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from sysid.cli.logs import add_input_arguments, read_input
 
@@ -17,9 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "every method reads; prints the per-step report (also stored in "
                        "NAME.json under 'label').")
     p.add_argument("accel", nargs="?", default=None, metavar="LOG",
-                   help="the IMU log: one CSV with named columns for both sensors, or the "
-                   "accelerometer's t x y z file with --gyro; .gz is read directly (or "
-                   "use --bag)")
+                   help="the IMU log: one CSV with named columns for both sensors, the "
+                   "accelerometer's t x y z file with --gyro (.gz is read directly), or a ROS "
+                   "bag (a .bag file or a ROS 2 bag folder; or use --bag)")
     p.add_argument("--out", required=True, help="the session to write, NAME.csv (NAME.json "
                    "beside it)")
     add_label_arguments(p, sidecar=True)
@@ -82,7 +83,10 @@ def label_input(args: argparse.Namespace, log: str | None):
     config = LabelConfig(rest_dps=args.rest_dps, settle_s=args.settle_s,
                          angle_tol_deg=args.angle_tol_deg, skip=tuple(args.skip or ()))
     table = read_table_log(args.table_log, args.table_columns) if args.table_log else None
-    log_args = argparse.Namespace(**{**vars(args), "accel": log})
+    # a ROS bag given where the log goes (sysid calibrate RUN.bag --plan ...)
+    bag = log is not None and not args.bag and (log.endswith(".bag") or Path(log).is_dir())
+    log_args = argparse.Namespace(**{**vars(args), **({"accel": None, "bag": log} if bag
+                                                      else {"accel": log})})
     return label_log(read_input(log_args), rig, plan, config, args.increments, table)
 
 
