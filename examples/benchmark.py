@@ -22,7 +22,8 @@ of real time; the fast path's peak memory (tracemalloc) as the stream grows 1x -
 (``Plan.repeated``); one Monte Carlo trial of every method (simulation, the shared pass, each
 method) and what a 1,000-trial sweep costs on 2 workers; the whole-process CPU time of
 ``sysid calibrate-log`` on the Xsens recording (tests/data/xsens-mti, unpacked; a subprocess,
-CPU from ``resource.getrusage`` of children). Each section is a function
+CPU from ``resource.getrusage`` of children); the figures the test suite leaves to this script
+(``suite_figures``: the long-run memory, the connection waits). Each section is a function
 ``(Bench) -> list[Row]`` listed in ``SECTIONS``.
 """
 
@@ -435,9 +436,67 @@ def calibrate_log_cpu(b: Bench) -> list[Row]:
                 value=f"{best:.2f} s CPU", note="target <= 0.65 s (the C++ tool, same file)")]
 
 
+#: the test files whose figures ``suite_figures`` prints (the tests assert shapes only)
+TESTS = Path(__file__).resolve().parents[1] / "tests"
+
+
+def suite_figures(b: Bench) -> list[Row]:
+    """The figures the test suite does not assert because they depend on the machine and the
+    package versions: the long-run pipeline's memory (tests/test_longrun.py, guard + EKF +
+    iSAM2 under tracemalloc at 2x and 20x paper2018, or 1x and ``b.grow`` x the quick plan's
+    simulator), and the waits that end a live connection to a port nobody listens on and a Dask
+    scheduler that does not answer (tests/test_live.py, tests/test_errors.py)."""
+    import importlib.util
+    import socket
+
+    from sysid.analysis import montecarlo
+    from sysid.model.errors import SysidError
+    from sysid.stream import source
+
+    spec = importlib.util.spec_from_file_location("tests_longrun", TESTS / "test_longrun.py")
+    assert spec is not None and spec.loader is not None
+    longrun = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(longrun)
+    small_x, large_x = (1, 2) if b.plan.name == "quick" else (2, 20)
+    longrun.measure_memory(1)  # imports and first-call caches are not the stream's
+    small, large = longrun.measure_memory(small_x), longrun.measure_memory(large_x)
+    per_segment = (large["retained"] - small["retained"]) / (large["segments"]
+                                                             - small["segments"])
+    rows = [Row("suite figures", f"long-run working memory {large_x}x / {small_x}x",
+                value=f"{large['working'] / small['working']:.3f}x",
+                note=f"{small['working'] / 2**20:.2f} -> {large['working'] / 2**20:.2f} MiB; "
+                     "the test asserts 1/3 .. 3"),
+            Row("suite figures", "long-run retained bytes per segment",
+                value=f"{per_segment:,.0f} B", note="guard + EKF + iSAM2; the test asserts "
+                                                    "< 1/10 of the raw samples (29 kB)"),
+            Row("suite figures", f"long-run peak growth {large_x}x - {small_x}x",
+                value=f"{(large['peak'] - small['peak']) / 2**20:.2f} MiB")]
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for module, name, wait, run in (
+            (source, "CONNECT_WAIT_S", 0.3,
+             lambda: source.open_live(f"tcp://127.0.0.1:{port}")),
+            (montecarlo, "CONNECT_TIMEOUT_S", 1.0,
+             lambda: montecarlo.dask_client("tcp://127.0.0.1:1").__enter__())):
+        saved = getattr(module, name)
+        setattr(module, name, wait)
+        t0 = time.perf_counter()
+        try:
+            run()
+        except SysidError:
+            pass
+        finally:
+            setattr(module, name, saved)
+        rows.append(Row("suite figures", f"{module.__name__}.{name} = {wait:g} s: gave up after",
+                        value=f"{time.perf_counter() - t0:.2f} s"))
+    return rows
+
+
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
                                                 logging_overhead, live_path, memory,
-                                                calibrate_log_cpu, montecarlo_trial]
+                                                calibrate_log_cpu, montecarlo_trial,
+                                                suite_figures]
 
 
 # -- the table --------------------------------------------------------------------------------

@@ -32,13 +32,12 @@ def test_a_bug_is_a_traceback_not_a_message(monkeypatch):
 
 def test_a_scheduler_that_does_not_answer_is_one_line(tmp_path: Path, monkeypatch, capsys):
     monkeypatch.setattr("sysid.analysis.montecarlo.CONNECT_TIMEOUT_S", 1.0)
-    t0 = time.perf_counter()
     assert main(["montecarlo", "--scheduler", "tcp://127.0.0.1:1", "--runs", "1",
                  "--out", str(tmp_path / "m.parquet")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("sysid montecarlo: error: Dask scheduler tcp://127.0.0.1:1: cannot "
                           "connect (Timed out trying to connect") and err.count("\n") == 1
-    assert time.perf_counter() - t0 < 20
+    assert "after 1 s)" in err  # the timeout given, not dask's default
 
 
 def test_montecarlo_output_folder_is_checked_first(tmp_path: Path, capsys):

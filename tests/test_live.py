@@ -201,10 +201,17 @@ def test_live_sources_refuse_bad_input(session, tmp_path, capsys, monkeypatch):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     monkeypatch.setattr(source, "CONNECT_WAIT_S", 0.3)
-    t0 = time.monotonic()
+    attempts = []
+    create_connection = socket.create_connection
+
+    def connect(*args, **kwargs):
+        attempts.append(args)
+        return create_connection(*args, **kwargs)
+
+    monkeypatch.setattr(source.socket, "create_connection", connect)
     assert main(["calibrate", f"tcp://127.0.0.1:{port}", "--sidecar",
                  str(sidecar_path(session))]) == 2
-    assert 0.3 < time.monotonic() - t0 < 5  # retried, then gave up
+    assert len(attempts) >= 2  # retried (0.2 s apart), then gave up: counted, not timed
     err = capsys.readouterr().err
     assert f"tcp://127.0.0.1:{port}: cannot connect: " in err and "(waited 0.3 s)" in err
     with pytest.raises(SessionError, match=r"<stdin>:1: missing column\(s\) t_s"):
