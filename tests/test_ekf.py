@@ -123,15 +123,33 @@ def test_with_noise_from_the_data_the_final_estimate_is_norm_exacts(unstated):
     np.testing.assert_array_equal(values(back.estimate()), values(cal))
 
 
-def test_filterpy_reference_path_is_identical_to_the_fast_path(paper, paper_ekf):
-    meta, whole, _ = paper
-    ref = run(EkfEstimator(meta, fast=False), whole)
-    for a, b in zip(paper_ekf.state_vector(), ref.state_vector(), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
-    np.testing.assert_allclose(values(paper_ekf.estimate()), values(ref.estimate()), rtol=1e-12)
-    path = ref.estimate(body=False).diagnostics["filter"]["path"]
+def test_filterpy_reference_path_is_identical_to_the_fast_path(short):
+    # ``fast`` selects how the per-sample preview of ``trace=True`` is computed, so both run
+    # traced over a whole session: every sample's provisional state, static and rate runs
+    meta, whole = short
+    ests = {"fast": EkfEstimator(meta, trace=True), "ref": EkfEstimator(meta, fast=False,
+                                                                        trace=True)}
+    traces: dict[str, list[np.ndarray]] = {k: [] for k in ests}
+    for c in rechunk([whole], 700):
+        for k, est in ests.items():
+            est.update(c)
+            traces[k].append(est.last_trace)
+    a, b = (np.vstack(traces[k]) for k in ("fast", "ref"))
+    assert a.shape == (len(whole), 18)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    # the preview moves sample by sample (in both blocks), so the comparison has content
+    moved = np.any(np.nan_to_num(np.diff(b, axis=0)) != 0, axis=1)
+    assert moved.mean() > 0.5, moved.mean()
+    assert np.isfinite(b[-1]).all()
+    diff = np.linalg.norm(np.nan_to_num(a - b), axis=1) / np.linalg.norm(np.nan_to_num(b), axis=1)
+    assert diff.max() < 1e-12, diff.max()
+    for est in ests.values():
+        est.finish()
+    np.testing.assert_allclose(values(ests["fast"].estimate()), values(ests["ref"].estimate()),
+                               rtol=1e-12)
+    path = ests["ref"].estimate(body=False).diagnostics["filter"]["path"]
     assert path.startswith("filterpy ExtendedKalmanFilter (committed") and "one update per" in path
-    assert "numpy, vectorised" in paper_ekf.estimate(body=False).diagnostics["filter"]["path"]
+    assert "numpy, vectorised" in ests["fast"].estimate(body=False).diagnostics["filter"]["path"]
 
 
 def test_monte_carlo_nees_inside_the_chi2_bounds():
