@@ -684,6 +684,73 @@ def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
 # ---------------------------------------------------------------------------------- calibrated
 
 
+def _clean_segments(rng, count: int, n: int, sigma: float, rate: bool = False,
+                    rrw: float = 0.0, jitter: float = 0.0):
+    """``count`` clean segments of ``n`` samples at 100 Hz as (X, w, pulses (count, n, 6)):
+    a dwell's constant rate or a rate run's three revolutions of rotating gravity (108.37 and
+    40 + 25 counts per sample), white noise of ``sigma`` counts per sample, a rate random walk
+    of ``rrw`` sigma over the segment, a sample-time jitter of ``jitter`` intervals (one per
+    sample, all axes); counts quantised with the fraction carried."""
+    phi = 6 * np.pi * np.arange(n) / n if rate else np.zeros(n)
+    level = 108.37 + (40.0 * np.cos(phi) + 25.0 * np.sin(phi) if rate else 0.0 * phi)
+    x = level[:, None] + sigma * rng.standard_normal((count, n, 6))
+    if rrw:
+        x += np.cumsum(rrw * sigma / n * rng.standard_normal((count, n, 6)), axis=1)
+    c = np.cumsum(x, axis=1) + jitter * 108.37 * rng.standard_normal((count, n, 1))
+    c = np.floor(c + rng.uniform(size=(count, 1, 6)))
+    pulses = np.diff(c, axis=1, prepend=0.0 * c[:, :1])
+    pulses[:, 0] = np.round(x[:, 0])
+    w = np.ones(n)
+    X = np.column_stack([w, np.cos(phi), np.sin(phi)]) if rate else w[:, None]
+    return X, w, pulses
+
+
+#: The settling test on clean segments other than the thresholds were fitted on (those: the
+#: paper's sensors, noise stated): noise taken from the data, 5 s to 36 s, white noise from
+#: 0.05 to 3 counts per sample, drift, jitter. Before the dof-corrected statistic, without a
+#: stated noise: 1.6e-2 alarms per 5 s dwell, 1.5e-3 per 10 s (24% at 2.4 s, which is now
+#: not tested), and 48% at 0.1 count (the carried fraction's lag-one covariance overstated
+#: the quantisation and took the white noise to 0).
+SETTLE_CASES = [  # (mode, samples, sigma counts, stated, drift/jitter)
+    ("dwell", 500, 0.3, False, {}), ("dwell", 1000, 0.1, False, {}),
+    ("dwell", 1000, 3.0, False, {}), ("dwell", 1000, 0.3, False, {"rrw": 1.0}),
+    ("dwell", 1000, 0.3, False, {"jitter": 0.01}), ("dwell", 500, 1.0, True, {}),
+    ("rate", 1000, 0.3, False, {}), ("rate", 3600, 3.0, False, {"rrw": 1.0}),
+    ("rate", 1000, 0.05, True, {"jitter": 0.01})]
+
+
+@pytest.mark.parametrize(("mode", "n", "sigma", "stated", "extra"), SETTLE_CASES)
+def test_settle_false_alarm_rate_holds_off_the_tuning_set(mode, n, sigma, stated, extra):
+    """The settling statistic alone (vectorised over segments) on 1,000 clean segments per
+    case: at most 4 alarms. Power of the test: at the stated rate (1e-3 a segment; Poisson
+    mean 1) it passes with probability 0.996; at 1e-2 (mean 10) with 0.029."""
+    from sysid.stream.guard import settle_z
+
+    rng = np.random.default_rng([17, n, int(100 * sigma), len(extra)])
+    thr = SETTLE_SIGMA_RATE if mode == "rate" else SETTLE_SIGMA
+    floor = np.full(6, sigma**2 if stated else 0.0)
+    alarms = 0
+    for _ in range(4):
+        X, w, p = _clean_segments(rng, 250, n, sigma, rate=mode == "rate", **extra)
+        alarms += int(np.sum(settle_z(X, p, w, floor).max(axis=-1) > thr))
+    assert alarms <= 4, alarms
+
+
+@pytest.mark.parametrize("sigma", [0.05, 0.3, 3.0])
+def test_spike_false_alarm_rate_holds_on_clean_segments(sigma):
+    """The spike statistic alone (its floor threshold, the running median exact) on 1,000
+    clean 10 s dwells of six axes: at most 4 alarms (power as above)."""
+    from sysid.stream.guard import spike_z
+
+    rng = np.random.default_rng([18, int(100 * sigma)])
+    alarms = 0
+    for _ in range(4):
+        _, _, p = _clean_segments(rng, 250, 1000, sigma)
+        z, _, _ = spike_z(p, 21)
+        alarms += int(np.sum(z.max(axis=(-2, -1)) > SPIKE_SIGMA))
+    assert alarms <= 4, alarms
+
+
 @pytest.mark.parametrize("model", list(NOISE_MODELS))
 def test_no_false_alarm_on_clean_sessions_of_every_noise_model(model):
     """Two clean paper2018 sessions (32 dwells, 28 rate runs) per noise model: no detector

@@ -33,7 +33,9 @@ time, segment, axis) and handled:
 - ``unsettled``: a transient at the start of a segment: the cumulative deviation of the head
   from the rest of the segment (a mean for dwells, mean and first harmonic of the outer angle
   for rate runs) beyond ``settle_sigma`` (dwells) or ``settle_sigma_rate`` (rate runs) of its
-  noise (the statistic ``settle_z``). A dwell's unsettled head is trimmed; a rate run cannot
+  noise (the statistic ``settle_z``; with the noise taken from the data, mapped through its
+  Student-t degrees of freedom so that the threshold holds whatever the segment's length:
+  docs/guard.md). A dwell's unsettled head is trimmed; a rate run cannot
   lose its head without losing whole revolutions, so it is refused. A rate run's transient
   (tau 0.5 s) is caught 99% of the time from 4 per-sample noise sigmas on the 30x sensor (1 on
   the paper's; ``sysid.analysis.detectors``).
@@ -109,6 +111,7 @@ SETTLE_SIGMA_RATE = 8.0  # rate runs; 1e-4 quantiles 5.7-8.0 (jitter), measured 
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
 _MAD_SIGMA = 1.4826  # sigma of a normal distribution per median absolute deviation
 _SPAN = 25  # samples per span sum in the white-noise estimate of the settling test
+_MIN_SPANS_ESTIMATED = 10  # spans in the second half to test without a stated noise
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -473,11 +476,8 @@ class StreamGuard:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
             p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        dev = p - _running_median(p, int(self.options["spike_window"]))
-        # the running median's residuals: a rate run's rotating gravity does not widen sigma
-        raw = _MAD_SIGMA * np.median(np.abs(dev), axis=0)
+        z, dev, raw = spike_z(p, int(self.options["spike_window"]))
         sigma = np.maximum(raw, 1.0)
-        z = np.abs(dev) / sigma
         stated = finite & (np.abs(p) >= self._limit - 1.0)
         usable = finite & ~stated
         thr = np.repeat([self._tail_threshold(t, z[:, k], usable[:, k], raw[k], sigma[k])
@@ -556,8 +556,11 @@ class StreamGuard:
         start, tries, z_max = 0, 1 if int(c.mode[0]) == RATE else 4, math.nan
         stats = self._report.statistics.setdefault(seg_id, {})
         stats["settle_z"] = math.nan
+        # without a stated noise floor the white noise is estimated from the second half's
+        # span sums, and a short half leaves it too few degrees of freedom to hold the rate
+        shortest = (8 if self._white_var.any() else 2 * _MIN_SPANS_ESTIMATED) * _SPAN
         for _ in range(tries):
-            if n - start < 8 * _SPAN:
+            if n - start < shortest:
                 return start, True, z_max
             z = settle_z(X[start:], pulses[start:], w[start:], self._white_var)
             z_max = float(z.max())
@@ -645,6 +648,24 @@ def spike_threshold(seen: int, beyond: Array, normal: Array, samples: int,
     return max(floor, float(TAIL_LEVELS[top]) * (beyond_top / seen / p) ** (1.0 / alpha))
 
 
+def spike_z(p: Array, window: int) -> tuple[Array, Array, Array]:
+    """The spike statistic: (z, dev, raw) with dev = p - its running median over ``window``
+    samples, raw = 1.4826 MAD of dev (each column's unfloored robust sigma, the running
+    median's residuals: a rate run's rotating gravity does not widen it) and z = |dev| /
+    max(raw, 1 count). p: pulses per nominal interval, (..., n, k), any leading axes being
+    segments (vectorised); z and dev have p's shape, raw (..., k)."""
+    lead, (n, k) = p.shape[:-2], p.shape[-2:]
+    cols = np.moveaxis(p, -2, 0).reshape(n, -1)
+    dev = cols - _running_median(cols, window)
+    raw = _MAD_SIGMA * np.median(np.abs(dev), axis=0)
+    z = np.abs(dev) / np.maximum(raw, 1.0)
+
+    def back(a: Array) -> Array:
+        return np.moveaxis(a.reshape(n, *lead, k), 0, -2)
+
+    return back(z), back(dev), raw.reshape(*lead, k)
+
+
 def _running_median(p: Array, window: int) -> Array:
     """Running median of each column of p (n, k) over ``window`` (odd) samples, mirrored at
     the ends so that an outlier in the first or last sample is not its own median.
@@ -691,11 +712,12 @@ def _rank_median(p: Array, window: int, lo: int, hi: int) -> Array:
 
 
 def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
-    """The settling statistic of a segment's head, shape (m // 2,).
+    """The settling statistic of a segment's head, shape (..., m // 2).
 
     X: regressors of the pulses over each sample, (m, k) (a dwell: ``w``; a rate run: ``w``
-    times 1, cos, sin of the outer angle); pulses: (m, 6); w: sample lengths in nominal
-    intervals, (m,); white_var: a floor for the white per-sample variance, counts^2, (6,).
+    times 1, cos, sin of the outer angle); pulses: (..., m, 6), any leading axes being segments
+    of the same X and w (vectorised); w: sample lengths in nominal intervals, (m,); white_var:
+    a floor for the white per-sample variance, counts^2, (6,).
 
     D_h, the cumulative sum over the first h samples of the residuals from the fit of the
     whole segment, is a bridge from 0 to 0 when the segment is settled. Its variance is
@@ -705,29 +727,51 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     sample-time jitter: the negative lag-one autocovariance of the pulses, floored at 1/12).
     Returns max over axes of |D_h| / sigma(D_h), sigma floored at its value for h = m / 8.
     """
-    m = len(pulses)
+    m = pulses.shape[-2]
     Gi = np.linalg.pinv(X.T @ X)  # pinv: a rate run whose outer angle never moves
     r = pulses - X @ (Gi @ (X.T @ pulses))
     half = m // 2
-    tail = r[half:]
+    tail = r[..., half:, :]
     # x_k = a_k - a_(k-1) + white: cov(x_k, x_(k+1)) = -var(a)
-    endpoint = np.maximum(-np.mean(tail[1:] * tail[:-1], axis=0), 1.0 / 12.0)
+    endpoint = np.maximum(-np.mean(tail[..., 1:, :] * tail[..., :-1, :], axis=-2), 1.0 / 12.0)
     k = (m - half) // _SPAN
-    sums = r[m - k * _SPAN:].reshape(k, _SPAN, -1).sum(axis=1)
+    sums = r[..., m - k * _SPAN:, :].reshape(*r.shape[:-2], k, _SPAN, r.shape[-1]).sum(axis=-2)
     # differences of adjacent span sums ignore a slow drift; their endpoint part is
     # a2 - 2 a1 + a0 (variance 6 var(a)), their white part 2 _SPAN s^2
-    d2 = np.mean(np.diff(sums, axis=0) ** 2, axis=0)
-    white = np.maximum((d2 - 6.0 * endpoint) / (2 * _SPAN), white_var)
+    d2 = np.mean(np.diff(sums, axis=-2) ** 2, axis=-2)
+    # Without a stated floor the endpoint part is not subtracted: under a count of white
+    # noise the carried fraction moves by nearly the same step every sample and its lag-one
+    # covariance overstates the endpoint part (up to twice 1/12), which would take the white
+    # part to 0; the span sums' share of it (6/12 count^2) then widens sigma a little.
+    estimated = (d2 - np.where(white_var > 0, 6.0 * endpoint, 0.0)) / (2 * _SPAN)
+    white = np.maximum(estimated, white_var)
+    # degrees of freedom of the white estimate: the mean of k - 1 squared differences of
+    # adjacent span sums (neighbours correlated -1/2) has 2 (k - 1) / 3; with a stated floor
+    # the estimate cannot fall below the noise, and sigma is taken as known
+    nu_white = np.where(white_var > 0, np.inf, 2.0 * (k - 1) / 3.0)
     S = np.cumsum(X[:half], axis=0)  # regressor sums of the first h samples
     SG = S @ Gi
     leak = np.cumsum(w[:half]) - np.einsum("hk,hk->h", SG, S)
     u, v = SG @ X[0], SG @ X[-1]
-    ends = np.outer((1.0 - u) ** 2 + 1.0 + v**2, endpoint)
-    sig = np.sqrt(ends + np.maximum(leak, 0.0)[:, None] * white)
+    ends = ((1.0 - u) ** 2 + 1.0 + v**2)[:, None] * endpoint[..., None, :]
+    wide = np.maximum(leak, 0.0)[:, None] * white[..., None, :]
+    var = ends + wide
     # Floored at its value a quarter into the head: a short blip with a small |D_h| moves
     # the mean little, and the floor spares the test the many small scales (false alarms).
-    sig = np.maximum(sig, sig[half // 4])
-    return (np.abs(np.cumsum(r[:half], axis=0)) / sig).max(axis=1)
+    q = half // 4
+    floor = var[..., q:q + 1, :] > var
+    var = np.where(floor, var[..., q:q + 1, :], var)
+    wide = np.where(floor, wide[..., q:q + 1, :], wide)
+    t = np.abs(np.cumsum(r[..., :half, :], axis=-2)) / np.sqrt(var)
+    # |D_h| / sigma is Student-t where sigma is estimated: its Satterthwaite degrees of
+    # freedom (the endpoint part, from every sample of the half, taken as known); mapped to
+    # the normal deviate of the same tail probability, so one threshold holds whatever the
+    # segment's length
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nu = var**2 / (wide**2 / nu_white[..., None, :])
+    known = ~(nu < 1e6)  # NaN (no white part) and infinite: a known sigma
+    z = np.where(known, t, -special.ndtri(special.stdtr(np.where(known, 1.0, nu), -t)))
+    return z.max(axis=-1)
 
 
 def _commanded_problem(c: Chunk, mode: int, tol_deg: float = 0.01) -> str | None:
@@ -768,4 +812,4 @@ def _impute(pulses: Array, bad: np.ndarray, w: Array) -> Array:
 
 
 __all__ = ["GAP_FACTOR", "SETTLE_SIGMA", "SETTLE_SIGMA_RATE", "SPIKE_FALSE_ALARM", "SPIKE_SIGMA",
-           "StreamGuard", "settle_z", "spike_threshold"]
+           "StreamGuard", "settle_z", "spike_threshold", "spike_z"]
