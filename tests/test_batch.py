@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from conftest import ideal_simulator
 
-from sysid.estimators.batch import BatchEstimator, calibrate_segments
-from sysid.estimators.triad import fit_norm_exact
+from sysid.estimators.norm.batch import BatchEstimator, calibrate_segments
+from sysid.estimators.norm.triad import fit_norm_exact
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC
 from sysid.model.errors import CalibrationError
@@ -119,15 +119,43 @@ def test_refuses_non_convergence(paper_session):
     sim, segs = paper_session
     st = [s for s in segs if s.mode == STATIC]
     x = np.array([s.acc_mean_mps2(sim.meta) for s in st])
-    with pytest.raises(CalibrationError, match="did not converge in 1 iterations"):
+    with pytest.raises(CalibrationError, match=r"^norm-exact: Gauss-Newton did not converge in 1 "
+                                               r"iterations \(pending step [0-9.e+-]+ sigma, "
+                                               r"tolerance 1e-06\)$"):
         fit_norm_exact(x, np.full(len(x), sim.meta.gravity_mps2), np.full_like(x, 1e-10),
                        max_iter=1)
     cal = calibrate_segments(segs, sim.meta)
     conv = cal.diagnostics["convergence"]
     assert [c.solver for c in conv] == ["accelerometer norm-exact: Gauss-Newton",
-                                        "gyro norm-exact: Gauss-Newton"]
-    assert all(c.converged and c.last_step_sigma < c.tolerance_sigma == 1e-6
+                                        "gyro norm-exact: Gauss-Newton",
+                                        "frame unification: angle-free Gauss-Newton",
+                                        "frame unification: Table 2 attitude Gauss-Newton"]
+    assert all(c.converged and c.last_step_sigma <= c.tolerance_sigma
                and 1 <= c.iterations <= 5 for c in conv), conv
+    assert [c.tolerance_sigma for c in conv] == [1e-6, 1e-6, 1e-3, 1e-3]
+    # the records are in the document and read back
+    doc = cal.to_document()
+    assert [c["solver"] for c in doc["diagnostics"]["convergence"]] == [c.solver for c in conv]
+    assert Calibration.from_document(doc).diagnostics["convergence"] == conv
+
+
+def test_angle_free_unification_that_cannot_converge_in_its_cap_is_refused(paper_session):
+    from sysid.estimators.norm.batch import fit_triads
+    from sysid.estimators.shared import unify
+    from sysid.estimators.shared.convergence import StoppingRule
+    from sysid.estimators.shared.noise import noise_for
+    from sysid.stream.segments import SegmentArrays
+
+    sim, segs = paper_session
+    seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta))
+    fa, fg = fit_triads(seg, sim.meta, "norm-exact")
+    g, lat = sim.meta.gravity_mps2, sim.meta.latitude_rad
+    with pytest.raises(CalibrationError, match=r"^frame unification: angle-free Gauss-Newton did "
+                                               r"not converge in 1 iterations \(pending step "
+                                               r"[0-9.e+-]+ sigma, tolerance 0.001\)$"):
+        unify.angle_free(seg, fa, fg, g, lat, rule=StoppingRule(max_iterations=1))
+    u = unify.angle_free(seg, fa, fg, g, lat)
+    assert u.convergence[0].converged and 2 <= u.convergence[0].iterations <= 5
 
 
 def test_partial_estimate_says_what_is_unobservable():
@@ -159,7 +187,7 @@ def test_batch_options_are_typed_validated_and_old_checkpoints_load():
     import json
 
     from sysid.estimators import restore_estimator
-    from sysid.estimators.batch import BatchOptions
+    from sysid.estimators.norm.batch import BatchOptions
 
     with pytest.raises(ValueError, match="method must be one of .* got 'norm'"):
         BatchEstimator(ideal_simulator(noise=TINY).meta, method="norm")
@@ -188,7 +216,7 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     """The angle-free fit's O(n) chi-square (Woodbury) against r^T (R V R)^+ r built densely."""
     from scipy.linalg import block_diag
 
-    from sysid.estimators.unify import _projected_chi2
+    from sysid.estimators.shared.unify import projected_chi2
 
     rng = np.random.default_rng(8)
     n, k = 15, 6
@@ -202,4 +230,83 @@ def test_projected_chi2_equals_the_dense_pseudo_inverse():
     R = np.eye(3 * n) - J @ np.linalg.solve(J.T @ J, J.T)
     r = R @ rng.normal(size=3 * n)
     dense = r @ np.linalg.pinv(R @ V @ R.T, hermitian=True) @ r
-    assert _projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
+    assert projected_chi2(r, J, blocks, S, cov_s) == pytest.approx(dense, rel=1e-10)
+
+
+def test_bad_options_and_an_unusable_calibration_are_config_errors():
+    from sysid.estimators import make_estimator
+    from sysid.estimators.shared.partial import nan_calibration
+    from sysid.model.errors import ConfigError
+
+    meta, segs = _segs(_plan_subset(12, 12))
+    with pytest.raises(ConfigError, match=r"^method 'norm-exact' takes no option 'robust'; its "
+                                          r"options: unification, noise, block_samples$"):
+        make_estimator("norm-exact", meta, robust=True)
+    with pytest.raises(ConfigError, match="unification must be one of"):
+        make_estimator("norm-exact", meta, unification="none")
+    cal = nan_calibration("norm-exact", meta, {}, {"body": "why"})
+    with pytest.raises(ConfigError, match=r"^calibration 'norm-exact' has no body-frame gyro "
+                                          r"matrix: it cannot compensate the gyro$"):
+        cal.apply(np.ones((2, 3)), np.ones((2, 3)), 0.01, meta.scale)
+
+
+def test_pooled_noise_dof_is_the_dof_of_the_mixed_variance():
+    from sysid.estimators.shared.fitcheck import pooled_noise_dof
+
+    rng = np.random.default_rng(3)
+    w, d = np.array([0.7, 0.3]), np.array([20, 400])
+    mix = w @ (rng.chisquare(d[:, None], (2, 200_000)) / d[:, None])  # mean 1
+    dof = pooled_noise_dof(w, d)
+    assert dof == 40  # (sum w)^2 / sum(w^2 / d) = 40.4
+    assert 2.0 / np.var(mix) == pytest.approx(dof, rel=0.03)  # var of chi2(n)/n is 2/n
+    assert pooled_noise_dof([1.0, 0.0], [144, 462]) == 144
+    assert pooled_noise_dof([0.5, 0.5], [0, 0]) == 0  # stated noise: chi-square
+    assert pooled_noise_dof([0.5, 0.5], [0, 100]) == 400  # stated share: no estimation error
+
+
+def test_the_joint_angle_free_f_test_takes_both_triads_noise_dof(paper_session):
+    from sysid.estimators.shared.fitcheck import pooled_noise_dof
+    from sysid.estimators.shared.noise import noise_for
+
+    sim, segs = paper_session
+    nm = noise_for(segs, sim.meta, "data")
+    u = calibrate_segments(segs, sim.meta, noise="data").diagnostics["unification"]
+    shares = u["noise_shares"]
+    assert shares["accel"] + shares["gyro"] == pytest.approx(1.0)
+    # the rate runs' specific force carries most of the residuals' noise, so its estimate's
+    # dof (from the dwells, far fewer than the gyro's from the rate runs) rules the test
+    assert 0.9 < shares["accel"] < 1.0 and nm.acc_dof < nm.gyro_dof
+    expected = pooled_noise_dof([shares["accel"], shares["gyro"]], [nm.acc_dof, nm.gyro_dof])
+    assert u["fit"].noise_dof == expected
+    assert nm.acc_dof <= expected < 1.1 * nm.acc_dof
+
+
+@pytest.mark.parametrize("method", ["norm-exact", "graph"])
+def test_estimate_solves_once_per_completed_segment_not_per_call(method, monkeypatch):
+    """A per-chunk estimate loop solves once per completed segment (linear in the chunks);
+    every call still gets its own calibration, equal to a fresh solve."""
+    from sysid.estimators import make_estimator
+    from sysid.estimators.norm import batch
+    from sysid.estimators.norm.graph import batch as graph_batch
+
+    module, name = (batch, "calibrate_segments") if method == "norm-exact" else \
+        (graph_batch, "calibrate_graph")
+    solve, calls = getattr(module, name), []
+    monkeypatch.setattr(module, name, lambda *a, **k: calls.append(len(a[0])) or solve(*a, **k))
+    sim = paper2018_simulator(np.random.default_rng(0))
+    est = make_estimator(method, sim.meta)
+    chunks = 0
+    for chunk in sim.chunks(500):
+        est.update(chunk)
+        cal = est.estimate(body=False)
+        chunks += 1
+    assert chunks > 5 * len(est.segments)  # many chunks per segment
+    assert calls == sorted(set(calls)) and len(calls) <= len(est.segments) + 1
+    again = est.estimate(body=False)
+    fresh = solve(est.segments, sim.meta, *(("norm-exact",) if method == "norm-exact" else ()),
+                  partial=True, body=False)
+    assert again is not cal and np.isfinite(cal.values()["gyro.bz"])
+    for other in (again, fresh):
+        np.testing.assert_array_equal(list(other.values().values()), list(cal.values().values()))
+    cal.diagnostics["mutated"] = True
+    assert "mutated" not in est.estimate(body=False).diagnostics

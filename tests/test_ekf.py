@@ -14,8 +14,8 @@ import pytest
 from scipy.stats import chi2
 
 from sysid.estimators import make_estimator, restore_estimator
-from sysid.estimators.batch import calibrate_segments
-from sysid.estimators.ekf import BLOCKS, EkfEstimator
+from sysid.estimators.norm.batch import calibrate_segments
+from sysid.estimators.norm.ekf import BLOCKS, EkfEstimator
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration
 from sysid.model.chunk import STATIC, Chunk, SessionMeta, rechunk
 from sysid.model.errors import CalibrationError
@@ -346,8 +346,10 @@ def test_constructor_checks(short):
     assert isinstance(est, EkfEstimator) and est.noise == "stated"
 
 
-def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys):
+def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys, monkeypatch):
     from sysid.cli import main
+
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     from sysid.io.session import write_session
 
     meta, whole = short

@@ -14,8 +14,8 @@ import pytest
 
 from sysid.analysis.detectors import NOISE_MODELS, clean_rates, detection_rates
 from sysid.estimators import make_estimator
-from sysid.estimators.plausibility import check_calibration, check_segments, enforce
 from sysid.estimators.runner import calibrate_stream, run_estimator
+from sysid.estimators.shared.plausibility import check_calibration, check_segments, enforce
 from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.model.chunk import MOVE, Chunk, concat_chunks, rechunk
 from sysid.model.errors import CalibrationError, SessionError
@@ -662,7 +662,8 @@ def test_an_interrupted_save_leaves_nothing(clean, tmp_path, disk_full):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys):
+def test_cli_calibrate_prints_the_fault_report(clean, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the document lands in the working folder
     from sysid.cli import main
     from sysid.io.session import write_session
 

@@ -15,11 +15,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sysid.cli import main
-from sysid.fieldlogs import calibrate, detect, document, forms, motions, simulate
+from sysid.fieldlogs import calibrate, detect, document, forms, methods, motions, simulate
 from sysid.io import logs
 from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE
-from sysid.model.errors import CalibrationError, SessionError
+from sysid.model.errors import CalibrationError, ConfigError, SessionError
 
 #: the Xsens MTi recording shipped with the tests (gzipped; origin and licence in its README)
 XSENS = Path(__file__).parent / "data" / "xsens-mti"
@@ -199,7 +199,8 @@ def test_xsens_scale_factors_near_factory(xsens: tuple[dict, str]) -> None:
     assert doc["diagnostics"]["gyro_stats"]["direction_residual_rms_deg"] < 0.3
     n = len(doc["diagnostics"]["static_intervals"])
     assert 36 <= n <= 40 and fit["positions"] == n
-    assert f"{n} static intervals:" in text
+    assert f"{n} static intervals;" in text  # the tables of intervals and motions: --verbose
+    assert "warning: accel fit: residuals " in text and "sigmas are scaled by" in text
     assert "norm residual RMS" in text and " mg" in text
 
 
@@ -315,6 +316,106 @@ def test_log_must_start_at_rest(simulated: simulate.SimulatedLog) -> None:
     with pytest.raises(CalibrationError, match="does not start at rest"):
         detect.detect_static(sim.t_s[late], sim.acc[late], sim.gyro[late],
                              detect.StaticConfig(rest_s=30.0))
+
+
+# ---------------------------------------------------------------------------------- quarter turns
+
+
+def psins19_log(rng: np.random.Generator, rate_dps: float | None = None,
+                dwell_s: float | None = None) -> simulate.SimulatedLog:
+    """An unlabelled log of PSINS's 19-position sequence (``sysid simulate --preset psins19``:
+    lat 34, 100 Hz, ARW 0.001 deg/sqrt(h), VRW 10 ug/sqrt(Hz)); with rate_dps and dwell_s,
+    its turns at that rate, a first rest of 20 s and rests of dwell_s between the turns."""
+    from dataclasses import replace
+
+    from sysid.model.plans import Plan, load_plan
+    from sysid.stream.simulate import psins19_simulator
+
+    plan = load_plan("psins19")
+    if rate_dps is not None:
+        plan = Plan(plan.name, (replace(plan.steps[0], dwell_s=20.0), *(
+            replace(st, rate_dps=rate_dps, dwell_s=dwell_s) for st in plan.steps[1:])))
+    return simulate.unlabelled_log(psins19_simulator(rng, plan=plan))
+
+
+def _si(log: simulate.SimulatedLog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return log.t_s, log.acc / log.accel_scale, log.gyro / log.gyro_scale
+
+
+@pytest.mark.parametrize("rate_dps", [10.0, 12.0, 14.0])
+def test_quarter_turns_pass_the_unit_check(rate_dps: float) -> None:
+    """The end directions of quarter turns read 5, 9, ... 21 times too far land where the right
+    ones do (1/21, 1/13 and 1/5 were picked at these rates); the gravity track through the
+    motions tells them apart."""
+    log = psins19_log(np.random.default_rng(2), rate_dps, 10.0)
+    result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
+    assert result.gyro is not None
+    assert result.gyro.stats["nominal_scale"] == 1.0
+    np.testing.assert_allclose(result.gyro.model.scale, 1.0, atol=1e-4)
+
+
+@pytest.mark.parametrize(("factor", "unit", "hint"), [
+    (180.0 / np.pi, "rad/s", r"57\.\d times too far .* looks like deg/s \(give --gyro-unit "
+                             r"deg/s\)"),
+    (np.pi / 180.0, "deg/s", r"0\.0175 times too far .* looks like rad/s read as deg/s \(give "
+                             r"--gyro-unit rad/s\)"),
+    (4778.0, "rad/s", r"looks like raw counts \(give --gyro-unit counts, or --counts\)"),
+])
+def test_quarter_turn_gyro_unit_mistakes_named(factor: float, unit: str, hint: str) -> None:
+    """A quarter-turn log in deg/s given as rad/s, one in rad/s given as deg/s (the reader
+    converts: the rates come 57 times too small) and raw counts given as rad/s are refused."""
+    log = psins19_log(np.random.default_rng(3), 10.0, 10.0)
+    t, acc, gyro = _si(log)
+    with pytest.raises(CalibrationError, match=f"gyro: the rates as read in {unit} turn.*{hint}"):
+        calibrate.calibrate_log(t, acc, gyro * factor, gravity_mps2=log.sim.g, latitude_deg=34.0,
+                                units=("m/s^2", unit))
+
+
+@pytest.fixture(scope="module")
+def psins19() -> tuple:
+    """The whole 19-position stream (988 s at 100 Hz) and its calibration by the pose method."""
+    log = psins19_log(np.random.default_rng(0))
+    result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
+    return log, result
+
+
+def test_pose_fit_joint_on_the_19_position_sequence(psins19: tuple) -> None:
+    """The accelerometer's direction parameters, free in the gyro's residuals, come from the
+    motions too: its misalignment sigma drops from 8-11" (norms of near-axis poses) to a
+    quarter of an arcsec, and the gyro no longer absorbs its error (M12, M13 were 32-38" off,
+    the gyro chi-square 53,496 for 72)."""
+    from sysid.model.units import ARCSEC
+
+    log, result = psins19
+    _assert_within(result, log, counts=False, k=3.5)
+    assert result.accel.check.consistent and result.gyro.check.consistent
+    assert result.accel.check.scale == 1.0 and result.gyro.check.scale == 1.0
+    sig_mis = result.accel.sigma[3:6] / ARCSEC
+    assert np.all((0.08 < sig_mis) & (sig_mis < 0.8)), sig_mis
+    t, acc, _ = _si(log)
+    alone = calibrate.calibrate_log(t, acc, None, gravity_mps2=log.sim.g, latitude_deg=34.0)
+    sig_alone = alone.accel.sigma[3:6] / ARCSEC
+    assert np.all((4.0 < sig_alone) & (sig_alone < 30.0)), sig_alone
+    M, M_true = result.gyro.model.matrix, log.truth(counts=False)[1].matrix
+    sig_m = np.array([result.calibration.sigma[f"body.{k}"] for k in ("m12", "m13")])
+    err_m = np.array([M[0, 1] - M_true[0, 1], M[0, 2] - M_true[0, 2]])
+    assert np.all(sig_m < 1.0 * ARCSEC) and np.all(np.abs(err_m) < 3.5 * sig_m)
+
+
+def test_pose_fit_sigmas_consistent_over_seeds() -> None:
+    """Over seeded quarter-turn logs the errors over sigma scatter as N(0, 1) (RMS 1.04 over
+    30 seeds, 630 values; here 3 seeds, 63 values, whose RMS is 1 +- 0.09)."""
+    z, chi2 = [], []
+    for seed in range(3):
+        log = psins19_log(np.random.default_rng(100 + seed), 10.0, 10.0)
+        result = calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)
+        for res, truth, n in zip((result.accel, result.gyro), log.truth(counts=False), (9, 12),
+                                 strict=True):
+            z.append((res.model.vector() - truth.vector())[:n] / res.sigma[:n])
+            chi2.append(res.check.chi2 / res.check.dof)
+    rms = float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
+    assert 0.7 < rms < 1.35, rms
+    assert 0.5 < np.mean(chi2) < 1.5, chi2
 
 
 # ---------------------------------------------------------------------------------- clock, units
@@ -454,3 +555,82 @@ def test_a_turntable_session_given_as_a_log_is_named(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match=r"s\.csv: a sysid turntable session \(header "
                                            r"t_s,segment,mode,\.\.\.\): `sysid calibrate` reads"):
         logs.read_table(path)
+
+
+# ---------------------------------------------------------------------------------- methods
+
+
+def _echo_method(data: methods.LogData) -> Calibration:
+    """A registered method that reports what it was given."""
+    from sysid.model.sensors import TriadModel
+
+    return Calibration("echo", TriadModel(), TriadModel(), gravity_mps2=data.gravity_mps2,
+                       diagnostics={"given": {
+                           "samples": len(data.t_s), "poses": len(data.intervals),
+                           "gyro_rms": float(np.sqrt(np.mean(data.gyro ** 2))),
+                           "latitude_deg": data.latitude_deg, "gaps": int(data.gaps.sum()),
+                           "fixes": data.fixes, "units": data.units}})
+
+
+def test_a_registered_method_gets_the_log_and_the_static_intervals(
+        simulated: simulate.SimulatedLog, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    sim = simulated
+    monkeypatch.setitem(methods.METHODS, "echo", f"{__name__}:_echo_method")
+    gyro = sim.gyro / sim.gyro_scale
+    result = calibrate.calibrate_log(sim.t_s, sim.acc / sim.accel_scale, gyro,
+                                     gravity_mps2=sim.sim.g, latitude_deg=30.0,
+                                     fixes={"accel.bias.x": 0.0}, method="echo")
+    cal = result.calibration
+    assert cal.method == "echo" and result.accel is None and result.gyro is None
+    assert cal.diagnostics["given"] == {
+        "samples": len(sim.t_s), "poses": 17, "gyro_rms": pytest.approx(
+            float(np.sqrt(np.mean(gyro ** 2)))), "latitude_deg": 30.0, "gaps": 0,
+        "fixes": {"accel.bias.x": 0.0}, "units": ("m/s^2", "rad/s")}
+    assert len(cal.diagnostics["static_intervals"]) == 17  # the detector's record goes along
+    assert cal.diagnostics["gravity_source"] == "given"
+    assert "method: echo" in result.summary()
+    with pytest.raises(ConfigError, match=r"unknown calibrate-log method 'nope'; "
+                       r"choose from pose, echo"):
+        calibrate.calibrate_log(sim.t_s, sim.acc, sim.gyro, counts=True, method="nope")
+    with pytest.raises(SystemExit):
+        main(["calibrate-log", "--help"])
+    assert "--method {pose,echo}" in capsys.readouterr().out
+    acc_path, gyr_path, out = tmp_path / "acc.txt", tmp_path / "gyro.txt", tmp_path / "cal.json"
+    logs.write_log(acc_path, sim.t_s, sim.acc / sim.accel_scale)
+    logs.write_log(gyr_path, sim.t_s, gyro)
+    assert main(["calibrate-log", "--accel", str(acc_path), "--gyro", str(gyr_path),
+                 "--method", "echo", "--out", str(out)]) == 0
+    assert "method: echo" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "echo" and doc["diagnostics"]["given"]["poses"] == 17
+
+
+# ---------------------------------------------------------------------------------- convergence
+
+
+def test_fits_record_their_convergence_and_refuse_at_the_cap(
+        psins19: tuple, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every iterative fit of the pose method stops by the toolkit's rule (a step in sigma
+    units) and leaves its record in the document; one that reaches its cap is refused, named."""
+    from sysid.estimators.shared import convergence
+    from sysid.fieldlogs import accel as accel_fit
+    from sysid.fieldlogs import gyro as gyro_fit
+
+    log, result = psins19
+    records = result.document()["diagnostics"]["convergence"]
+    assert [r["solver"] for r in records] == [
+        "accel: norm fit (Gauss-Newton)", "gyro: start (Levenberg-Marquardt)",
+        "gyro: alone (Levenberg-Marquardt)", "pose: accel and gyro, pass 1 (Levenberg-Marquardt)",
+        "pose: accel and gyro, pass 2 (Levenberg-Marquardt)"]
+    assert all(r["converged"] and r["last_step_sigma"] <= r["tolerance_sigma"] for r in records)
+
+    def capped(what: str, rule: convergence.StoppingRule | None = None) -> convergence.Iterations:
+        return convergence.Iterations(what, convergence.StoppingRule(1e-12, 1))
+
+    for module, name in ((gyro_fit, r"pose: accel and gyro, pass 2 \(Levenberg-Marquardt\)"),
+                         (accel_fit, r"accel: norm fit \(Gauss-Newton\)")):
+        monkeypatch.setattr(module, "Iterations", capped)
+        with pytest.raises(CalibrationError, match=f"^{name} did not converge in 1 iterations "
+                           r"\(pending step .* sigma, tolerance 1e-12\)$"):
+            calibrate.calibrate_log(*_si(log), gravity_mps2=log.sim.g, latitude_deg=34.0)

@@ -19,25 +19,26 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, TypedDict
+from typing import TYPE_CHECKING, Any, Protocol, TypedDict
 
 import numpy as np
 
-from sysid.estimators import METHODS, estimator_class, make_estimator
+from sysid.estimators import METHODS, estimator_class, make_estimator, needs_samples
 from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
-from sysid.model.errors import ConfigError
+from sysid.model.errors import ConfigError, SysidError
 from sysid.stream.segments import SegmentStats
+
+if TYPE_CHECKING:
+    from sysid.stream.simulate import Simulator
 
 UNITS = dict(PARAMETERS)
 #: The baseline method, whose errors do not set the figure's scale.
 BASELINE = "traditional"
 SIGMA_GUIDE = 3.0
-#: exceptions a method may end in without stopping the comparison (the message is shown)
-METHOD_FAILURES = (ValueError, ArithmeticError, RuntimeError)
 
 
 class ResultRow(TypedDict):
@@ -79,11 +80,18 @@ def format_skipped(skipped: dict[str, str]) -> str:
     return "skipped (not importable yet): " + "; ".join(f"{k} ({v})" for k, v in skipped.items())
 
 
+def format_refused(refused: dict[str, str], methods: int) -> str:
+    """One line: how many of ``methods`` refused, and each with its refusal."""
+    return (f"refused: {len(refused)} of {methods} methods: "
+            + "; ".join(f"{k} ({v})" for k, v in refused.items()))
+
+
 @dataclass
 class MethodRun:
     """One method on the session. ``seconds``: estimator time (reading excluded);
-    ``read_seconds``: time spent reading the file; ``error``: why it failed (then no
-    calibration)."""
+    ``read_seconds``: time spent reading the file; ``error``: the refusal that ended it, the
+    ``SysidError``'s class and message (then no calibration). Any other exception is a bug and
+    propagates."""
 
     method: str
     calibration: Calibration | None
@@ -95,7 +103,7 @@ class MethodRun:
     @property
     def notes(self) -> str:
         if self.error:
-            return f"failed: {self.error}"
+            return f"refused: {self.error}"
         why = self.calibration.unobservable if self.calibration else []
         return "; ".join(f"{u.what} unobservable: {u.reason}" for u in why)
 
@@ -116,6 +124,11 @@ class CompareResult:
     runs: list[MethodRun]
     skipped: dict[str, str] = field(default_factory=dict)
     files: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def refused(self) -> dict[str, str]:
+        """The methods that refused the session: method -> the refusal."""
+        return {r.method: r.error for r in self.runs if r.error is not None}
 
     def rows(self) -> list[ResultRow]:
         """Long-format rows: method, parameter, unit, value, sigma, truth, error, normalised,
@@ -198,15 +211,34 @@ class CompareResult:
             for name, cells in table.items():
                 lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
                     f" {self._cell(cells[m]):>{width - 1}}" for m in block))
-        lines.append("")
-        for method, speed, zs, variant, notes in self._method_lines():
-            lines.append(f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "
-                         f"unification: {variant}" + (f"; {notes}" if notes else ""))
+        return "\n".join([*lines, "", self.summary()])
+
+    def summary(self) -> str:
+        """The answer, one line per method: its time, error/sigma over the 18 sensor
+        parameters (with a truth), the frame unification and any notes."""
+        lines = [f"{method}: {speed}; error/sigma over the 18 sensor parameters: {zs}; "
+                 f"unification: {variant}" + (f"; {notes}" if notes else "")
+                 for method, speed, zs, variant, notes in self._method_lines()]
         if self.runs:
             lines.append(f"reading the file: {self.runs[0].read_seconds:.3f} s per pass")
+        if self.refused:
+            lines.append(format_refused(self.refused, len(self.runs)))
         if self.skipped:
             lines.append(format_skipped(self.skipped))
         return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.format()
+
+    def _repr_markdown_(self) -> str:  # Jupyter renders the comparison as its tables
+        return self.markdown()
+
+    def to_dataframe(self) -> Any:
+        """The long-format rows (``rows()``) as a pandas DataFrame (pandas must be installed:
+        ``pip install 'sysid[notebook]'``)."""
+        import pandas as pd
+
+        return pd.DataFrame(self.rows())
 
     def markdown(self) -> str:
         """Markdown: one wide table (value, sigma, error, error/sigma per method) and a summary
@@ -229,9 +261,22 @@ class CompareResult:
         lines += ["", "| method | time | error/sigma (18 sensor parameters) | unification | "
                   "notes |", "|---|---|---|---|---|"]
         lines += ["| " + " | ".join(x or "" for x in ml) + " |" for ml in self._method_lines()]
+        if self.refused:
+            lines += ["", format_refused(self.refused, len(self.runs))]
         if self.skipped:
             lines += ["", format_skipped(self.skipped)]
         return "\n".join(lines) + "\n"
+
+    def write(self, out_dir: str | Path) -> dict[str, Path]:
+        """Write ``NAME.compare.md``, ``.csv`` and ``.png`` into ``out_dir`` (made if missing);
+        returns them (also kept in ``files``)."""
+        out, stem = output_dir(out_dir), self.session.stem
+        self.files = {"markdown": out / f"{stem}.compare.md",
+                      "csv": out / f"{stem}.compare.csv", "figure": out / f"{stem}.compare.png"}
+        atomic_write_text(self.files["markdown"], self.markdown())
+        self.write_csv(self.files["csv"])
+        self.plot(self.files["figure"])
+        return self.files
 
     def write_csv(self, path: Path) -> None:
         rows = self.rows()
@@ -353,24 +398,30 @@ class RunRecorder(Protocol):
 ObserverFactory = Callable[[SessionMeta, Calibration | None], RunRecorder]
 
 
-def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
+def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = None,
                 out_dir: str | Path | None = None,
                 observe: ObserverFactory | None = None) -> CompareResult:
-    """Run every method (default: every importable method) on the session ``session_csv``,
-    and write ``NAME.compare.md``, ``.csv`` and ``.png`` to
-    ``out_dir`` (default: beside the session); with ``observe``, every method's run is watched
-    by an observer of the recorder it builds (closed at the end, also on failure)."""
-    session = Path(session_csv)
-    meta = read_meta(session)
-    out = output_dir(out_dir if out_dir is not None else session.parent)  # before the work
+    """Run every method (default: every importable method) on ``source``: a session CSV
+    (its truth ``NAME.truth.json`` when present) or a ``Simulator`` (its truth known). With
+    ``out_dir``, write ``NAME.compare.md``, ``.csv`` and ``.png`` there
+    (``CompareResult.write``); with ``observe``, every method's run is watched by an observer
+    of the recorder it builds (closed at the end, also on failure)."""
+    if isinstance(source, str | Path):
+        session = Path(source)
+        meta = read_meta(session)
+        tp = truth_path(session)
+        truth = Calibration.load(tp) if tp.is_file() else None
+        stream: Iterable[Chunk] = iter_session(session)
+    else:
+        session, meta, truth = Path(source.plan.name), source.meta, source.truth_calibration()
+        stream = source.chunks()
+    out = output_dir(out_dir) if out_dir is not None else None  # before the work
     names, skipped = available_methods(methods)
-    tp = truth_path(session)
-    truth = Calibration.load(tp) if tp.is_file() else None
     logger = observe(meta, truth) if observe is not None else None
     runs = []
     try:
         observers = {m: logger.observer(m) for m in names} if logger is not None else {}
-        chunks = _TimedChunks(iter_session(session))
+        chunks = _TimedChunks(stream)
         t0 = time.perf_counter()
 
         def on_chunk(chunk: Chunk) -> None:  # the observers' rig view (no estimator needed)
@@ -378,10 +429,11 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
                 obs.on_chunk(None, chunk)
 
         try:  # one pass (reading, guard, segment statistics) serves every method
-            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None)
-        except METHOD_FAILURES as exc:
-            failed = f"{type(exc).__name__}: {exc}"
-            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, failed)
+            shared = segment_pass(meta, chunks, on_chunk=on_chunk if observers else None,
+                                  keep_chunks=any(map(needs_samples, names)))
+        except SysidError as exc:  # the session refused: every method with it
+            refused = f"{type(exc).__name__}: {exc}"
+            runs = [MethodRun(m, None, time.perf_counter() - t0, chunks.seconds, 0, refused)
                     for m in names]
         else:
             runs = [_run_one(m, shared, meta, observers.get(m), chunks.seconds) for m in names]
@@ -390,23 +442,20 @@ def run_compare(session_csv: str | Path, methods: Sequence[str] | None = None,
             logger.close()
     duration = runs[0].samples / meta.sample_rate_hz if runs else 0.0
     result = CompareResult(session, duration, truth, runs, skipped)
-    stem = session.stem
-    result.files = {"markdown": out / f"{stem}.compare.md", "csv": out / f"{stem}.compare.csv",
-                    "figure": out / f"{stem}.compare.png"}
-    atomic_write_text(result.files["markdown"], result.markdown())
-    result.write_csv(result.files["csv"])
-    result.plot(result.files["figure"])
+    if out is not None:
+        result.write(out)
     return result
 
 
 def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
-    """``method`` on the shared pass; its time is the estimator's own (the pass is shared)."""
+    """``method`` on the shared pass; its time is the estimator's own (the pass is shared). A
+    refusal (``SysidError``) is this method's result; anything else propagates."""
     est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
         res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
                               final=False)
-    except METHOD_FAILURES as exc:
+    except SysidError as exc:
         return MethodRun(method, None, time.perf_counter() - t0, read_seconds,
                          shared.samples, f"{type(exc).__name__}: {exc}")
     if obs is not None:
@@ -492,12 +541,12 @@ def check_crb(summary, point: int, label: str, method: str = "norm-exact",
     """``method``'s RMS error within the CRB's band for all 18 sensor parameters: at most
     ``factor`` x the CRB, and no lower than an efficient estimator's RMS over n runs goes but
     with probability ``p_low`` (``sqrt(chi2_n(p_low) / n)`` x the CRB): an RMS below the bound
-    means a wrong bound or a wrong error. Fails when any trial of ``method`` raised."""
+    means a wrong bound or a wrong error. Fails when any trial of ``method`` refused."""
     from scipy.stats import chi2
 
     rows = {n: summary.get(point, method, n) for n in SENSOR_PARAMETERS}
     ratios = {n: r["rms_over_crb"] for n, r in rows.items()}
-    raised = max(r.get("raised", 0) for r in rows.values())
+    refused = max(r.get("refused", 0) for r in rows.values())
     runs = min(r["n"] for r in rows.values())
     low = float(np.sqrt(chi2.ppf(p_low, runs) / runs)) if runs else math.inf
     worst = max(ratios, key=lambda n: ratios[n] if math.isfinite(ratios[n]) else math.inf)
@@ -505,8 +554,8 @@ def check_crb(summary, point: int, label: str, method: str = "norm-exact",
     detail = (f"{method} RMS/CRB in [{low:.3f}, {factor}] for the 18 sensor parameters at "
               f"{label}: worst {worst} {ratios[worst]:.3f}, lowest "
               f"{min(ratios.values()):.3f}" + (f"; outside: {', '.join(bad)}" if bad else "")
-              + (f"; {raised} trial(s) raised" if raised else ""))
-    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not raised,
+              + (f"; {refused} trial(s) refused" if refused else ""))
+    return Check(f"RMS within [{low:.2f}, {factor}] x CRB ({label})", not bad and not refused,
                  detail)
 
 

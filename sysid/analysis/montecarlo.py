@@ -37,11 +37,11 @@ import numpy as np
 from scipy.stats import chi2
 
 from sysid.analysis.compare import available_methods, format_skipped
-from sysid.estimators import make_estimator
+from sysid.estimators import NORM_METHODS, make_estimator, needs_samples
 from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
 from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
-from sysid.model.errors import ConfigError, InputError
+from sysid.model.errors import ConfigError, InputError, SysidError
 from sysid.model.plans import Plan, load_plan
 from sysid.model.units import ARCSEC, DEG
 from sysid.stream.simulate import NoiseSpec, Simulator, paper2018_simulator
@@ -52,6 +52,8 @@ SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "r
 #: of a position's mean); the density stays fixed, so a longer dwell averages more
 NOISE_DWELL_S, NOISE_RUN_S = 10.0, 36.0
 FORMAT = "sysid-montecarlo/1"
+#: how a trial's ``status`` begins when its method refused (a ``SysidError``)
+REFUSED = "refused: "
 UNITS = dict(PARAMETERS)
 NEES_DOF = len(SENSOR_PARAMETERS)
 
@@ -170,10 +172,12 @@ def nees(cal: Calibration, truth: Calibration) -> float:
 
 def run_trial(spec: TrialSpec) -> Columns:
     """Simulate the trial's session and run every method on it. One row per (method,
-    parameter); a method that fails leaves NaN and its message in ``status``."""
+    parameter); a method that refuses (``SysidError``) leaves NaN and ``"refused: "`` with the
+    refusal's class and message in ``status``. Any other exception is a bug and propagates."""
     sim = spec.scenario.simulator(spec.rng())
     # one pass (guard and segment statistics) serves every method: the same data for all
-    shared = segment_pass(sim.meta, sim.chunks())
+    shared = segment_pass(sim.meta, sim.chunks(),
+                          keep_chunks=any(map(needs_samples, spec.methods)))
     truth = _truth_of(sim)
     tv = truth.values()
     n = len(PARAMETER_NAMES)
@@ -183,9 +187,9 @@ def run_trial(spec: TrialSpec) -> Columns:
         t0 = time.perf_counter()
         try:
             res = run_on_segments(est, shared, final=False)
-        except Exception as exc:  # one bad trial must not end a long sweep: record it
+        except SysidError as exc:  # a refused trial is a result: counted, by name
             cal, seconds = None, time.perf_counter() - t0
-            status, variant = f"failed: {type(exc).__name__}: {exc}", ""
+            status, variant = f"{REFUSED}{type(exc).__name__}: {exc}", ""
         else:
             cal, seconds = res.calibration, res.seconds
             why = cal.unobservable
@@ -440,12 +444,14 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
                    seed: int = 0, client: Any = None, batch_size: int | None = None,
                    progress: bool = True, bound_draws: int = 8,
                    sweep: str | None = None) -> MonteCarloResult:
-    """``runs`` trials at every scenario of ``points`` for ``methods`` (default: every importable
-    method). ``client``: a ``distributed.Client`` (None: serial, in this process).
+    """``runs`` trials at every scenario of ``points`` for ``methods`` (default: the
+    norm-observation family, ``NORM_METHODS``; the systematic family reads every sample and
+    costs 10-100x more a trial: ask for it by name). ``client``: a ``distributed.Client``
+    (None: serial, in this process).
     The table's row order is (point, trial, method, parameter) whatever the execution order."""
     if runs < 1:
         raise ConfigError(f"runs must be >= 1, got {runs}")
-    names, skipped = available_methods(methods)
+    names, skipped = available_methods(NORM_METHODS if methods is None else methods)
     if not names:
         raise ConfigError("no method to run")
     specs = [TrialSpec(seed, p, i, sc, tuple(names)) for p, sc in enumerate(points)
@@ -493,7 +499,7 @@ def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str
     start-up and worker imports excluded), ``repeats`` times in alternating order (1, 2, 2, 1,
     ...) so that a change in the machine's other load hits both sizes alike; checks that every
     run's results are identical."""
-    names, _ = available_methods(methods)
+    names, _ = available_methods(NORM_METHODS if methods is None else methods)
     times: dict[int, list[float]] = {w: [] for w in workers}
     reference = None
     for r in range(repeats):
@@ -533,11 +539,11 @@ def tables_equal(a: Columns, b: Columns, ignore: Sequence[str] = TIMING_COLUMNS)
 
 @dataclass
 class Summary:
-    """``rows``: per (point, method, parameter): n, failed (NaN errors: raised or unobservable),
-    raised (trials whose method raised: they fail every check), rms, bias, std, sigma_rms (RMS of
-    the reported sigmas), z_rms (RMS of error / sigma), crb, rms_over_crb, efficiency,
-    time_s (mean per trial). ``nees``: per (point, method): n, mean, lo, hi (95% interval of the
-    mean of n chi-square(18) draws), consistent."""
+    """``rows``: per (point, method, parameter): n, failed (NaN errors: refused or
+    unobservable), refused (trials whose method refused: they fail every check), rms, bias,
+    std, sigma_rms (RMS of the reported sigmas), z_rms (RMS of error / sigma), crb,
+    rms_over_crb, efficiency, time_s (mean per trial). ``nees``: per (point, method): n, mean,
+    lo, hi (95% interval of the mean of n chi-square(18) draws), consistent."""
 
     rows: list[dict[str, Any]]
     nees: list[dict[str, Any]]
@@ -558,7 +564,7 @@ class Summary:
 def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) -> Summary:
     """Statistics of a trial table (see ``Summary``). Errors that are NaN (a failed trial or an
     unobservable parameter) are left out of the statistics and counted in ``failed``; trials
-    that raised are also counted in ``raised``, so that a check can refuse them."""
+    that refused are also counted in ``refused``, so that a check can refuse them."""
     rows, nees_rows = [], []
     points = np.unique(table["point"])
     methods = list(dict.fromkeys(table["method"].tolist()))
@@ -585,8 +591,8 @@ def summarise(table: Columns, bounds: Sequence[dict[str, float]] | None = None) 
                 rows.append({
                     "point": int(p), "method": m, "parameter": name, "unit": UNITS.get(name, ""),
                     "n": n, "failed": int((~ok).sum()),
-                    "raised": int(np.sum(np.char.startswith(
-                        table["status"][sel][k].astype(str), "failed"))), "rms": rms,
+                    "refused": int(np.sum(np.char.startswith(
+                        table["status"][sel][k].astype(str), REFUSED))), "rms": rms,
                     "bias": float(np.mean(e)) if n else math.nan,
                     "std": float(np.std(e, ddof=1)) if n > 1 else math.nan,
                     "sigma_rms": float(np.sqrt(np.mean(sf**2))) if len(sf) else math.nan,
@@ -624,9 +630,11 @@ def _not_ok(table: Columns, point: int, method: str) -> str:
     return f"{len(trials)}" + (f" ({table['status'][sel][0]})" if len(trials) else "")
 
 
-def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = None) -> str:
-    """Markdown: per sweep point, rows = parameters, per method RMS error and RMS / CRB; then
-    the mean NEES with its 95% interval and the time per trial."""
+def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = None,
+                   per_parameter: bool = True) -> str:
+    """Markdown: per sweep point, rows = parameters, per method RMS error and RMS / CRB (not
+    without ``per_parameter``); then the mean NEES with its 95% interval and the time per
+    trial."""
     s = result.summary()
     names = list(parameters or PARAMETER_NAMES)
     out = [f"# Monte Carlo: {result.runs} runs per point, seed {result.seed}, "
@@ -634,11 +642,12 @@ def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = 
     if result.skipped:
         out.append(format_skipped(result.skipped))
     for p, sc in enumerate(result.points):
-        out += ["", f"## point {p}: {describe_point(sc, result.sweep)}", "",
-                "RMS error (and RMS / CRB); the CRB is the one-sigma Cramer-Rao bound", "",
-                "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
-                "|---|---|---|" + "---|" * len(result.methods)]
-        for n in names:
+        out += ["", f"## point {p}: {describe_point(sc, result.sweep)}"]
+        if per_parameter:
+            out += ["", "RMS error (and RMS / CRB); the CRB is the one-sigma Cramer-Rao bound",
+                    "", "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
+                    "|---|---|---|" + "---|" * len(result.methods)]
+        for n in names if per_parameter else []:
             cells = []
             for m in result.methods:
                 r = s.get(p, m, n)
@@ -658,12 +667,17 @@ def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = 
     return "\n".join(out) + "\n"
 
 
+def summary_paths(out: str | Path) -> tuple[Path, Path]:
+    """``OUT.summary.md`` and ``OUT.summary.csv`` beside the Parquet file ``out``."""
+    base = Path(out)
+    return base.with_suffix(".summary.md"), base.with_suffix(".summary.csv")
+
+
 def write_summary(result: MonteCarloResult, out: str | Path) -> tuple[Path, Path]:
     """``OUT.summary.md`` and ``OUT.summary.csv`` beside the Parquet file ``out``."""
     import csv
 
-    base = Path(out)
-    md, cs = base.with_suffix(".summary.md"), base.with_suffix(".summary.csv")
+    md, cs = summary_paths(out)
     atomic_write_text(md, format_summary(result))
     s = result.summary()
     with atomic_open(cs, "w") as f:

@@ -21,6 +21,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "two need --sidecar")
     p.add_argument("--method", default="norm-exact", choices=list(METHODS), metavar="METHOD",
                    help="estimator: " + ", ".join(METHODS) + " (default %(default)s)")
+    p.add_argument("--extras", default=None, metavar="NAME,...",
+                   help="systematic methods: extra parameters to estimate, of quadratic (the "
+                        "accelerometers' ka2), lever_arms (their inner lever arms), "
+                        "time_offset (gyro-accelerometer); default none")
     p.add_argument("--unification", default="auto",
                    choices=["auto", "table2-linear", "table2-exact", "angle-free"],
                    help="frame unification (batch methods): auto takes angle-free when the rate "
@@ -32,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sidecar", default=None, metavar="FILE.json",
                    help="the session's sidecar (default: NAME.json beside NAME.csv; required "
                    "for - and tcp://); FILE.truth.json beside it is read when present")
+    from sysid.cli.label import add_label_arguments
+
+    add_label_arguments(p, sidecar=False)  # --plan: SESSION is a lab's log, labelled first
     p.add_argument("--follow", action="store_true",
                    help="read NAME.csv while it is being written; the stream ends when the file "
                    "has not grown for --idle-s seconds")
@@ -39,7 +46,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="with --follow: seconds without growth that end the stream "
                    "(default %(default)s)")
     p.add_argument("--out", default=None, help="calibration document (default "
-                   "NAME.<method>.json, NAME of the session or of its sidecar)")
+                   "NAME.<method>.json in the working folder, NAME of the session or of its "
+                   "sidecar)")
     p.add_argument("--estimates", default=None, metavar="FILE.jsonl",
                    help="write the estimate after every completed segment, one JSON line each, "
                    "flushed at once (- for standard output)")
@@ -66,9 +74,10 @@ def _load_truth(session: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sysid.estimators import BATCH, make_estimator
+    from sysid.cli.output import Outputs
+    from sysid.estimators import BATCH, SYSTEMATIC_METHODS, make_estimator
     from sysid.estimators.runner import run_estimator
-    from sysid.io.atomic import check_output
+    from sysid.estimators.systematic.base import parse_extras
     from sysid.io.calibration import format_table
     from sysid.io.session import (
         check_session_path,
@@ -77,28 +86,36 @@ def run(args: argparse.Namespace) -> int:
         session_base,
         sidecar_path,
     )
-    from sysid.model.errors import SessionError
+    from sysid.model.errors import ConfigError, SessionError
     from sysid.stream.source import follow_lines, is_live, open_live, open_stream, peek
 
     live = is_live(args.session)
-    if live and args.sidecar is None:
+    labelled = None
+    if args.plan is not None:  # a lab's log, labelled first as sysid label does
+        from sysid.cli.label import label_input
+
+        labelled = label_input(args, args.session)
+        print(labelled.report.format())
+    elif live and args.sidecar is None:
         raise SessionError(f"{args.session}: a live source carries no sidecar: give it with "
                            "--sidecar FILE.json")
     if live and args.follow:
         raise SessionError(f"--follow reads a file, not {args.session}")
-    if not (live or args.follow):  # a folder, a missing file or sidecar: said before its NAME
+    if not (live or args.follow or labelled):  # a folder, a missing file or sidecar: said first
         check_session_path(args.session)
         file_meta = read_sidecar(args.sidecar) if args.sidecar else read_meta(args.session)
     # NAME: the session's, or for a live source its sidecar's (NAME.json)
     base = session_base(args.sidecar if live else args.session)
     csv_name = base.with_name(base.name + ".csv")
-    out = check_output(Path(args.out) if args.out else
-                       base.with_name(f"{base.name}.{args.method}.json"))
+    outputs = Outputs()
+    out = outputs.check(args.out or f"{base.name}.{args.method}.json")
     if args.rrd:
-        check_output(args.rrd)
+        outputs.check(args.rrd)
     if args.estimates and args.estimates != "-":
-        check_output(args.estimates)
-    if live or args.follow:  # a writer puts the sidecar down before its first row
+        outputs.check(args.estimates)
+    if labelled is not None:
+        meta, chunks = labelled.meta, iter([labelled.chunk])
+    elif live or args.follow:  # a writer puts the sidecar down before its first row
         chunks = peek(open_live(args.session) if live else
                       follow_lines(args.session, args.idle_s))
         meta = read_sidecar(args.sidecar or sidecar_path(args.session))
@@ -112,9 +129,14 @@ def run(args: argparse.Namespace) -> int:
         ndoc = read_noise_document(noise)
         meta.extra.update({k: ndoc[k] for k in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY)})
         noise = "stated"
-    opts = {"unification": args.unification, "noise": noise}
-    est = make_estimator(args.method, meta, **(opts if args.method in BATCH else
-                                                {"noise": noise}))
+    opts: dict = {"noise": noise}
+    if args.method in BATCH:
+        opts["unification"] = args.unification
+    if args.method in SYSTEMATIC_METHODS:
+        opts["extras"] = parse_extras(args.extras)
+    elif args.extras:
+        raise ConfigError(f"--extras is for the systematic methods, not {args.method}")
+    est = make_estimator(args.method, meta, **opts)
     truth = _load_truth(csv_name)
     on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
     t0 = time.perf_counter()
@@ -130,10 +152,8 @@ def run(args: argparse.Namespace) -> int:
         obs.finish(est, cal)
         obs.logger.close()
     print(format_table(cal, truth))
-    for sensor in ("accel", "gyro"):
-        check = cal.fit_check(sensor)
-        if check is not None and check.warning:
-            print(f"warning: {sensor}: {check.warning}")
+    for note in fit_notes(cal):
+        print(note)
     for flag in cal.diagnostics.get("plausibility", []):
         print(f"warning: {flag}")
     if result.faults:
@@ -142,9 +162,20 @@ def run(args: argparse.Namespace) -> int:
     if variant:
         print(f"frame unification: {variant}")
     print(f"{result.samples} samples, {len(result.segments)} segments in "
-          f"{time.perf_counter() - t0:.3f} s; wrote {out}"
-          + (f" and {args.rrd}" if args.rrd else ""))
+          f"{time.perf_counter() - t0:.3f} s; wrote "
+          + outputs.said(out, *([args.rrd] if args.rrd else [])))
     return 0
+
+
+def fit_notes(cal) -> list[str]:
+    """The warnings of a calibration's fit checks (triads, then the frame unification), each
+    said the one way (``FitCheck.note``)."""
+    from sysid.io.calibration import FitCheck
+
+    checks = [(f"{sensor} fit", cal.fit_check(sensor)) for sensor in ("accel", "gyro")]
+    checks.append(("frame unification fit", cal.diagnostics.get("unification", {}).get("fit")))
+    notes = [c.note(what) for what, c in checks if isinstance(c, FitCheck)]
+    return [n for n in notes if n]
 
 
 def _watchers(args: argparse.Namespace, meta, truth):

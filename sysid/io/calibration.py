@@ -12,6 +12,7 @@ A value that is not (yet) observable is NaN inside and ``null`` in the document.
 
 from __future__ import annotations
 
+import html
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
@@ -22,10 +23,16 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sysid.io.atomic import atomic_write_text
-from sysid.model.errors import CalibrationFormatError
+from sysid.model.errors import CalibrationFormatError, ConfigError
 from sysid.model.frames import Array
-from sysid.model.sensors import MISALIGNMENT_KEYS, ImuModel, PulseScale, TriadModel
-from sysid.model.units import ARCSEC, DEG_PER_H
+from sysid.model.sensors import (
+    MISALIGNMENT_KEYS,
+    AccelExtras,
+    ImuModel,
+    PulseScale,
+    TriadModel,
+)
+from sysid.model.units import ARCSEC, DEG_PER_H, MICRO_G_FRACTION
 
 CALIBRATION_FORMAT = "sysid-calibration/1"
 AXES = "xyz"
@@ -118,6 +125,24 @@ class FitCheck:
     noise_dof: int = 0
     warning: str | None = None
 
+    def note(self, what: str) -> str | None:
+        """The one way every command says a failed fit check (None when the fit agrees with
+        its noise model): what it found and what it means for the result. what: the fit
+        (``accel fit``)."""
+        if self.chi2 is None or self.dof <= 0:
+            return None
+        stat = f"chi2/dof {self.chi2:.1f}/{self.dof}"
+        if self.scale > 1.0:
+            return (f"warning: {what}: residuals {self.scale:.3g}x the noise model's RMS "
+                    f"({stat}): the data hold something the model lacks (a drifting bias, "
+                    "motion in a pose, unmodelled errors); its sigmas are scaled by "
+                    f"{self.scale:.3g} to cover it")
+        if self.consistent is False and self.chi2 < self.dof:
+            return (f"warning: {what}: the residuals scatter less than the noise model says "
+                    f"({stat}): the stated noise is likely too large, so the sigmas are too "
+                    "(not reduced)")
+        return None
+
 
 @dataclass(frozen=True)
 class Unobservable:
@@ -170,6 +195,9 @@ class Calibration:
     #: the gyro's g-sensitivity S, rad/s per m/s^2, shape (3, 3): N_g = M_g w_b + S f_b + b_g
     #: (fitted from unlabelled logs; None where the method does not model it)
     gyro_g_sensitivity: Array | None = None
+    #: the accelerometers' quadratic scale factor, lever arms and time offset (None where the
+    #: method does not model them); the document states them under "accel_extras"
+    accel_extras: AccelExtras | None = None
 
     def __post_init__(self) -> None:
         self.theta4 = np.asarray(self.theta4, float)
@@ -185,14 +213,15 @@ class Calibration:
     def imu(self) -> ImuModel:
         """The SIMU model (NaN mounting angles where unknown are replaced by zero)."""
         return ImuModel(self.accel, self.gyro, np.nan_to_num(self.theta4),
-                        np.nan_to_num(self.lambda4))
+                        np.nan_to_num(self.lambda4), self.accel_extras or AccelExtras())
 
     @classmethod
     def from_truth(cls, truth: ImuModel, gravity_mps2: float,
                    outer_tilt_rad: ArrayLike = (0.0, 0.0), **diagnostics) -> Calibration:
         return cls("truth", truth.accel, truth.gyro, truth.theta4, truth.lambda4,
                    np.asarray(outer_tilt_rad, float), truth.gyro_matrix, gravity_mps2,
-                   diagnostics=dict(diagnostics))
+                   diagnostics=dict(diagnostics),
+                   accel_extras=None if truth.accel_extras.is_zero else truth.accel_extras)
 
     @property
     def unobservable(self) -> list[Unobservable]:
@@ -236,6 +265,21 @@ class Calibration:
     def sigmas(self) -> dict[str, float]:
         return {n: float(self.sigma.get(n, math.nan)) for n in PARAMETER_NAMES}
 
+    def to_dataframe(self) -> Any:
+        """A pandas DataFrame view, one row per parameter (index ``parameter``; columns
+        ``unit``, ``value``, ``sigma`` in document units). Needs pandas
+        (``pip install 'sysid[notebook]'``)."""
+        import pandas as pd
+
+        v, s = self.values(), self.sigmas()
+        return pd.DataFrame({"unit": [u for _, u in PARAMETERS],
+                             "value": [v[n] for n in PARAMETER_NAMES],
+                             "sigma": [s[n] for n in PARAMETER_NAMES]},
+                            index=pd.Index(PARAMETER_NAMES, name="parameter"))
+
+    def _repr_html_(self) -> str:  # Jupyter shows a calibration as its table
+        return "<pre>" + html.escape(format_table(self)) + "</pre>"
+
     def set_triad_sigma(self, sensor: str, covariance: Array) -> None:
         """Store a triad's 9x9 covariance (SI) and its one-sigmas in document units."""
         scale = np.ones(9)
@@ -250,13 +294,15 @@ class Calibration:
     def apply(self, acc_pulses: ArrayLike, gyro_pulses: ArrayLike, dt_s: ArrayLike,
               scale: PulseScale) -> tuple[Array, Array]:
         """Compensate pulse increments: specific force f_b (m/s^2) and rate w_b (rad/s) in the
-        body frame, shape (n, 3). ``dt_s``: sample intervals, shape (n,) or scalar."""
+        body frame, shape (n, 3). ``dt_s``: sample intervals, shape (n,) or scalar. A
+        calibration without the body-frame gyro matrix (NaN: unobservable) raises ConfigError."""
         dt = np.asarray(dt_s, float)
         dt = dt[:, None] if dt.ndim else dt
         N_a = np.asarray(acc_pulses, float) / dt * self.gravity_mps2 / scale.accel_pps_per_g
         N_g = np.asarray(gyro_pulses, float) / dt * ARCSEC / scale.gyro_pulses_per_arcsec
         if not np.all(np.isfinite(self.gyro_matrix)):
-            raise ValueError(f"calibration {self.method!r} has no body-frame gyro matrix")
+            raise ConfigError(f"calibration {self.method!r} has no body-frame gyro matrix: it "
+                              "cannot compensate the gyro")
         f_b = self.accel.compensate(N_a)
         N_g = N_g - self.gyro.bias
         if self.gyro_g_sensitivity is not None:
@@ -298,6 +344,15 @@ class Calibration:
         if self.gyro_g_sensitivity is not None:
             doc["gyro"]["g_sensitivity_radps_per_mps2"] = self.gyro_g_sensitivity.tolist()
             doc["model"] += "; with the gyro's g-sensitivity S: N_g = M_g w_b + S f_b + b_g"
+        if self.accel_extras is not None:
+            ex = self.accel_extras
+            doc["accel_extras"] = {
+                "quadratic_ug_per_g2": (ex.quadratic_per_mps2 * self.gravity_mps2
+                                        / MICRO_G_FRACTION).tolist(),
+                "lever_arms_m": ex.lever_arms_b_m.tolist(), "time_offset_s": ex.time_offset_s}
+            doc["model"] += ("; accel_extras: N_a,i = u_i + ka2_i u_i^2 + b_a,i with u = T_a f, "
+                             "f the specific force at accelerometer i (lever_arms_m row i, in "
+                             "b), its samples lagging the gyros' by time_offset_s")
         if self.covariance:
             doc["covariance_si"] = {k: np.asarray(c).tolist() for k, c in self.covariance.items()}
         if self.diagnostics:
@@ -332,6 +387,11 @@ class Calibration:
             S = doc["gyro"].get("g_sensitivity_radps_per_mps2")
             if S is not None:
                 cal.gyro_g_sensitivity = np.array(S, float).reshape(3, 3)
+            ex = doc.get("accel_extras")
+            if ex is not None:
+                cal.accel_extras = AccelExtras(
+                    np.asarray(ex["quadratic_ug_per_g2"], float) * MICRO_G_FRACTION / g,
+                    np.asarray(ex["lever_arms_m"], float), float(ex["time_offset_s"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationFormatError(f"{source}: malformed calibration document: "
                                          f"{type(exc).__name__}: {exc}") from None

@@ -12,30 +12,30 @@ Modules, each importing only those above it:
 - ``incremental``: ``IncrementalGraphEstimator`` (iSAM2 with a bounded summary per triad).
 """
 
-from sysid.estimators.graph.batch import NEEDS_TRIADS, GraphEstimator, GraphOptions, calibrate_graph
-from sysid.estimators.graph.factors import (
-    CONVERGED_SIGMA,
+from sysid.estimators.norm.graph.batch import (
+    NEEDS_TRIADS,
+    GraphEstimator,
+    GraphOptions,
+    calibrate_graph,
+)
+from sysid.estimators.norm.graph.factors import (
     HUBER_K,
     KEYS,
     LABEL,
-    LM_MAX_ITERATIONS,
     SENSORS,
     UNITS,
-    custom_factor,
     datasheet_prior,
     huber_weight,
     norm_factor,
     norm_observations,
-    pending_step_sigma,
-    prior_factor,
 )
-from sysid.estimators.graph.incremental import (
+from sysid.estimators.norm.graph.incremental import (
     ESTIMATE_STEPS,
     FOLD_ERROR,
     MAX_LIVE,
     IncrementalGraphEstimator,
 )
-from sysid.estimators.graph.unification import (
+from sysid.estimators.norm.graph.unification import (
     ATTITUDE_KEY,
     ATTITUDE_UNIT,
     FREE_UNITS,
@@ -44,6 +44,13 @@ from sysid.estimators.graph.unification import (
     angle_free_error,
     attitude_error,
     right_jacobian,
+)
+from sysid.estimators.shared.graphs import (
+    CONVERGED_SIGMA,
+    LM_MAX_ITERATIONS,
+    custom_factor,
+    pending_step_sigma,
+    prior_factor,
 )
 
 __all__ = ["ATTITUDE_KEY", "ATTITUDE_UNIT", "CONVERGED_SIGMA", "ESTIMATE_STEPS", "FOLD_ERROR",
