@@ -3,10 +3,15 @@ order to the plan's steps and build the session every estimator reads.
 
 Detection (``detect``): the gyro output, averaged over ``smooth_s``, is at rest when its norm is
 under ``rest_dps`` (the Earth rate is 0.004 deg/s), and on a rate run when its norm is within
-``rate_tolerance`` of one of the plan's rates. A rest becomes a dwell after ``settle_s`` is
-trimmed from its head (the table's settle transient; the guard trims what is left); a rate
-plateau gives whole revolutions of ``360 / |rate|`` s centred on it (the spin-up and spin-down
-ramps are alike, so the centre is the run's), or is reported cut short.
+``rate_tolerance`` of one of the plan's rates. The edges go to the raw samples (``_edges``), then
+to where the motion's constant-acceleration ramp reaches zero (a line through its last
+samples), and to the sample boundary nearest that time: a dwell starts ``settle_s`` after the
+slew before it stopped (the table's settle; the guard trims what is left), a turn's rest when
+its turn stopped, a rest from the first sample at once; a rate plateau gives whole revolutions
+of ``360 / |rate|`` s centred between the spin-up's end and the spin-down's start, or is
+reported cut short. A sum of pulses is exact to one count whichever sample it ends on, so
+one sample more or less moves a dwell's mean by up to a count: the edges are placed to the
+sample, not trimmed generously.
 
 Matching (``match``): a dwell is scored against a static step by the angle between its
 specific force and the step's ``up`` in k (``ideal_up_k``), over ``angle_tol_deg``, plus the
