@@ -293,4 +293,5 @@ def test_a_turntable_calibration_exports_the_noise_its_sidecar_states(tmp_path, 
         2e-5, 3e-7, 100.0)
     assert f"{side[GYRO_NOISE_KEY]:.17g}" in text  # the OpenVINS file
     session.with_suffix(".json").write_text(json.dumps(side))  # the session's own sidecar
-    assert main(["export", str(cal), "--format", "kalibr"]) == 0
+    assert main(["export", str(cal), "--format", "kalibr", "--out",
+                 str(tmp_path / "own.kalibr.yaml")]) == 0

@@ -91,12 +91,14 @@ def label_input(args: argparse.Namespace, log: str | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sysid.io.atomic import check_output
+    from sysid.cli.output import Outputs
     from sysid.io.session import sidecar_path, write_session
 
-    out = check_output(args.out)
+    outputs = Outputs()
+    out = outputs.check(args.out)
+    side = outputs.check(sidecar_path(out))
     labelled = label_input(args, args.accel)
     print(labelled.report.format())
     write_session(out, labelled.meta, [labelled.chunk])
-    print(f"wrote {out} and {sidecar_path(out)}")
+    print(f"wrote {outputs.said(out, side)}")
     return 0

@@ -17,7 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="the session it was calibrated from (default: the one the document "
                    "names, diagnostics.session, when that file is there): the rig, plan, "
                    "residuals and convergence come from it")
-    p.add_argument("--out", default=None, help="the page (default: CAL.html beside CAL.json)")
+    p.add_argument("--out", default=None, help="the page (default: CAL.html in the working "
+                   "folder)")
     p.set_defaults(entry="sysid.cli.report:run")
 
 
@@ -25,12 +26,13 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from sysid.io.atomic import check_output
+    from sysid.cli.output import Outputs, here
     from sysid.io.exports import read_json
     from sysid.io.report import collect, write_report
 
     src = Path(args.calibration)
-    out = check_output(args.out or src.with_name(src.name.removesuffix(".json") + ".html"))
+    outputs = Outputs()
+    out = outputs.check(args.out or here(src, ".html"))
     session = args.session
     if session is None:
         named = read_json(src, "calibration document").get("diagnostics", {}).get("session")
@@ -41,5 +43,5 @@ def run(args: argparse.Namespace) -> int:
     write_report(out, r)
     print(f"report of {src}" + (f" and {session}" if session else " (no session: without "
                                 "the rig, plan and figures)")
-          + f" in {time.perf_counter() - t0:.2f} s; wrote {out}")
+          + f" in {time.perf_counter() - t0:.2f} s; wrote {outputs.said(out)}")
     return 0

@@ -24,14 +24,16 @@ def add_parser(plan_sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sysid.io.atomic import atomic_write_text, check_output
+    from sysid.cli.output import Outputs
+    from sysid.io.atomic import atomic_write_text
     from sysid.lab.schedule import format_schedule, schedule, schedule_csv
     from sysid.model.plans import load_plan
 
-    out = check_output(args.out) if args.out else None
+    outputs = Outputs()
+    out = outputs.check(args.out) if args.out else None
     rows = schedule(load_plan(args.plan), args.slew_dps, args.accel_dps2, args.settle_s)
     print(format_schedule(rows))
     if out is not None:
         atomic_write_text(out, schedule_csv(rows))
-        print(f"wrote {out}")
+        print(f"wrote {outputs.said(out)}")
     return 0
