@@ -22,6 +22,7 @@ from sysid.io.calibration import Calibration
 from sysid.model.chunk import Chunk, SessionMeta
 from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
+from sysid.model.sensors import TriadModel
 from sysid.model.strapdown import EXTRAS, Layout
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import NoiseEstimate, SegmentStats
@@ -72,6 +73,12 @@ def prior_sigma(layout: Layout) -> Array:
     extra = {"quadratic": np.full(3, 1e-4), "lever_arms": np.full(6, 0.2),
              "time_offset": np.full(1, 0.05)}
     return np.concatenate([s, *[extra[e] for e in layout.extras]])
+
+
+#: A parameter whose sigma is above this fraction of its broad prior (``prior_sigma``) is
+#: not determined by the data: a noise-level column of the normal matrix is not singular, but
+#: its sigma is of the size of the parameter itself (a lever arm of 1 m).
+UNSEEN_FRACTION = 0.5
 
 
 def parse_extras(text: str | None) -> tuple[str, ...]:
@@ -148,6 +155,28 @@ class SystematicStream(SegmentStreamMixin):
         refused): NaN, the refusal as the reason; the runner refuses a final estimate with it."""
         return nan_calibration(self.name, self.meta, {"systematic": {"sequence": sequence_summary(
             self.sequence)}}, {"sensors": str(exc)})
+
+    def mark_unseen(self, cal: Calibration, cov: Array) -> Calibration:
+        """``cal`` with the parameters the data do not determine (sigma above
+        ``UNSEEN_FRACTION`` of ``prior_sigma``) reported unobservable by name and their
+        sensor's values NaN; the runner refuses a final estimate with them."""
+        prior = prior_sigma(self.layout)
+        sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        names = [n for n, s, q in zip(self.layout.names(), sigma, prior, strict=True)
+                 if s > UNSEEN_FRACTION * q]
+        if not names:
+            return cal
+        cal.set_unobservable({n: f"the sequence so far does not determine it (sigma {s:.2g} "
+                                 f"SI, above {UNSEEN_FRACTION:g} of a plausible {q:.2g})"
+                              for n, s, q in zip(self.layout.names(), sigma, prior, strict=True)
+                              if n in names})
+        if any(n.split(".")[1][:2] in ("dK", "yx", "zx", "zy", "bx", "by", "bz")
+               for n in names if n.startswith("accel.")):
+            cal.accel = TriadModel.unknown()
+        if any(n.startswith("gyro.") for n in names):
+            cal.gyro = TriadModel.unknown()
+            cal.gyro_matrix = np.full((3, 3), np.nan)
+        return cal
 
     def get_state(self) -> dict[str, Any]:
         from sysid.io.session import meta_to_dict

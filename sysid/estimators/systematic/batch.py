@@ -92,8 +92,9 @@ class SystematicBatchEstimator(SystematicStream):
             sol = solve(problem, np.zeros(self.layout.size), what=self.name)
         except CalibrationError as exc:
             return self.not_determined(exc)
-        cal = calibration_from(self.name, sol.p, sol.scaled_p_covariance, self.layout,
-                               self.meta.gravity_mps2, self._diagnostics(problem, sol))
+        cal = self.mark_unseen(calibration_from(
+            self.name, sol.p, sol.scaled_p_covariance, self.layout, self.meta.gravity_mps2,
+            self._diagnostics(problem, sol)), sol.scaled_p_covariance)
         self._cache = (key, cal)
         return cal
 

@@ -22,7 +22,7 @@ transients of poorly determined parameters (a tilt traded for a horizontal bias 
 rest, up to the prior's 1e-2 rad), whose second-order terms exceed the noise.
 
 The estimate after each rest is p_hat with the filter's covariance of dp; a parameter whose
-sigma is still above ``UNSEEN_FRACTION`` of its prior is reported unobservable (NaN).
+sigma is still above ``base.UNSEEN_FRACTION`` of its prior is reported unobservable (NaN).
 """
 
 from __future__ import annotations
@@ -239,24 +239,7 @@ class SystematicEkfEstimator(SystematicStream):
                                                "rests_filtered": self._rests_done,
                                                "passes": 1 + self.passes_done,
                                                "block_s": self.block_s}})
-        unseen = np.sqrt(np.diag(cov)) > UNSEEN_FRACTION * self._prior
-        if np.any(unseen):
-            names = [n for n, u in zip(self.layout.names(), unseen, strict=True) if u]
-            cal.set_unobservable({n: "the rests so far do not determine it (sigma above "
-                                     f"{UNSEEN_FRACTION:g} of its prior)" for n in names})
-            _blank(cal, names)
-        return cal
-
-
-def _blank(cal: Calibration, names: list[str]) -> None:
-    """NaN for the triad values of the unseen parameters' sensors (a provisional estimate
-    says only what the data determine)."""
-    if any(n.startswith("accel.") and "ka2" not in n and ".r" not in n and "tau" not in n
-           for n in names):
-        cal.accel = TriadModel.unknown()
-    if any(n.startswith("gyro.") for n in names):
-        cal.gyro = TriadModel.unknown()
-        cal.gyro_matrix = np.full((3, 3), np.nan)
+        return self.mark_unseen(cal, cov)
 
 
 __all__ = ["SystematicEkfEstimator"]

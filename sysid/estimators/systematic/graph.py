@@ -240,10 +240,11 @@ class SystematicIncrementalGraphEstimator(SystematicStream):
 def _calibration(est: SystematicStream, problem: Problem, p: Array, cov: Array, chi2: Chi2,
                  conv: Convergence) -> Calibration:
     check = chi2_check(chi2)
-    return calibration_from(est.name, p, cov * check.scale**2, est.layout,
-                            est.meta.gravity_mps2,
-                            {"fit": check, "convergence": [conv],
-                             "systematic": {"sequence": sequence_summary(problem.seq)}})
+    cov = cov * check.scale**2
+    return est.mark_unseen(calibration_from(
+        est.name, p, cov, est.layout, est.meta.gravity_mps2,
+        {"fit": check, "convergence": [conv],
+         "systematic": {"sequence": sequence_summary(problem.seq)}}), cov)
 
 
 __all__ = ["ATTITUDE_UNIT", "P_KEY", "SystematicGraphEstimator",

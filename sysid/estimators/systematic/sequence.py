@@ -88,50 +88,47 @@ class RestMotionStream:
         cur = new if self._held is None else {k: np.concatenate([self._held[k], v])
                                              for k, v in new.items()}
         self._held = {k: v[-1:] for k, v in cur.items()}
-        return self._release(cur, len(cur["t"]) - 1, after=cur["dtheta"][-1] / cur["dt"][-1])
+        return self._release(cur, len(cur["t"]) - 1, final=False)
 
     def finish(self) -> list[Run]:
         if self._held is None:
             return []
         cur, self._held = self._held, None
-        runs = self._release(cur, 1, after=None)
-        if runs:
-            runs[-1].closes = True
-        return runs
+        return self._release(cur, 1, final=True)
 
-    def _release(self, cur: dict[str, Array], m: int, after: Array | None) -> list[Run]:
-        """Runs of the first m samples of ``cur``; ``after``: the raw rate of the sample after
-        them (None: the stream ends)."""
+    def _release(self, cur: dict[str, Array], m: int, final: bool) -> list[Run]:
+        """Runs of the first m samples of ``cur``; the sample after them, when not
+        ``final``, is ``cur``'s (m+1)-th: it gives the last sample's central difference and,
+        where its kind differs, closes the last run at once."""
         if m <= 0:
             return []
-        w = cur["dtheta"][:m] / cur["dt"][:m, None]
-        t = cur["t"][:m]
-        before = self._w_before if self._w_before is not None else None
-        w_ext = np.vstack([w[:1] if before is None else before[None], w,
-                           w[-1:] if after is None else after[None]])
-        t_ext = np.concatenate([[t[0] - cur["dt"][0]], t, [t[-1] + (cur["dt"][m] if after
-                                                                     is not None else
-                                                                     cur["dt"][m - 1])]])
-        dw = (w_ext[2:] - w_ext[:-2]) / (t_ext[2:] - t_ext[:-2])[:, None]
-        if before is None:
-            dw[0] = (w_ext[2] - w_ext[1]) / (t_ext[2] - t_ext[1])
-        if after is None:
-            dw[-1] = (w_ext[-2] - w_ext[-3]) / (t_ext[-2] - t_ext[-3])
-        self._w_before = w[-1]
+        w = cur["dtheta"] / cur["dt"][:, None]
+        t = cur["t"]
+        w_prev = w[0] if self._w_before is None else self._w_before
+        t_prev = t[0] - cur["dt"][0]
+        w_ext = np.vstack([w_prev[None], w[:m], w[m:m + 1] if not final else w[m - 1:m]])
+        t_ext = np.concatenate([[t_prev], t[:m], t[m:m + 1] if not final else t[m - 1:m]])
+        dw = (w_ext[2:] - w_ext[:-2]) / np.maximum(t_ext[2:] - t_ext[:-2], 1e-12)[:, None]
+        if self._w_before is None:  # one-sided at the stream's ends
+            dw[0] = (w_ext[2] - w_ext[1]) / (t_ext[2] - t_ext[1]) if m > 1 or not final \
+                else 0.0
+        self._w_before = w[m - 1]
         raw = Raw(cur["dtheta"][:m], cur["dv"][:m], cur["dt"][:m], dw)
-        rest, seg = cur["rest"][:m], cur["segment"][:m]
-        cuts = np.flatnonzero(np.diff(rest.astype(np.int8))) + 1
+        rest, seg = cur["rest"], cur["segment"]
+        cuts = np.flatnonzero(np.diff(rest[:m].astype(np.int8))) + 1
         bounds = [0, *cuts.tolist(), m]
         runs: list[Run] = []
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             kind = "rest" if rest[a] else "motion"
-            if self._kind is not None and kind != self._kind and runs:
-                runs[-1].closes = True
-            elif self._kind is not None and kind != self._kind:
+            if self._kind is not None and kind != self._kind:  # a piece left open before
                 runs.append(Run(self._kind, raw[a:a], True, self._segment))
             self._kind = kind
             self._segment = int(seg[a]) if kind == "rest" else -1
             runs.append(Run(kind, raw[a:b], False, self._segment))
+            if b < m:
+                runs[-1].closes, self._kind = True, None
+        if final or bool(rest[m]) != (self._kind == "rest"):
+            runs[-1].closes, self._kind = True, None
         return runs
 
 
