@@ -58,6 +58,18 @@ def test_the_page_is_complete_and_self_contained(report: Path) -> None:
     assert not re.search(r"<script|<link|(src|href)=['\"]?(https?:|//|file:)", text, re.I)
 
 
+def test_without_its_session_the_page_says_what_is_missing(report: Path, tmp_path) -> None:
+    cal = report.with_name("run.cal.json")
+    alone = tmp_path / "alone.cal.json"
+    alone.write_text(cal.read_text().replace(str(report.with_name("run.csv")), "gone.csv"))
+    page = tmp_path / "alone.html"
+    assert main(["report", str(alone), "--out", str(page)]) == 0
+    text = page.read_text()
+    assert "No session given (--session)" in text and "<img" not in text
+    for name in PARAMETER_NAMES:
+        assert f"<code>{name}</code>" in text
+
+
 def _browser():
     """A headless Chromium through Selenium and the system chromedriver (nothing is
     downloaded), or a skip (a failure when SYSID_REQUIRE_BROWSER is set)."""
@@ -106,10 +118,13 @@ def test_the_page_in_a_headless_browser(report: Path, tmp_path: Path) -> None:
                                 "paperHeight": 11.69})["data"])
         assert pdf.startswith(b"%PDF")
         assert 3 <= len(re.findall(rb"/Type\s*/Page[^s]", pdf)) <= 20
-        height = driver.execute_script("return document.documentElement.scrollHeight")
-        driver.set_window_size(1100, height + 40)
+        size = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})["cssContentSize"]
+        png = base64.b64decode(driver.execute_cdp_cmd("Page.captureScreenshot", {
+            "format": "png", "captureBeyondViewport": True,
+            "clip": {"x": 0, "y": 0, "width": size["width"], "height": size["height"],
+                     "scale": 1}})["data"])
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
         shot = Path(os.environ.get("SYSID_REPORT_SCREENSHOT") or tmp_path / "report.png")
-        assert driver.save_screenshot(str(shot))
-        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        shot.write_bytes(png)  # the whole page, as a user scrolls through it
     finally:
         driver.quit()
