@@ -193,18 +193,29 @@ class Labelled:
 def log_pulses(log: ImuLog, rig: SessionMeta, increments: bool = False
                ) -> tuple[Array, Array, Array]:
     """Times (n,) s and pulse increments per sample (n, 3), (n, 3) of a log, as a session
-    holds them. The log's values are rates (the mean over the sample interval) or, with
+    holds them. The log's values are rates (the mean over the sample interval, the log's
+    nominal one, ``nominal_interval_s``: stamps that wander or skip scale no sample) or, with
     ``increments``, the change over it (m/s and rad in SI); raw counts are pulses (rates:
     pulses per second) and SI values are scaled by the rig's pulse scale factors."""
     if log.gyro is None:
         raise SessionError(f"{', '.join(log.source)}: no gyro columns: a turntable run needs "
                            "both sensors")
-    dt = np.ones(len(log)) if increments else sample_intervals(log.t_s)
+    dt = np.ones(len(log)) if increments else np.full(len(log), nominal_interval_s(log.t_s))
     acc, gyro = log.acc * dt[:, None], log.gyro * dt[:, None]
     if not log.counts:
         acc = acc * rig.scale.accel_pulses_per_mps2_s(rig.gravity_mps2)
         gyro = gyro * rig.scale.gyro_pulses_per_rad()
     return log.t_s, acc, gyro
+
+
+def nominal_interval_s(t_s: Array) -> float:
+    """The sample interval of a fixed-rate log, s: the mean step of its stamps, gaps (steps
+    half a median step away from it) left out. The mean, not the median: stamps printed to a
+    coarse resolution (a Unix time in float64 has 0.24 us steps) step by one of a few values,
+    and only their mean is the interval."""
+    d = np.diff(np.asarray(t_s, float))
+    m = float(np.median(d))
+    return float(np.mean(d[np.abs(d - m) < 0.5 * m]))
 
 
 def session_log(meta: SessionMeta, chunk: Chunk, source: str) -> ImuLog:
@@ -701,5 +712,5 @@ def label_log(log: ImuLog, rig: SessionMeta, plan: Plan, config: LabelConfig = L
 
 __all__ = ["EXTRA_COST", "LABEL_KEY", "MISS_COST", "REPEAT_COST", "Candidate", "Entry",
            "LabelConfig", "LabelReport", "Labelled", "detect", "label", "label_log",
-           "log_pulses", "match", "plan_rates_radps", "rest_threshold_radps", "session_log",
-           "si_rates"]
+           "log_pulses", "match", "nominal_interval_s", "plan_rates_radps",
+           "rest_threshold_radps", "session_log", "si_rates"]
