@@ -173,6 +173,18 @@ def test_an_ambiguous_match_is_refused_with_the_candidates_and_what_to_do() -> N
     assert kinds_kept(chunk, out.chunk) >= 0.99
 
 
+def test_rate_runs_at_two_speeds_both_ways_and_two_revolutions() -> None:
+    steps = [replace(s, rate_dps=-20.0 if k % 2 else 10.0, revolutions=2 if k % 3 else 1)
+             if s.mode == "rate" else s for k, s in enumerate(PLAN.steps)]
+    plan = Plan("mixed", tuple(steps))
+    meta, chunk = simulate(steps)
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(meta), plan)
+    assert out.report.counts() == {"matched": 30}
+    assert np.array_equal(out.chunk.segment, chunk.segment)
+    rate = chunk.mode == RATE
+    assert np.allclose(out.chunk.outer_rate_dps[rate], chunk.outer_rate_dps[rate])
+
+
 def test_a_rotation_sequence_of_turns_with_one_missing() -> None:
     """PSINS's 19 positions (turns about the IMU's axes, each rest starting when its turn
     stops): the rests labelled to the sample, a turn after a missing step written as a
