@@ -564,7 +564,7 @@ def _ambiguous(c: Candidate, i: int, ranked: list[tuple[int | None, float]], err
     listed = "; ".join(f"{name(j)}: total cost {v:.2f}" for j, v in ranked)
     return (f"ambiguous match: the {MODE_NAMES[c.mode]} at {c.t_start_s:.2f}-{c.t_end_s:.2f} s "
             f"fits {listed}. Say which plan steps did not run with --skip STEP (repeatable), "
-            "or give a table log (--table-log) for the segment times")
+            "or give the table's log (--table-log), whose angles tell steps apart")
 
 
 # ------------------------------------------------------------------------------ labelling
