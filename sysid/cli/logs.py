@@ -23,7 +23,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default=POSE, choices=list(METHODS),
                    help="calibration method (default %(default)s): pose fits the accelerometer "
                    "to the norms of the static poses and both sensors to the motions between "
-                   "them, in one least squares")
+                   "them, in one least squares; the systematic ones (a rotation sequence in SI "
+                   "units) fit the strapdown solution through every motion between the rests: "
+                   "a batch Gauss-Newton, an error-state EKF, a GTSAM graph (LM or iSAM2)")
+    p.add_argument("--extras", default=None, metavar="NAME,...",
+                   help="systematic methods: extra parameters to estimate too, of quadratic "
+                   "(accelerometer ka2), lever_arms (accelerometers' inner lever arms), "
+                   "time_offset (gyro-accelerometer) (default: none)")
     p.add_argument("--noise", default=None, metavar="FILE", help="sysid-noise/1 document "
                    "(sysid noise): its Allan figures go into the calibration's "
                    "diagnostics.allan_noise, where sysid export finds them (default: none)")
@@ -104,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     ``--rrd`` the static-interval log, through ``sysid.viz.log_static_intervals``)."""
     from sysid.cli.calibrate import fit_notes
     from sysid.cli.output import Outputs, here
+    from sysid.estimators.systematic.base import parse_extras
     from sysid.fieldlogs.calibrate import calibrate_imu_log
     from sysid.fieldlogs.detect import StaticConfig, format_intervals
     from sysid.fieldlogs.params import parse_fixes
@@ -120,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
     config = StaticConfig(rest_s=args.rest_s, window_s=args.window_s,
                           min_static_s=args.min_static_s, threshold=args.threshold)
     result = calibrate_imu_log(log, gravity_mps2=args.gravity, latitude_deg=args.latitude,
-                               config=config, fixes=fixes, method=args.method)
+                               config=config, fixes=fixes, method=args.method,
+                               extras=parse_extras(args.extras))
     diag = result.calibration.diagnostics
     print(f"read {', '.join(log.source)}: {len(log)} samples; units accel {au}, gyro {gu}"
           + ("" if (log.accel_unit, log.gyro_unit) == (au, gu) else

@@ -41,7 +41,10 @@ def fit_pose(data: LogData) -> PoseFit:
     """The pose method: the accelerometer from the norms of the static poses
     (``accel.calibrate_accel``: the unit check, the start and what the norms must determine
     on their own), then both sensors together from the norms and the motions between the poses
-    (``gyro.calibrate_pose``)."""
+    (``gyro.calibrate_pose``). It estimates no extra parameter: ``data.extras`` is refused."""
+    if data.extras:
+        raise ConfigError(f"the pose method estimates no extras ({', '.join(data.extras)}): "
+                          "--extras is for the systematic methods")
     accel, afit = calibrate_accel(data.acc, data.intervals, data.gravity_mps2, data.counts,
                                   fixed_indices(data.fixes, "accel"), data.units[0])
     gyr: SensorResult | None = None
@@ -73,7 +76,8 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
                   counts: bool = False, gravity_mps2: float | None = None,
                   latitude_deg: float = 45.0, config: StaticConfig | None = None,
                   fixes: dict[str, float] | None = None, units: tuple[str, str] | None = None,
-                  clock: dict[str, Any] | None = None, method: str = POSE) -> LogCalibration:
+                  clock: dict[str, Any] | None = None, method: str = POSE,
+                  extras: tuple[str, ...] = ()) -> LogCalibration:
     """Calibrate an unlabelled log.
 
     t_s (n,) s; acc and gyro (n, 3) sample values in SI (m/s^2, rad/s) or counts
@@ -81,7 +85,8 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
     latitude_deg, which also sets the Earth rate of the gyro model); fixes: {parameter name:
     value} (``params``; ``gyro.g_sensitivity`` at 0 drops the g-sensitivity); units: the units
     as read (for messages and the document); clock: what the reader did; method: a name in
-    ``methods.METHODS``.
+    ``methods.METHODS``; extras: the extra parameters it estimates too (the systematic
+    methods: ``sysid.model.strapdown.EXTRAS``).
     """
     t0 = time.perf_counter()
     fn = method_function(method)
@@ -102,7 +107,7 @@ def calibrate_log(t_s: ArrayLike, acc: ArrayLike, gyro: ArrayLike | None = None,
     dt = np.diff(t)
     gaps = np.concatenate(([False], dt > GAP_FACTOR * float(np.median(dt))))
     data = LogData(t, a, g, counts, gravity, latitude_deg, det.intervals, gaps, fixes or {},
-                   units)
+                   units, tuple(extras))
     # the pose method's own results also carry the raw-count forms and the motions
     if method == POSE:
         fit = fit_pose(data)

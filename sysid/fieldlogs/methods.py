@@ -19,7 +19,10 @@ intervals the detector found in it:
   time order, the first one the log's opening rest;
 - ``fixes``: {parameter name: value} asked for with ``--fix`` (``params``): a method holds
   them or refuses them by name;
-- ``units``: the units as read (accelerometer, gyro), for messages.
+- ``units``: the units as read (accelerometer, gyro), for messages;
+- ``extras``: the extra parameters asked for with ``--extras``
+  (``sysid.model.strapdown.EXTRAS``): the systematic methods estimate them, the pose method
+  refuses them.
 
 It returns a ``Calibration`` (``io.calibration``: the accelerometer triad in b, the gyro
 triad and the body-frame gyro matrix M_g, one-sigmas, covariances, fit checks and its own
@@ -48,8 +51,15 @@ if TYPE_CHECKING:
 #: The default: static poses (accelerometer norms) and the motions between them (gyro),
 #: one joint least squares (``calibrate.pose``).
 POSE = "pose"
-#: method name -> "module:function", a ``Method``
-METHODS: dict[str, str] = {POSE: "sysid.fieldlogs.calibrate:pose"}
+#: method name -> "module:function", a ``Method``; the systematic family
+#: (``fieldlogs.systematic``: the strapdown solution through the motions between the rests)
+METHODS: dict[str, str] = {
+    POSE: "sysid.fieldlogs.calibrate:pose",
+    "systematic-batch": "sysid.fieldlogs.systematic:batch",
+    "systematic-ekf": "sysid.fieldlogs.systematic:ekf",
+    "systematic-graph": "sysid.fieldlogs.systematic:graph",
+    "systematic-graph-incremental": "sysid.fieldlogs.systematic:graph_incremental",
+}
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,7 @@ class LogData:
     gaps: np.ndarray
     fixes: dict[str, float] = field(default_factory=dict)
     units: tuple[str, str] = ("m/s^2", "rad/s")
+    extras: tuple[str, ...] = ()
 
 
 Method = Callable[[LogData], "Calibration"]

@@ -1,0 +1,109 @@
+"""The systematic methods of ``sysid calibrate-log``: an unlabelled log through the
+navigation-error family (``sysid.estimators.systematic``), as ``methods.Method``s.
+
+The log becomes a sysid stream: a ``SessionMeta`` (the sample rate from the time stamps, the
+site's latitude and gravity, no plan) with a ``PulseScale`` for which one pulse is one SI
+increment unit (1 m/s of delta-v, 1 rad of delta-theta), and chunks whose samples are static
+inside the detected intervals (segment: the interval's index) and moves elsewhere (segment
+-1). The commanded angles are zero: these estimators do not read them. The estimator runs
+under the stream guard and the final checks (``runner.run_estimator``).
+
+The whole log is at hand, so its white-noise densities are estimated once, from the pooled
+scatter of all its static intervals (``shared.noise.noise_for``, source ``data``), and stated
+in the metadata: every method weights by the same densities (the filter and iSAM2 would
+otherwise weight by the rests seen when they start), so they differ by their solvers only.
+
+The systematic model linearises about a unit scale, so a log in raw counts is refused (give
+it in SI units), and so is ``--fix`` (the estimators hold no parameter).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from functools import partial
+
+import numpy as np
+
+from sysid.estimators import SYSTEMATIC_METHODS, make_estimator
+from sysid.estimators.runner import run_estimator, segment_pass
+from sysid.estimators.shared.noise import noise_for
+from sysid.estimators.systematic.base import densities
+from sysid.fieldlogs.detect import sample_intervals
+from sysid.fieldlogs.methods import LogData
+from sysid.io.calibration import Calibration
+from sysid.model.chunk import (
+    ACCEL_NOISE_KEY,
+    GYRO_NOISE_KEY,
+    MOVE,
+    STATIC,
+    Chunk,
+    SessionMeta,
+)
+from sysid.model.errors import CalibrationError, ConfigError
+from sysid.model.sensors import PulseScale
+from sysid.model.units import ARCSEC
+
+#: samples per chunk fed to the estimator (the result does not depend on it)
+CHUNK_SAMPLES = 10_000
+
+
+def log_meta(data: LogData) -> SessionMeta:
+    """The session metadata of a log in SI: 1/median sample interval, the site, a pulse
+    scale of one pulse per SI increment unit (accel pulses per (m/s^2 s) = 1: accel_pps_per_g
+    = g; gyro pulses per rad = 1: gyro_pulses_per_arcsec = one arcsec in rad), and the
+    log's white-noise densities (``ACCEL_NOISE_KEY``, ``GYRO_NOISE_KEY``: the RMS over the
+    axes of those of the pooled static scatter)."""
+    rate_hz = 1.0 / float(np.median(np.diff(data.t_s)))
+    scale = PulseScale(np.full(3, data.gravity_mps2), np.full(3, ARCSEC))
+    meta = SessionMeta(data.latitude_deg, data.gravity_mps2, rate_hz, scale,
+                       description="unlabelled log (sysid calibrate-log)")
+    arw, vrw = densities(noise_for(segment_pass(meta, log_chunks(data)).segments, meta,
+                                   "data"), meta)
+    meta.extra.update({ACCEL_NOISE_KEY: float(np.sqrt(np.mean(vrw**2))),
+                       GYRO_NOISE_KEY: float(np.sqrt(np.mean(arw**2)))})
+    return meta
+
+
+def log_chunks(data: LogData, size: int = CHUNK_SAMPLES) -> Iterator[Chunk]:
+    """The log as chunks of at most ``size`` samples: increments acc * dt (m/s) and
+    gyro * dt (rad) per sample (``methods.LogData``), STATIC with the interval's index inside
+    the detected intervals, MOVE with segment -1 elsewhere."""
+    if data.gyro is None:
+        raise CalibrationError("the systematic methods need a gyro log (--gyro)")
+    n = len(data.t_s)
+    dt = sample_intervals(data.t_s)[:, None]
+    segment = np.full(n, -1, np.int64)
+    for k, iv in enumerate(data.intervals):
+        segment[iv.start:iv.stop] = k
+    mode = np.where(segment >= 0, STATIC, MOVE).astype(np.int8)
+    zero = np.zeros(n)
+    whole = Chunk(data.t_s, segment, mode, zero, zero, zero, zero, data.acc * dt,
+                  data.gyro * dt)
+    for a in range(0, n, size):
+        yield whole[a:a + size]
+
+
+def calibrate(data: LogData, method: str) -> Calibration:
+    """Calibrate ``data`` with systematic ``method`` (a name of
+    ``estimators.SYSTEMATIC_METHODS``), estimating the extras ``data.extras`` too."""
+    if method not in SYSTEMATIC_METHODS:
+        raise ConfigError(f"{method!r} is not a systematic method; choose from "
+                          f"{', '.join(SYSTEMATIC_METHODS)}")
+    if data.counts:
+        raise CalibrationError(f"{method}: the systematic model linearises about a unit "
+                               "scale: give the log in SI units (--accel-unit m/s^2 or g, "
+                               "--gyro-unit rad/s or deg/s), not raw counts")
+    if data.fixes:
+        raise CalibrationError(f"{method}: cannot hold {', '.join(sorted(data.fixes))}: the "
+                               "systematic methods estimate every parameter (drop --fix)")
+    est = make_estimator(method, log_meta(data), extras=data.extras)
+    return run_estimator(est, log_chunks(data)).calibration
+
+
+batch = partial(calibrate, method="systematic-batch")
+ekf = partial(calibrate, method="systematic-ekf")
+graph = partial(calibrate, method="systematic-graph")
+graph_incremental = partial(calibrate, method="systematic-graph-incremental")
+
+__all__ = ["CHUNK_SAMPLES", "batch", "calibrate", "ekf", "graph", "graph_incremental",
+           "log_chunks", "log_meta"]
