@@ -117,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     au, gu = ("counts", "counts") if args.counts else (args.accel_unit, args.gyro_unit)
+    extras = parse_extras(args.extras)
     log = read_input(args)
     noise = None
     if args.noise:
@@ -128,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
                           min_static_s=args.min_static_s, threshold=args.threshold)
     result = calibrate_imu_log(log, gravity_mps2=args.gravity, latitude_deg=args.latitude,
                                config=config, fixes=fixes, method=args.method,
-                               extras=parse_extras(args.extras))
+                               extras=extras)
     diag = result.calibration.diagnostics
     print(f"read {', '.join(log.source)}: {len(log)} samples; units accel {au}, gyro {gu}"
           + ("" if (log.accel_unit, log.gyro_unit) == (au, gu) else

@@ -14,7 +14,8 @@ in the metadata: every method weights by the same densities (the filter and iSAM
 otherwise weight by the rests seen when they start), so they differ by their solvers only.
 
 The systematic model linearises about a unit scale, so a log in raw counts is refused (give
-it in SI units), and so is ``--fix`` (the estimators hold no parameter).
+it in SI units), and so is ``--fix`` (the estimators hold no parameter), a log without a
+gyro, and a clock gap in a motion (a gap at rest only shortens the rest's mean).
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.sensors import PulseScale
 from sysid.model.units import ARCSEC
 
-#: samples per chunk fed to the estimator (the result does not depend on it)
+#: the noise source recorded in ``diagnostics["systematic"]["noise_density"]``
+LOG_NOISE_SOURCE = "stated from the pooled scatter of the log's static intervals"
+#: samples per chunk fed to the estimator
 CHUNK_SAMPLES = 10_000
 
 
@@ -68,8 +71,7 @@ def log_chunks(data: LogData, size: int = CHUNK_SAMPLES) -> Iterator[Chunk]:
     """The log as chunks of at most ``size`` samples: increments acc * dt (m/s) and
     gyro * dt (rad) per sample (``methods.LogData``), STATIC with the interval's index inside
     the detected intervals, MOVE with segment -1 elsewhere."""
-    if data.gyro is None:
-        raise CalibrationError("the systematic methods need a gyro log (--gyro)")
+    assert data.gyro is not None
     n = len(data.t_s)
     dt = sample_intervals(data.t_s)[:, None]
     segment = np.full(n, -1, np.int64)
@@ -93,11 +95,26 @@ def calibrate(data: LogData, method: str) -> Calibration:
         raise CalibrationError(f"{method}: the systematic model linearises about a unit "
                                "scale: give the log in SI units (--accel-unit m/s^2 or g, "
                                "--gyro-unit rad/s or deg/s), not raw counts")
+    if data.gyro is None:
+        raise CalibrationError(f"{method}: needs a gyro log (--gyro)")
+    moving = np.ones(len(data.t_s), bool)
+    for iv in data.intervals:
+        moving[iv.start:iv.stop] = False
+    lost = np.flatnonzero(data.gaps & moving)
+    if len(lost):
+        raise CalibrationError(f"{method}: {len(lost)} clock gap(s) in the motions (the first "
+                               f"before t = {data.t_s[lost[0]] - data.t_s[0]:.3f} s): the "
+                               "strapdown solution through a motion needs every sample")
     if data.fixes:
         raise CalibrationError(f"{method}: cannot hold {', '.join(sorted(data.fixes))}: the "
                                "systematic methods estimate every parameter (drop --fix)")
-    est = make_estimator(method, log_meta(data), extras=data.extras)
-    return run_estimator(est, log_chunks(data)).calibration
+    meta = log_meta(data)
+    est = make_estimator(method, meta, extras=data.extras)
+    cal = run_estimator(est, log_chunks(data)).calibration
+    cal.diagnostics.setdefault("systematic", {})["noise_density"] = {
+        "arw_rad_sqrt_s": [meta.extra[GYRO_NOISE_KEY]] * 3,
+        "vrw_mps_sqrt_s": [meta.extra[ACCEL_NOISE_KEY]] * 3, "source": LOG_NOISE_SOURCE}
+    return cal
 
 
 batch = partial(calibrate, method="systematic-batch")
@@ -105,5 +122,5 @@ ekf = partial(calibrate, method="systematic-ekf")
 graph = partial(calibrate, method="systematic-graph")
 graph_incremental = partial(calibrate, method="systematic-graph-incremental")
 
-__all__ = ["CHUNK_SAMPLES", "batch", "calibrate", "ekf", "graph", "graph_incremental",
-           "log_chunks", "log_meta"]
+__all__ = ["CHUNK_SAMPLES", "LOG_NOISE_SOURCE", "batch", "calibrate", "ekf", "graph",
+           "graph_incremental", "log_chunks", "log_meta"]
