@@ -591,11 +591,11 @@ def test_a_registered_method_gets_the_log_and_the_static_intervals(
     assert cal.diagnostics["gravity_source"] == "given"
     assert "method: echo" in result.summary()
     with pytest.raises(ConfigError, match=r"unknown calibrate-log method 'nope'; "
-                       r"choose from pose, echo"):
+                       r"choose from pose, systematic-batch, .*, echo$"):
         calibrate.calibrate_log(sim.t_s, sim.acc, sim.gyro, counts=True, method="nope")
     with pytest.raises(SystemExit):
         main(["calibrate-log", "--help"])
-    assert "--method {pose,echo}" in capsys.readouterr().out
+    assert "--method {" + ",".join(methods.METHODS) + "}" in capsys.readouterr().out
     acc_path, gyr_path, out = tmp_path / "acc.txt", tmp_path / "gyro.txt", tmp_path / "cal.json"
     logs.write_log(acc_path, sim.t_s, sim.acc / sim.accel_scale)
     logs.write_log(gyr_path, sim.t_s, gyro)
