@@ -4,9 +4,11 @@ the simulator's truth; the systematic methods against each other; what they refu
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -19,19 +21,30 @@ from sysid.io.calibration import Calibration
 from sysid.io.logs import write_log
 from sysid.model.errors import CalibrationError
 from sysid.model.units import DEG
-from sysid.stream.simulate import psins19_simulator
 
 SYSTEMATIC = [m for m in METHODS if m.startswith("systematic")]
 
 
+def _example() -> ModuleType:
+    path = Path(__file__).resolve().parent.parent / "examples" / "psins19_log.py"
+    spec = importlib.util.spec_from_file_location("examples_psins19_log", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+EXAMPLE = _example()
+
+
 @pytest.fixture(scope="module")
 def stream(tmp_path_factory: pytest.TempPathFactory) -> tuple[simulate.SimulatedLog, Path]:
-    """The 19-position stream (988 s at 100 Hz, lat 34), labels dropped, written as two
-    ``t x y z`` logs in SI (m/s^2, rad/s) and as raw counts."""
-    log = simulate.unlabelled_log(psins19_simulator(np.random.default_rng(0)))
+    """The 19-position stream (988 s at 100 Hz, lat 34), labels dropped, as
+    ``examples/psins19_log.py`` writes it (two ``t x y z`` logs in SI: m/s^2, rad/s; the
+    truth), and as raw counts."""
     d = tmp_path_factory.mktemp("psins19")
-    write_log(d / "acc.txt", log.t_s, log.acc / log.accel_scale)
-    write_log(d / "gyro.txt", log.t_s, log.gyro / log.gyro_scale)
+    assert EXAMPLE.main(["--out-dir", str(d), "--seed", "0"]) == 0
+    log = EXAMPLE.psins19_log(0)
     write_log(d / "acc_counts.txt", log.t_s, log.acc)
     write_log(d / "gyro_counts.txt", log.t_s, log.gyro)
     return log, d
@@ -64,11 +77,11 @@ def _estimated(cal: Calibration) -> list[str]:
 def test_every_method_within_3p5_sigma_of_the_truth(
         method: str, calibrations: dict[str, Calibration],
         stream: tuple[simulate.SimulatedLog, Path]) -> None:
-    log, _ = stream
+    _, d = stream
     cal = calibrations[method]
     names = _estimated(cal)
     assert len(names) == 24  # accel 9, gyro triad in d 9, M_g's off-diagonals 6
-    truth = Calibration.from_truth(log.sim.truth, log.sim.g).values()
+    truth = Calibration.load(d / "truth.cal.json").values()
     v, s = cal.values(), cal.sigmas()
     z = {n: (v[n] - truth[n]) / s[n] for n in names}
     assert all(abs(x) < 3.5 for x in z.values()), z
