@@ -23,7 +23,8 @@ of real time; the fast path's peak memory (tracemalloc) as the stream grows 1x -
 method) and what a 1,000-trial sweep costs on 2 workers; the whole-process CPU time of
 ``sysid calibrate-log`` on the Xsens recording (tests/data/xsens-mti, unpacked; a subprocess,
 CPU from ``resource.getrusage`` of children); the figures the test suite leaves to this script
-(``suite_figures``: the long-run memory, the connection waits). Each section is a function
+(``suite_figures``: the long-run memory, the connection waits); the systematic family on the
+19-position sequence as a multiple of real time (``systematic``). Each section is a function
 ``(Bench) -> list[Row]`` listed in ``SECTIONS``.
 """
 
@@ -436,6 +437,36 @@ def calibrate_log_cpu(b: Bench) -> list[Row]:
                 value=f"{best:.2f} s CPU", note="target <= 0.65 s (the C++ tool, same file)")]
 
 
+def systematic(b: Bench) -> list[Row]:
+    """The systematic family on PSINS's 19-position sequence (988 s at 100 Hz, PSINS's noise;
+    with --quick its rests shortened to 2 s), chunks in memory, one process: targets 100x real
+    time for the EKF, 50x for the batch fit and the graphs (PSINS: 5.5 min of CPU for 982 s);
+    then with the three extras (ka2, lever arms, time offset)."""
+    from sysid.stream.simulate import psins19_extras, psins19_simulator, psins19_truth
+
+    plan = load_plan("psins19")
+    if b.repeats == 1 and b.samples < 20_000:  # --quick
+        plan = plan.scaled(dwell_s=2.0)
+    sim = psins19_simulator(np.random.default_rng(0), plan=plan)
+    chunks = list(sim.chunks(b.chunk_size))
+    g = sim.config.gravity
+    sim_x = psins19_simulator(np.random.default_rng(0), plan=plan,
+                              truth=psins19_truth(g, psins19_extras(g)))
+    chunks_x = list(sim_x.chunks(b.chunk_size))
+    n = sum(len(c) for c in chunks)
+    targets = {"systematic-ekf": 100, "systematic-batch": 50, "systematic-graph": 50,
+               "systematic-graph-incremental": 50}
+    rows = []
+    for extras, meta, cs in (((), sim.meta, chunks),
+                             (("quadratic", "lever_arms", "time_offset"), sim_x.meta, chunks_x)):
+        for method, target in targets.items():
+            stream_s, est_s = time_run(lambda m=method, e=extras, mt=meta: make_estimator(
+                m, mt, extras=e), lambda c=cs: c, None, b.repeats)
+            rows.append(Row("systematic", f"{method}{' + extras' if extras else ''}", n,
+                            stream_s, est_s, note=f"target >= {target}x real time"))
+    return rows
+
+
 #: the test files whose figures ``suite_figures`` prints (the tests assert shapes only)
 TESTS = Path(__file__).resolve().parents[1] / "tests"
 
@@ -496,7 +527,7 @@ def suite_figures(b: Bench) -> list[Row]:
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
                                                 logging_overhead, live_path, memory,
                                                 calibrate_log_cpu, montecarlo_trial,
-                                                suite_figures]
+                                                systematic, suite_figures]
 
 
 # -- the table --------------------------------------------------------------------------------

@@ -20,6 +20,8 @@ CASES = {
                ["table3.md", "table3.png", "table3.parquet", "table3.summary.md"]),
     "table4": (["--runs", "1"], ["table4.md", "table4.png", "table4.parquet"]),
     "plans": (["--runs", "1"], ["plans.md", "plans.png", "plans.parquet"]),
+    "families": (["--runs", "1", "--plans", "psins19", "--methods", "norm-exact",
+                  "systematic-batch"], ["families.md", "families.csv"]),
     "batch_vs_filter": (["--runs", "1"], ["batch_vs_filter.md", "batch_vs_filter.png",
                                           "batch_vs_filter.compare.md",
                                           "batch_vs_filter.parquet"]),

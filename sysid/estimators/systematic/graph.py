@@ -81,7 +81,7 @@ class GraphModel:
             return self._whitened(self.problem.rest(k, p, self.attitude(k, psi)), (psi,))
 
         return custom_factor(self._noise, [P_KEY, attitude_key(k)],
-                             [self.units, np.full(3, ATTITUDE_UNIT)], fn)
+                             [self.units, np.full(3, ATTITUDE_UNIT)], _last_call(fn))
 
     def motion_factor(self, k: int) -> gtsam.CustomFactor:
         def fn(p: Array, psi0: Array, psi1: Array) -> tuple[Array, list[Array]]:
@@ -90,7 +90,7 @@ class GraphModel:
 
         return custom_factor(self._noise, [P_KEY, attitude_key(k), attitude_key(k + 1)],
                              [self.units, np.full(3, ATTITUDE_UNIT), np.full(3, ATTITUDE_UNIT)],
-                             fn)
+                             _last_call(fn))
 
     def factors_of_rest(self, k: int) -> gtsam.NonlinearFactorGraph:
         """Rest k's factor and that of the motion that led to it."""
@@ -107,6 +107,20 @@ class GraphModel:
         cov = joint_cov(marginals, [P_KEY], [self.units])
         m = 6 * int(graph.size())
         return p, cov, Chi2(2.0 * graph.error(values), m - len(p) - 3 * len(self.C0))
+
+
+def _last_call(fn):
+    """``fn`` remembering its last arguments and result: GTSAM evaluates a factor's error and
+    then linearises it at the same values, and a motion's integration is the costly part."""
+    last: list = [None, None]
+
+    def cached(*args: Array):
+        key = b"".join(np.asarray(a, float).tobytes() for a in args)
+        if last[0] != key:
+            last[0], last[1] = key, fn(*args)
+        return last[1]
+
+    return cached
 
 
 def initial_values(n_rests: int, P: int) -> gtsam.Values:
