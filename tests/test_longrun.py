@@ -5,7 +5,7 @@ whole), through the stream guard into the EKF (fast path) and the iSAM2 graph in
   norm-exact max |z| 0.0014, sigmas within 7e-5; iSAM2 vs the batch graph max |z| 1e-5,
   sigmas within 8e-7; the bounds below are about 3x those).
 - A checkpoint written to JSON mid-run (guard and both estimators, mid-segment) and resumed
-  gives the identical result.
+  gives the identical result (the EKF bit for bit, the iSAM2 graph to rounding).
 - Memory: the tracemalloc peak is working memory (chunks, the segment the guard holds), which
   does not grow with the stream, plus the per-segment statistics the estimators keep
   (``segments``), a few kilobytes per segment. Asserted as a shape at 2x and 20x (flat against
@@ -146,13 +146,18 @@ def test_isam2_equals_the_batch_graph_on_the_same_segments(long_run):
     assert max(cal.diagnostics["graph"]["live_factors"].values()) <= 1
 
 
-def test_checkpoint_mid_run_resumes_to_the_identical_result(long_run):
+def test_checkpoint_mid_run_resumes_to_the_uninterrupted_result(long_run):
     seen, holding = long_run["at"]
     assert 0.4 < seen / long_run["samples"] < 0.6 and holding is not None  # mid-segment
-    for m in METHODS:
-        a, b = long_run["estimates"][m], long_run["resumed"][m]
-        assert a.values() == b.values(), m
-        assert a.sigmas() == b.sigmas(), m
+    a, b = long_run["estimates"]["ekf"], long_run["resumed"]["ekf"]
+    assert a.values() == b.values() and a.sigmas() == b.sigmas()  # its state: bit for bit
+    # the iSAM2 keeps linearisation points that a checkpoint does not hold (reading one must
+    # not re-base the run): the resumed run agrees to rounding (measured max |z| 4e-14)
+    a, b = long_run["estimates"]["graph-incremental"], long_run["resumed"]["graph-incremental"]
+    z = _z(b, a, PARAMETER_NAMES)
+    assert len(z) == len(PARAMETER_NAMES) and max(map(abs, z.values())) < 1e-10, z
+    ratio = _ratio(b, a, PARAMETER_NAMES)
+    assert max(abs(r - 1.0) for r in ratio.values()) < 1e-10, ratio
     ga, gb = long_run["a"].guard.report(), long_run["b"].guard.report()
     assert ga == gb
 
