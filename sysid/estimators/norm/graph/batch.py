@@ -178,8 +178,9 @@ class GraphOptions:
     """Options of the factor-graph estimators, validated; in their checkpoints and, with
     ``to_dict``, in ``diagnostics["graph"]["options"]``. huber_k: Huber threshold of the norm
     factors (None: least squares); joint: one graph for triads and unification (batch only);
-    window, tol, max_steps: the incremental graph's live factors, iSAM2 tolerance (key units)
-    and Gauss-Newton re-updates per segment (window None: 1, or 2 x 9 with the robust loss)."""
+    window, tol, max_steps: the incremental graph's live factors, iSAM2 relinearisation
+    threshold (key units) and Gauss-Newton re-updates per segment (window None: 1, or 2 x 9
+    with the robust loss)."""
 
     noise: str = "auto"
     huber_k: float | None = None

@@ -16,7 +16,8 @@ factor's sigma. Until the data make the triad observable that bound is huge (the
 prior is loose), so the first factors stay live until then; a triad that the data never make
 observable (a degenerate plan) folds anyway beyond ``MAX_LIVE`` live factors, counted in
 ``diagnostics["graph"]["forced_folds"]``. Each update is one ISAM2 update plus Gauss-Newton
-re-updates while the step exceeds ``tol`` key units (iSAM2 takes one step per update);
+re-updates while the step exceeds the stopping rule's ``CONVERGED_SIGMA`` (iSAM2 takes one
+step per update);
 ``estimate()`` converges fully on a copy of the graph, leaving the iSAM2 as it is, so that
 neither an observer nor a checkpoint (``get_state``) changes the run. The unification
 (stage 2, ``graph.unification``) is solved on demand in ``estimate(body=True)`` from the stored
@@ -144,8 +145,8 @@ def _linearised(factors: list[gtsam.NonlinearFactor], key: int, z: Array) -> gts
 class IncrementalGraphEstimator(SegmentStreamMixin):
     """The factor graph solved by iSAM2 as segments complete (module docstring: bounded cost
     by GTSAM's linearised summary of the past per triad, a ``LinearContainerFactor``, plus
-    ``window`` live factors; relinearisation threshold and convergence tolerance ``tol`` in key
-    units, relinearise every update)."""
+    ``window`` live factors; relinearisation threshold ``tol`` in key units, relinearise
+    every update)."""
 
     name = "graph-incremental"
 
@@ -187,12 +188,11 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         return self._isam.calculateEstimate().atVector(KEYS[sensor])
 
     def _converge(self, sensors: tuple[str, ...], max_steps: int) -> None:
-        """Gauss-Newton re-updates (at most max_steps) until the pending step is below ``tol``
-        key units."""
-        keys = [KEYS[s] for s in sensors if self._in_graph(s)]
+        """Gauss-Newton re-updates (at most max_steps: a budget per segment, not a refusal)
+        until the pending step of ``sensors`` is within the stopping rule's tolerance,
+        ``CONVERGED_SIGMA`` (``_pending_step_sigma``)."""
         for _ in range(max_steps):
-            delta = self._isam.getDelta()
-            if all(np.max(np.abs(delta.at(k))) < self.tol for k in keys):
+            if self._pending_step_sigma(sensors) <= CONVERGED_SIGMA:
                 return
             self._isam.update()
 
@@ -406,12 +406,13 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         return values, {k: cov[a:b, a:b] for k, a, b in zip(keys, edges[:-1], edges[1:],
                                                             strict=True)}, it.record(refuse=False)
 
-    def _pending_step_sigma(self) -> float:
+    def _pending_step_sigma(self, sensors: tuple[str, ...] = SENSORS) -> float:
         """The iSAM2 solution's pending Gauss-Newton step in sigma units (``getDelta`` over the
-        marginal sigmas, ``convergence.step_sigma``), the largest over the triads in the graph."""
+        marginal sigmas, ``convergence.step_sigma``), the largest over ``sensors`` in the
+        graph."""
         steps, sigmas = [], []
         delta = self._isam.getDelta()
-        for sensor in SENSORS:
+        for sensor in sensors:
             if self._in_graph(sensor):
                 steps.append(delta.at(KEYS[sensor]))
                 sigmas.append(np.sqrt(np.diag(self._isam.marginalCovariance(KEYS[sensor]))))
