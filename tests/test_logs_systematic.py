@@ -183,3 +183,18 @@ def test_gap_in_a_motion_refused(stream: tuple[simulate.SimulatedLog, Path]) -> 
         calibrate.calibrate_log(log.t_s[keep], log.acc[keep] / log.accel_scale,
                                 log.gyro[keep] / log.gyro_scale, gravity_mps2=log.sim.g,
                                 latitude_deg=34.0, method="systematic-batch")
+
+
+def test_systematic_batch_on_the_paper2018_log() -> None:
+    """The paper's plan as an unlabelled log (an opening rest of 30 s, 16 poses, the moves
+    between them and constant-rate revolutions, all motions here): within 3.5 sigma."""
+    log = simulate.simulated_log(np.random.default_rng(1), quantise=False)
+    result = calibrate.calibrate_log(log.t_s, log.acc / log.accel_scale,
+                                     log.gyro / log.gyro_scale, gravity_mps2=log.sim.g,
+                                     latitude_deg=45.0, method="systematic-batch")
+    cal = result.calibration
+    truth = Calibration.from_truth(log.sim.truth, log.sim.g).values()
+    v, s = cal.values(), cal.sigmas()
+    z = {n: (v[n] - truth[n]) / s[n] for n in _estimated(cal)}
+    assert len(z) == 24 and all(abs(x) < 3.5 for x in z.values()), z
+    assert cal.diagnostics["systematic"]["sequence"]["rests"] == 17
