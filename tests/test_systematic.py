@@ -206,13 +206,19 @@ def test_extras_are_recovered_within_sigma():
 
 def test_paper2018_session_within_three_sigma():
     """The paper's session: 16 dwells and the slews between them (the rate runs after the last
-    dwell are no motion between rests); quantised pulses (not modelled: the fit check scales
-    the sigmas)."""
+    dwell are no motion between rests); whole pulses, the counters' fractions shared by
+    neighbouring rests and motions: modelled, the fit check passes without scaling."""
     sim = paper2018_simulator(np.random.default_rng(4))
-    cal = _run("systematic-batch", sim)
-    assert np.abs(_z(cal, _truth(sim))).max() < 3.0
-    seq = cal.diagnostics["systematic"]["sequence"]
+    cals = {m: _run(m, sim) for m in ("systematic-batch", "systematic-ekf")}
+    for method, cal in cals.items():
+        assert np.abs(_z(cal, _truth(sim))).max() < 3.0, method
+        check = cal.diagnostics["fit"]
+        assert check.consistent and check.scale == 1.0, (method, check)
+    seq = cals["systematic-batch"].diagnostics["systematic"]["sequence"]
     assert seq["rests"] == 16 and seq["motions"] == 15 and seq["unused_s"] > 500
+    v0, s0 = cals["systematic-batch"].values(), cals["systematic-batch"].sigmas()
+    v1 = cals["systematic-ekf"].values()
+    assert max(abs(v1[n] - v0[n]) / s0[n] for n in SENSOR) < 0.05
 
 
 @pytest.mark.slow

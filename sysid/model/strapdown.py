@@ -262,7 +262,9 @@ class Interval:
     A_end: body-frame rotation over the interval, (3, 3); E_end: the Earth's rotation over it
     in n, (3, 3), so C_end = E_end C_0 A_end; dV: sum C_n_b f_b dt without gravity, m/s (3,);
     duration_s; eps_p (3, P), dV_p (3, P), dV_psi (3, 3): first-order error model; cov: (6, 6)
-    covariance of (eps, dV) from white sensor noise (None without densities)."""
+    covariance of (eps, dV) from white sensor noise (None without densities); q_start, q_end:
+    derivatives of (eps, dV) by the rounding a pulse counter carries at the interval's start and
+    end (``Rounding``), (6, 6) each (None for unquantised outputs)."""
 
     A_end: Array
     E_end: Array
@@ -272,13 +274,34 @@ class Interval:
     dV_p: Array
     dV_psi: Array
     cov: Array | None
+    q_start: Array | None = None
+    q_end: Array | None = None
+
+
+@dataclass(frozen=True)
+class Rounding:
+    """Pulse counters that carry their fraction: the sum of a sample run's pulse increments
+    misses the true one by ``e_start - e_end``, the fractions left in the counter at the run's
+    two ends (each uniform in [0, 1) pulse, variance 1/12, shared by the runs on either side).
+    gyro_rad, accel_mps: one pulse in SI (rad, m/s), shape (3,); columns of ``q_start`` and
+    ``q_end``: the fractions of the gyro x, y, z and the accelerometer x, y, z counters."""
+
+    gyro_rad: Array
+    accel_mps: Array
+
+    #: variance of one fraction, pulses^2
+    VARIANCE = 1.0 / 12.0
 
 
 def integrate(comp: Compensated, C_n_b0: Array, w_ie_n: Array, dt_s: Array,
-              arw: Array | None = None, vrw: Array | None = None) -> Interval:
+              arw: Array | None = None, vrw: Array | None = None,
+              rounding: Rounding | None = None) -> Interval:
     """Attitude and velocity change over the compensated samples ``comp`` from C_n_b0, with
     the first-order error model and, given the densities ``arw`` (rad/sqrt(s)) and ``vrw``
-    (m/s/sqrt(s)), shape (3,), the noise covariance."""
+    (m/s/sqrt(s)), shape (3,), the noise covariance; with ``rounding``, the derivatives by the
+    counters' fractions at the two ends (the first sample's increment carries +e_start, the
+    last one's -e_end; the fractions inside telescope, their rotation by one sample's turn,
+    below 1e-2 of these, left out)."""
     if len(dt_s) == 0:
         raise ConfigError("strapdown: an interval needs at least one sample")
     phi = comp.phi
@@ -301,29 +324,43 @@ def integrate(comp: Compensated, C_n_b0: Array, w_ie_n: Array, dt_s: Array,
     dV_p = np.einsum("nij,njp->ip", M_mid, comp.df_dp * dt_s[:, None, None]) \
         - np.einsum("nij,njk,nkp->ip", fx, CE, H)
     dV_psi = -np.einsum("nij,njk->ik", fx, E_mid)
-    cov = None
-    if arw is not None and vrw is not None:
-        # gyro noise of sample j: eps <- A_end^T A_{j+1}; dV <- -(sum_{i>j} [f_n,i x] E_i dt
-        # + [f_n,j x] E_j dt / 2) C_0 A_{j+1}
+    cov = q_start = q_end = None
+    if (arw is not None and vrw is not None) or rounding is not None:
+        # gyro error of sample j: eps <- A_end^T A_{j+1}; dV <- -(sum_{i>j} [f_n,i x] E_i dt
+        # + [f_n,j x] E_j dt / 2) C_0 A_{j+1}; accelerometer error: dV <- C_n_b(mid) dt
         FE = fx @ E_mid
         F_after = FE[::-1].cumsum(axis=0)[::-1] - FE
         B = np.concatenate([A_end.T[None] @ A_next,
                             -(F_after + 0.5 * FE) @ (C_n_b0 @ A_next)], axis=1)  # (n, 6, 3)
-        cov = np.einsum("nia,a,nja->ij", B, arw**2, B * dt_s[:, None, None])
-        cov[3:, 3:] += np.einsum("nia,a,nja->ij", M_mid, vrw**2, M_mid * dt_s[:, None, None])
+        if arw is not None and vrw is not None:
+            cov = np.einsum("nia,a,nja->ij", B, arw**2, B * dt_s[:, None, None])
+            cov[3:, 3:] += np.einsum("nia,a,nja->ij", M_mid, vrw**2,
+                                     M_mid * dt_s[:, None, None])
+        if rounding is not None:
+            def ends(j: int) -> Array:
+                G = np.zeros((6, 6))
+                G[:, :3] = B[j] * rounding.gyro_rad[None, :]
+                G[3:, 3:] = M_mid[j] * rounding.accel_mps[None, :]
+                return G
+
+            q_start, q_end = ends(0), -ends(-1)
     T = float(t_end[-1])
-    return Interval(A_end, exp_so3(-T * w_ie_n), dV, T, eps_p, dV_p, dV_psi, cov)
+    return Interval(A_end, exp_so3(-T * w_ie_n), dV, T, eps_p, dV_p, dV_psi, cov, q_start,
+                    q_end)
 
 
 @dataclass(frozen=True)
 class Residual:
     """A residual r (m,), its derivatives by p (m, P) and by the left attitude perturbations
-    of the rests it ties (one (m, 3) block per rest), and its noise covariance (m, m)."""
+    of the rests it ties (one (m, 3) block per rest), its noise covariance (m, m), and its
+    derivatives by the counters' fractions at its start and end (``Rounding``; (m, 6) each,
+    None for unquantised outputs)."""
 
     r: Array
     J_p: Array
     J_att: tuple[Array, ...]
     cov: Array
+    J_q: tuple[Array, Array] | None = None
 
 
 def motion_residual(it: Interval, C_k: Array, C_k1: Array, gravity_n: Array) -> Residual:
@@ -339,14 +376,19 @@ def motion_residual(it: Interval, C_k: Array, C_k1: Array, gravity_n: Array) -> 
     r = np.concatenate([r_rot, it.dV + gravity_n * it.duration_s])
     if it.cov is None:
         raise ConfigError("motion residual: the interval was integrated without noise densities")
-    return Residual(r, J_p, (J_k, J_k1), it.cov)
+    J_q = None
+    if it.q_start is not None and it.q_end is not None:
+        J_q = (np.vstack([Ji @ it.q_start[:3], it.q_start[3:]]),
+               np.vstack([Ji @ it.q_end[:3], it.q_end[3:]]))
+    return Residual(r, J_p, (J_k, J_k1), it.cov, J_q)
 
 
 def rest_residual(comp: Compensated, dt_s: Array, C_k: Array, gravity_n: Array,
-                  w_ie_n: Array, arw: Array, vrw: Array) -> Residual:
+                  w_ie_n: Array, arw: Array, vrw: Array,
+                  rounding: Rounding | None = None) -> Residual:
     """Mean specific force and rate of a rest against gravity and the Earth rate seen at
     attitude C_k (C_n_b), shape (6,): [f_b - C_k^T (-g_n) (m/s^2), w_b - C_k^T w_ie^n
-    (rad/s)]."""
+    (rad/s)]; with ``rounding``, the means' derivatives by the counters' end fractions."""
     T = float(dt_s.sum())
     wts = dt_s[:, None] / T
     f = (comp.f_b * wts).sum(axis=0)
@@ -357,9 +399,16 @@ def rest_residual(comp: Compensated, dt_s: Array, C_k: Array, gravity_n: Array,
                      comp.dphi_dp.sum(axis=0) / T])
     J_k = np.vstack([-C_k.T @ skew(up), -C_k.T @ skew(w_ie_n)])
     cov = np.diag(np.concatenate([vrw**2, arw**2]) / T)
-    return Residual(r, J_p, (J_k,), cov)
+    J_q = None
+    if rounding is not None:
+        Js = np.zeros((6, 6))
+        Js[:3, 3:] = np.diag(rounding.accel_mps) / T
+        Js[3:, :3] = np.diag(rounding.gyro_rad) / T
+        J_q = (Js, -Js)
+    return Residual(r, J_p, (J_k,), cov, J_q)
 
 
 __all__ = ["CORE_SIZE", "EXTRAS", "Compensated", "Interval", "Layout", "Raw", "Residual",
+           "Rounding",
            "compensate", "integrate", "motion_residual", "prefix_products",
            "raw_rate_derivative", "rest_residual", "right_jacobian", "right_jacobian_inverse"]

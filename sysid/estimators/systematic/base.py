@@ -146,9 +146,11 @@ class SystematicStream(SegmentStreamMixin):
         """A run of ready samples (the filter steps through them as they come)."""
 
     def site(self) -> Site:
-        """Gravity, Earth rate and the noise densities (``options.noise``)."""
+        """Gravity, Earth rate, the noise densities (``options.noise``) and, for whole pulse
+        counts (every segment's, ``SegmentStats.quantised``), the counters' rounding."""
         arw, vrw = densities(noise_for(self.segments, self.meta, self.options.noise), self.meta)
-        return Site.of(self.meta, arw, vrw)
+        quantised = bool(self.segments) and all(s.quantised for s in self.segments)
+        return Site.of(self.meta, arw, vrw, quantised)
 
     def not_determined(self, exc: CalibrationError) -> Calibration:
         """The estimate while the rests so far do not determine every parameter (or a fit

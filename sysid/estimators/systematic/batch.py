@@ -34,8 +34,8 @@ from sysid.model.frames import Array
 
 @dataclass(frozen=True)
 class Solution:
-    """p (P,), the rests' attitudes C_n_b, the covariance of every unknown (P + 3 K square,
-    unscaled), the fit check, the convergence record."""
+    """p (P,), the rests' attitudes C_n_b, the covariance of every unknown (p, the attitudes'
+    corrections, the counter fractions; unscaled), the fit check, the convergence record."""
 
     p: Array
     attitudes: list[Array]
@@ -55,18 +55,20 @@ def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
     shared stopping rule (``shared.convergence``), a CalibrationError at its cap."""
     p = np.array(p0, float)
     C = problem.initial_attitudes(p) if attitudes is None else list(attitudes)
-    P = len(p)
+    P, K, B = len(p), len(C), problem.boundaries
+    q = np.zeros((B, 6))
     it = Iterations(f"{what}: Gauss-Newton", rule)
-    names = unknown_names(problem.layout, len(C))
+    names = unknown_names(problem.layout, K, B)
     while it.running():
-        N, g, _, _ = normal_equations(problem, p, C)
+        N, g, _, _ = normal_equations(problem, p, C, q)
         cov = determined_inverse(N, what, names)
         dx = -cov @ g
         p = p + dx[:P]
-        C = retract(C, dx[P:])
+        C = retract(C, dx[P:P + 3 * K])
+        q = q + dx[P + 3 * K:].reshape(B, 6)
         it.step(step_sigma(dx, np.sqrt(np.diag(cov))))
     record = it.record()
-    N, g, chi2, m = normal_equations(problem, p, C)
+    N, g, chi2, m = normal_equations(problem, p, C, q)
     cov = determined_inverse(N, what, names)
     return Solution(p, C, cov, chi2_check(Chi2(chi2, m - len(g))), record)
 

@@ -50,20 +50,18 @@ from sysid.io.calibration import Calibration, TriadModel
 from sysid.model.chunk import SessionMeta
 from sysid.model.errors import ConfigError
 from sysid.model.frames import Array, exp_so3
-from sysid.model.strapdown import Interval, Raw, compensate, integrate, motion_residual
+from sysid.model.strapdown import Interval, Raw, Rounding, compensate, integrate, rest_residual
 from sysid.stream.segments import SegmentStats
 
 #: Zero-velocity measurement noise at the end of a motion, m/s: far below the VRW over a
 #: block, so the velocity is as exactly zero as the batch fit takes it.
 ZUPT_SIGMA_MPS = 1e-6
-#: A parameter whose sigma is above this fraction of its prior sigma is not yet observed.
-UNSEEN_FRACTION = 0.5
 
 
 class SystematicEkfEstimator(SystematicStream):
-    """The filter in the streaming protocol; ``block_s``: time per propagation (and between
-    zero-velocity updates at rest), s; ``passes``: passes over the stream (the live one and
-    ``passes - 1`` at the end)."""
+    """The filter in the streaming protocol; ``block_s``: time per propagation along a
+    motion, s; ``passes``: passes over the stream (the live one and ``passes - 1`` at the
+    end)."""
 
     name = "systematic-ekf"
 
@@ -76,16 +74,27 @@ class SystematicEkfEstimator(SystematicStream):
         self.block_s, self.passes = float(block_s), int(passes)
         self.block_samples = max(1, int(round(block_s * meta.sample_rate_hz)))
         P = self.layout.size
-        self.kf = ExtendedKalmanFilter(dim_x=6 + P, dim_z=3)
         self._prior = prior_sigma(self.layout)
-        # the filter's state is x / scale (its prior sigma, 1 m/s for dv): parameters spread
-        # over eight decades would otherwise lose the Joseph form's precision in P
-        self._scale = np.concatenate([ATTITUDE_PRIOR_RAD, np.ones(3), self._prior])
-        self._H_v = np.hstack([np.zeros((3, 3)), np.eye(3), np.zeros((3, P))])
         self._pending: list[Run] = []  # runs before the filter starts (the first rest)
         self._site: Site | None = None
         self.passes_done = 0
         self._reset(np.zeros(P))
+
+    def _layout_state(self, rounded: bool) -> None:
+        """The error state: psi (3), dv (3), for whole pulses the counter fractions at the
+        current piece's (rest's or motion's) start and end (6 + 6, pulses: ``Rounding``),
+        then dp; the filter holds it divided by ``_scale`` (its prior sigma, 1 m/s for dv):
+        parameters spread over eight decades would otherwise lose the Joseph form's precision
+        in P. Fractions inside a piece are left out: along a motion the blocks' cancel (up to
+        one sample's turn), and a rest is one update."""
+        P = self.layout.size
+        self._q = 6 if rounded else None  # where the fractions start
+        self._ip = 18 if rounded else 6  # where dp starts
+        fractions = np.full(12, np.sqrt(Rounding.VARIANCE)) if rounded else np.zeros(0)
+        self._scale = np.concatenate([ATTITUDE_PRIOR_RAD, np.ones(3), fractions, self._prior])
+        self.kf = ExtendedKalmanFilter(dim_x=self._ip + P, dim_z=3)
+        self._H_v = np.zeros((3, self._ip + P))
+        self._H_v[:, 3:6] = np.eye(3)
 
     def _reset(self, p_hat: Array) -> None:
         """A new pass from calibration p_hat: not started until the first rest aligns it."""
@@ -95,6 +104,7 @@ class SystematicEkfEstimator(SystematicStream):
         self._left: Raw | None = None  # samples short of a block, of the current kind
         self._nis, self._dims, self._rests_done = 0.0, 0, 0
         self._moving = False
+        self._pieces = 0  # pieces begun this pass (rests and motions)
 
     # -- stream ---------------------------------------------------------------------------
     def on_run(self, run: Run) -> None:
@@ -117,10 +127,11 @@ class SystematicEkfEstimator(SystematicStream):
 
     def _align(self, rest: Raw) -> None:
         assert self._site is not None
+        self._layout_state(self._site.rounding is not None)
         self.C_hat = align(rest, self.p_hat, self.layout, self._site)
-        P0 = np.eye(6 + self.layout.size)
+        P0 = np.eye(self.kf.dim_x)
         P0[3:6, 3:6] = 0.0  # at rest: no velocity
-        self.kf.x = np.zeros(6 + self.layout.size)
+        self.kf.x = np.zeros(self.kf.dim_x)
         self.kf.P = P0
 
     def finish(self) -> list[SegmentStats]:
@@ -137,53 +148,90 @@ class SystematicEkfEstimator(SystematicStream):
         return done
 
     def _step(self, run: Run) -> None:
+        """A run: a motion's samples propagate in blocks of ``block_s`` as they come; a rest
+        is one update when it closes (its blocks' sums would share counter fractions)."""
         raw = run.raw if self._left is None else concat_raw([self._left, run.raw])
         self._left = None
+        if run.kind == "rest":
+            if run.closes:
+                self._rest(raw)
+                self._rests_done += 1
+            else:
+                self._left = raw
+            return
         n, b = len(raw), self.block_samples
         end = n if run.closes else n - n % b
         for a in range(0, end, b):
-            if run.kind == "rest":
-                self._rest_block(raw[a:min(a + b, end)])
-            else:
-                self._motion_block(raw[a:min(a + b, end)])
+            self._motion_block(raw[a:min(a + b, end)], last=run.closes and a + b >= end)
         if end < n:
             self._left = raw[end:]
-        if run.closes and run.kind == "rest":
-            self._rests_done += 1
 
     def _interval(self, raw: Raw, at_rest: bool) -> Interval:
         assert self.C_hat is not None and self._site is not None
         site = self._site
         return integrate(compensate(self.p_hat, raw, self.layout, at_rest), self.C_hat,
-                         site.w_ie_n,
-                         raw.dt_s, site.arw, site.vrw)
+                         site.w_ie_n, raw.dt_s, site.arw, site.vrw, site.rounding)
 
-    def _motion_block(self, raw: Raw) -> None:
+    def _predict(self, F: Array, Q: Array) -> None:
+        """kf.predict with the transition F and noise Q (SI, full size)."""
+        kf, sc = self.kf, self._scale
+        kf.F, kf.Q = F * sc[None, :] / sc[:, None], Q / np.outer(sc, sc)
+        kf.predict()
+
+    def _piece_starts(self, F: Array, Q: Array, G_start: Array | None) -> None:
+        """A new piece: its start fraction is the last one's end fraction (``G_start`` maps
+        it into the navigation states, in n)."""
+        if self._q is None:
+            return
+        if self._pieces:
+            F[6:12, :] = 0.0
+            F[6:12, 12:18] = np.eye(6)
+            if G_start is not None:
+                F[:6, 12:18] = G_start
+        elif G_start is not None:
+            F[:6, 6:12] = G_start
+        self._pieces += 1
+
+    def _piece_ends(self, F: Array, Q: Array, G_end: Array | None) -> None:
+        """The piece's end fraction is new (variance 1/12; ``G_end`` maps it in)."""
+        if self._q is None:
+            return
+        var = Rounding.VARIANCE
+        F[12:18, :] = 0.0
+        Q[12:18, 12:18] = var * np.eye(6)
+        if G_end is not None:
+            Q[:6, :6] += var * G_end @ G_end.T
+            Q[:6, 12:18] = var * G_end
+            Q[12:18, :6] = var * G_end.T
+
+    def _motion_block(self, raw: Raw, last: bool) -> None:
         """Propagate the nominal solution and the error state through a block of a motion."""
         assert self._site is not None and self.C_hat is not None
         kf, it = self.kf, self._interval(raw, at_rest=False)
         self.C_hat = it.E_end @ self.C_hat @ it.A_end
         self.v_hat = self.v_hat + it.dV + self._site.gravity_n * it.duration_s
+        ip = self._ip
         F = np.eye(kf.dim_x)
         F[:3, :3] = it.E_end
-        F[:3, 6:] = self.C_hat @ it.eps_p
+        F[:3, ip:] = self.C_hat @ it.eps_p
         F[3:6, :3] = it.dV_psi
-        F[3:6, 6:] = it.dV_p
+        F[3:6, ip:] = it.dV_p
         T6 = np.eye(6)
         T6[:3, :3] = self.C_hat
         assert it.cov is not None
         Q = np.zeros_like(F)
         Q[:6, :6] = T6 @ it.cov @ T6.T
-        sc = self._scale
-        kf.F, kf.Q = F * sc[None, :] / sc[:, None], Q / np.outer(sc, sc)
-        kf.predict()
+        if not self._moving:
+            self._piece_starts(F, Q, T6 @ it.q_start if it.q_start is not None else None)
+        if last:
+            self._piece_ends(F, Q, T6 @ it.q_end if it.q_end is not None else None)
+        self._predict(F, Q)
         self._moving = True
 
-    def _rest_block(self, raw: Raw) -> None:
-        """At rest the attitude and the velocity stay as they are: the velocity a motion left
-        is observed to be zero (once), and each block's attitude and velocity change is
-        observed against the Earth rate and gravity (``motion_residual`` from and to the
-        same attitude)."""
+    def _rest(self, raw: Raw) -> None:
+        """A rest: the velocity the motion left is observed to be zero, then the rest's mean
+        specific force and rate against gravity and the Earth rate at its attitude
+        (``rest_residual``, as the batch fit takes it; the attitude stays as it is)."""
         assert self._site is not None and self.C_hat is not None
         kf = self.kf
         if self._moving:
@@ -194,11 +242,19 @@ class SystematicEkfEstimator(SystematicStream):
             kf.P[3:6, :] = 0.0
             kf.P[:, 3:6] = 0.0
             self._moving = False
-        it = self._interval(rest_sample(raw), at_rest=True)
-        res = motion_residual(it, self.C_hat, self.C_hat, self._site.gravity_n)
+        site, one = self._site, rest_sample(raw)
+        res = rest_residual(compensate(self.p_hat, one, self.layout, at_rest=True), one.dt_s,
+                            self.C_hat, site.gravity_n, site.w_ie_n, site.arw, site.vrw,
+                            site.rounding)
         H = np.zeros((6, kf.dim_x))
-        H[:, :3] = res.J_att[0] + res.J_att[1]
-        H[:, 6:] = res.J_p
+        H[:, :3] = res.J_att[0]
+        H[:, self._ip:] = res.J_p
+        if self._q is not None and res.J_q is not None:
+            F, Q = np.eye(kf.dim_x), np.zeros((kf.dim_x,) * 2)
+            self._piece_starts(F, Q, None)
+            self._piece_ends(F, Q, None)
+            self._predict(F, Q)
+            H[:, 6:12], H[:, 12:18] = res.J_q
         self._update(-res.r, H, res.cov)
 
     def _update(self, z: Array, H: Array, R: Array) -> None:
@@ -218,7 +274,8 @@ class SystematicEkfEstimator(SystematicStream):
         kf.x[:6] = 0.0
 
     def _p_estimate(self) -> Array:
-        return self.p_hat + self.kf.x[6:] * self._scale[6:]
+        ip = self._ip
+        return self.p_hat + self.kf.x[ip:] * self._scale[ip:]
 
     # -- estimate -------------------------------------------------------------------------
     def estimate(self, body: bool = True) -> Calibration:
@@ -230,7 +287,8 @@ class SystematicEkfEstimator(SystematicStream):
                                              "started"})
             return cal
         p = self._p_estimate()
-        cov = self.kf.P[6:, 6:] * np.outer(self._scale[6:], self._scale[6:])
+        ip = self._ip
+        cov = self.kf.P[ip:, ip:] * np.outer(self._scale[ip:], self._scale[ip:])
         check = chi2_check(Chi2(self._nis, self._dims - P - 3))
         cal = calibration_from(self.name, p, cov * check.scale**2, self.layout,
                                self.meta.gravity_mps2,

@@ -37,7 +37,7 @@ from sysid.estimators.systematic.sequence import Problem, Run, sequence_summary,
 from sysid.io.calibration import Calibration, Convergence, TriadModel
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3
-from sysid.model.strapdown import Layout, Residual, right_jacobian
+from sysid.model.strapdown import Layout, Residual, Rounding, right_jacobian
 
 P_KEY = gtsam.symbol("s", 0)
 ATTITUDE_UNIT = 1e-6
@@ -47,6 +47,11 @@ ESTIMATE_STEPS = 30
 
 def attitude_key(k: int) -> int:
     return gtsam.symbol("q", k)
+
+
+def fraction_key(b: int) -> int:
+    """The counter fractions (pulses: gyro x y z, accelerometer x y z) at boundary b."""
+    return gtsam.symbol("e", b)
 
 
 def key_units(layout: Layout) -> Array:
@@ -71,42 +76,75 @@ class GraphModel:
     def attitude(self, k: int, psi: Array) -> Array:
         return exp_so3(psi) @ self.C0[k]
 
-    def _whitened(self, res: Residual, psis: tuple[Array, ...]) -> tuple[Array, list[Array]]:
-        r, Jp, Ja = whiten(res)
+    @property
+    def rounded(self) -> bool:
+        return self.problem.site.rounding is not None
+
+    def _whitened(self, res: Residual, psis: tuple[Array, ...],
+                  qs: tuple[Array, ...]) -> tuple[Array, list[Array]]:
+        r, Jp, Ja, Jq = whiten(res)
+        for Jb, qb in zip(Jq, qs, strict=True):
+            r = r + Jb @ qb
         # a correction psi moves C by exp(J_l(psi) d psi): J_l(psi) = J_r(-psi)
-        return r, [Jp, *[J @ right_jacobian(-psi) for J, psi in zip(Ja, psis, strict=True)]]
+        return r, [Jp, *[J @ right_jacobian(-psi) for J, psi in zip(Ja, psis, strict=True)],
+                   *Jq]
+
+    def _factor(self, rests: tuple[int, ...], ends: tuple[int, int],
+                residual) -> gtsam.CustomFactor:
+        """A factor on p, the attitude corrections of ``rests`` and, for whole pulses, the
+        counter fractions at ``ends``; ``residual(p, attitudes)`` gives the Residual."""
+        n = len(rests)
+        keys = [P_KEY, *map(attitude_key, rests)]
+        units = [self.units, *[np.full(3, ATTITUDE_UNIT)] * n]
+        if self.rounded:
+            keys += [fraction_key(b) for b in ends]
+            units += [np.ones(6)] * 2
+
+        def fn(p: Array, *rest: Array) -> tuple[Array, list[Array]]:
+            psis, qs = rest[:n], rest[n:]
+            C = [self.attitude(k, psi) for k, psi in zip(rests, psis, strict=True)]
+            return self._whitened(residual(p, C), psis, qs)
+
+        return custom_factor(self._noise, keys, units, _last_call(fn))
 
     def rest_factor(self, k: int) -> gtsam.CustomFactor:
-        def fn(p: Array, psi: Array) -> tuple[Array, list[Array]]:
-            return self._whitened(self.problem.rest(k, p, self.attitude(k, psi)), (psi,))
-
-        return custom_factor(self._noise, [P_KEY, attitude_key(k)],
-                             [self.units, np.full(3, ATTITUDE_UNIT)], _last_call(fn))
+        return self._factor((k,), (2 * k, 2 * k + 1),
+                            lambda p, C: self.problem.rest(k, p, C[0]))
 
     def motion_factor(self, k: int) -> gtsam.CustomFactor:
-        def fn(p: Array, psi0: Array, psi1: Array) -> tuple[Array, list[Array]]:
-            res = self.problem.motion(k, p, self.attitude(k, psi0), self.attitude(k + 1, psi1))
-            return self._whitened(res, (psi0, psi1))
-
-        return custom_factor(self._noise, [P_KEY, attitude_key(k), attitude_key(k + 1)],
-                             [self.units, np.full(3, ATTITUDE_UNIT), np.full(3, ATTITUDE_UNIT)],
-                             _last_call(fn))
+        return self._factor((k, k + 1), (2 * k + 1, 2 * k + 2),
+                            lambda p, C: self.problem.motion(k, p, C[0], C[1]))
 
     def factors_of_rest(self, k: int) -> gtsam.NonlinearFactorGraph:
-        """Rest k's factor and that of the motion that led to it."""
+        """Rest k's factor, that of the motion that led to it, and the priors of its counter
+        fractions."""
         g = gtsam.NonlinearFactorGraph()
         g.add(self.rest_factor(k))
         if k > 0:
             g.add(self.motion_factor(k - 1))
+        if self.rounded:
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, np.sqrt(Rounding.VARIANCE))
+            for b in (2 * k, 2 * k + 1):
+                g.add(gtsam.PriorFactorVector(fraction_key(b), np.zeros(6), noise))
         return g
+
+    def insert_fractions(self, values: gtsam.Values, k: int) -> None:
+        if self.rounded:
+            for b in (2 * k, 2 * k + 1):
+                values.insert(fraction_key(b), np.zeros(6))
+
+    def residual_count(self, rests: int) -> int:
+        """Rows of the rests' and motions' residuals and of the fractions' priors."""
+        return 6 * (2 * rests - 1) + (12 * rests if self.rounded else 0)
 
     def solution(self, values: gtsam.Values, marginals: gtsam.Marginals,
                  graph: gtsam.NonlinearFactorGraph) -> tuple[Array, Array, Chi2]:
         """p (SI), its covariance (SI) and the fit's chi-square."""
         p = values.atVector(P_KEY) * self.units
         cov = joint_cov(marginals, [P_KEY], [self.units])
-        m = 6 * int(graph.size())
-        return p, cov, Chi2(2.0 * graph.error(values), m - len(p) - 3 * len(self.C0))
+        K = len(self.C0)
+        n = len(p) + 3 * K + (12 * K if self.rounded else 0)
+        return p, cov, Chi2(2.0 * graph.error(values), self.residual_count(K) - n)
 
 
 def _last_call(fn):
@@ -123,11 +161,12 @@ def _last_call(fn):
     return cached
 
 
-def initial_values(n_rests: int, P: int) -> gtsam.Values:
+def initial_values(model: GraphModel, n_rests: int, P: int) -> gtsam.Values:
     v = gtsam.Values()
     v.insert(P_KEY, np.zeros(P))
     for k in range(n_rests):
         v.insert(attitude_key(k), np.zeros(3))
+        model.insert_fractions(v, k)
     return v
 
 
@@ -157,7 +196,7 @@ class SystematicGraphEstimator(SystematicStream):
         graph = gtsam.NonlinearFactorGraph()
         for k in range(len(self.sequence.rests)):
             graph.push_back(model.factors_of_rest(k))
-        values, conv = optimize(graph, initial_values(key, self.layout.size), self.name)
+        values, conv = optimize(graph, initial_values(model, key, self.layout.size), self.name)
         if not conv.converged:
             raise refusal(conv)
         p, cov, chi2 = model.solution(values, gtsam.Marginals(graph, values), graph)
@@ -219,6 +258,7 @@ class SystematicIncrementalGraphEstimator(SystematicStream):
                 C_prev = model.attitude(k - 1, est.atVector(attitude_key(k - 1)) * ATTITUDE_UNIT)
                 model.C0.append(model.problem.carry(k - 1, p, C_prev))
             new.insert(attitude_key(k), np.zeros(3))
+            model.insert_fractions(new, k)
             self._graph.push_back(factors)
             self._isam.update(factors, new)
             self._added += 1
@@ -245,9 +285,9 @@ class SystematicIncrementalGraphEstimator(SystematicStream):
         model = self._model
         p = values.atVector(P_KEY) * model.units
         cov = self._isam.marginalCovariance(P_KEY) * np.outer(model.units, model.units)
-        # the rests' and motions' residuals (the priors' terms are below 1e-8 of chi2)
-        m = 6 * (self._added + len(self.sequence.motions[:self._added - 1]))
-        chi2 = Chi2(2.0 * self._graph.error(values), m - len(p) - 3 * self._added)
+        # the broad priors' terms are below 1e-8 of chi2
+        n = len(p) + 3 * self._added + (12 * self._added if model.rounded else 0)
+        chi2 = Chi2(2.0 * self._graph.error(values), model.residual_count(self._added) - n)
         return _calibration(self, model.problem, p, cov, chi2, conv)
 
 

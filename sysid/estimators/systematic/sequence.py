@@ -24,6 +24,7 @@ from sysid.model.strapdown import (
     Layout,
     Raw,
     Residual,
+    Rounding,
     compensate,
     integrate,
     motion_residual,
@@ -197,19 +198,23 @@ def concat_raw(parts: list[Raw]) -> Raw:
 @dataclass(frozen=True)
 class Site:
     """Where the rotation sequence ran: gravity in n (m/s^2, (3,)), the Earth rate in n
-    (rad/s, (3,)), and the white-noise densities per axis: ARW rad/sqrt(s), VRW m/s/sqrt(s),
-    shape (3,)."""
+    (rad/s, (3,)), the white-noise densities per axis: ARW rad/sqrt(s), VRW m/s/sqrt(s),
+    shape (3,), and the counters' rounding when the outputs are whole pulses (None: not)."""
 
     gravity_n: Array
     w_ie_n: Array
     arw: Array
     vrw: Array
+    rounding: Rounding | None = None
 
     @classmethod
-    def of(cls, meta: SessionMeta, arw: Array, vrw: Array) -> Site:
+    def of(cls, meta: SessionMeta, arw: Array, vrw: Array, quantised: bool = False) -> Site:
+        rounding = Rounding(1.0 / meta.scale.gyro_pulses_per_rad(),
+                            1.0 / meta.scale.accel_pulses_per_mps2_s(meta.gravity_mps2)) \
+            if quantised else None
         return cls(np.array([0.0, 0.0, -meta.gravity_mps2]),
                    earth_rate_n(meta.latitude_deg * DEG), np.asarray(arw, float),
-                   np.asarray(vrw, float))
+                   np.asarray(vrw, float), rounding)
 
 
 def align(raw: Raw, p: Array, layout: Layout, site: Site) -> Array:
@@ -260,24 +265,33 @@ class Problem:
         raw = rest_sample(self.seq.rests[k].raw)
         return rest_residual(compensate(p, raw, self.layout, at_rest=True), raw.dt_s, C_k,
                              self.site.gravity_n, self.site.w_ie_n, self.site.arw,
-                             self.site.vrw)
+                             self.site.vrw, self.site.rounding)
 
     def motion(self, k: int, p: Array, C_k: Array, C_k1: Array) -> Residual:
         raw = self.seq.motions[k].raw
         it = integrate(compensate(p, raw, self.layout), C_k, self.site.w_ie_n, raw.dt_s,
-                       self.site.arw, self.site.vrw)
+                       self.site.arw, self.site.vrw, self.site.rounding)
         return motion_residual(it, C_k, C_k1, self.site.gravity_n)
+
+    @property
+    def boundaries(self) -> int:
+        """Counter fractions the unknowns carry: one per end of every rest (6 numbers each),
+        none for unquantised outputs."""
+        return 2 * len(self.seq.rests) if self.site.rounding is not None else 0
 
     def require_determined(self, p: Array, C: list[Array], what: str) -> None:
         """Refuse (``CalibrationError`` naming them) what the sequence does not determine."""
         determined_inverse(normal_equations(self, p, C)[0], what,
-                           unknown_names(self.layout, len(C)))
+                           unknown_names(self.layout, len(C), self.boundaries))
 
-    def residuals(self, p: Array, C: list[Array]) -> list[tuple[Residual, tuple[int, ...]]]:
-        """Every residual with the rests it ties (rest k: (k,); motion k: (k, k + 1))."""
-        out: list[tuple[Residual, tuple[int, ...]]] = [
-            (self.rest(k, p, C[k]), (k,)) for k in range(len(self.seq.rests))]
-        out += [(self.motion(k, p, C[k], C[k + 1]), (k, k + 1))
+    def residuals(self, p: Array, C: list[Array]) -> list[tuple[Residual, tuple[int, ...],
+                                                                tuple[int, int]]]:
+        """Every residual with the rests it ties (rest k: (k,); motion k: (k, k + 1)) and the
+        counter fractions at its two ends (rest k: 2k, 2k + 1; motion k: 2k + 1, 2k + 2)."""
+        out: list[tuple[Residual, tuple[int, ...], tuple[int, int]]] = [
+            (self.rest(k, p, C[k]), (k,), (2 * k, 2 * k + 1))
+            for k in range(len(self.seq.rests))]
+        out += [(self.motion(k, p, C[k], C[k + 1]), (k, k + 1), (2 * k + 1, 2 * k + 2))
                 for k in range(len(self.seq.motions))]
         return out
 
@@ -287,29 +301,47 @@ class Problem:
 UNSEEN_EIGENVALUE = 1e-12
 
 
-def normal_equations(problem: Problem, p: Array, C: list[Array]) -> tuple[Array, Array, float,
-                                                                           int]:
-    """(J^T J, J^T r, chi2, residual count) of the whitened residuals at (p, C)."""
-    P, K = len(p), len(C)
-    n = P + 3 * K
+def normal_equations(problem: Problem, p: Array, C: list[Array],
+                     q: Array | None = None) -> tuple[Array, Array, float, int]:
+    """(J^T J, J^T r, chi2, residual count) of the whitened residuals at (p, C) and the
+    counter fractions q ((B, 6) pulses, ``Problem.boundaries``; zero when None), their prior
+    N(0, 1/12) included (its rows count as residuals)."""
+    P, K, B = len(p), len(C), problem.boundaries
+    q = np.zeros((B, 6)) if q is None else q
+    n = P + 3 * K + 6 * B
     N, g = np.zeros((n, n)), np.zeros(n)
     chi2, m = 0.0, 0
-    for res, rests in problem.residuals(p, C):
-        r, Jp, Ja = whiten(res)
+    for res, rests, ends in problem.residuals(p, C):
+        r, Jp, Ja, Jq = whiten(res)
         J = np.zeros((len(r), n))
         J[:, :P] = Jp
         for k, Jk in zip(rests, Ja, strict=True):
             J[:, P + 3 * k:P + 3 * k + 3] = Jk
+        if B:
+            for b, Jb in zip(ends, Jq, strict=True):
+                c = P + 3 * K + 6 * b
+                J[:, c:c + 6] = Jb
+                r = r + Jb @ q[b]
         N += J.T @ J
         g += J.T @ r
         chi2 += float(r @ r)
         m += len(r)
+    if B:  # the prior: sqrt(12) q ~ N(0, 1)
+        w = 1.0 / Rounding.VARIANCE
+        N[P + 3 * K:, P + 3 * K:] += w * np.eye(6 * B)
+        g[P + 3 * K:] += w * q.ravel()
+        chi2 += w * float(np.sum(q**2))
+        m += 6 * B
     return N, g, chi2, m
 
 
-def unknown_names(layout: Layout, rests: int) -> list[str]:
-    """A name per unknown: the calibration's, then each rest's attitude correction."""
-    return layout.names() + [f"rest {k + 1} attitude {a}" for k in range(rests) for a in "xyz"]
+def unknown_names(layout: Layout, rests: int, boundaries: int = 0) -> list[str]:
+    """A name per unknown: the calibration's, each rest's attitude correction, each counter
+    fraction."""
+    return layout.names() + [f"rest {k + 1} attitude {a}" for k in range(rests)
+                             for a in "xyz"] + [
+        f"counter fraction {b + 1} {s}" for b in range(boundaries)
+        for s in ("gyro x", "gyro y", "gyro z", "accel x", "accel y", "accel z")]
 
 
 def determined_inverse(N: Array, what: str, names: list[str]) -> Array:
@@ -331,11 +363,13 @@ def determined_inverse(N: Array, what: str, names: list[str]) -> Array:
     return (V / w) @ V.T / np.outer(d, d)
 
 
-def whiten(res: Residual) -> tuple[Array, Array, tuple[Array, ...]]:
-    """The residual and its Jacobians multiplied by L^-1, cov = L L^T."""
+def whiten(res: Residual) -> tuple[Array, Array, tuple[Array, ...], tuple[Array, ...]]:
+    """The residual and its Jacobians (p, attitudes, counter fractions) multiplied by L^-1,
+    cov = L L^T."""
     L = np.linalg.cholesky(res.cov)
     Li = np.linalg.inv(L)
-    return Li @ res.r, Li @ res.J_p, tuple(Li @ J for J in res.J_att)
+    return (Li @ res.r, Li @ res.J_p, tuple(Li @ J for J in res.J_att),
+            tuple(Li @ J for J in res.J_q) if res.J_q is not None else ())
 
 
 def retract(C: list[Array], psi: Array) -> list[Array]:
