@@ -10,10 +10,11 @@ With u = y / |y| and w = T^-T u:  dh/db = -w,  dh/dT_ij = -w_i y_j,  dh/dx = w.
 To first order in the noise the residual's variance is ``w^T Sigma_x w``, and
 ``(h - r0) / |w|`` is the orthogonal distance to the ellipsoid (the ML residual, docs/method.md).
 
-Users: ``estimators.triad`` (Gauss-Newton of the batch fits, their covariance and residuals),
-``estimators.graph`` (the norm ``CustomFactor`` is ``norm_error``; the unification factors take
-``compensation``'s Jacobians), ``estimators.ekf`` (the same observation in the paper's K form,
-``k_jacobians`` / ``k_row_variance``), ``analysis.bounds``. Every Jacobian here is analytic and
+Users: ``estimators.norm.triad`` (Gauss-Newton of the batch fits, their covariance and
+residuals), ``estimators.norm.graph`` (the norm ``CustomFactor`` is ``norm_error``; the
+unification factors take ``compensation``'s Jacobians), ``estimators.norm.ekf`` (the same
+observation in the paper's K form, ``k_jacobians`` / ``k_row_variance``),
+``estimators.shared.unify``, ``analysis.bounds``. Every Jacobian here is analytic and
 checked against central differences in ``tests/test_observation.py``.
 """
 
@@ -98,7 +99,7 @@ def residual(p: ArrayLike, x: ArrayLike, r0: ArrayLike) -> Array:
 
 def norm_error(p: ArrayLike, x: ArrayLike, r0: float) -> tuple[Array, list[Array]]:
     """One segment mean x (3,): the residual ``h - r0`` (1,) and ``[dh/dp]`` (1, 9), the form
-    a GTSAM ``CustomFactor`` takes (``estimators.graph.norm_factor``); ``jacobians`` for one
+    a GTSAM ``CustomFactor`` takes (``estimators.norm.graph.norm_factor``); ``jacobians`` for one
     vector, without its batch overhead (this runs in every factor evaluation)."""
     Ti, b = _inverse_T(np.asarray(p, float))
     y = Ti @ (np.asarray(x, float) - b)
