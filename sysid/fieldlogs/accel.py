@@ -3,7 +3,7 @@
 Each static interval's mean is one position. Counts are normalised by a sphere fit (centre and
 a common radius) so that the triad's dK and bias are small; the triad (eqs 3, 4: |T^-1 (x - b)|
 = g) is fitted by Gauss-Newton on the orthogonal distance, started from the exact algebraic
-solution (``estimators.triad.exact_initial``), with the noise from the within-interval scatter
+solution (``estimators.norm.triad.exact_initial``), with the noise from the within-interval scatter
 and any parameters fixed (``params``). A static norm far from g in the stated unit is a unit
 mistake, and the error names the likely one.
 """
