@@ -15,6 +15,7 @@ import pytest
 
 from sysid.cli.app import main
 from sysid.fieldlogs import calibrate, simulate
+from sysid.fieldlogs.detect import detect_static
 from sysid.fieldlogs.methods import METHODS, POSE
 from sysid.fieldlogs.systematic import LOG_NOISE_SOURCE
 from sysid.io.calibration import Calibration
@@ -198,3 +199,26 @@ def test_systematic_batch_on_the_paper2018_log() -> None:
     z = {n: (v[n] - truth[n]) / s[n] for n in _estimated(cal)}
     assert len(z) == 24 and all(abs(x) < 3.5 for x in z.values()), z
     assert cal.diagnostics["systematic"]["sequence"]["rests"] == 17
+
+
+def test_spikes_at_rest_caught_by_the_guard(stream: tuple[simulate.SimulatedLog, Path]) -> None:
+    """30 spikes of 5 m/s^2 (5e4 sample sigmas) on the accelerometer and 0.1 rad/s on the gyro,
+    in the rests: the guard replaces them (a pulse of 1e-9 SI keeps its spike test awake), so
+    the noise from the rests and the calibration stay as on the clean log."""
+    log, _ = stream
+    acc, gyro = log.acc / log.accel_scale, log.gyro / log.gyro_scale
+    rng = np.random.default_rng(5)
+    det = detect_static(log.t_s, acc, gyro).intervals
+    rest = np.concatenate([np.arange(iv.start + 100, iv.stop - 100) for iv in det])
+    for k in rng.choice(rest, 30, replace=False):
+        acc[k, rng.integers(3)] += rng.choice([-1, 1]) * 5.0
+        gyro[k, rng.integers(3)] += rng.choice([-1, 1]) * 0.1
+    cal = calibrate.calibrate_log(log.t_s, acc, gyro, gravity_mps2=log.sim.g,
+                                  latitude_deg=34.0, method="systematic-batch").calibration
+    assert cal.diagnostics["faults"]["samples"]["spike"] == 60
+    noise = cal.diagnostics["systematic"]["noise_density"]
+    np.testing.assert_allclose(noise["vrw_mps_sqrt_s"], 10e-6 * 9.7965, rtol=0.1)
+    truth = Calibration.from_truth(log.sim.truth, log.sim.g).values()
+    v, s = cal.values(), cal.sigmas()
+    z = {n: (v[n] - truth[n]) / s[n] for n in _estimated(cal)}
+    assert all(abs(x) < 3.5 for x in z.values()), z

@@ -2,11 +2,13 @@
 navigation-error family (``sysid.estimators.systematic``), as ``methods.Method``s.
 
 The log becomes a sysid stream: a ``SessionMeta`` (the sample rate from the time stamps, the
-site's latitude and gravity, no plan) with a ``PulseScale`` for which one pulse is one SI
-increment unit (1 m/s of delta-v, 1 rad of delta-theta), and chunks whose samples are static
-inside the detected intervals (segment: the interval's index) and moves elsewhere (segment
--1). The commanded angles are zero: these estimators do not read them. The estimator runs
-under the stream guard and the final checks (``runner.run_estimator``).
+site's latitude and gravity, no plan) with a ``PulseScale`` for which one pulse is
+``PULSE_SI`` of an SI increment (1e-9 m/s of delta-v, 1e-9 rad of delta-theta), and chunks
+whose samples are static inside the detected intervals (segment: the interval's index) and
+moves elsewhere (segment -1). The commanded angles are zero: these estimators do not read
+them. The estimator runs under the stream guard (which checks the rests: a spike there is
+replaced, reported under ``diagnostics["faults"]``) and the final checks
+(``runner.run_estimator``).
 
 The whole log is at hand, so its white-noise densities are estimated once, from the pooled
 scatter of all its static intervals (``shared.noise.noise_for``, source ``data``), and stated
@@ -46,18 +48,23 @@ from sysid.model.units import ARCSEC
 
 #: the noise source recorded in ``diagnostics["systematic"]["noise_density"]``
 LOG_NOISE_SOURCE = "stated from the pooled scatter of the log's static intervals"
+#: SI increment per pulse (m/s of delta-v, rad of delta-theta): far below the noise of any
+#: sample, so that the stream guard's floor of one pulse (its quantisation step) does not
+#: blind its spike test (1 m/s per pulse would: a navigation-grade sample scatters by 1e-5 m/s)
+PULSE_SI = 1e-9
 #: samples per chunk fed to the estimator
 CHUNK_SAMPLES = 10_000
 
 
 def log_meta(data: LogData) -> SessionMeta:
     """The session metadata of a log in SI: 1/median sample interval, the site, a pulse
-    scale of one pulse per SI increment unit (accel pulses per (m/s^2 s) = 1: accel_pps_per_g
-    = g; gyro pulses per rad = 1: gyro_pulses_per_arcsec = one arcsec in rad), and the
+    scale of one pulse per ``PULSE_SI`` SI increment (accel pulses per (m/s^2 s) =
+    1/PULSE_SI: accel_pps_per_g = g/PULSE_SI; gyro pulses per rad = 1/PULSE_SI:
+    gyro_pulses_per_arcsec = one arcsec in rad / PULSE_SI), and the
     log's white-noise densities (``ACCEL_NOISE_KEY``, ``GYRO_NOISE_KEY``: the RMS over the
     axes of those of the pooled static scatter)."""
     rate_hz = 1.0 / float(np.median(np.diff(data.t_s)))
-    scale = PulseScale(np.full(3, data.gravity_mps2), np.full(3, ARCSEC))
+    scale = PulseScale(np.full(3, data.gravity_mps2 / PULSE_SI), np.full(3, ARCSEC / PULSE_SI))
     meta = SessionMeta(data.latitude_deg, data.gravity_mps2, rate_hz, scale,
                        description="unlabelled log (sysid calibrate-log)")
     arw, vrw = densities(noise_for(segment_pass(meta, log_chunks(data)).segments, meta,
@@ -69,8 +76,8 @@ def log_meta(data: LogData) -> SessionMeta:
 
 def log_chunks(data: LogData, size: int = CHUNK_SAMPLES) -> Iterator[Chunk]:
     """The log as chunks of at most ``size`` samples: increments acc * dt (m/s) and
-    gyro * dt (rad) per sample (``methods.LogData``), STATIC with the interval's index inside
-    the detected intervals, MOVE with segment -1 elsewhere."""
+    gyro * dt (rad) per sample (``methods.LogData``) in pulses of ``PULSE_SI``; STATIC with
+    the interval's index inside the detected intervals, MOVE with segment -1 elsewhere."""
     assert data.gyro is not None
     n = len(data.t_s)
     dt = sample_intervals(data.t_s)[:, None]
@@ -79,8 +86,8 @@ def log_chunks(data: LogData, size: int = CHUNK_SAMPLES) -> Iterator[Chunk]:
         segment[iv.start:iv.stop] = k
     mode = np.where(segment >= 0, STATIC, MOVE).astype(np.int8)
     zero = np.zeros(n)
-    whole = Chunk(data.t_s, segment, mode, zero, zero, zero, zero, data.acc * dt,
-                  data.gyro * dt)
+    whole = Chunk(data.t_s, segment, mode, zero, zero, zero, zero, data.acc * dt / PULSE_SI,
+                  data.gyro * dt / PULSE_SI)
     for a in range(0, n, size):
         yield whole[a:a + size]
 
@@ -122,5 +129,5 @@ ekf = partial(calibrate, method="systematic-ekf")
 graph = partial(calibrate, method="systematic-graph")
 graph_incremental = partial(calibrate, method="systematic-graph-incremental")
 
-__all__ = ["CHUNK_SAMPLES", "LOG_NOISE_SOURCE", "batch", "calibrate", "ekf", "graph",
+__all__ = ["CHUNK_SAMPLES", "LOG_NOISE_SOURCE", "PULSE_SI", "batch", "calibrate", "ekf", "graph",
            "graph_incremental", "log_chunks", "log_meta"]
