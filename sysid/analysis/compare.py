@@ -450,9 +450,9 @@ def run_compare(source: str | Path | Simulator, methods: Sequence[str] | None = 
 def _run_one(method: str, shared: SessionPass, meta, obs, read_seconds: float) -> MethodRun:
     """``method`` on the shared pass; its time is the estimator's own (the pass is shared). A
     refusal (``SysidError``) is this method's result; anything else propagates."""
-    est = make_estimator(method, meta)
     t0 = time.perf_counter()
     try:
+        est = make_estimator(method, meta)
         res = run_on_segments(est, shared, on_segment=obs.on_segment if obs else None,
                               final=False)
     except SysidError as exc:

@@ -183,10 +183,9 @@ def run_trial(spec: TrialSpec) -> Columns:
     n = len(PARAMETER_NAMES)
     parts: list[Columns] = []
     for method in spec.methods:
-        est = make_estimator(method, sim.meta)
         t0 = time.perf_counter()
         try:
-            res = run_on_segments(est, shared, final=False)
+            res = run_on_segments(make_estimator(method, sim.meta), shared, final=False)
         except SysidError as exc:  # a refused trial is a result: counted, by name
             cal, seconds = None, time.perf_counter() - t0
             status, variant = f"{REFUSED}{type(exc).__name__}: {exc}", ""
