@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -100,5 +103,102 @@ def test_ctrl_c_in_montecarlo_is_one_clean_line(tmp_path: Path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, err
-    assert err.splitlines()[-1] == "sysid montecarlo: interrupted"
+    assert re.fullmatch(r"sysid montecarlo: interrupted; kept (the \d+ finished trials of 40 in "
+                        r".*m\.parquet, .*|no trial: none of 40 had finished)",
+                        err.splitlines()[-1]), err
     assert "Traceback" not in err and "Error" not in err, err
+
+
+# -- no hangs: a viewer that is not there, Ctrl-C kept to what was done -------------------------
+
+SYSID = [sys.executable, "-m", "sysid"]
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("session") / "s.csv"
+    subprocess.run([*SYSID, "simulate", "--sample-rate-hz", "20", "--out", str(path)],
+                   check=True, capture_output=True, timeout=120)
+    return path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("viewer", ["connect", "spawn"])
+def test_a_viewer_that_is_not_there_is_one_warning_and_the_run_goes_on(small_session, viewer):
+    """--rerun-connect with nothing at the URL, --rerun-spawn without a display: rerun would
+    retry without end and its flush wait for it (Ctrl-C ignored); the run ends with one
+    warning, the table and the document (a hang fails on the subprocess timeout)."""
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    opts = ["--rerun-connect", url] if viewer == "connect" else ["--rerun-spawn"]
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out = small_session.with_name(f"{viewer}.json")
+    p = subprocess.run([*SYSID, "calibrate", str(small_session), "--out", str(out), *opts],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert p.returncode == 0, p.stderr
+    warning = (f"warning: no rerun viewer at {url} (Connection refused): the run goes on "
+               "without the live view" if viewer == "connect" else
+               "warning: cannot start a rerun viewer: no display (DISPLAY and WAYLAND_DISPLAY "
+               "are not set): the run goes on without the live view")
+    assert p.stderr.splitlines() == [warning], p.stderr
+    assert "segments in" in p.stdout and json.loads(out.read_text())["method"] == "norm-exact"
+
+
+def _interrupt_when(p: subprocess.Popen, ready) -> str:
+    """SIGINT to the process group once ``ready(stderr so far)``; the rest of stderr."""
+    lines: list[str] = []
+    try:
+        for line in p.stderr:
+            lines.append(line)
+            if ready("".join(lines)):
+                break
+        os.killpg(p.pid, signal.SIGINT)
+        _, rest = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    return "".join(lines) + rest
+
+
+def test_ctrl_c_in_serial_montecarlo_writes_the_finished_trials(tmp_path: Path):
+    out = tmp_path / "m.parquet"
+    p = subprocess.Popen([*SYSID, "montecarlo", "--runs", "40", "--workers", "0",
+                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    err = _interrupt_when(p, lambda e: re.search(r"montecarlo: \d+/40 trials", e))
+    assert p.returncode == 130, err
+    m = re.fullmatch(rf"sysid montecarlo: interrupted; kept the (\d+) finished trials of 40 in "
+                     rf"{re.escape(str(out))}, .*\.md, .*\.csv", err.splitlines()[-1])
+    assert m, err
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out).to_pydict()
+    assert len(set(table["trial"])) == int(m.group(1)) >= 1
+    assert "Traceback" not in err
+
+
+def test_ctrl_c_on_a_live_stream_is_interrupted_and_says_what_was_kept(small_session, tmp_path):
+    """A live source that sends a few rows and then nothing (a read that blocks): Ctrl-C."""
+    rows = small_session.read_bytes().splitlines(keepends=True)
+    sidecar = small_session.with_suffix(".json")
+    for extra, kept in (([], "no output written"),
+                        (["--estimates", str(tmp_path / "e.jsonl")],
+                         f"kept the estimates so far in {tmp_path / 'e.jsonl'}")):
+        p = subprocess.Popen([*SYSID, "calibrate", "-", "--sidecar", str(sidecar), *extra],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=False, start_new_session=True)
+        p.stdin.write(b"".join(rows[:2000]))
+        p.stdin.flush()
+        time.sleep(3.0)  # imports, and the rows read: the reader now waits for more
+        try:
+            os.killpg(p.pid, signal.SIGINT)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        assert p.returncode == 130, err
+        assert err.decode().splitlines()[-1] == f"sysid calibrate: interrupted; {kept}", err

@@ -461,30 +461,52 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
     batches = [specs[i:i + size] for i in range(0, len(specs), size)]
     bar = Progress(len(specs), enabled=progress)
     t0 = time.perf_counter()
-    parts: list[Columns] = []
-    if client is None:
-        bounds = [point_bounds(sc, bound_draws) for sc in points]
-        for b in batches:
-            parts.append(run_batch(b))
-            bar.update(len(b))
-    else:
-        from distributed import as_completed
+    done: dict[int, Columns] = {}
+    bounds: list[dict[str, float]] = []
+    bound_futs: list[Any] = []
+    try:
+        if client is None:
+            bounds = [point_bounds(sc, bound_draws) for sc in points]
+            for i, b in enumerate(batches):
+                done[i] = run_batch(b)
+                bar.update(len(b))
+        else:
+            from distributed import as_completed
 
-        bound_futs = client.map(point_bounds, list(points), draws=bound_draws, pure=False)
-        futs = client.map(run_batch, batches, pure=False)
-        index = {f.key: i for i, f in enumerate(futs)}
-        done: dict[int, Columns] = {}
-        for fut in as_completed(futs):
-            i = index[fut.key]
-            done[i] = fut.result()
-            bar.update(len(batches[i]))
-        parts = [done[i] for i in range(len(batches))]
-        bounds = client.gather(bound_futs)
+            bound_futs = client.map(point_bounds, list(points), draws=bound_draws, pure=False)
+            futs = client.map(run_batch, batches, pure=False)
+            index = {f.key: i for i, f in enumerate(futs)}
+            for fut in as_completed(futs):
+                i = index[fut.key]
+                done[i] = fut.result()
+                bar.update(len(batches[i]))
+            bounds = client.gather(bound_futs)
+    except KeyboardInterrupt:
+        if bound_futs and all(f.done() for f in bound_futs):
+            bounds = client.gather(bound_futs)
+        finished = sum(len(batches[i]) for i in done)
+        partial = None if not done else MonteCarloResult(
+            {}, list(points), bounds or [{} for _ in points], names, runs, seed, skipped,
+            sweep, time.perf_counter() - t0, workers)
+        if partial is not None:
+            partial.table = concat_columns([done[i] for i in sorted(done)])
+            partial.table["crb"] = _crb_column(partial.table, partial.bounds)
+        raise MonteCarloInterrupted(partial, finished, len(specs)) from None
     seconds = time.perf_counter() - t0
-    table = concat_columns(parts)
+    table = concat_columns([done[i] for i in range(len(batches))])
     table["crb"] = _crb_column(table, bounds)
     return MonteCarloResult(table, list(points), bounds, names, runs, seed, skipped, sweep,
                             seconds, workers)
+
+
+class MonteCarloInterrupted(KeyboardInterrupt):
+    """Ctrl-C during ``run_montecarlo``: ``partial`` holds the ``finished`` trials of ``total``
+    (whole batches, in the table's order; the CRB where it was computed, else NaN), None when
+    none had finished."""
+
+    def __init__(self, partial: MonteCarloResult | None, finished: int, total: int) -> None:
+        super().__init__(f"{finished} of {total} trials finished")
+        self.partial, self.finished, self.total = partial, finished, total
 
 
 def _crb_column(table: Columns, bounds: Sequence[dict[str, float]]) -> np.ndarray:

@@ -2,7 +2,8 @@
 ``add_parser(sub)`` and ``run(args)``. Command modules import the heavy libraries inside
 ``run`` (or lazily at the top of a module ``run`` needs), so that ``sysid --help`` starts fast.
 Bad input and refusals (``SysidError``) end in a one-line message and exit status 2; Ctrl-C in
-"interrupted" and status 130; anything else is a bug and ends in its traceback, status 1."""
+"interrupted", what was kept, and status 130; anything else is a bug and ends in its traceback,
+status 1."""
 
 from __future__ import annotations
 
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_BAD_INPUT
-    from sysid.model.errors import SysidError
+    from sysid.model.errors import Interrupted, SysidError
 
     try:
         module, func = args.entry.split(":")
@@ -63,8 +64,11 @@ def main(argv: list[str] | None = None) -> int:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"{_fresh_line()}sysid {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"{_fresh_line()}sysid {args.command}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        # outputs are written whole at the end (io.atomic); a command that keeps part of its
+        # work on Ctrl-C raises Interrupted saying what
+        kept = f"kept {exc.kept}" if isinstance(exc, Interrupted) else "no output written"
+        print(f"{_fresh_line()}sysid {args.command}: interrupted; {kept}", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

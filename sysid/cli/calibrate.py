@@ -142,6 +142,12 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         result = run_estimator(est, chunks, on_segment=on_segment, on_chunk=on_chunk)
+    except KeyboardInterrupt:
+        if args.estimates and args.estimates != "-":
+            from sysid.model.errors import Interrupted
+
+            raise Interrupted(f"the estimates so far in {args.estimates}") from None
+        raise
     finally:
         for close in closers:
             close()
@@ -150,7 +156,10 @@ def run(args: argparse.Namespace) -> int:
     cal.save(out)
     if obs is not None:
         obs.finish(est, cal)
+        seen = len(obs.logger.warnings)
         obs.logger.close()
+        for warning in obs.logger.warnings[seen:]:
+            print(f"warning: {warning}", file=sys.stderr)
     print(format_table(cal, truth))
     for note in fit_notes(cal):
         print(note)
@@ -203,6 +212,8 @@ def _watchers(args: argparse.Namespace, meta, truth):
 
         logger = RunLogger(args.rrd, meta=meta, truth=truth, connect=args.rerun_connect,
                            spawn=args.rerun_spawn)
+        for warning in logger.warnings:  # a viewer that is not there: the run goes on
+            print(f"warning: {warning}", file=sys.stderr)
         obs = logger.observer(args.method)
         if sinks or args.rerun_connect or args.rerun_spawn:
             sinks.append(obs.record)

@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     [--workers W] [--seed S] [--plan P] [--out FILE.parquet]``; ``--workers 0``: serial."""
     from sysid.analysis.compare import available_methods, format_skipped
     from sysid.analysis.montecarlo import (
+        MonteCarloInterrupted,
         Scenario,
         client_for,
         distributed_installed,
@@ -75,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
         write_summary,
     )
     from sysid.cli.output import Outputs
+    from sysid.model.errors import Interrupted
     from sysid.model.plans import load_plan
 
     outputs = Outputs()
@@ -92,8 +94,17 @@ def run(args: argparse.Namespace) -> int:
         print("montecarlo: dask is not installed (pip install 'sysid[distributed]'): running "
               "the trials serially", file=sys.stderr)
         workers = 0  # the default falls back; an explicit count still needs the extra
-    with client_for(args.scheduler, workers) as client:
-        result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
+    try:
+        with client_for(args.scheduler, workers) as client:
+            result = run_montecarlo(points, args.runs, names, args.seed, client, sweep=name)
+    except MonteCarloInterrupted as stop:  # keep the finished trials
+        if stop.partial is None:
+            raise Interrupted(f"no trial: none of {stop.total} had finished") from None
+        stop.partial.skipped = skipped
+        stop.partial.write(args.out)
+        md, cs = write_summary(stop.partial, args.out)
+        raise Interrupted(f"the {stop.finished} finished trials of {stop.total} in {args.out}, "
+                          f"{md}, {cs}") from None
     result.skipped = skipped
     result.write(args.out)
     md, cs = write_summary(result, args.out)

@@ -271,7 +271,13 @@ def _realtime(args: argparse.Namespace, sim, truth) -> int:
                 f.write(data)
                 f.flush()
 
-            rows = write_realtime(sim.chunks(), write, args.speed)
+            try:
+                rows = write_realtime(sim.chunks(), write, args.speed)
+            except KeyboardInterrupt:
+                from sysid.model.errors import Interrupted
+
+                raise Interrupted(f"the rows streamed so far in {args.out} (sidecar "
+                                  f"{side})") from None
     print(f"streamed {rows} rows to {args.out} in {time.perf_counter() - t0:.1f} s "
           f"(sidecar {side})", file=sys.stderr)
     return 0

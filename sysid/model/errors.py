@@ -40,3 +40,13 @@ class InputError(SysidError):
 class OutputError(SysidError):
     """An output path that cannot be written (its folder is missing, it is a folder, no
     permission); checked before the work starts; the message names the path."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C, after the interrupted work kept what it could: ``kept`` says what, in one line
+    (e.g. "the 40 finished trials of 200 in m.parquet"). Not a ``SysidError``: the CLI ends it
+    with "interrupted" and status 130, like any KeyboardInterrupt."""
+
+    def __init__(self, kept: str) -> None:
+        super().__init__(kept)
+        self.kept = kept

@@ -91,6 +91,14 @@ from sysid.viz.blueprint import (
 from sysid.viz.live import current_estimate
 
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
+#: Seconds to wait for a viewer to answer on its port (``connect``; a spawned one: to start).
+VIEWER_WAIT_S = 2.0
+SPAWN_WAIT_S = 10.0
+#: Seconds the live stream may take to deliver what is left at ``close``; waited in slices
+#: of ``_FLUSH_SLICE_S`` so that Ctrl-C is seen between them (rerun's flush holds it off).
+FLUSH_TIMEOUT_S = 10.0
+_FLUSH_SLICE_S = 0.25
+SPAWN_PORT = 9876  # rerun's default viewer port
 SIGMA_BAND = 3.0
 # matplotlib's tab10 less grey; the baseline gets the grey
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -461,6 +469,71 @@ def _warnings(diag: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 
+def viewer_problem(url: str, wait_s: float) -> str | None:
+    """Why nothing answers at the rerun gRPC ``url`` (``rerun+http://HOST:PORT/proxy``) within
+    ``wait_s`` seconds, or None when something listens there. rerun's own connection would
+    retry in the background and its flush wait for it without end."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        host, port = parts.hostname or "127.0.0.1", parts.port or SPAWN_PORT
+    except ValueError as exc:
+        return f"not a viewer URL: {exc}"
+    try:
+        socket.create_connection((host, port), timeout=wait_s).close()
+    except OSError as exc:
+        return exc.strerror or str(exc) or type(exc).__name__
+    return None
+
+
+def _spawn_viewer(rec: rr.RecordingStream, warnings: list[str]) -> str | None:
+    """Start a rerun viewer (or find one on ``SPAWN_PORT``) and return its URL; None, with a
+    warning, where there is no display or it does not come up within ``SPAWN_WAIT_S``."""
+    import sys
+    import time
+
+    url = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
+    if viewer_problem(url, 0.2) is None:
+        return url  # one is running already: rerun's spawn would use it too
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        warnings.append("cannot start a rerun viewer: no display (DISPLAY and WAYLAND_DISPLAY "
+                        "are not set): the run goes on without the live view")
+        return None
+    try:
+        rec.spawn(port=SPAWN_PORT, connect=False)
+    except (OSError, RuntimeError) as exc:
+        warnings.append(f"cannot start a rerun viewer ({exc}): the run goes on without the "
+                        "live view")
+        return None
+    deadline = time.monotonic() + SPAWN_WAIT_S
+    while (problem := viewer_problem(url, 0.5)) is not None:
+        if time.monotonic() > deadline:
+            warnings.append(f"the rerun viewer did not come up on port {SPAWN_PORT} within "
+                            f"{SPAWN_WAIT_S:g} s ({problem}): the run goes on without the live "
+                            "view")
+            return None
+        time.sleep(0.2)
+    return url
+
+
+def _flush(rec: rr.RecordingStream, timeout_s: float) -> bool:
+    """Flush ``rec`` within ``timeout_s``, waited in short slices (a KeyboardInterrupt gets
+    through between them); False if it did not finish in time."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            rec.flush(timeout_sec=_FLUSH_SLICE_S)
+            return True
+        except RuntimeError:  # rerun's timeout, or a connection that failed
+            if time.monotonic() > deadline:
+                return False
+
+
 def _write_rrd(path: Path, app_id: str, name: str, blueprint: rrb.Blueprint,
                send: Callable[[rr.RecordingStream], None]) -> None:
     """A recording made by ``send(rec)``, with its default blueprint, written atomically."""
@@ -539,15 +612,24 @@ class RunLogger:
         self.observers: dict[str, Observer] = {}
         self._closed = False
         self._live: _Sink | None = None
+        #: what went wrong with the live view (one line each; the run goes on without it)
+        self.warnings: list[str] = []
+        self._live_url = ""
         if connect is not None or spawn:
             rec = rr.RecordingStream(app_id)
-            if connect is not None:
-                rec.connect_grpc(connect)
-            else:
-                rec.spawn(connect=True)
-            rec.send_recording_name(self._name())
-            self._live = _Sink(rec)
-            self._send_static(self._live)
+            url = connect if connect is not None else _spawn_viewer(rec, self.warnings)
+            if url is not None and connect is not None:
+                problem = viewer_problem(url, VIEWER_WAIT_S)
+                if problem:
+                    self.warnings.append(f"no rerun viewer at {url} ({problem}): the run goes "
+                                         "on without the live view")
+                    url = None
+            if url is not None:
+                rec.connect_grpc(url)
+                rec.send_recording_name(self._name())
+                self._live = _Sink(rec)
+                self._live_url = url
+                self._send_static(self._live)
 
     def _name(self) -> str:
         return self.meta.description or (self.path.stem if self.path else "live session")
@@ -585,7 +667,10 @@ class RunLogger:
                 self._send_new(live, final=True)
                 self._send_finals(live)
                 live.rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
-                live.rec.flush()
+                if not _flush(live.rec, FLUSH_TIMEOUT_S):
+                    self.warnings.append(f"the rerun viewer at {self._live_url} did not take "
+                                         f"the rest of the live view within {FLUSH_TIMEOUT_S:g} "
+                                         "s: it may be incomplete (the .rrd is whole)")
             finally:
                 live.rec.disconnect()
         if self.path is not None:
