@@ -137,6 +137,21 @@ def test_all_tolerances_together_and_a_run_stopped_part_way() -> None:
     assert_same_calibration(calibrate(out.meta, out.chunk), calibrate(meta, truth), JITTER_K)
 
 
+def test_a_mems_grade_sensor_with_every_tolerance() -> None:
+    """300 times the paper's noise (3e-3 g over a 10 s dwell, 3 deg/h over a rate run) and a
+    gyro biased by 41 deg/h, past the Earth rate: the kinds still come back."""
+    steps = perturbed_steps(np.random.default_rng(6), {"dwell", "repeat", "missing", "extra"})
+    noise = NoiseSpec.position_sigma(3e-3, 10.0, 3.0, 36.0, 9.80619776937321,
+                                     sample_jitter_s=1e-4)
+    sim = paper2018_simulator(np.random.default_rng(4), plan=Plan("as-run", tuple(steps)),
+                              noise=noise)
+    sim.truth = replace(sim.truth, gyro=replace(sim.truth.gyro, bias=np.full(3, 2e-4)))
+    chunk = sim.run()
+    out = label(chunk.t_s, chunk.acc, chunk.gyro, rig_of(sim.meta), PLAN)
+    assert kinds_kept(unplanned_to_move(chunk, steps), out.chunk) >= 0.99
+    assert out.report.counts() == {"matched": 28, "repeat": 2, "unplanned": 1, "missing": 2}
+
+
 def test_an_ambiguous_match_is_refused_with_the_candidates_and_what_to_do() -> None:
     # steps 13 and 15 (attitude statics at gamma 0 and 180) have the same 'up', and so do 14
     # and 16: with 14 and 15 missing, the Earth rate tells them apart, but not through a gyro
@@ -281,3 +296,53 @@ def test_sysid_label_with_a_table_log_file(tmp_path, capsys) -> None:
     assert kinds_kept(chunk, labelled) >= 0.99
     assert meta2.extra["label"]["clock_offset_s"] == pytest.approx(OFFSET_S, abs=2e-3)
     assert read_table_log(table, "t,inner,middle,outer,rate,-").source == str(table)
+
+
+def test_sysid_noise_reads_a_session(tmp_path, capsys) -> None:
+    """``sysid noise`` takes a session (its longest rest, in SI through the sidecar's scale
+    factors): on unquantised outputs its white-noise densities are the sidecar's."""
+    from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY
+
+    session = tmp_path / "s.csv"
+    assert main(["simulate", "--seed", "2", "--no-quantise", "--out", str(session)]) == 0
+    out = tmp_path / "s.noise.json"
+    assert main(["noise", str(session), "--out", str(out), "--png",
+                 str(tmp_path / "s.png")]) == 0
+    doc, side = (json.loads(p.read_text()) for p in (out, session.with_suffix(".json")))
+    for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY):  # a 10 s rest: 1,000 samples an axis
+        assert doc[key] == pytest.approx(side[key], rel=0.15)
+
+
+def test_sysid_label_reads_two_text_files_of_pulses(tmp_path, capsys) -> None:
+    """Two ``t x y z`` files (accelerometer and gyro) of pulse increments: the same labels."""
+    meta, chunk = simulate(list(PLAN.steps))
+    acc, gyro, rig = tmp_path / "acc.txt", tmp_path / "gyro.txt", tmp_path / "rig.json"
+    write_log(acc, chunk.t_s, chunk.acc)
+    write_log(gyro, chunk.t_s, chunk.gyro)
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    out = tmp_path / "s.csv"
+    assert main(["label", str(acc), "--gyro", str(gyro), "--counts", "--increments", "--plan",
+                 "paper2018", "--sidecar", str(rig), "--out", str(out)]) == 0
+    assert "plan paper2018: 30 matched" in capsys.readouterr().out
+    _, labelled = read_session(out)
+    assert np.array_equal(labelled.segment, chunk.segment)
+    assert np.array_equal(labelled.acc, chunk.acc) and np.array_equal(labelled.gyro, chunk.gyro)
+
+
+def test_calibrate_a_ros_bag_with_its_plan(tmp_path, capsys) -> None:
+    """``sysid calibrate RUN.bag --plan PLAN --sidecar RIG.json``: a ROS 1 bag of the IMU's
+    rates (sensor_msgs/Imu, SI) labels and calibrates as the session it came from."""
+    from sysid.io.bags import write_bag
+
+    meta, chunk = simulate(list(PLAN.steps))
+    dt = np.diff(chunk.t_s, prepend=0.0)[:, None]
+    bag = write_bag(tmp_path / "run.bag", chunk.t_s + 1.7e9,
+                    chunk.acc / (dt * meta.scale.accel_pulses_per_mps2_s(meta.gravity_mps2)),
+                    chunk.gyro / (dt * meta.scale.gyro_pulses_per_rad()), ros=1)
+    rig = tmp_path / "rig.json"
+    rig.write_text(json.dumps(meta_to_dict(rig_of(meta))))
+    cal = tmp_path / "run.cal.json"
+    assert main(["calibrate", str(bag), "--plan", "paper2018", "--sidecar", str(rig),
+                 "--out", str(cal)]) == 0
+    assert "plan paper2018: 30 matched" in capsys.readouterr().out
+    assert_same_calibration(Calibration.load(cal), calibrate(meta, chunk))
