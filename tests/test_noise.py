@@ -59,8 +59,10 @@ def test_white_noise_only_leaves_B_and_K_unresolved() -> None:
     ax = fit_allan(allan_curve(x, rate), len(x), rate)
     assert abs(ax.N / N - 1) < 0.01
     assert not ax.resolved["B"] and not ax.resolved["K"]
-    # the bounds: what 600 s can exclude, well below N at tau = 1 s, yet not zero
-    assert 0 < ax.upper("B") < 0.2 * N and 0 < ax.upper("K") < 0.2 * N
+    # the bounds: what 600 s can exclude, below N at tau = 1 s, yet not zero (measured with
+    # the correlated fit, sigma at the bound: B 0.26 N, K 0.07 N per sqrt(s))
+    assert 0.1 * N < ax.upper("B") < 0.6 * N and 0.02 * N < ax.upper("K") < 0.2 * N
+    assert ax.lower("B") == ax.lower("K") == 0.0
 
 
 def test_document_is_the_sidecar_and_kalibr_form() -> None:
@@ -211,3 +213,34 @@ def test_without_the_noise_extra_the_message_says_what_to_install(monkeypatch) -
     monkeypatch.setitem(sys.modules, "allantools", None)  # import allantools -> ImportError
     with pytest.raises(ConfigError, match=r"needs the noise extra: pip install 'sysid\[noise\]'"):
         allan_curve(np.random.default_rng(0).normal(size=4096), 100.0)
+
+
+#: Seeded 10-minute rests at 50 Hz, 30 axes per model: white noise with a rate random walk, with
+#: bias instability, with both (corners near the middle of the curve, so that each term is seen
+#: but not by much). The 2-sigma intervals [lower, upper] should hold the truth on 95.4% of the
+#: axes: at least 25 of 30 (the count falls below that with probability 0.006 at 95.4%).
+#: Before the correlated fit, on 40-minute logs at 100 Hz of white noise plus a random walk,
+#: the reported K_upper lay below the true K on 11 of 24 axes (0 after; B never resolved).
+COVERAGE_MODELS = {"white+walk": (0.0, 1.5e-4), "white+instability": (2e-4, 0.0),
+                   "all three": (2e-4, 1.5e-4)}
+
+
+@pytest.mark.parametrize("model", list(COVERAGE_MODELS))
+def test_the_bounds_hold_at_their_stated_level(model: str) -> None:
+    rate, N = 50.0, 1e-3
+    B, K = COVERAGE_MODELS[model]
+    rng = np.random.default_rng([21, len(model)])
+    n = int(600 * rate)
+    inside = dict.fromkeys("NBK", 0)
+    resolved = dict.fromkeys("NBK", 0)
+    for _ in range(30):
+        ax = fit_allan(allan_curve(simulate_noise(rng, n, rate, N, B, K), rate), n, rate)
+        for term, truth in zip("NBK", (N, B, K), strict=True):
+            assert 0 <= ax.lower(term) <= getattr(ax, term) <= ax.upper(term)
+            inside[term] += ax.lower(term) <= truth <= ax.upper(term)
+            resolved[term] += ax.resolved[term]
+    assert min(inside.values()) >= 25, inside
+    assert resolved["N"] == 30
+    for term, truth in (("B", B), ("K", K)):
+        if truth == 0:  # resolved means the lower bound is above 0: 2.3% one-sided
+            assert resolved[term] <= 3, resolved

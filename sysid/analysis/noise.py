@@ -12,10 +12,12 @@ of the Allan deviation is 0.664 B); K: rate random walk (unit / sqrt(s), Kalibr'
 ``random_walk``). The deviations and their equivalent degrees of freedom come from
 ``allantools`` (``oadev``, ``edf_greenhall`` with the noise type of the dominant term at each
 tau, ``confidence_interval``: chi-square, 68.3 %). The fit is a non-negative weighted least
-squares on AVAR in the three squared coefficients (``scipy.optimize.nnls``), weights
-sqrt(edf / 2) / AVAR_model, iterated once so the weights follow the model, not the noisy data.
-A coefficient is ``resolved`` when it exceeds twice its one-sigma; else its upper bound
-(value + 2 sigma on the squared scale) stands in where a positive figure is needed.
+squares on AVAR in the three squared coefficients (``scipy.optimize.nnls``): generalised,
+with the covariance of the overlapping estimates at the fitted model (octave taus of one record
+are strongly correlated; ``_avar_covariance``), started from a weighted fit. Each coefficient
+has 2-sigma bounds on the squared scale, its sigma taken at the bound itself (``_bounds``); it
+is ``resolved`` when its lower bound is above 0, else its upper bound stands in where a
+positive figure is needed. docs/noise.md gives the bounds' measured coverage.
 """
 
 from __future__ import annotations
@@ -67,13 +69,20 @@ class AxisNoise:
     resolved: dict[str, bool]
     curve: AllanCurve
     fit_from_tau_s: float = math.nan
+    lower_bound: dict[str, float] = field(default_factory=dict)
+    upper_bound: dict[str, float] = field(default_factory=dict)
 
     def upper(self, term: str) -> float:
-        """The value if resolved, else its 2-sigma upper bound."""
-        v = getattr(self, term)
-        if self.resolved[term]:
-            return v
-        return math.sqrt(v * v + 2.0 * self.sigma[term + "2"])
+        """The 2-sigma upper bound of N, B or K (``fit_allan``)."""
+        return self.upper_bound[term]
+
+    def lower(self, term: str) -> float:
+        """The 2-sigma lower bound (0 where the term is not resolved)."""
+        return self.lower_bound[term]
+
+    def figure(self, term: str) -> float:
+        """The value if resolved, else its 2-sigma upper bound (where a figure is needed)."""
+        return getattr(self, term) if self.resolved[term] else self.upper(term)
 
     def model_adev(self, tau_s: ArrayLike) -> Array:
         t = np.asarray(tau_s, float)
@@ -146,30 +155,116 @@ def fit_allan(curve: AllanCurve, n: int, rate_hz: float) -> AxisNoise:
     """Fit N, B, K to one axis's curve from ``fit_start`` on (module docstring); n: the
     samples behind it."""
     k0 = fit_start(curve.adev)
-    X = _basis(curve.tau_s)
-    avar = curve.adev**2
+    X = _basis(curve.tau_s)[k0:]
+    avar = curve.adev[k0:] ** 2
     ref = avar
-    alphas = np.zeros(len(avar), int)
-    for _ in range(2):
-        w = np.sqrt(curve.edf / 2.0) / ref
-        coef, _ = nnls(X[k0:] * w[k0:, None], avar[k0:] * w[k0:])
+    coef = np.zeros(3)
+    for _ in range(2):  # weighted least squares: a start for the correlated fit
+        w = np.sqrt(curve.edf[k0:] / 2.0) / ref
+        coef, _ = nnls(X * w[:, None], avar * w)
         ref = np.maximum(X @ coef, 1e-300)
-        alphas = np.array(_ALPHA)[np.argmax(X * coef[None, :], axis=1)]
-        _set_edf(curve, n, rate_hz, alphas)
-    w = np.sqrt(curve.edf / 2.0) / ref
-    Xw = X[k0:] * w[k0:, None]
-    cov = np.linalg.pinv(Xw.T @ Xw)
+        _set_edf(curve, n, rate_hz, _alphas(curve.tau_s, coef))
+    avar_cov = _AvarCovariance(curve.tau_s[k0:], n, rate_hz)
+    for _ in range(2):  # generalised least squares with the estimates' covariance
+        L = np.linalg.cholesky(avar_cov(coef))
+        coef, _ = nnls(np.linalg.solve(L, X), np.linalg.solve(L, avar))
+    _set_edf(curve, n, rate_hz, _alphas(curve.tau_s, coef))
+    cov = _coef_covariance(X, avar_cov(coef))
     sig2 = np.sqrt(np.clip(np.diag(cov), 0.0, None))  # one-sigma of N^2, B^2, K^2
     vals = np.sqrt(coef)
-    sigma = {}
-    resolved = {}
-    for k, (t, v) in enumerate(zip(TERMS, vals, strict=True)):
+    sigma, resolved, lower, upper = {}, {}, {}, {}
+    for k, t in enumerate(TERMS):
+        lo2, hi2 = _bounds(k, X, avar_cov, coef)
         # sigma of the coefficient from that of its square (delta method; at 0 the square's)
-        sigma[t] = float(sig2[k] / (2.0 * v)) if v > 0 else math.inf
+        sigma[t] = float(sig2[k] / (2.0 * vals[k])) if vals[k] > 0 else math.inf
         sigma[t + "2"] = float(sig2[k])
-        resolved[t] = bool(coef[k] > 2.0 * sig2[k])
+        lower[t], upper[t] = math.sqrt(lo2), math.sqrt(hi2)
+        resolved[t] = bool(lo2 > 0)
     return AxisNoise(float(vals[0]), float(vals[1]), float(vals[2]), sigma, resolved, curve,
-                     float(curve.tau_s[k0]))
+                     float(curve.tau_s[k0]), lower, upper)
+
+
+def _alphas(tau: Array, coef: Array) -> np.ndarray:
+    """allantools' noise exponent of the term that dominates AVAR at each tau."""
+    return np.array(_ALPHA)[np.argmax(_basis(tau) * coef[None, :], axis=1)]
+
+
+class _AvarCovariance:
+    """Covariance of the overlapping AVAR estimates at ``tau`` (m,) of n samples of a model
+    ``coef`` = (N^2, B^2, K^2), shape (m, m) (``__call__``): each estimate's variance
+    2 AVAR^2 / edf (Greenhall's edf of the dominant term) and the correlations between the taus
+    from the spectral (Whittle) form of the estimates, AVAR(tau_i) ~ sum_f 2 H_i(f) P(f) / T
+    with P the periodogram (var S^2), H = sin^4(pi f tau) / (pi f tau)^2, one-sided PSD S =
+    2 N^2 + B^2 / (pi f) + K^2 / (2 pi^2 f^2). Octave taus of one record share most of its
+    data: neighbouring estimates correlate 0.6-0.9, most at the longest taus, where K is read."""
+
+    def __init__(self, tau: Array, n: int, rate_hz: float) -> None:
+        T = n / rate_hz
+        f = np.arange(1, n // 2 + 1) / T
+        x = math.pi * f[None, :] * tau[:, None]
+        G = np.sin(x) ** 4 / x**2
+        # the sum over frequencies in bins: every frequency up to the 512th, then 1% wide
+        # bins (S varies by under 4% across one), each bin's sum of G_i G_j kept (m, m)
+        edges = np.unique(np.concatenate([np.arange(min(512, len(f))), np.geomspace(
+            min(512, len(f) - 1) or 1, len(f), 700).astype(int)]))
+        edges = edges[edges < len(f)]
+        self.f = np.array([f[a:b].mean() for a, b in zip(edges, np.append(edges[1:], len(f)),
+                                                           strict=True)])
+        self.M = np.stack([G[:, a:b] @ G[:, a:b].T
+                           for a, b in zip(edges, np.append(edges[1:], len(f)), strict=True)])
+        self.tau, self.n = tau, n
+        self.m = np.rint(tau * rate_hz).astype(int)
+        self._edf: dict[tuple[int, int], float] = {}
+
+    def edf(self, alpha: int, m: int) -> float:
+        key = (alpha, m)
+        if key not in self._edf:
+            self._edf[key] = max(float(_allantools().edf_greenhall(
+                alpha=alpha, d=2, m=m, N=self.n + 1, overlapping=True)), 1.0)
+        return self._edf[key]
+
+    def __call__(self, coef: Array) -> Array:
+        f = self.f
+        S = 2.0 * coef[0] + coef[1] / (math.pi * f) + coef[2] / (2.0 * math.pi**2 * f**2)
+        C = np.tensordot(S**2, self.M, axes=1)
+        d = np.sqrt(np.diag(C))
+        R = C / np.outer(d, d)
+        model = np.maximum(_basis(self.tau) @ coef, 1e-300)
+        edf = np.array([self.edf(int(a), int(mi))
+                        for a, mi in zip(_alphas(self.tau, coef), self.m, strict=True)])
+        sd = model * np.sqrt(2.0 / edf)
+        return R * np.outer(sd, sd) + np.diag(1e-12 * sd**2)
+
+
+def _coef_covariance(X: Array, C: Array) -> Array:
+    """Covariance (3, 3) of the GLS coefficients (N^2, B^2, K^2) for the estimates'
+    covariance C."""
+    Xw = np.linalg.solve(np.linalg.cholesky(C), X)
+    return np.linalg.pinv(Xw.T @ Xw)
+
+
+#: Bounds: +-2 sigma, the sigma taken at the bound (an estimate's spread grows with its value,
+#: so a sigma taken at a low estimate gives an upper bound that falls short of the truth).
+BOUND_SIGMAS = 2.0
+_BOUND_ITERATIONS = 4
+
+
+def _bounds(k: int, X: Array, cov: _AvarCovariance, coef: Array) -> tuple[float, float]:
+    """(lower, upper) of the k-th squared coefficient: coef[k] -+ BOUND_SIGMAS sigma, each
+    sigma evaluated at the model with coef[k] at that bound (fixed point), lower at least 0."""
+    out = []
+    for sign in (-1.0, 1.0):
+        b = coef[k] + sign * BOUND_SIGMAS * math.sqrt(max(
+            _coef_covariance(X, cov(coef))[k, k], 0.0))
+        for _ in range(_BOUND_ITERATIONS):
+            at = coef.copy()
+            at[k] = max(b, 0.0)
+            if sign < 0 and at[k] == 0.0:
+                break
+            b = coef[k] + sign * BOUND_SIGMAS * math.sqrt(max(
+                _coef_covariance(X, cov(at))[k, k], 0.0))
+        out.append(max(b, 0.0))
+    return out[0], out[1]
 
 
 @dataclass
@@ -182,7 +277,7 @@ class SensorNoise:
     def rms(self, term: str, upper: bool = False) -> float:
         """The axes' root mean square of N, B or K (``upper``: unresolved ones at their bound)
         -- the one isotropic figure the estimators and VIO configurations take."""
-        v = [a.upper(term) if upper else getattr(a, term) for a in self.axes]
+        v = [a.figure(term) if upper else getattr(a, term) for a in self.axes]
         return float(np.sqrt(np.mean(np.square(v))))
 
 
@@ -204,7 +299,7 @@ class NoiseReport:
     def document(self, curves: bool = True) -> dict[str, Any]:
         """The ``sysid-noise/1`` document: top-level sidecar keys (SI only) the estimators read
         and Kalibr's random walks, then per sensor and axis N, B, K (sigmas, resolved, and
-        ``*_upper``: the value, or its 2-sigma bound where unresolved) and, with ``curves``,
+        ``*_lower``, ``*_upper``: the 2-sigma bounds) and, with ``curves``,
         the Allan curves."""
         doc: dict[str, Any] = {"format": NOISE_FORMAT, "source": self.source,
                                "sample_rate_hz": self.rate_hz, "span_s": list(self.span_s),
@@ -225,6 +320,7 @@ class NoiseReport:
                 d[t] = [getattr(a, t) for a in s.axes]
                 d[f"{t}_sigma"] = [_finite(a.sigma[t]) for a in s.axes]
                 d[f"{t}_resolved"] = [a.resolved[t] for a in s.axes]
+                d[f"{t}_lower"] = [a.lower(t) for a in s.axes]
                 d[f"{t}_upper"] = [a.upper(t) for a in s.axes]
             d["fit_from_tau_s"] = [a.fit_from_tau_s for a in s.axes]
             if curves:
