@@ -132,6 +132,11 @@ class RestMotionStream:
             self._kind = kind
             self._segment = int(seg[a]) if kind == "rest" else -1
             runs.append(Run(kind, raw[a:b], False, self._segment))
+        if m < len(cur["rest"]) and cur["rest"][m] != rest[-1]:
+            # the held sample starts the next piece: this one is complete now (an observer at
+            # the end of a rest sees the rest in the sequence)
+            runs[-1].closes = True
+            self._kind = None
         return runs
 
 
