@@ -16,7 +16,7 @@ import copy
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
-from sysid.io.calibration import Calibration
+from sysid.io.calibration import PARAMETER_NAMES, Calibration
 from sysid.model.chunk import Chunk, SessionMeta
 from sysid.stream.segments import SegmentAccumulator, SegmentStats
 
@@ -50,6 +50,8 @@ class SegmentStreamMixin:
     Subclasses implement ``_on_segment(seg)``."""
 
     meta: SessionMeta
+    #: the flat calibration names (``io.calibration``) the estimator states; others stay NaN
+    stated_names: tuple[str, ...] = PARAMETER_NAMES
 
     def _init_stream(self, meta: SessionMeta, block_samples: int = 100) -> None:
         self.meta = meta

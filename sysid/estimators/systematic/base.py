@@ -11,6 +11,7 @@ import numpy as np
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.shared.noise import NOISE_SOURCES, noise_for
 from sysid.estimators.shared.partial import nan_calibration
+from sysid.estimators.systematic.result import PARAMETERS
 from sysid.estimators.systematic.sequence import (
     RestMotionStream,
     Run,
@@ -100,6 +101,7 @@ class SystematicStream(SegmentStreamMixin):
     completed segments' statistics (for the noise and the plausibility checks)."""
 
     name = "systematic"
+    stated_names = PARAMETERS
     #: the runner feeds the samples (``runner.run_on_segments``), not segment statistics
     needs_samples = True
 

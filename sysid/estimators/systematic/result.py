@@ -14,10 +14,14 @@ from typing import Any
 import numpy as np
 
 from sysid.estimators.shared.lsq import numeric_jacobian
-from sysid.io.calibration import M_INDEX, M_KEYS, Calibration
+from sysid.io.calibration import M_INDEX, M_KEYS, SENSOR_PARAMETERS, Calibration
 from sysid.model.frames import Array, lower_times_rotation
 from sysid.model.sensors import MISALIGNMENT_INDEX, TriadModel
 from sysid.model.strapdown import Layout
+
+#: The flat names (``io.calibration``) a systematic document states: both triads and the
+#: gyro's body-frame matrix; no table angle, so theta4, lambda4 and the tilts stay NaN.
+PARAMETERS = SENSOR_PARAMETERS + tuple(f"body.{k}" for k in M_KEYS)
 
 
 def _gyro_triad_vector(m: Array) -> Array:
@@ -73,4 +77,4 @@ def calibration_from(method: str, p: Array, cov: Array, layout: Layout, gravity_
     return cal
 
 
-__all__ = ["calibration_from", "extras_document"]
+__all__ = ["PARAMETERS", "calibration_from", "extras_document"]
