@@ -304,8 +304,8 @@ def test_progress_line_and_estimate_record(session):
     run_estimator(est, iter_session(session), on_segment=lambda e, seg: lines.append(
         progress.line(seg, e.estimate(body=True), samples.append(e.samples_seen) or
                       e.samples_seen)))
-    assert lines[0] == f"step 1/30 static | {samples[0] / 0.5:,.0f} samples/s | unobservable: " \
-        "accel (9), gyro (9), body (14)"  # the clock ticks 0.5 s a call
+    assert lines[0] == f"step 1/30 static | {samples[0] / 0.5:,.0f} samples/s | not yet " \
+        "determined"  # the clock ticks 0.5 s a call
     assert lines[-1].startswith("step 30/30 rate   | ") and "all observable" in lines[-1]
     assert lines[-1].endswith("x bound") and "worst sigma accel.bx " in lines[-1]
     cal = est.estimate()

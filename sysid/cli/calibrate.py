@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--extras is for the systematic methods, not {args.method}")
     est = make_estimator(args.method, meta, **opts)
     truth = _load_truth(csv_name)
-    on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
+    on_segment, on_chunk, closers, obs = _watchers(args, meta, truth, est.stated_names)
     t0 = time.perf_counter()
     try:
         result = run_estimator(est, chunks, on_segment=on_segment, on_chunk=on_chunk)
@@ -178,10 +178,11 @@ def fit_notes(cal) -> list[str]:
     return [n for n in notes if n]
 
 
-def _watchers(args: argparse.Namespace, meta, truth):
+def _watchers(args: argparse.Namespace, meta, truth, names):
     """The run's callbacks from the options: (on_segment, on_chunk, closers, rerun observer).
     With only ``--rrd`` the observer thins its estimates on long streams; with anything live
-    the estimate after every segment is computed once and goes to every sink."""
+    the estimate after every segment is computed once and goes to every sink. ``names``: the
+    flat parameters the method states."""
     from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, Sink, plan_bounds
 
     sinks: list[Sink] = []
@@ -190,11 +191,11 @@ def _watchers(args: argparse.Namespace, meta, truth):
         f = sys.stdout if args.estimates == "-" else open(args.estimates, "w")  # noqa: SIM115
         if f is not sys.stdout:
             closers.append(f.close)
-        sinks.append(EstimatesWriter(f))
+        sinks.append(EstimatesWriter(f, names))
     if not args.no_progress and sys.stderr.isatty():
         steps = len(meta.plan["steps"]) if isinstance(meta.plan, dict) and \
             isinstance(meta.plan.get("steps"), list) else None
-        progress = Progress(sys.stderr, steps, plan_bounds(meta))
+        progress = Progress(sys.stderr, steps, plan_bounds(meta), names=names)
         sinks.append(progress)
         closers.append(progress.close)
     obs = None

@@ -8,12 +8,17 @@ estimates file, the progress line, a rerun ``Observer.record``).
 Estimate line (one JSON object per completed segment, flushed at once)::
 
     {"t_s": 130.5, "segment": 12, "mode": "static", "samples": 13050,
-     "observable": ["accel.dKx", ...], "unobservable": ["gyro.dKx", ...],
+     "status": "partial", "observable": ["accel.dKx", ...], "unobservable": ["gyro.dKx", ...],
+     "why": ["gyro.dKx: the rests so far do not determine it ..."],
      "estimates": {"accel.dKx": {"value": 0.00199, "sigma": 1.2e-05}, ...,
                    "gyro.dKx": {"value": null, "sigma": null}, ...}}
 
 ``t_s``: the segment's end in stream time, s; values in document units (``io.calibration``);
-a parameter is observable once its estimate is finite.
+a parameter is observable once its estimate is finite. The parameters are those the method
+states (its estimator's ``stated_names``: a systematic run has no table angles). ``status``:
+``complete`` (every one observable), ``partial``, or ``not yet determined`` (none: the data so
+far do not determine the fit, or the estimator refused to answer yet); ``why``: the reasons
+the estimator gives for what it leaves NaN.
 """
 
 from __future__ import annotations
@@ -45,30 +50,42 @@ def current_estimate(est: Any) -> Calibration | None:
         return None
 
 
-def estimate_record(seg: SegmentStats, cal: Calibration | None, samples: int) -> dict[str, Any]:
-    """The JSON-ready estimate line of a completed segment (see the module notes)."""
+#: ``status`` of an estimate line whose estimate has no finite parameter
+NOT_DETERMINED = "not yet determined"
+
+
+def estimate_record(seg: SegmentStats, cal: Calibration | None, samples: int,
+                    names: Sequence[str] = PARAMETER_NAMES) -> dict[str, Any]:
+    """The JSON-ready estimate line of a completed segment over the flat parameter ``names``
+    the method states (see the module notes)."""
     values = cal.values() if cal is not None else {}
     sigmas = cal.sigmas() if cal is not None else {}
     est: dict[str, dict[str, float | None]] = {}
-    for n in PARAMETER_NAMES:
+    for n in names:
         v, s = values.get(n, math.nan), sigmas.get(n, math.nan)
         ok = math.isfinite(v)
         est[n] = {"value": v if ok else None, "sigma": s if ok and math.isfinite(s) else None}
+    observable = [n for n in names if est[n]["value"] is not None]
+    status = ("complete" if len(observable) == len(names) else
+              "partial" if observable else NOT_DETERMINED)
     return {"t_s": float(seg.t_end_s), "segment": int(seg.segment),
-            "mode": MODE_NAMES[seg.mode], "samples": int(samples),
-            "observable": [n for n in PARAMETER_NAMES if est[n]["value"] is not None],
-            "unobservable": [n for n in PARAMETER_NAMES if est[n]["value"] is None],
+            "mode": MODE_NAMES[seg.mode], "samples": int(samples), "status": status,
+            "observable": observable,
+            "unobservable": [n for n in names if est[n]["value"] is None],
+            "why": [str(u) for u in cal.unobservable] if cal is not None else
+            ["the estimator refused to answer yet"],
             "estimates": est}
 
 
 class EstimatesWriter:
-    """Writes one estimate line per completed segment to ``f`` and flushes it at once."""
+    """Writes one estimate line per completed segment to ``f`` and flushes it at once;
+    ``names``: the flat parameters the method states."""
 
-    def __init__(self, f: IO[str]) -> None:
-        self.f = f
+    def __init__(self, f: IO[str], names: Sequence[str] = PARAMETER_NAMES) -> None:
+        self.f, self.names = f, tuple(names)
 
     def __call__(self, seg: SegmentStats, cal: Calibration | None, samples: int) -> None:
-        self.f.write(json.dumps(estimate_record(seg, cal, samples)) + "\n")
+        self.f.write(json.dumps(estimate_record(seg, cal, samples, self.names)) + "\n")
         self.f.flush()
 
 
@@ -99,11 +116,14 @@ def plan_bounds(meta: SessionMeta) -> dict[str, float] | None:
 class Progress:
     """A one-line progress display (rewritten in place with ``\\r``) on a terminal: plan step k
     of N, the segment kind, samples per second, the parameters still unobservable, and the
-    worst sensor-parameter sigma against the plan's bound (``plan_bounds``)."""
+    worst sensor-parameter sigma against the plan's bound (``plan_bounds``); ``names``: the
+    flat parameters the method states."""
 
     def __init__(self, f: IO[str], steps: int | None, bounds: dict[str, float] | None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter,
+                 names: Sequence[str] = PARAMETER_NAMES) -> None:
         self.f, self.steps, self.bounds, self.clock = f, steps, bounds, clock
+        self.names = tuple(names)
         self._t0 = clock()
         self._done = 0
         self._width = 0
@@ -113,12 +133,13 @@ class Progress:
         self._done += 1
         elapsed = max(self.clock() - self._t0, 1e-9)
         step = f"step {self._done}/{self.steps}" if self.steps else f"segment {self._done}"
-        rec = estimate_record(seg, cal, samples)
+        rec = estimate_record(seg, cal, samples, self.names)
         missing = rec["unobservable"]
         groups = sorted({n.split(".")[0] for n in missing},
                         key=("accel", "gyro", "body").index)
-        unobs = "all observable" if not missing else "unobservable: " + ", ".join(
-            f"{g} ({sum(n.startswith(g + '.') for n in missing)})" for g in groups)
+        unobs = "all observable" if not missing else NOT_DETERMINED \
+            if rec["status"] == NOT_DETERMINED else "unobservable: " + ", ".join(
+                f"{g} ({sum(n.startswith(g + '.') for n in missing)})" for g in groups)
         text = (f"{step} {rec['mode']:<6} | {samples / elapsed:,.0f} samples/s | {unobs}")
         worst = self._worst(rec)
         if worst is not None:
