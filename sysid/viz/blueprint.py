@@ -12,12 +12,18 @@ with +-3 sigma and a zero line, or the estimate with +-3 sigma when there is no 
 (segment residuals over sigma with +-3 guides, the baseline's left out, and the events);
 ``summary`` (a table of every parameter and estimator); ``turntable`` (the gimbals, the sphere
 of directions, the commanded angles wrapped to +-180 deg).
+
+What a log holds decides what it shows: a parameter no estimator states (a systematic run has
+no table angles) has no views; a sensor without segment residuals has no residual view; an
+estimator with a joint fit (the systematic family) has its chi2 / dof after each estimate in
+``residuals``, and a log of a systematic run lists the rests and motions in the events. In a
+log of both families the first estimator of each is in focus.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from itertools import groupby
 from typing import Any
 
@@ -33,6 +39,7 @@ SUMMARY_PATH = "/summary"
 GUIDES_PATH = "/stream/three_sigma"
 ZERO_PATH = "/stream/zero"
 ANGLES_PATH = "/stream/angles_deg"
+SEQUENCE_PATH = "/stream/sequence"
 SIGMA_BAND = 3.0
 
 
@@ -64,9 +71,10 @@ def kind(flat: str) -> str:
         "misalignment"
 
 
-def kind_rows(group: str) -> list[tuple[str, list[str]]]:
-    """(kind, names) rows of a group in display order, at most three names a row."""
-    names = [n for n in PARAMETER_NAMES if n.startswith(group + ".")]
+def kind_rows(group: str, shown: Collection[str] = PARAMETER_NAMES) -> list[tuple[str, list[str]]]:
+    """(kind, names) rows of a group in display order, at most three names a row; only the
+    names in ``shown``."""
+    names = [n for n in PARAMETER_NAMES if n.startswith(group + ".") and n in shown]
     rows = []
     for k, it in groupby(names, kind):
         members = list(it)
@@ -99,87 +107,116 @@ def _series_view(name: str, contents: list[str], hidden: Sequence[str] = (),
 
 
 #: The y range of a parameter view: this many times the final |error| + 3 sigma (of the
-#: estimator in focus), so the converged end of the run reads; the first, wide bands of an
+#: estimators in focus), so the converged end of the run reads; the first, wide bands of an
 #: estimator that has just become observable run off the view instead of flattening it.
 Y_SPAN = 2.5
 
 
-def _y_range(flat: str, final: Calibration | None,
+def _y_range(flat: str, finals: Sequence[Calibration],
              truth: Mapping[str, float] | None) -> tuple[float, float] | None:
-    """The y range of ``flat``'s view from the final estimate (None: rerun's automatic)."""
-    if final is None:
+    """The y range of ``flat``'s view from the final estimates, each one's range covered
+    (None: rerun's automatic, when none has a finite value and sigma)."""
+    spans = []
+    for final in finals:
+        v, s = final.values()[flat], final.sigmas()[flat]
+        t = truth.get(flat, math.nan) if truth is not None else 0.0
+        if not (math.isfinite(v) and math.isfinite(s) and math.isfinite(t) and s > 0):
+            continue
+        centre, half = (0.0, abs(v - t) + SIGMA_BAND * s) if truth is not None else \
+            (v, SIGMA_BAND * s)
+        spans.append((centre - Y_SPAN * half, centre + Y_SPAN * half))
+    if not spans:
         return None
-    v, s = final.values()[flat], final.sigmas()[flat]
-    t = truth.get(flat, math.nan) if truth is not None else 0.0
-    if not (math.isfinite(v) and math.isfinite(s) and math.isfinite(t) and s > 0):
-        return None
-    centre, half = (0.0, abs(v - t) + SIGMA_BAND * s) if truth is not None else \
-        (v, SIGMA_BAND * s)
-    return centre - Y_SPAN * half, centre + Y_SPAN * half
+    return min(a for a, _ in spans), max(b for _, b in spans)
 
 
-def _parameter_view(flat: str, names: Sequence[str], focus: str | None,
-                    truth: Mapping[str, float] | None, final: Calibration | None,
+def _parameter_view(flat: str, names: Sequence[str], focused: Sequence[str],
+                    truth: Mapping[str, float] | None, finals: Sequence[Calibration],
                     title: str) -> rrb.TimeSeriesView:
     path = error_path if truth is not None else param_path
     what = "error ±3σ" if truth is not None else "±3σ"
     contents = [path(n, flat) for n in names] + ([ZERO_PATH] if truth is not None else [])
     unit = f" [{UNITS[flat]}]" if UNITS[flat] != "1" else ""
     return _series_view(f"{flat}{unit} {what}" + (f" · {title}" if title else ""), contents,
-                        [path(n, flat) for n in names if n != focus],
-                        y_range=_y_range(flat, final, truth))
+                        [path(n, flat) for n in names if n not in focused],
+                        y_range=_y_range(flat, finals, truth))
 
 
-def _z_limit(flats: Sequence[str], final: Calibration | None,
+def _z_limit(flats: Sequence[str], finals: Sequence[Calibration],
              truth: Mapping[str, float] | None) -> float | None:
     """The +- y limit of an error / sigma view: the +-3 guides and the final values in view."""
-    if final is None or truth is None:
+    if not finals or truth is None:
         return None
-    v, s = final.values(), final.sigmas()
-    z = [abs(v[f] - truth[f]) / s[f] for f in flats if s[f] > 0 and math.isfinite(v[f])]
+    z = []
+    for final in finals:
+        v, s = final.values(), final.sigmas()
+        z += [abs(v[f] - truth[f]) / s[f] for f in flats if s[f] > 0 and math.isfinite(v[f])]
     return max([SIGMA_BAND + 1.0, *[1.25 * x for x in z if math.isfinite(x)]])
 
 
 def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
-                      finals: Mapping[str, Calibration] | None = None) -> rrb.Blueprint:
+                      finals: Mapping[str, Calibration] | None = None,
+                      stated: Mapping[str, Sequence[str]] | None = None,
+                      residuals: Collection[str] | None = None, fits: Sequence[str] = (),
+                      sequence: bool = False) -> rrb.Blueprint:
     """The layout of a log holding the estimators ``names``, with the true values (flat names,
     document units) or None; with ``finals`` (each estimator's final calibration) every
-    parameter view is scaled to the end of the run. See the module notes."""
-    finals = finals or {}
+    parameter view is scaled to the end of the run. ``stated``: the flat names each estimator
+    states (one not in it: every name); ``residuals``: the sensors with segment residuals
+    (None: both); ``fits``: the estimators with a joint fit check; ``sequence``: the rests and
+    motions are logged. See the module notes."""
+    finals, stated = finals or {}, stated or {}
     shared = [n for n in names if n != BASELINE]
     focus = focus_of(shared) if shared else None
-    focus_final = finals.get(focus) if focus is not None else None
+    # a second family (it states other parameters) gets its first estimator in focus too
+    other = next((n for n in shared if focus is not None and
+                  tuple(stated.get(n, PARAMETER_NAMES)) !=
+                  tuple(stated.get(focus, PARAMETER_NAMES))), None)
+    focused = [n for n in (focus, other) if n is not None]
+    focus_finals = [finals[n] for n in focused if n in finals]
+    shown = {p for n in shared for p in stated.get(n, PARAMETER_NAMES)}
+    title = ", ".join(focused)
     tabs: list[Any] = []
 
     for group in GROUPS if shared else ():
-        tabs.append(rrb.Vertical(*[rrb.Horizontal(*[
-            _parameter_view(f, shared, focus, truth, focus_final, focus or "")
-            for f in flats], name=k) for k, flats in kind_rows(group)], name=group))
+        rows = kind_rows(group, shown)
+        if rows:
+            tabs.append(rrb.Vertical(*[rrb.Horizontal(*[
+                _parameter_view(f, shared, focused, truth, focus_finals, title)
+                for f in flats], name=k) for k, flats in rows], name=group))
     if truth is not None and shared:
         views = []
         for g in GROUPS:
-            for k, of_kind in groupby((f for _, fl in kind_rows(g) for f in fl), kind):
+            for k, of_kind in groupby((f for _, fl in kind_rows(g, shown) for f in fl), kind):
                 flats = list(of_kind)
                 paths = [zscore_path(n, f) for f in flats for n in shared]
-                lim = _z_limit(flats, focus_final, truth)
+                lim = _z_limit(flats, focus_finals, truth)
                 views.append(_series_view(
-                    f"{g} {k}: error / σ · {focus}", [GUIDES_PATH, *paths],
-                    [zscore_path(n, f) for f in flats for n in shared if n != focus],
+                    f"{g} {k}: error / σ · {title}", [GUIDES_PATH, *paths],
+                    [zscore_path(n, f) for f in flats for n in shared if n not in focused],
                     y_range=None if lim is None else (-lim, lim)))
         tabs.append(rrb.Grid(*views, name="error / sigma", grid_columns=3))
     if BASELINE in names:
-        views = [_parameter_view(f, [BASELINE], BASELINE, truth, finals.get(BASELINE), "")
-                 for f in PARAMETER_NAMES]
+        views = [_parameter_view(f, [BASELINE], [BASELINE], truth,
+                                 [finals[BASELINE]] if BASELINE in finals else [], "")
+                 for f in PARAMETER_NAMES if f in stated.get(BASELINE, PARAMETER_NAMES)]
         tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
+    checks = [_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
+                           [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in shared],
+                            *[f"/estimators/{n}/innovations/{s}" for n in shared]],
+                           [f"/estimators/{n}/{what}/{s}" for n in shared if n not in focused
+                            for what in ("residuals", "innovations")])
+              for s in ("accel", "gyro") if residuals is None or s in residuals]
+    if fits:
+        checks.append(_series_view(
+            "fit check: chi2 / dof of the joint fit after each rest (expected 1)",
+            [f"/estimators/{n}/fit" for n in fits],
+            [f"/estimators/{n}/fit" for n in fits if n not in focused]))
     tabs.append(rrb.Vertical(
-        *[_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
-                       [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in shared],
-                        *[f"/estimators/{n}/innovations/{s}" for n in shared]],
-                       [f"/estimators/{n}/{what}/{s}" for n in shared if n != focus
-                        for what in ("residuals", "innovations")])
-          for s in ("accel", "gyro")],
+        *checks,
         rrb.TextLogView(name="events", origin="/", contents=[
-            "/stream/segments", *[f"/estimators/{n}/events" for n in names]]),
+            "/stream/segments", *([SEQUENCE_PATH] if sequence else []),
+            *[f"/estimators/{n}/events" for n in names]]),
         name="residuals"))
     tabs.append(rrb.Vertical(rrb.TextDocumentView(name="final estimates of every estimator",
                                                   origin=SUMMARY_PATH), name="summary"))

@@ -21,11 +21,15 @@ such as ``accel/dKx``, ``gyro/bz``, ``body/theta4_x``; values in document units)
                                                     the final calibration (eqs 3, 4)
     /estimators/{name}/innovations/{accel,gyro}     [value(, gate)] as the estimator reports
     /estimators/{name}/events                       gated / down-weighted segments, warnings
+    /estimators/{name}/fit                          [chi2 / dof, 1] of a joint fit (the
+                                                    systematic family's), per estimate
     /estimators/{name}/final, .../diagnostics       final table and diagnostics (text, static)
     /summary                                        every estimator's final values (markdown)
     /stream/angles_deg                              commanded [outer, middle, inner] angles,
                                                     wrapped to [-180, 180)
     /stream/segments, /stream/rejected_samples      one row per completed segment
+    /stream/sequence                                the rests and motions, one row at the
+                                                    start of each (a systematic run's log)
     /stream/three_sigma, /stream/zero               guides: [-3, +3] and 0, per segment end
     /rig/outer/middle/inner                         gimbals: Rz(gamma), Rx(alpha), Ry(beta)
     /sphere/icosahedron, /sphere/plan/{up,axis}     Table 1 vertices, the plan's directions (k)
@@ -49,7 +53,7 @@ import colorsys
 import json
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, overload
@@ -80,6 +84,7 @@ from sysid.viz.blueprint import (
     ANGLES_PATH,
     BASELINE,
     GUIDES_PATH,
+    SEQUENCE_PATH,
     SUMMARY_PATH,
     UNITS,
     ZERO_PATH,
@@ -90,6 +95,9 @@ from sysid.viz.blueprint import (
 )
 from sysid.viz.live import current_estimate
 
+#: the diagnostics key of a joint fit's ``FitCheck`` (the systematic family's: both triads in
+#: one fit), logged per estimate as ``/estimators/{name}/fit``
+JOINT_FIT_KEY = "fit"
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
 SIGMA_BAND = 3.0
 # matplotlib's tab10 less grey; the baseline gets the grey
@@ -161,11 +169,22 @@ class _RigTrack:
         self._parts: list[Array] = []
         self._last_bin: int | None = None
         self._tail: Array | None = None
+        #: the rests and motions: [at rest (1 or 0), t_start_s, t_end_s, angles at the start,
+        #: angles at the end (outer, middle, inner, deg)], the last one still open
+        self.phases: list[list[Any]] = []
 
     def add(self, chunk: Chunk) -> None:
         if not len(chunk):
             return
         rows = np.column_stack([chunk.t_s, chunk.outer_deg, chunk.middle_deg, chunk.inner_deg])
+        rest = np.asarray(chunk.mode) == STATIC
+        cuts = [0, *(np.flatnonzero(np.diff(rest.astype(np.int8))) + 1).tolist(), len(rest)]
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            if self.phases and self.phases[-1][0] == rest[a]:
+                self.phases[-1][2], self.phases[-1][4] = rows[b - 1, 0], rows[b - 1, 1:]
+            else:
+                self.phases.append([bool(rest[a]), rows[a, 0], rows[b - 1, 0], rows[a, 1:],
+                                    rows[b - 1, 1:]])
         # the offset keeps times such as 1.3 s (1.2999... in binary) in their own bin
         bins = np.floor(chunk.t_s * self.rate_hz + 1e-6).astype(np.int64)
         prev = bins[0] - 1 if self._last_bin is None else self._last_bin
@@ -189,19 +208,24 @@ class _Track:
     segment: list[int] = field(default_factory=list)
     values: list[Array] = field(default_factory=list)
     sigmas: list[Array] = field(default_factory=list)
+    fit: list[float] = field(default_factory=list)  # chi2 / dof of a joint fit (NaN: none)
     replaced: int = 0  # how often the last row was replaced (a live sink sends it again)
 
     def put(self, t_s: float, segment: int, cal: Calibration, replace: bool) -> None:
         v, s = cal.values(), cal.sigmas()
         row = (np.array([v[n] for n in PARAMETER_NAMES]), np.array([s[n] for n in PARAMETER_NAMES]))
+        check = cal.diagnostics.get(JOINT_FIT_KEY)
+        fit = check.chi2 / check.dof if isinstance(check, FitCheck) and check.chi2 is not None \
+            and check.dof > 0 and np.isfinite(row[0]).any() else math.nan
         if replace and self.segment and self.segment[-1] == segment:
-            self.values[-1], self.sigmas[-1] = row
+            self.values[-1], self.sigmas[-1], self.fit[-1] = (*row, fit)
             self.replaced += 1
             return
         self.t_s.append(t_s)
         self.segment.append(segment)
         self.values.append(row[0])
         self.sigmas.append(row[1])
+        self.fit.append(fit)
 
 
 class _Sink:
@@ -240,6 +264,24 @@ class Observer:
         self._innovations: dict[str, list[dict[str, float]]] = {}
         self._events: list[tuple[float, int, str, str]] = []
         self._estimated_at = 0  # segments seen at the last intermediate estimate
+        #: what the estimator states (``stated_names``; None until it is seen) and whether it
+        #: reads the samples (the systematic family: its log shows the rests and motions)
+        self.stated: tuple[str, ...] | None = None
+        self.needs_samples = False
+
+    def _see(self, est: Any) -> None:
+        self.stated = tuple(getattr(est, "stated_names", PARAMETER_NAMES))
+        self.needs_samples = bool(getattr(est, "needs_samples", False))
+
+    @property
+    def residual_sensors(self) -> list[str]:
+        """The sensors whose segment residuals the final estimate gives."""
+        return list(self._residuals)
+
+    @property
+    def fit_track(self) -> list[float]:
+        """chi2 / dof of the joint fit at each logged estimate (NaN: none)."""
+        return self._track.fit
 
     @property
     def logger(self) -> RunLogger:
@@ -263,6 +305,7 @@ class Observer:
 
     def on_segment(self, est: Any, seg: SegmentStats) -> None:
         """Called for each completed segment: records the estimate so far when ``due``."""
+        self._see(est)
         self.record(seg, current_estimate(est) if self.due(len(self.segments) + 1) else None)
 
     def record(self, seg: SegmentStats, cal: Calibration | None, samples: int = 0) -> None:
@@ -278,6 +321,7 @@ class Observer:
     def finish(self, est: Any, cal: Calibration) -> None:
         """The final estimate: replaces the last segment's row (same time), and gives the
         residuals, the measured directions and the reported rejections."""
+        self._see(est)
         self.final = cal
         if not self.segments:
             self.segments = list(est.segments)
@@ -362,6 +406,22 @@ class Observer:
         if new.start < new.stop:
             self._send_track(sink, np.array(tr.t_s[new]), np.array(tr.segment[new], np.int64),
                              np.array(tr.values[new]), np.array(tr.sigmas[new]), truth)
+            self._send_fit(sink, np.array(tr.t_s[new]), np.array(tr.segment[new], np.int64),
+                           np.array(tr.fit[new]))
+
+    def _send_fit(self, sink: _Sink, t: Array, seg: np.ndarray, fit: Array) -> None:
+        """chi2 / dof of the joint fit at each estimate that has one, beside its expected 1."""
+        ok = np.isfinite(fit)
+        if not ok.any():
+            return
+        path = f"/estimators/{self.name}/fit"
+        _send_scalars(sink.rec, path, t[ok], seg[ok], np.column_stack([fit[ok],
+                                                                       np.ones(ok.sum())]))
+        names = [f"{self.name} chi2/dof", "expected (1)"]
+        sink.style(path, rr.SeriesLines(colors=[self.colour, _TRUTH_COLOUR], names=names,
+                                        widths=[2.0, 1.0]),
+                   rr.SeriesPoints(colors=[self.colour, _TRUTH_COLOUR], names=names,
+                                   marker_sizes=[3.0, 0.5]))
 
     def send_final(self, sink: _Sink) -> None:
         """What the end of the run gives: residuals, innovations, events, directions, the final
@@ -451,8 +511,9 @@ def diagnostic_records(diag: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _warnings(diag: dict[str, Any]) -> list[tuple[str, str]]:
     """(where, warning) of the failed noise-model tests: the typed ``calibration.FitCheck``
-    records under ``diagnostics["accel_fit"]``, ``["gyro_fit"]`` and ``["unification"]["fit"]``."""
-    checks = {key: diag.get(key) for key in FIT_CHECK_KEYS}
+    records under ``diagnostics["accel_fit"]``, ``["gyro_fit"]``, ``["fit"]`` (a joint fit) and
+    ``["unification"]["fit"]``."""
+    checks = {key: diag.get(key) for key in (*FIT_CHECK_KEYS, JOINT_FIT_KEY)}
     unification = diag.get("unification")
     if isinstance(unification, dict):
         checks["unification.fit"] = unification.get("fit")
@@ -482,9 +543,11 @@ def _cell(x: float, fmt: str) -> str:
     return format(x, fmt) if math.isfinite(x) else "–"
 
 
-def summary_markdown(finals: dict[str, Calibration], truth: Calibration | None) -> str:
-    """Every parameter (rows) of every estimator (columns) as markdown tables: with a truth,
-    error / sigma marked within (✓) or outside (✗) +-3 sigma; then the final value ± sigma."""
+def summary_markdown(finals: dict[str, Calibration], truth: Calibration | None,
+                     parameters: Sequence[str] = PARAMETER_NAMES) -> str:
+    """The ``parameters`` (rows; default every one) of every estimator (columns) as markdown
+    tables: with a truth, error / sigma marked within (✓) or outside (✗) +-3 sigma; then the
+    final value ± sigma."""
     names = list(finals)
     vals = {n: c.values() for n, c in finals.items()}
     sig = {n: c.sigmas() for n, c in finals.items()}
@@ -495,7 +558,7 @@ def summary_markdown(finals: dict[str, Calibration], truth: Calibration | None) 
     if tv is not None:
         out += ["### error / σ of the final estimates (✓ within ±3σ, ✗ outside)", "",
                 head + "".join(f" {n} |" for n in names), rule + "--:|" * len(names)]
-        for p in PARAMETER_NAMES:
+        for p in parameters:
             cells = []
             for n in names:
                 z = (vals[n][p] - tv[p]) / sig[n][p] if sig[n][p] > 0 else math.nan
@@ -506,7 +569,7 @@ def summary_markdown(finals: dict[str, Calibration], truth: Calibration | None) 
         out.append("")
     out += ["### final value ± σ", "", "| parameter | unit |" + "".join(f" {n} |" for n in names),
             "|:--|:--|" + "--:|" * len(names)]
-    for p in PARAMETER_NAMES:
+    for p in parameters:
         out.append(f"| {p} | {UNITS[p]} |" + "".join(
             f" {_cell(vals[n][p], '.6g')} ± {_cell(sig[n][p], '.2g')} |" for n in names))
     return "\n".join(out) + "\n"
@@ -596,8 +659,15 @@ class RunLogger:
         """The default layout (``viz.blueprint``) for the observers so far, scaled to their
         final estimates once they have them."""
         finals = {n: o.final for n, o in self.observers.items() if o.final is not None}
-        return default_blueprint(list(self.observers),
-                                 self.truth.values() if self.truth is not None else None, finals)
+        obs = self.observers.values()
+        done = [o for o in obs if o.final is not None]
+        return default_blueprint(
+            list(self.observers), self.truth.values() if self.truth is not None else None, finals,
+            stated={n: o.stated for n, o in self.observers.items() if o.stated is not None},
+            residuals=None if len(done) < len(obs) else
+            sorted({sensor for o in done for sensor in o.residual_sensors}),
+            fits=[n for n, o in self.observers.items() if any(np.isfinite(o.fit_track))],
+            sequence=any(o.needs_samples for o in obs))
 
     def _send(self, rec: rr.RecordingStream) -> None:
         sink = _Sink(rec)
@@ -608,6 +678,7 @@ class RunLogger:
     def _send_new(self, sink: _Sink, final: bool) -> None:
         self._send_stream(sink)
         self._send_rig(sink, final)
+        self._send_sequence(sink, final)
         truth = self.truth.values() if self.truth is not None else None
         for obs in self.observers.values():
             obs.send_track(sink, truth)
@@ -617,7 +688,9 @@ class RunLogger:
             obs.send_final(sink)
         finals = {n: o.final for n, o in self.observers.items() if o.final is not None}
         if finals:
-            sink.rec.log(SUMMARY_PATH, rr.TextDocument(summary_markdown(finals, self.truth),
+            stated = {p for o in self.observers.values() for p in (o.stated or PARAMETER_NAMES)}
+            names = [p for p in PARAMETER_NAMES if p in stated]
+            sink.rec.log(SUMMARY_PATH, rr.TextDocument(summary_markdown(finals, self.truth, names),
                                                        media_type=rr.MediaType.MARKDOWN),
                          static=True)
 
@@ -648,6 +721,31 @@ class RunLogger:
                       np.array([s.rejected_samples for s in segs], float))
         _send_scalars(rec, GUIDES_PATH, t, ids, np.tile([-SIGMA_BAND, SIGMA_BAND], (len(t), 1)))
         _send_scalars(rec, ZERO_PATH, t, ids, np.zeros(len(t)))
+
+    def _send_sequence(self, sink: _Sink, final: bool) -> None:
+        """The rests and motions (a systematic run's log): one text row at the start of each,
+        the open one at the end only; a motion's turns are from the rest before it to the
+        rest after it."""
+        if not any(o.needs_samples for o in self.observers.values()):
+            return
+        ph = self.rig.phases
+        new = sink.new("sequence", len(ph) if final else max(len(ph) - 1, 0))
+        if new.start >= new.stop:
+            return
+        text, t = [], []
+        for i in range(new.start, new.stop):
+            at_rest, t0, t1, a0, a1 = ph[i]
+            n = 1 + sum(1 for p in ph[:i] if p[0] == at_rest)
+            if at_rest:
+                text.append(f"rest {n}: {t1 - t0:.4g} s at outer {wrap_deg(a0[0]):.4g}, "
+                            f"middle {wrap_deg(a0[1]):.4g}, inner {wrap_deg(a0[2]):.4g} deg")
+            else:
+                d = (ph[i + 1][3] if i + 1 < len(ph) else a1) - (ph[i - 1][4] if i else a0)
+                text.append(f"motion {n}: {t1 - t0:.4g} s, outer {d[0]:+.4g}, middle "
+                            f"{d[1]:+.4g}, inner {d[2]:+.4g} deg")
+            t.append(t0)
+        sink.rec.send_columns(SEQUENCE_PATH, indexes=_time_indexes(np.array(t)),
+                              columns=rr.TextLog.columns(text=text, level=["INFO"] * len(text)))
 
     def _send_static(self, sink: _Sink) -> None:
         """Styles, the rig's geometry and the sphere of directions (static entities)."""
