@@ -724,8 +724,8 @@ class RunLogger:
 
     def _send_sequence(self, sink: _Sink, final: bool) -> None:
         """The rests and motions (a systematic run's log): one text row at the start of each,
-        the open one at the end only; a motion's turns are from the rest before it to the
-        rest after it."""
+        the open one at the end only; a motion's turns (wrapped to +-180 deg) are from the rest
+        before it to the rest after it."""
         if not any(o.needs_samples for o in self.observers.values()):
             return
         ph = self.rig.phases
@@ -740,7 +740,8 @@ class RunLogger:
                 text.append(f"rest {n}: {t1 - t0:.4g} s at outer {wrap_deg(a0[0]):.4g}, "
                             f"middle {wrap_deg(a0[1]):.4g}, inner {wrap_deg(a0[2]):.4g} deg")
             else:
-                d = (ph[i + 1][3] if i + 1 < len(ph) else a1) - (ph[i - 1][4] if i else a0)
+                d = wrap_deg((ph[i + 1][3] if i + 1 < len(ph) else a1) -
+                             (ph[i - 1][4] if i else a0))
                 text.append(f"motion {n}: {t1 - t0:.4g} s, outer {d[0]:+.4g}, middle "
                             f"{d[1]:+.4g}, inner {d[2]:+.4g} deg")
             t.append(t0)
