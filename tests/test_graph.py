@@ -23,7 +23,7 @@ from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.noise import noise_for
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
 from sysid.model.chunk import RATE, STATIC, Chunk, concat_chunks
-from sysid.model.errors import CalibrationError
+from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import exp_so3
 from sysid.model.plans import load_plan
 from sysid.stream.segments import SegmentArrays, segment_stats
@@ -383,6 +383,25 @@ def test_checkpoint_and_resume_mid_stream_gives_the_same_result(session, method)
         {n: 1.0 for n in PARAMETER_NAMES}, rel=1e-6)
 
 
+@pytest.mark.parametrize("noise", ["stated", "data"])
+def test_checkpoints_and_observers_do_not_change_the_incremental_run(session, noise):
+    """get_state() and estimate() after every segment leave the iSAM2 as it was: the run
+    ends bit for bit where an unobserved run ends."""
+    meta, chunks, segs = session
+    plain = make_estimator("graph-incremental", meta, noise=noise)
+    watched = make_estimator("graph-incremental", meta, noise=noise)
+    for est in (plain, watched):
+        for seg in segs:
+            est.update_segment(seg)
+            if est is watched:
+                est.get_state()
+                est.estimate(body=seg.segment % 10 == 0)
+        est.finish()
+    a, b = plain.estimate(), watched.estimate()
+    np.testing.assert_array_equal(list(b.values().values()), list(a.values().values()))
+    np.testing.assert_array_equal(list(b.sigmas().values()), list(a.sigmas().values()))
+
+
 @pytest.mark.parametrize("method", ["graph", "graph-incremental"])
 def test_registry_and_pipeline_run_the_graph(session, method):
     meta, chunks, _ = session
@@ -420,6 +439,10 @@ def test_options_are_typed_validated_and_old_checkpoints_load(session):
         G.IncrementalGraphEstimator(meta, window=0)
     with pytest.raises(ValueError, match="huber_k must be positive, got -1"):
         G.GraphEstimator(meta, huber_k=-1.0)
+    with pytest.raises(ConfigError, match="tol must be finite and > 0, got 0"):
+        G.IncrementalGraphEstimator(meta, tol=0.0)
+    with pytest.raises(ConfigError, match="noise source must be one of .* got 'loud'"):
+        G.GraphEstimator(meta, noise="loud")
     est = G.IncrementalGraphEstimator(meta, robust=True, tol=1e-5)
     assert (est.options.window, est.options.huber_k) == (2 * MIN_POSITIONS, G.HUBER_K)
     cal = stream(est, chunks[:6]).estimate(body=False)
