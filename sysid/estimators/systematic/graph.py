@@ -143,10 +143,17 @@ class SystematicGraphEstimator(SystematicStream):
         graph = gtsam.NonlinearFactorGraph()
         for k in range(len(self.sequence.rests)):
             graph.push_back(model.factors_of_rest(k))
-        values, conv = optimize(graph, initial_values(key, self.layout.size), self.name)
-        if not conv.converged:
-            raise refusal(conv)
-        p, cov, chi2 = model.solution(values, gtsam.Marginals(graph, values), graph)
+        try:
+            values, conv = optimize(graph, initial_values(key, self.layout.size), self.name)
+            if not conv.converged:
+                raise refusal(conv)
+            p, cov, chi2 = model.solution(values, gtsam.Marginals(graph, values), graph)
+        except RuntimeError as exc:  # GTSAM's IndeterminantLinearSystemException
+            if "Indeterminate" not in str(exc):
+                raise
+            return self.not_determined(CalibrationError(
+                f"{self.name}: the rests so far do not determine every parameter (GTSAM found "
+                "the linearised system indeterminate)"))
         cal = _calibration(self, problem, p, cov, chi2, conv)
         self._cache = (key, cal)
         return cal
