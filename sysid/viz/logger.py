@@ -736,13 +736,14 @@ class RunLogger:
         for i in range(new.start, new.stop):
             at_rest, t0, t1, a0, a1 = ph[i]
             n = 1 + sum(1 for p in ph[:i] if p[0] == at_rest)
+            dur = (ph[i + 1][1] if i + 1 < len(ph) else t1 + 1.0 / self.meta.sample_rate_hz) - t0
             if at_rest:
-                text.append(f"rest {n}: {t1 - t0:.4g} s at outer {wrap_deg(a0[0]):.4g}, "
+                text.append(f"rest {n}: {dur:.4g} s at outer {wrap_deg(a0[0]):.4g}, "
                             f"middle {wrap_deg(a0[1]):.4g}, inner {wrap_deg(a0[2]):.4g} deg")
             else:
                 d = wrap_deg((ph[i + 1][3] if i + 1 < len(ph) else a1) -
                              (ph[i - 1][4] if i else a0))
-                text.append(f"motion {n}: {t1 - t0:.4g} s, outer {d[0]:+.4g}, middle "
+                text.append(f"motion {n}: {dur:.4g} s, outer {d[0]:+.4g}, middle "
                             f"{d[1]:+.4g}, inner {d[2]:+.4g} deg")
             t.append(t0)
         sink.rec.send_columns(SEQUENCE_PATH, indexes=_time_indexes(np.array(t)),
