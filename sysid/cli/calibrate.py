@@ -138,10 +138,16 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--extras is for the systematic methods, not {args.method}")
     est = make_estimator(args.method, meta, **opts)
     truth = _load_truth(csv_name)
-    on_segment, on_chunk, closers, obs = _watchers(args, meta, truth)
+    on_segment, on_chunk, closers, obs = _watchers(args, meta, truth, est.stated_names)
     t0 = time.perf_counter()
     try:
         result = run_estimator(est, chunks, on_segment=on_segment, on_chunk=on_chunk)
+    except KeyboardInterrupt:
+        if args.estimates and args.estimates != "-":
+            from sysid.model.errors import Interrupted
+
+            raise Interrupted(f"the estimates so far in {args.estimates}") from None
+        raise
     finally:
         for close in closers:
             close()
@@ -150,7 +156,10 @@ def run(args: argparse.Namespace) -> int:
     cal.save(out)
     if obs is not None:
         obs.finish(est, cal)
+        seen = len(obs.logger.warnings)
         obs.logger.close()
+        for warning in obs.logger.warnings[seen:]:
+            print(f"warning: {warning}", file=sys.stderr)
     print(format_table(cal, truth))
     for note in fit_notes(cal):
         print(note)
@@ -178,10 +187,11 @@ def fit_notes(cal) -> list[str]:
     return [n for n in notes if n]
 
 
-def _watchers(args: argparse.Namespace, meta, truth):
+def _watchers(args: argparse.Namespace, meta, truth, names):
     """The run's callbacks from the options: (on_segment, on_chunk, closers, rerun observer).
     With only ``--rrd`` the observer thins its estimates on long streams; with anything live
-    the estimate after every segment is computed once and goes to every sink."""
+    the estimate after every segment is computed once and goes to every sink. ``names``: the
+    flat parameters the method states."""
     from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, Sink, plan_bounds
 
     sinks: list[Sink] = []
@@ -190,11 +200,11 @@ def _watchers(args: argparse.Namespace, meta, truth):
         f = sys.stdout if args.estimates == "-" else open(args.estimates, "w")  # noqa: SIM115
         if f is not sys.stdout:
             closers.append(f.close)
-        sinks.append(EstimatesWriter(f))
+        sinks.append(EstimatesWriter(f, names))
     if not args.no_progress and sys.stderr.isatty():
         steps = len(meta.plan["steps"]) if isinstance(meta.plan, dict) and \
             isinstance(meta.plan.get("steps"), list) else None
-        progress = Progress(sys.stderr, steps, plan_bounds(meta))
+        progress = Progress(sys.stderr, steps, plan_bounds(meta), names=names)
         sinks.append(progress)
         closers.append(progress.close)
     obs = None
@@ -203,6 +213,8 @@ def _watchers(args: argparse.Namespace, meta, truth):
 
         logger = RunLogger(args.rrd, meta=meta, truth=truth, connect=args.rerun_connect,
                            spawn=args.rerun_spawn)
+        for warning in logger.warnings:  # a viewer that is not there: the run goes on
+            print(f"warning: {warning}", file=sys.stderr)
         obs = logger.observer(args.method)
         if sinks or args.rerun_connect or args.rerun_spawn:
             sinks.append(obs.record)
