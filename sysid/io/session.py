@@ -53,7 +53,29 @@ _FLOAT_COLUMNS = tuple(c for c in COLUMNS if c not in ("segment", "mode"))
 # segment is parsed as float64 and checked to be integral, so that "3.0" from a tool that
 # writes every number as a float is accepted and "3.5" is reported by name and line.
 _COLUMN_TYPES = {c: pa.string() if c == "mode" else pa.float64() for c in COLUMNS}
-_MODE_VALUE_SET = pa.array(MODE_NAMES)
+
+
+# pyarrow imports pandas, when it is installed (about 0.5 s), on the first pa.array, pa.scalar
+# or Array.to_numpy: the reading path builds its arrays from buffers instead.
+def _string_array(values: tuple[str, ...]) -> pa.Array:
+    """A pyarrow string array of ``values``."""
+    offsets = np.cumsum([0, *(len(v.encode()) for v in values)], dtype=np.int32)
+    return pa.Array.from_buffers(pa.string(), len(values), [None, pa.py_buffer(offsets),
+                                                            pa.py_buffer("".join(values).encode())])
+
+
+def _to_numpy(col: pa.Array, null: float) -> np.ndarray:
+    """A writable numpy copy of a fixed-width numeric pyarrow array, ``null`` where it is null."""
+    dtype = np.dtype(col.type.to_pandas_dtype())
+    out = np.frombuffer(col.buffers()[1], dtype=dtype, count=len(col) + col.offset)[col.offset:]
+    out = out.astype(np.float64 if np.isnan(null) else dtype, copy=True)
+    if col.null_count:
+        valid = np.unpackbits(np.frombuffer(col.buffers()[0], np.uint8), bitorder="little")
+        out[valid[col.offset:col.offset + len(col)] == 0] = null
+    return out
+
+
+_MODE_VALUE_SET = _string_array(MODE_NAMES)
 _MAX_EXACT_INT = 2.0**53
 _HEADER = (",".join(COLUMNS) + "\n").encode()
 # Mode names need no quoting; the header is written by hand because Arrow always quotes it.
@@ -422,9 +444,8 @@ def _batch_to_chunk(path: Path, batch: pa.RecordBatch, first_line: int,
                     prev_t: float) -> Chunk:
     """Validate one parsed block (columns in COLUMNS order) and convert it to a Chunk."""
     cols = {name: batch.column(i) for i, name in enumerate(COLUMNS)}
-    codes = pc.fill_null(pc.index_in(cols["mode"], value_set=_MODE_VALUE_SET), -1).to_numpy()
-    arrays = {c: cols[c].to_numpy(zero_copy_only=False, writable=True)
-              for c in (*_FLOAT_COLUMNS, "segment")}
+    codes = _to_numpy(pc.index_in(cols["mode"], value_set=_MODE_VALUE_SET), -1)
+    arrays = {c: _to_numpy(cols[c], math.nan) for c in (*_FLOAT_COLUMNS, "segment")}
     arrays["mode"] = codes
     problem = _first_problem(arrays, prev_t, lambda i: repr(cols["mode"][i].as_py()))
     if problem is not None:

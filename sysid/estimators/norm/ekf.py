@@ -92,7 +92,7 @@ from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2 as chi2_dist
+from scipy import special  # chdtri: the chi-square quantile without scipy.stats (0.4 s)
 
 from sysid.estimators.base import SegmentStreamMixin
 from sysid.estimators.norm.triad import MIN_POSITIONS
@@ -319,7 +319,7 @@ class EkfEstimator(SegmentStreamMixin):
         self.noise, self.unification, self.prior = opts.noise, opts.unification, opts.prior
         self.process_noise = np.array(opts.process_noise)
         self.gate_probability, self.gate_after = opts.gate_probability, opts.gate_after
-        self.gate_nis = float(chi2_dist.ppf(gate_probability, 1)) if gate_probability < 1 \
+        self.gate_nis = float(special.chdtri(1, 1.0 - gate_probability)) if gate_probability < 1 \
             else math.inf
         self.fast, self.trace = opts.fast, bool(trace)
         self._filter = _Filter()

@@ -9,8 +9,7 @@ from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
-from scipy.stats import f as f_dist
+from scipy import special  # chdtrc, fdtrc: the tails without scipy.stats (0.4 s to import)
 
 from sysid.io.calibration import FitCheck
 from sysid.model.frames import Array
@@ -44,7 +43,8 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
     if chi2 is None or dof <= 0 or not np.isfinite(chi2):
         return untested
     ratio = chi2 / dof
-    p = float(f_dist.sf(ratio, dof, noise_dof) if noise_dof > 0 else chi2_dist.sf(chi2, dof))
+    p = float(special.fdtrc(dof, noise_dof, ratio) if noise_dof > 0 else
+              special.chdtrc(dof, chi2))
     check = replace(untested, p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
     if p <= NOISE_TEST_P:
         scale = float(np.sqrt(ratio))

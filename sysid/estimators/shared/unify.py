@@ -37,7 +37,6 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import block_diag
-from scipy.optimize import brentq
 
 from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.lsq import gauss_newton, numeric_jacobian, propagate
@@ -368,6 +367,10 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit,
 
     if excess(0.0) <= 0.0:
         return 0.0, dof, conv
+    # here: scipy.optimize costs 0.3 s to import, and only a session without a stated
+    # turntable scatter needs it
+    from scipy.optimize import brentq
+
     hi = 1e-6
     while excess(hi) > 0.0:
         hi *= 10.0
