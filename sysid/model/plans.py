@@ -22,6 +22,7 @@ step's attitude (no move into it), as PSINS's sequences do.
 
 from __future__ import annotations
 
+import textwrap
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -302,8 +303,15 @@ class PlanReport:
                  f"({n_static} static, {len(p.rate_steps)} rate{turns}), "
                  f"{sum(s.duration_s for s in p.steps):.0f} s of dwells and runs"
                  + (", turns at constant rate" if turns else ""),
-                 f"{'#':>3} {'mode':6} {'role':8} {'alpha':>10} {'beta':>10} {'gamma':>8} "
-                 f"{'direction in k (up or outer axis)':>34} {'to vertex':>10}"]
+                 *textwrap.wrap("commanded gimbal angles in deg (alpha middle, beta inner, "
+                                "gamma outer); the direction of up (dwells) or of the outer "
+                                "axis (rate runs) in the fixture frame k and its angle to the "
+                                "nearest icosahedron vertex, in deg; role: what the step is "
+                                "for (norm: the paper's Table 1; attitude and unify: its Table "
+                                "2 dwells and rate runs; every step enters the norm "
+                                "observation)", 96),
+                 f"{'#':>3} {'mode':6} {'role':8} {'alpha deg':>10} {'beta deg':>10} "
+                 f"{'gamma deg':>9} {'direction in k':>33} {'vertex deg':>11}"]
         ups, axes = iter(zip(self.up_k, self.up_to_vertex_arcsec, strict=True)), iter(
             zip(self.axis_k, self.axis_to_vertex_arcsec, strict=True))
         for i, s in enumerate(self.plan.steps, start=1):
@@ -311,8 +319,8 @@ class PlanReport:
             turn = (f"  turn {s.axis} {s.angle_deg:+g} deg at {s.rate_dps:g} deg/s, rest "
                     f"{s.dwell_s:g} s" if s.mode == "turn" else "")
             lines.append(f"{i:>3} {s.mode:6} {s.role:8} {s.alpha_deg:>10.4f} {s.beta_deg:>10.4f} "
-                         f"{s.gamma_deg:>8.2f} {d[0]:>+11.6f}{d[1]:>+11.6f}{d[2]:>+11.6f}  "
-                         f"{dist:>8.2f}\"{turn}")
+                         f"{s.gamma_deg:>9.2f} {d[0]:>+11.6f}{d[1]:>+11.6f}{d[2]:>+11.6f}"
+                         f"{dist * ARCSEC / DEG:>12.4f}{turn}")
         for name, info in (("accelerometer", self.accel_information),
                            ("gyro", self.gyro_information)):
             det, cond, rank = self._summary(info)
