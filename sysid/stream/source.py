@@ -174,23 +174,27 @@ def iter_lines(f: _Reader, label: str) -> Iterator[Chunk]:
 class _Follow:
     """A growing file read like a pipe: ``read1`` waits (polling every ``poll_s``) until new
     bytes arrive, and returns b"" (the end) once the file has not grown for ``idle_s``. The
-    file need not exist yet when reading starts."""
+    file need not exist yet when reading starts: its first bytes are awaited for at least
+    ``CONNECT_WAIT_S`` (the writer may still be starting, as a socket's server may)."""
 
     def __init__(self, path: Path, idle_s: float, poll_s: float = 0.05) -> None:
         if not idle_s > 0:
             raise ValueError(f"idle_s must be > 0, got {idle_s}")
         self.path, self.idle_s, self.poll_s = path, idle_s, poll_s
         self._f: BinaryIO | None = None
+        self._started = False
 
     def read1(self, n: int) -> bytes:
         last = time.monotonic()
+        wait = self.idle_s if self._started else max(self.idle_s, CONNECT_WAIT_S)
         while True:
             if self._f is None and self.path.exists():
                 self._f = open(self.path, "rb")  # noqa: SIM115 (closed at the end below)
             data = self._f.read(n) if self._f is not None else b""
             if data:
+                self._started = True
                 return data
-            if time.monotonic() - last > self.idle_s:
+            if time.monotonic() - last > wait:
                 if self._f is not None:
                     self._f.close()
                 return b""
