@@ -254,8 +254,10 @@ class NoiseReport:
                     else:
                         cells.append(f"< {a.upper(t):.4g}")
                 lines.append(f"{name:<7}{ax:>5}" + "".join(f"{c:>24}" for c in cells))
-            starts = ", ".join(f"{a.fit_from_tau_s:.3g}" for a in s.axes)
-            lines.append(f"{'':<7}{'':>5}  unit: {s.unit}; fitted from tau = {starts} s")
+            taus = [f"{a.fit_from_tau_s:.3g}" for a in s.axes]
+            starts = taus[0] if len(set(taus)) == 1 else " / ".join(taus) + " (x / y / z)"
+            lines.append(f"{'':<7}{'':>5}  unit: {s.unit}; N, B, K fitted to the Allan "
+                         f"deviation at averaging times of {starts} s and up")
         return "\n".join(lines + [f"note: {n}" for n in self.notes])
 
 
