@@ -15,9 +15,10 @@ from scipy.stats import chi2
 from sysid.estimators import make_estimator, restore_estimator
 from sysid.estimators.norm import graph as G  # noqa: N812
 from sysid.estimators.norm.batch import calibrate_segments
-from sysid.estimators.norm.graph import factors, unification
+from sysid.estimators.norm.graph import unification
 from sysid.estimators.norm.triad import MIN_POSITIONS
 from sysid.estimators.runner import run_estimator
+from sysid.estimators.shared import graphs
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.noise import noise_for
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS
@@ -194,7 +195,7 @@ def test_nine_dwells_lm_runs_to_convergence_and_incremental_agrees():
 def test_lm_that_does_not_converge_is_refused(monkeypatch):
     meta, chunks = _nine_dwell_session(2)
     segs = segment_stats(chunks, meta.sample_rate_hz)
-    monkeypatch.setattr(factors, "LM_MAX_ITERATIONS", 10)
+    monkeypatch.setattr(graphs, "LM_MAX_ITERATIONS", 10)
     cal = G.calibrate_graph(segs, meta, body=False)
     (conv,) = cal.diagnostics["convergence"]
     assert not conv.converged and conv.iterations == 10
@@ -380,6 +381,25 @@ def test_checkpoint_and_resume_mid_stream_gives_the_same_result(session, method)
     assert max(abs(v) for v in dz.values()) < 1e-6, dz
     assert sigma_ratio(b, a, PARAMETER_NAMES) == pytest.approx(
         {n: 1.0 for n in PARAMETER_NAMES}, rel=1e-6)
+
+
+@pytest.mark.parametrize("noise", ["stated", "data"])
+def test_checkpoints_and_observers_do_not_change_the_incremental_run(session, noise):
+    """get_state() and estimate() after every segment leave the iSAM2 as it was: the run
+    ends bit for bit where an unobserved run ends."""
+    meta, chunks, segs = session
+    plain = make_estimator("graph-incremental", meta, noise=noise)
+    watched = make_estimator("graph-incremental", meta, noise=noise)
+    for est in (plain, watched):
+        for seg in segs:
+            est.update_segment(seg)
+            if est is watched:
+                est.get_state()
+                est.estimate(body=seg.segment % 10 == 0)
+        est.finish()
+    a, b = plain.estimate(), watched.estimate()
+    np.testing.assert_array_equal(list(b.values().values()), list(a.values().values()))
+    np.testing.assert_array_equal(list(b.sigmas().values()), list(a.sigmas().values()))
 
 
 @pytest.mark.parametrize("method", ["graph", "graph-incremental"])

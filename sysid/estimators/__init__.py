@@ -25,6 +25,18 @@ METHODS: dict[str, str] = {
     "graph-incremental": "sysid.estimators.norm.graph:IncrementalGraphEstimator",
 }
 BATCH = ("norm-exact", "norm-linear", "traditional")
+#: the norm-observation family (segment statistics) and the systematic family (samples:
+#: the strapdown solution through the motions between rests, ``estimators.systematic``)
+NORM_METHODS = tuple(METHODS)
+SYSTEMATIC_METHODS = ("systematic-batch", "systematic-ekf", "systematic-graph",
+                      "systematic-graph-incremental")
+METHODS.update({
+    "systematic-batch": "sysid.estimators.systematic.batch:SystematicBatchEstimator",
+    "systematic-ekf": "sysid.estimators.systematic.ekf:SystematicEkfEstimator",
+    "systematic-graph": "sysid.estimators.systematic.graph:SystematicGraphEstimator",
+    "systematic-graph-incremental":
+        "sysid.estimators.systematic.graph:SystematicIncrementalGraphEstimator",
+})
 
 
 def estimator_class(method: str) -> Any:
@@ -34,6 +46,12 @@ def estimator_class(method: str) -> Any:
         raise ConfigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     module, cls = METHODS[method].split(":")
     return getattr(import_module(module), cls)
+
+
+def needs_samples(method: str) -> bool:
+    """Does ``method`` read the samples (the systematic family) rather than the segment
+    statistics? A shared pass must then keep its chunks (``runner.segment_pass``)."""
+    return bool(getattr(estimator_class(method), "needs_samples", False))
 
 
 def make_estimator(method: str, meta: SessionMeta, **options: Any):

@@ -44,9 +44,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import block_diag
 
-from sysid.estimators.norm.graph.factors import KEYS, UNITS, custom_factor, joint_cov, optimize
+from sysid.estimators.norm.graph.factors import KEYS, UNITS
 from sysid.estimators.shared import unify
 from sysid.estimators.shared.convergence import refusal
+from sysid.estimators.shared.graphs import custom_factor, joint_cov, optimize
 from sysid.estimators.shared.lsq import numeric_jacobian
 from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import Convergence, FitCheck
@@ -217,7 +218,7 @@ class Unifier:
         if all(m.any() for m in masks):
             self.dwells.append(self._attitude(seg, masks, pa, g))
 
-    def _attitude(self, seg: SegmentArrays, masks: list[Array], pa: Array,
+    def _attitude(self, seg: SegmentArrays, masks: list[np.ndarray], pa: Array,
                   g: float) -> _Observation:
         """One attitude observation of the four Table 2 dwell means (residual (12,), in g),
         with the noise and the turntable's errors as they act (``unify.turntable_covariance``:
