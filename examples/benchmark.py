@@ -493,10 +493,67 @@ def suite_figures(b: Bench) -> list[Row]:
     return rows
 
 
+def _child_cpu(cmd: list[str], cwd: Path) -> tuple[float, float]:
+    """(wall s, CPU s: user + system) of one subprocess run of ``cmd``."""
+    before, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                   cwd=cwd)
+    wall, after = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def newcomer_paths(b: Bench) -> list[Row]:
+    """What a user's commands cost whole-process, start-up and imports included: ``sysid
+    calibrate FILE`` on the session file (median of ``max(3, repeats)`` runs, as a multiple of
+    real time over the plan's dwells and runs and over the file's span), its import time alone
+    (``python -X importtime``: the sum of the top-level imports) and the heavy modules it must
+    not import; and one Monte Carlo trial through the CLI (``sysid montecarlo --workers 0``:
+    12 trials against 2, the difference over 10, so start-up and imports cancel; not with
+    ``--quick``). Wall and CPU (user + system of the child processes)."""
+    quick = b.plan.name == "quick"
+    sysid_cmd = [sys.executable, "-m", "sysid"]
+    session = b.session_file
+    calibrate = [*sysid_cmd, "calibrate", str(session), "--out", str(b.workdir / "np.json")]
+    runs = [_child_cpu(calibrate, b.workdir) for _ in range(1 if quick else max(3, b.repeats))]
+    wall, cpu = (float(np.median([r[i] for r in runs])) for i in (0, 1))
+    planned_s = sum(step.duration_s for step in b.plan.steps)
+    span_s = b.samples / b.meta.sample_rate_hz
+    imp = subprocess.run([sys.executable, "-X", "importtime", *calibrate[1:]], check=True,
+                         capture_output=True, text=True, cwd=b.workdir).stderr
+    # "import time: self | cumulative | name", the name indented by its depth
+    cells = [line.split("|") for line in imp.splitlines() if line.startswith("import time:")
+             and line.count("|") == 2 and line.split("|")[1].strip().isdigit()]
+    top = [(int(c[1]), c[2].strip()) for c in cells if not c[2].startswith("  ")]
+    loaded = {c[2].strip() for c in cells}
+    heavy = [m for m in ("sysid.stream.simulate", "scipy.signal", "scipy.stats",
+                         "scipy.optimize", "pandas") if m in loaded]
+    biggest = ", ".join(f"{name} {us / 1e6:.2f} s" for us, name in sorted(top)[-3:][::-1])
+    rows = [Row("newcomer paths", f"sysid calibrate FILE, whole process ({b.plan.name})",
+                value=f"{wall:.2f} s wall, {cpu:.2f} s CPU",
+                note=f"{planned_s / wall:,.0f}x real time over the plan's {planned_s:.0f} s "
+                     f"({span_s / wall:,.0f}x over the file's {span_s:.0f} s); "
+                     "target >= 1,000x on paper2018"),
+            Row("newcomer paths", "  of which imports (python -X importtime)",
+                value=f"{sum(us for us, _ in top) / 1e6:.2f} s",
+                note=f"largest: {biggest}; heavy modules imported: {', '.join(heavy) or 'none'}")]
+    if quick:
+        return rows
+    norm = ("norm-exact", "norm-linear", "traditional", "ekf", "graph", "graph-incremental")
+    mc = [*sysid_cmd, "montecarlo", "--workers", "0", "--plan", b.plan.name, "--out",
+          str(b.workdir / "mc.parquet"), "--methods", *norm]
+    few, many = (_child_cpu([*mc, "--runs", str(n)], b.workdir) for n in (2, 12))
+    rows.append(Row("newcomer paths", f"Monte Carlo trial through the CLI ({b.plan.name}, "
+                    "the six norm methods)",
+                    value=f"{(many[0] - few[0]) / 10:.3f} s wall, "
+                          f"{(many[1] - few[1]) / 10:.3f} s CPU",
+                    note="(12 trials - 2 trials) / 10, serial; target <= 0.2 s"))
+    return rows
+
+
 SECTIONS: list[Callable[[Bench], list[Row]]] = [throughput, read_solve, isam2_cost,
                                                 logging_overhead, live_path, memory,
                                                 calibrate_log_cpu, montecarlo_trial,
-                                                suite_figures]
+                                                suite_figures, newcomer_paths]
 
 
 # -- the table --------------------------------------------------------------------------------
