@@ -163,8 +163,13 @@ def test_partial_estimate_says_what_is_unobservable():
     est = BatchEstimator(meta)
     est._segments = segs
     cal = est.estimate()
-    assert "no rate runs" in {u.what: u.reason for u in cal.unobservable}["sensors"]
+    why = {u.what: u.reason for u in cal.unobservable}
+    assert "no rate runs" in why["gyro"] and set(why) == {"gyro", "body"}
     assert np.isnan(cal.values()["gyro.dKx"])
+    # the accelerometer as soon as its 12 dwells determine it, with its sigmas
+    assert np.isfinite(cal.values()["accel.dKx"]) and cal.sigmas()["accel.dKx"] > 0
+    est._segments = segs[:8]  # 8 dwells cannot give 9 parameters
+    assert set(u.what for u in est.estimate().unobservable) == {"accel", "gyro"}
 
 
 def test_document_round_trip_and_apply(paper_session, tmp_path):

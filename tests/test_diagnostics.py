@@ -40,7 +40,7 @@ def test_estimator_records_round_trip_to_the_same_typed_objects(session, tmp_pat
     meta, segs = session
     # the first 12 segments: dwells only, so the gyro and the body frame are unobservable
     partial = calibrate_segments(segs[:12], meta, partial=True)
-    assert [u.what for u in partial.unobservable] == ["sensors"]
+    assert [u.what for u in partial.unobservable] == ["gyro", "body"]
     back = _reloaded(partial, tmp_path)
     assert back.unobservable == partial.unobservable
     assert all(isinstance(u, Unobservable) for u in back.unobservable)

@@ -18,7 +18,7 @@ from sysid.estimators import make_estimator
 from sysid.estimators.norm.batch import calibrate_segments
 from sysid.estimators.runner import run_estimator
 from sysid.io.calibration import PARAMETER_NAMES, SENSOR_PARAMETERS, Calibration, Rejection
-from sysid.model.chunk import STATIC, concat_chunks
+from sysid.model.chunk import RATE, STATIC, concat_chunks
 from sysid.model.errors import InputError
 from sysid.model.frames import exp_so3
 from sysid.model.plans import icosahedron_vertices
@@ -125,14 +125,17 @@ def prefix_estimates(run) -> list[dict[str, float]]:
 
 def test_estimates_at_every_segment_end_from_the_first_observable_one(run):
     """Each row is the estimate on the segments completed by its time; NaN (unobservable)
-    estimates are not logged, so the series start where the estimator first answers (the
-    batch solver needs 9 static and 9 rate positions) and run to the last segment end."""
+    estimates are not logged, so each triad's series starts where its own data first determine
+    it (9 dwells for the accelerometer, 9 rate runs for the gyro) and runs to the last segment
+    end."""
     segs, log = run["result"].segments, run["log"]
     ends = np.array([s.t_end_s for s in segs])
     ref = prefix_estimates(run)
-    finite = [k for k, v in enumerate(ref) if math.isfinite(v["accel.dKx"])]
-    assert finite == list(range(finite[0], len(segs))) and 9 + 9 <= finite[0] + 1 < len(segs)
     for n in SENSOR_PARAMETERS:
+        finite = [k for k, v in enumerate(ref) if math.isfinite(v[n])]
+        mode = STATIC if n.startswith("accel.") else RATE
+        assert finite == list(range(finite[0], len(segs))), n
+        assert sum(s.mode == mode for s in segs[:finite[0] + 1]) == 9, n
         rows = log[param_path(NAME, n)]
         np.testing.assert_allclose(rows["t"], ends[finite], atol=1e-9)
         np.testing.assert_array_equal(rows["segment"], [segs[k].segment for k in finite])

@@ -68,6 +68,41 @@ def fit_triads(seg: SegmentArrays, meta: SessionMeta, method: str) -> tuple[Tria
     return fa, fg
 
 
+def _each_triad(seg: SegmentArrays, meta: SessionMeta, method: str, nm: NoiseEstimate,
+                diag: dict[str, Any]) -> Calibration:
+    """The provisional estimate while one triad's data are still missing: each triad that its
+    own segments determine (the accelerometer from the dwells, before any rate run), NaN and
+    the reason for the other and for the body frame."""
+    st, rt = seg.select(seg.mode == STATIC), seg.select(seg.mode == RATE)
+    fit = fit_norm_exact if method == "norm-exact" else fit_norm_linear
+    fits: dict[str, TriadFit] = {}
+    why: dict[str, str] = {}
+    for name, sensor, x, r0, var, dof in (
+            ("accel", "accelerometer", st.acc, np.full(len(st), meta.gravity_mps2), st.acc_var,
+             nm.acc_dof),
+            ("gyro", "gyro", rt.gyro, _rate_r0(rt, meta), rt.gyro_var, nm.gyro_dof)):
+        if name == "gyro" and len(rt) == 0:
+            why[name] = "gyro: no rate runs yet (the gyro norm observation needs the outer axis "\
+                        "turning)"
+            continue
+        try:
+            f = fit(x, r0, var)
+        except CalibrationError as exc:
+            why[name] = f"{sensor}: {exc}"
+            continue
+        diag[f"{name}_fit"] = chi2_check(f, dof)
+        fits[name] = _scaled(f, diag[f"{name}_fit"])
+    if not fits:
+        return nan_calibration(method, meta, diag, why)
+    cal = Calibration(method, *(fits[n].model if n in fits else TriadModel.unknown()
+                                for n in ("accel", "gyro")),
+                      gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    for name, f in fits.items():
+        cal.set_triad_sigma(name, f.covariance)
+    cal.set_unobservable({**why, "body": "needs both triads"})
+    return cal
+
+
 def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
                        method: str = "norm-exact", unification: str = "auto",
                        noise: str = "auto", partial: bool = False,
@@ -96,11 +131,10 @@ def calibrate_segments(segments: list[SegmentStats], meta: SessionMeta,
     unobservable: dict[str, str] = {}
     try:
         fa, fg = fit_triads(seg, meta, method)
-    except CalibrationError as exc:
+    except CalibrationError:
         if not partial:
             raise
-        unobservable["sensors"] = str(exc)
-        return nan_calibration(method, meta, diag, unobservable)
+        return _each_triad(seg, meta, method, nm, diag)
     diag["accel_fit"] = chi2_check(fa, nm.acc_dof)
     diag["gyro_fit"] = chi2_check(fg, nm.gyro_dof)
     diag["convergence"] = [replace(f.convergence, solver=f"{what} {f.convergence.solver}")
