@@ -54,7 +54,8 @@ def estimate_record(seg: SegmentStats, cal: Calibration | None, samples: int) ->
         v, s = values.get(n, math.nan), sigmas.get(n, math.nan)
         ok = math.isfinite(v)
         est[n] = {"value": v if ok else None, "sigma": s if ok and math.isfinite(s) else None}
-    return {"t_s": float(seg.t_end_s), "segment": int(seg.segment),
+    # t_s to the microsecond: sums of sample intervals print as 155.22000000000003
+    return {"t_s": round(float(seg.t_end_s), 6), "segment": int(seg.segment),
             "mode": MODE_NAMES[seg.mode], "samples": int(samples),
             "observable": [n for n in PARAMETER_NAMES if est[n]["value"] is not None],
             "unobservable": [n for n in PARAMETER_NAMES if est[n]["value"] is None],
