@@ -3,10 +3,15 @@ order to the plan's steps and build the session every estimator reads.
 
 Detection (``detect``): the gyro output, averaged over ``smooth_s``, is at rest when its norm is
 under ``rest_dps`` (the Earth rate is 0.004 deg/s), and on a rate run when its norm is within
-``rate_tolerance`` of one of the plan's rates. A rest becomes a dwell after ``settle_s`` is
-trimmed from its head (the table's settle transient; the guard trims what is left); a rate
-plateau gives whole revolutions of ``360 / |rate|`` s centred on it (the spin-up and spin-down
-ramps are alike, so the centre is the run's), or is reported cut short.
+``rate_tolerance`` of one of the plan's rates. The edges go to the raw samples (``_edges``), then
+to where the motion's constant-acceleration ramp reaches zero (a line through its last
+samples), and to the sample boundary nearest that time: a dwell starts ``settle_s`` after the
+slew before it stopped (the table's settle; the guard trims what is left), a turn's rest when
+its turn stopped, a rest from the first sample at once; a rate plateau gives whole revolutions
+of ``360 / |rate|`` s centred between the spin-up's end and the spin-down's start, or is
+reported cut short. A sum of pulses is exact to one count whichever sample it ends on, so
+one sample more or less moves a dwell's mean by up to a count: the edges are placed to the
+sample, not trimmed generously.
 
 Matching (``match``): a dwell is scored against a static step by the angle between its
 specific force and the step's ``up`` in k (``ideal_up_k``), over ``angle_tol_deg``, plus the
@@ -188,18 +193,29 @@ class Labelled:
 def log_pulses(log: ImuLog, rig: SessionMeta, increments: bool = False
                ) -> tuple[Array, Array, Array]:
     """Times (n,) s and pulse increments per sample (n, 3), (n, 3) of a log, as a session
-    holds them. The log's values are rates (the mean over the sample interval) or, with
+    holds them. The log's values are rates (the mean over the sample interval, the log's
+    nominal one, ``nominal_interval_s``: stamps that wander or skip scale no sample) or, with
     ``increments``, the change over it (m/s and rad in SI); raw counts are pulses (rates:
     pulses per second) and SI values are scaled by the rig's pulse scale factors."""
     if log.gyro is None:
         raise SessionError(f"{', '.join(log.source)}: no gyro columns: a turntable run needs "
                            "both sensors")
-    dt = np.ones(len(log)) if increments else sample_intervals(log.t_s)
+    dt = np.ones(len(log)) if increments else np.full(len(log), nominal_interval_s(log.t_s))
     acc, gyro = log.acc * dt[:, None], log.gyro * dt[:, None]
     if not log.counts:
         acc = acc * rig.scale.accel_pulses_per_mps2_s(rig.gravity_mps2)
         gyro = gyro * rig.scale.gyro_pulses_per_rad()
     return log.t_s, acc, gyro
+
+
+def nominal_interval_s(t_s: Array) -> float:
+    """The sample interval of a fixed-rate log, s: the mean step of its stamps, gaps (steps
+    half a median step away from it) left out. The mean, not the median: stamps printed to a
+    coarse resolution (a Unix time in float64 has 0.24 us steps) step by one of a few values,
+    and only their mean is the interval."""
+    d = np.diff(np.asarray(t_s, float))
+    m = float(np.median(d))
+    return float(np.mean(d[np.abs(d - m) < 0.5 * m]))
 
 
 def session_log(meta: SessionMeta, chunk: Chunk, source: str) -> ImuLog:
@@ -548,7 +564,7 @@ def _ambiguous(c: Candidate, i: int, ranked: list[tuple[int | None, float]], err
     listed = "; ".join(f"{name(j)}: total cost {v:.2f}" for j, v in ranked)
     return (f"ambiguous match: the {MODE_NAMES[c.mode]} at {c.t_start_s:.2f}-{c.t_end_s:.2f} s "
             f"fits {listed}. Say which plan steps did not run with --skip STEP (repeatable), "
-            "or give a table log (--table-log) for the segment times")
+            "or give the table's log (--table-log), whose angles tell steps apart")
 
 
 # ------------------------------------------------------------------------------ labelling
@@ -696,5 +712,5 @@ def label_log(log: ImuLog, rig: SessionMeta, plan: Plan, config: LabelConfig = L
 
 __all__ = ["EXTRA_COST", "LABEL_KEY", "MISS_COST", "REPEAT_COST", "Candidate", "Entry",
            "LabelConfig", "LabelReport", "Labelled", "detect", "label", "label_log",
-           "log_pulses", "match", "plan_rates_radps", "rest_threshold_radps", "session_log",
-           "si_rates"]
+           "log_pulses", "match", "nominal_interval_s", "plan_rates_radps",
+           "rest_threshold_radps", "session_log", "si_rates"]

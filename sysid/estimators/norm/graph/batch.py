@@ -7,6 +7,7 @@ incremental graph shares (NaN where unobservable, the reason in ``diagnostics``)
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -177,8 +178,9 @@ class GraphOptions:
     """Options of the factor-graph estimators, validated; in their checkpoints and, with
     ``to_dict``, in ``diagnostics["graph"]["options"]``. huber_k: Huber threshold of the norm
     factors (None: least squares); joint: one graph for triads and unification (batch only);
-    window, tol, max_steps: the incremental graph's live factors, iSAM2 tolerance (key units)
-    and Gauss-Newton re-updates per segment (window None: 1, or 2 x 9 with the robust loss)."""
+    window, tol, max_steps: the incremental graph's live factors, iSAM2 relinearisation
+    threshold (key units) and Gauss-Newton re-updates per segment (window None: 1, or 2 x 9
+    with the robust loss)."""
 
     noise: str = "auto"
     huber_k: float | None = None
@@ -199,6 +201,10 @@ class GraphOptions:
             object.__setattr__(self, "window", window)
         if window < 1:
             raise ConfigError(f"window must be >= 1, got {window}")
+        if not (math.isfinite(self.tol) and self.tol > 0):
+            raise ConfigError(f"tol must be finite and > 0, got {self.tol}")
+        if int(self.max_steps) < 0:
+            raise ConfigError(f"max_steps must be >= 0, got {self.max_steps}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable (``dataclasses.asdict``, the prior by its own serialiser)."""
