@@ -94,9 +94,8 @@ def _each_triad(seg: SegmentArrays, meta: SessionMeta, method: str, nm: NoiseEst
         fits[name] = _scaled(f, diag[f"{name}_fit"])
     if not fits:
         return nan_calibration(method, meta, diag, why)
-    cal = Calibration(method, *(fits[n].model if n in fits else TriadModel.unknown()
-                                for n in ("accel", "gyro")),
-                      gravity_mps2=meta.gravity_mps2, diagnostics=diag)
+    accel, gyro = (fits[n].model if n in fits else TriadModel.unknown() for n in ("accel", "gyro"))
+    cal = Calibration(method, accel, gyro, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
     for name, f in fits.items():
         cal.set_triad_sigma(name, f.covariance)
     cal.set_unobservable({**why, "body": "needs both triads"})
