@@ -62,14 +62,15 @@ def test_block_samples_validation():
 
 def test_one_shared_pass_gives_every_method_the_streaming_result(paper_session):
     """``segment_pass`` once + ``run_on_segments`` per method == ``run_estimator`` per method
-    (guard and segment statistics computed once instead of once per method)."""
+    (guard and segment statistics computed once instead of once per method; the systematic
+    methods read the pass's guarded chunks)."""
     from sysid.estimators import METHODS, make_estimator
     from sysid.estimators.runner import run_estimator, run_on_segments, segment_pass
     from sysid.io.calibration import PARAMETER_NAMES
 
     sim, _ = paper_session
     chunks = list(sim.chunks())
-    shared = segment_pass(sim.meta, chunks)
+    shared = segment_pass(sim.meta, chunks, keep_chunks=True)  # the systematic family's
     assert shared.samples == sum(len(c) for c in chunks)
     for method in METHODS:
         a = run_estimator(make_estimator(method, sim.meta), chunks, final=False).calibration

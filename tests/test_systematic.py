@@ -183,6 +183,18 @@ def test_batch_ekf_graph_and_isam2_agree(runs):
         assert 0.99 < min(ratio) and max(ratio) < 1.01, (method, ratio)
 
 
+def test_the_noise_from_the_data_is_every_method_s_whole_session_noise(short_session):
+    """With the densities taken from the rests' scatter, the filter's later passes and iSAM2's
+    estimate use every rest's, as the batch fit does."""
+    cals = {m: _run(m, short_session, noise="data")
+            for m in ("systematic-batch", "systematic-ekf", "systematic-graph-incremental")}
+    v0, s0 = cals["systematic-batch"].values(), cals["systematic-batch"].sigmas()
+    for method, cal in cals.items():
+        v, s = cal.values(), cal.sigmas()
+        assert max(abs(v[n] - v0[n]) / s0[n] for n in SENSOR) < 0.05, method
+        assert max(abs(s[n] / s0[n] - 1) for n in SENSOR) < 0.01, method
+
+
 def test_extras_are_recovered_within_sigma():
     g = psins19_config().gravity
     extras = psins19_extras(g)

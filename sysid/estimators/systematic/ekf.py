@@ -138,6 +138,7 @@ class SystematicEkfEstimator(SystematicStream):
         done = super().finish()
         seq = self.sequence
         while self.passes_done < self.passes - 1 and self.C_hat is not None and seq.motions:
+            self._site = self.site()  # the noise from every segment, not the first rest's
             self._reset(self._p_estimate())
             self._align(seq.rests[0].raw)
             for k, rest in enumerate(seq.rests):

@@ -277,10 +277,17 @@ class SystematicIncrementalGraphEstimator(SystematicStream):
                               gravity_mps2=self.meta.gravity_mps2)
             cal.set_unobservable({"sensors": "no rest completed yet"})
             return cal
+        site = self.site()  # the noise from every segment so far: relinearise every factor
+        force = not (np.array_equal(site.arw, self._model.problem.site.arw)
+                     and np.array_equal(site.vrw, self._model.problem.site.vrw))
+        self._model.problem.site = site
         it = Iterations(f"{self.name}: iSAM2", StoppingRule(CONVERGED_SIGMA, ESTIMATE_STEPS))
         while it.running():
             before = self._isam.calculateEstimate()
-            self._isam.update()
+            params = gtsam.ISAM2UpdateParams()
+            params.force_relinearize = force
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+            force = False
             after = self._isam.calculateEstimate()
             keys = [P_KEY, *[attitude_key(k) for k in range(self._added)]]
             step = np.concatenate([after.atVector(k) - before.atVector(k) for k in keys])
