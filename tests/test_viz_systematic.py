@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from test_viz import read_rrd
 
+from sysid.analysis.compare import run_compare
 from sysid.cli import main
 from sysid.estimators.systematic.result import PARAMETERS
 from sysid.io.calibration import Calibration
@@ -19,6 +20,7 @@ from sysid.model.plans import Plan, load_plan
 from sysid.stream.simulate import psins19_simulator
 from sysid.viz.blueprint import GUIDES_PATH, SEQUENCE_PATH, ZERO_PATH
 from sysid.viz.live import NOT_DETERMINED
+from sysid.viz.logger import RunLogger
 from sysid.viz.review import read_blueprint
 
 METHOD = "systematic-ekf"
@@ -40,7 +42,8 @@ def run(tmp_path_factory):
     rrd, estimates = folder / "s.rrd", folder / "s.jsonl"
     assert main(["calibrate", str(session), "--method", METHOD, "--rrd", str(rrd),
                  "--estimates", str(estimates), "--out", str(folder / "cal.json")]) == 0
-    return {"plan": plan, "rrd": rrd, "log": read_rrd(rrd), "views": read_blueprint(rrd),
+    return {"plan": plan, "session": session, "rrd": rrd, "log": read_rrd(rrd),
+            "views": read_blueprint(rrd),
             "lines": [json.loads(x) for x in estimates.read_text().splitlines()],
             "cal": Calibration.load(folder / "cal.json")}
 
@@ -139,3 +142,22 @@ def test_a_sequence_that_never_determines_everything(tmp_path):
     assert all(r["status"] == NOT_DETERMINED and not r["observable"] for r in lines)
     assert all("does not determine" in r["why"][0] for r in lines)
     assert not (tmp_path / "b.cal.json").exists()
+
+
+def test_compare_log_of_both_families(run, tmp_path):
+    """Both families on one pass: the first of each in focus, both in every view of what
+    either estimated; no view of what neither did (the norm EKF has no rate runs here)."""
+    rrd = tmp_path / "c.rrd"
+    result = run_compare(run["session"], ["ekf", METHOD],
+                         observe=lambda meta, truth: RunLogger(rrd, meta, truth))
+    assert [r.error for r in result.runs] == [None, None]
+    views, log = read_blueprint(rrd), read_rrd(rrd)
+    bx = views[f"accel.bx [g] error ±3σ · ekf, {METHOD}"]
+    assert bx["contents"] == ["/estimators/ekf/error/accel/bx",
+                              f"/estimators/{METHOD}/error/accel/bx", ZERO_PATH]
+    assert bx["hidden"] == []
+    assert {"/estimators/ekf/error/accel/bx", f"/estimators/{METHOD}/error/accel/bx"} <= set(log)
+    assert f"gyro.bz [deg/h] error ±3σ · ekf, {METHOD}" in views
+    assert not [n for n in views if "theta4" in n or "tilt" in n]
+    assert next(v for n, v in views.items() if n.startswith("fit check"))["contents"] == [
+        f"/estimators/{METHOD}/fit"]

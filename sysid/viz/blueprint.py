@@ -14,10 +14,10 @@ with +-3 sigma and a zero line, or the estimate with +-3 sigma when there is no 
 of directions, the commanded angles wrapped to +-180 deg).
 
 What a log holds decides what it shows: a parameter no estimator states (a systematic run has
-no table angles) has no views; a sensor without segment residuals has no residual view; an
-estimator with a joint fit (the systematic family) has its chi2 / dof after each estimate in
-``residuals``, and a log of a systematic run lists the rests and motions in the events. In a
-log of both families the first estimator of each is in focus.
+no table angles) or none has estimated has no views; a sensor without segment residuals has
+no residual view; an estimator with a joint fit (the systematic family) has its chi2 / dof
+after each estimate in ``residuals``, and a log of a systematic run lists the rests and
+motions in the events. In a log of both families the first estimator of each is in focus.
 """
 
 from __future__ import annotations
@@ -158,13 +158,15 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
                       finals: Mapping[str, Calibration] | None = None,
                       stated: Mapping[str, Sequence[str]] | None = None,
                       residuals: Collection[str] | None = None, fits: Sequence[str] = (),
-                      sequence: bool = False) -> rrb.Blueprint:
+                      sequence: bool = False,
+                      logged: Collection[str] | None = None) -> rrb.Blueprint:
     """The layout of a log holding the estimators ``names``, with the true values (flat names,
     document units) or None; with ``finals`` (each estimator's final calibration) every
     parameter view is scaled to the end of the run. ``stated``: the flat names each estimator
     states (one not in it: every name); ``residuals``: the sensors with segment residuals
     (None: both); ``fits``: the estimators with a joint fit check; ``sequence``: the rests and
-    motions are logged. See the module notes."""
+    motions are logged; ``logged``: the parameters with an estimate in the log (None: not
+    known yet, every stated one). See the module notes."""
     finals, stated = finals or {}, stated or {}
     shared = [n for n in names if n != BASELINE]
     focus = focus_of(shared) if shared else None
@@ -174,7 +176,8 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
                   tuple(stated.get(focus, PARAMETER_NAMES))), None)
     focused = [n for n in (focus, other) if n is not None]
     focus_finals = [finals[n] for n in focused if n in finals]
-    shown = {p for n in shared for p in stated.get(n, PARAMETER_NAMES)}
+    shown = {p for n in shared for p in stated.get(n, PARAMETER_NAMES)
+             if logged is None or p in logged}
     title = ", ".join(focused)
     tabs: list[Any] = []
 
@@ -199,7 +202,8 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
     if BASELINE in names:
         views = [_parameter_view(f, [BASELINE], [BASELINE], truth,
                                  [finals[BASELINE]] if BASELINE in finals else [], "")
-                 for f in PARAMETER_NAMES if f in stated.get(BASELINE, PARAMETER_NAMES)]
+                 for f in PARAMETER_NAMES if f in stated.get(BASELINE, PARAMETER_NAMES)
+                 and (logged is None or f in logged)]
         tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
     checks = [_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
                            [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in shared],

@@ -279,6 +279,14 @@ class Observer:
         return list(self._residuals)
 
     @property
+    def logged_names(self) -> set[str]:
+        """The flat names with a finite estimate in some logged row."""
+        if not self._track.values:
+            return set()
+        seen = np.flatnonzero(np.isfinite(np.array(self._track.values)).any(axis=0))
+        return {PARAMETER_NAMES[j] for j in seen}
+
+    @property
     def fit_track(self) -> list[float]:
         """chi2 / dof of the joint fit at each logged estimate (NaN: none)."""
         return self._track.fit
@@ -667,7 +675,9 @@ class RunLogger:
             residuals=None if len(done) < len(obs) else
             sorted({sensor for o in done for sensor in o.residual_sensors}),
             fits=[n for n, o in self.observers.items() if any(np.isfinite(o.fit_track))],
-            sequence=any(o.needs_samples for o in obs))
+            sequence=any(o.needs_samples for o in obs),
+            logged=None if not any(o.logged_names for o in obs) else
+            {p for o in obs for p in o.logged_names})
 
     def _send(self, rec: rr.RecordingStream) -> None:
         sink = _Sink(rec)
