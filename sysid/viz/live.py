@@ -68,7 +68,8 @@ def estimate_record(seg: SegmentStats, cal: Calibration | None, samples: int,
     observable = [n for n in names if est[n]["value"] is not None]
     status = ("complete" if len(observable) == len(names) else
               "partial" if observable else NOT_DETERMINED)
-    return {"t_s": float(seg.t_end_s), "segment": int(seg.segment),
+    # t_s to the microsecond: sums of sample intervals print as 155.22000000000003
+    return {"t_s": round(float(seg.t_end_s), 6), "segment": int(seg.segment),
             "mode": MODE_NAMES[seg.mode], "samples": int(samples), "status": status,
             "observable": observable,
             "unobservable": [n for n in names if est[n]["value"] is None],
