@@ -161,3 +161,19 @@ def test_compare_log_of_both_families(run, tmp_path):
     assert not [n for n in views if "theta4" in n or "tilt" in n]
     assert next(v for n, v in views.items() if n.startswith("fit check"))["contents"] == [
         f"/estimators/{METHOD}/fit"]
+
+
+def test_calibrate_says_a_failed_joint_fit():
+    from sysid.cli.calibrate import fit_notes
+    from sysid.estimators.shared.fitcheck import chi2_check
+    from sysid.estimators.systematic.base import Chi2
+    from sysid.model.sensors import TriadModel
+
+    cal = Calibration("systematic-ekf", TriadModel.unknown(), TriadModel.unknown(),
+                      gravity_mps2=9.8, diagnostics={"fit": chi2_check(Chi2(4000.0, 400))})
+    assert fit_notes(cal) == ["warning: joint fit: residuals 3.16x the noise model's RMS "
+                              "(chi2/dof 4000.0/400): the data hold something the model lacks "
+                              "(a drifting bias, motion in a pose, unmodelled errors); its "
+                              "sigmas are scaled by 3.16 to cover it"]
+    cal.diagnostics["fit"] = chi2_check(Chi2(400.0, 400))
+    assert fit_notes(cal) == []
