@@ -146,11 +146,12 @@ def test_a_sequence_that_never_determines_everything(tmp_path):
 
 def test_compare_log_of_both_families(run, tmp_path):
     """Both families on one pass: the first of each in focus, both in every view of what
-    either estimated; no view of what neither did (the norm EKF has no rate runs here)."""
+    either estimated; no shared view of what neither did (the norm EKF has no rate runs here;
+    the baseline's table angles are in its own tab)."""
     rrd = tmp_path / "c.rrd"
-    result = run_compare(run["session"], ["ekf", METHOD],
+    result = run_compare(run["session"], ["ekf", "traditional", METHOD],
                          observe=lambda meta, truth: RunLogger(rrd, meta, truth))
-    assert [r.error for r in result.runs] == [None, None]
+    assert [r.error for r in result.runs] == [None, None, None]
     views, log = read_blueprint(rrd), read_rrd(rrd)
     bx = views[f"accel.bx [g] error ±3σ · ekf, {METHOD}"]
     assert bx["contents"] == ["/estimators/ekf/error/accel/bx",
@@ -158,7 +159,9 @@ def test_compare_log_of_both_families(run, tmp_path):
     assert bx["hidden"] == []
     assert {"/estimators/ekf/error/accel/bx", f"/estimators/{METHOD}/error/accel/bx"} <= set(log)
     assert f"gyro.bz [deg/h] error ±3σ · ekf, {METHOD}" in views
-    assert not [n for n in views if "theta4" in n or "tilt" in n]
+    assert not [n for n in views if "·" in n and ("theta4" in n or "tilt" in n)]
+    assert "/estimators/traditional/error/body/theta4_x" in log
+    assert "body.theta4_x [rad] error ±3σ" in views
     assert next(v for n, v in views.items() if n.startswith("fit check"))["contents"] == [
         f"/estimators/{METHOD}/fit"]
 

@@ -159,15 +159,20 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
                       stated: Mapping[str, Sequence[str]] | None = None,
                       residuals: Collection[str] | None = None, fits: Sequence[str] = (),
                       sequence: bool = False,
-                      logged: Collection[str] | None = None) -> rrb.Blueprint:
+                      logged: Mapping[str, Collection[str]] | None = None) -> rrb.Blueprint:
     """The layout of a log holding the estimators ``names``, with the true values (flat names,
     document units) or None; with ``finals`` (each estimator's final calibration) every
     parameter view is scaled to the end of the run. ``stated``: the flat names each estimator
     states (one not in it: every name); ``residuals``: the sensors with segment residuals
     (None: both); ``fits``: the estimators with a joint fit check; ``sequence``: the rests and
-    motions are logged; ``logged``: the parameters with an estimate in the log (None: not
-    known yet, every stated one). See the module notes."""
-    finals, stated = finals or {}, stated or {}
+    motions are logged; ``logged``: the parameters each estimator has an estimate of in the
+    log (one not in it: not known yet, every one it states). See the module notes."""
+    finals, stated, logged = finals or {}, stated or {}, logged or {}
+
+    def has(n: str) -> set[str]:  # the parameters estimator n brings to the views
+        own = set(stated.get(n, PARAMETER_NAMES))
+        return own & set(logged[n]) if n in logged else own
+
     shared = [n for n in names if n != BASELINE]
     focus = focus_of(shared) if shared else None
     # a second family (it states other parameters) gets its first estimator in focus too
@@ -176,8 +181,7 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
                   tuple(stated.get(focus, PARAMETER_NAMES))), None)
     focused = [n for n in (focus, other) if n is not None]
     focus_finals = [finals[n] for n in focused if n in finals]
-    shown = {p for n in shared for p in stated.get(n, PARAMETER_NAMES)
-             if logged is None or p in logged}
+    shown = set().union(*[has(n) for n in shared])
     title = ", ".join(focused)
     tabs: list[Any] = []
 
@@ -202,8 +206,7 @@ def default_blueprint(names: Sequence[str], truth: Mapping[str, float] | None,
     if BASELINE in names:
         views = [_parameter_view(f, [BASELINE], [BASELINE], truth,
                                  [finals[BASELINE]] if BASELINE in finals else [], "")
-                 for f in PARAMETER_NAMES if f in stated.get(BASELINE, PARAMETER_NAMES)
-                 and (logged is None or f in logged)]
+                 for f in PARAMETER_NAMES if f in has(BASELINE)]
         tabs.append(rrb.Grid(*views, name=f"{BASELINE} (baseline)", grid_columns=6))
     checks = [_series_view(f"{s} segment residual / σ (final calibration; ±3 guides)",
                            [GUIDES_PATH, *[f"/estimators/{n}/residuals/{s}" for n in shared],

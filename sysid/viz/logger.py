@@ -761,8 +761,8 @@ class RunLogger:
             sorted({sensor for o in done for sensor in o.residual_sensors}),
             fits=[n for n, o in self.observers.items() if any(np.isfinite(o.fit_track))],
             sequence=any(o.needs_samples for o in obs),
-            logged=None if not any(o.logged_names for o in obs) else
-            {p for o in obs for p in o.logged_names})
+            logged={n: o.logged_names for n, o in self.observers.items()
+                    if o.final is not None or o.logged_names})
 
     def _send(self, rec: rr.RecordingStream) -> None:
         sink = _Sink(rec)
