@@ -457,8 +457,10 @@ def suite_figures(b: Bench) -> list[Row]:
     assert spec is not None and spec.loader is not None
     longrun = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(longrun)
-    small_x, large_x = (1, 2) if b.plan.name == "quick" else (2, 20)
-    longrun.measure_memory(1)  # imports and first-call caches are not the stream's
+    quick = b.plan.name == "quick"
+    small_x, large_x = (1, 2) if quick else (2, 20)
+    if not quick:
+        longrun.measure_memory(1)  # imports and first-call caches are not the stream's
     small, large = longrun.measure_memory(small_x), longrun.measure_memory(large_x)
     per_segment = (large["retained"] - small["retained"]) / (large["segments"]
                                                              - small["segments"])
