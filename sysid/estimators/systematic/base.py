@@ -119,10 +119,10 @@ class SystematicStream(SegmentStreamMixin):
         self._init_stream(meta)
         self._runs = RestMotionStream(meta)
         self.sequence = Sequence()
-        self._chunks: list[dict[str, list]] = []
+        self._chunks: list[Chunk] = []  # the stream seen: a checkpoint replays it
 
     def update(self, chunk: Chunk) -> list[SegmentStats]:
-        self._chunks.append({k: np.asarray(getattr(chunk, k)).tolist() for k in CHUNK_FIELDS})
+        self._chunks.append(chunk)
         done = super().update(chunk)
         for run in self._runs.update(chunk):
             self._feed(run)
@@ -186,7 +186,9 @@ class SystematicStream(SegmentStreamMixin):
         from sysid.io.session import meta_to_dict
 
         return {"method": self.name, "meta": meta_to_dict(self.meta),
-                "options": self.options.to_dict(), "chunks": self._chunks}
+                "options": self.options.to_dict(),
+                "chunks": [{k: np.asarray(getattr(c, k)).tolist() for k in CHUNK_FIELDS}
+                           for c in self._chunks]}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> Any:
