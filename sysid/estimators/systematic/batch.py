@@ -11,7 +11,6 @@ more than the noise model says (``chi2_check``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -75,30 +74,22 @@ def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
 
 class SystematicBatchEstimator(SystematicStream):
     """The batch fit in the streaming protocol: samples are kept as rests and motions; the
-    fit runs at ``estimate()`` over the rests completed so far (cached until another rest
-    completes)."""
+    fit runs at ``estimate()`` over the rests completed so far (once per completed rest)."""
 
     name = "systematic-batch"
 
-    def __init__(self, meta: Any, extras: tuple[str, ...] | list[str] = (),
-                 noise: str = "auto") -> None:
-        super().__init__(meta, extras, noise)
-        self._cache: tuple[int, Calibration] | None = None
-
     def estimate(self, body: bool = True) -> Calibration:
-        key = len(self.sequence.rests)
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
+        return self._solve_once((len(self.sequence.rests),), self._solve)
+
+    def _solve(self) -> Calibration:
         try:
             problem = Problem(self.sequence, self.layout, self.site())
             sol = solve(problem, np.zeros(self.layout.size), what=self.name)
         except CalibrationError as exc:
             return self.not_determined(exc)
-        cal = self.mark_unseen(calibration_from(
+        return self.mark_unseen(calibration_from(
             self.name, sol.p, sol.scaled_p_covariance, self.layout, self.meta.gravity_mps2,
             self._diagnostics(problem, sol)), sol.scaled_p_covariance)
-        self._cache = (key, cal)
-        return cal
 
     def _diagnostics(self, problem: Problem, sol: Solution) -> dict[str, Any]:
         return {"fit": sol.check, "convergence": [sol.convergence],

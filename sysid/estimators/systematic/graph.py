@@ -171,20 +171,16 @@ def initial_values(model: GraphModel, n_rests: int, P: int) -> gtsam.Values:
 
 
 class SystematicGraphEstimator(SystematicStream):
-    """Levenberg-Marquardt over every rest and motion at ``estimate()`` (cached until another
-    rest completes)."""
+    """Levenberg-Marquardt over every rest and motion at ``estimate()`` (once per completed
+    rest)."""
 
     name = "systematic-graph"
 
-    def __init__(self, meta: Any, extras: tuple[str, ...] | list[str] = (),
-                 noise: str = "auto") -> None:
-        super().__init__(meta, extras, noise)
-        self._cache: tuple[int, Calibration] | None = None
-
     def estimate(self, body: bool = True) -> Calibration:
+        return self._solve_once((len(self.sequence.rests),), self._solve)
+
+    def _solve(self) -> Calibration:
         key = len(self.sequence.rests)
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
         try:
             problem = Problem(self.sequence, self.layout, self.site())
             p0 = np.zeros(self.layout.size)
@@ -207,9 +203,7 @@ class SystematicGraphEstimator(SystematicStream):
             return self.not_determined(CalibrationError(
                 f"{self.name}: the rests so far do not determine every parameter (GTSAM found "
                 "the linearised system indeterminate)"))
-        cal = _calibration(self, problem, p, cov, chi2, conv)
-        self._cache = (key, cal)
-        return cal
+        return _calibration(self, problem, p, cov, chi2, conv)
 
 
 class SystematicIncrementalGraphEstimator(SystematicStream):
