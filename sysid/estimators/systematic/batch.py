@@ -11,6 +11,7 @@ more than the noise model says (``chi2_check``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
