@@ -183,6 +183,18 @@ def test_batch_ekf_graph_and_isam2_agree(runs):
         assert 0.99 < min(ratio) and max(ratio) < 1.01, (method, ratio)
 
 
+def test_the_noise_from_the_data_is_every_method_s_whole_session_noise(short_session):
+    """With the densities taken from the rests' scatter, the filter's later passes and iSAM2's
+    estimate use every rest's, as the batch fit does."""
+    cals = {m: _run(m, short_session, noise="data")
+            for m in ("systematic-batch", "systematic-ekf", "systematic-graph-incremental")}
+    v0, s0 = cals["systematic-batch"].values(), cals["systematic-batch"].sigmas()
+    for method, cal in cals.items():
+        v, s = cal.values(), cal.sigmas()
+        assert max(abs(v[n] - v0[n]) / s0[n] for n in SENSOR) < 0.05, method
+        assert max(abs(s[n] / s0[n] - 1) for n in SENSOR) < 0.01, method
+
+
 def test_extras_are_recovered_within_sigma():
     g = psins19_config().gravity
     extras = psins19_extras(g)
@@ -206,13 +218,19 @@ def test_extras_are_recovered_within_sigma():
 
 def test_paper2018_session_within_three_sigma():
     """The paper's session: 16 dwells and the slews between them (the rate runs after the last
-    dwell are no motion between rests); quantised pulses (not modelled: the fit check scales
-    the sigmas)."""
+    dwell are no motion between rests); whole pulses, the counters' fractions shared by
+    neighbouring rests and motions: modelled, the fit check passes without scaling."""
     sim = paper2018_simulator(np.random.default_rng(4))
-    cal = _run("systematic-batch", sim)
-    assert np.abs(_z(cal, _truth(sim))).max() < 3.0
-    seq = cal.diagnostics["systematic"]["sequence"]
+    cals = {m: _run(m, sim) for m in ("systematic-batch", "systematic-ekf")}
+    for method, cal in cals.items():
+        assert np.abs(_z(cal, _truth(sim))).max() < 3.0, method
+        check = cal.diagnostics["fit"]
+        assert check.consistent and check.scale == 1.0, (method, check)
+    seq = cals["systematic-batch"].diagnostics["systematic"]["sequence"]
     assert seq["rests"] == 16 and seq["motions"] == 15 and seq["unused_s"] > 500
+    v0, s0 = cals["systematic-batch"].values(), cals["systematic-batch"].sigmas()
+    v1 = cals["systematic-ekf"].values()
+    assert max(abs(v1[n] - v0[n]) / s0[n] for n in SENSOR) < 0.05
 
 
 @pytest.mark.slow
