@@ -107,7 +107,7 @@ def test_fit_check_and_the_sequence_on_the_timeline(run):
     chi2_dof, one = fit["Scalars:scalars"].T
     assert len(chi2_dof) >= 10 and np.all(one == 1.0)
     check = run["cal"].diagnostics["fit"]
-    assert chi2_dof[-1] == pytest.approx(check["chi2"] / check["dof"], rel=1e-9)
+    assert chi2_dof[-1] == pytest.approx(check.chi2 / check.dof, rel=1e-9)  # typed on load
     assert 0.5 < chi2_dof[-1] < 2.0  # the noise model holds
     fit_view = next(v for n, v in views.items() if n.startswith("fit check"))
     assert fit_view["contents"] == [f"/estimators/{METHOD}/fit"]

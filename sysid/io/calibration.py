@@ -160,6 +160,8 @@ class Unobservable:
 
 #: the diagnostics keys of the triads' fit checks (the unification's is ``unification.fit``)
 FIT_CHECK_KEYS = ("accel_fit", "gyro_fit")
+#: the diagnostics key of a joint fit's check (both triads at once: the systematic family)
+JOINT_FIT_KEY = "fit"
 #: the diagnostics keys that hold lists of typed records, and their type
 _RECORD_LISTS: dict[str, type] = {"rejections": Rejection, "convergence": Convergence,
                                   "unobservable": Unobservable}
@@ -458,17 +460,19 @@ def _vals(xs: Any) -> Array:
 
 def typed_diagnostics(diag: dict[str, Any]) -> dict[str, Any]:
     """A document's diagnostics with the typed records read back: ``FitCheck`` at
-    ``FIT_CHECK_KEYS`` and ``unification.fit``, lists of ``Rejection``, ``Convergence`` and
-    ``Unobservable``. Also reads the layout before the records were typed: unobservable as
-    what -> reason, and a field-log fit's statistics beside its check under ``accel_fit``
-    (moved to ``accel_stats``; ``covariance_scaled_by``, a variance factor, is ``scale``
-    squared)."""
+    ``FIT_CHECK_KEYS``, ``JOINT_FIT_KEY`` and ``unification.fit``, lists of ``Rejection``,
+    ``Convergence`` and ``Unobservable``. Also reads the layout before the records were
+    typed: unobservable as what -> reason, and a field-log fit's statistics beside its check
+    under ``accel_fit`` (moved to ``accel_stats``; ``covariance_scaled_by``, a variance
+    factor, is ``scale`` squared)."""
     out = dict(diag)
     for key in FIT_CHECK_KEYS:
         if isinstance(out.get(key), dict):
             out[key], stats = _fit_check(out[key])
             if stats:
                 out.setdefault(key.replace("_fit", "_stats"), stats)
+    if isinstance(out.get(JOINT_FIT_KEY), dict):
+        out[JOINT_FIT_KEY] = _fit_check(out[JOINT_FIT_KEY])[0]
     unification = out.get("unification")
     if isinstance(unification, dict) and isinstance(unification.get("fit"), dict):
         out["unification"] = {**unification, "fit": _fit_check(unification["fit"])[0]}
@@ -534,6 +538,7 @@ def _fmt(x: float, width: int) -> str:
     return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
-__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "FitCheck", "PARAMETERS",
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "FitCheck", "JOINT_FIT_KEY",
+           "PARAMETERS",
            "PARAMETER_NAMES", "Rejection", "SENSOR_PARAMETERS", "Unobservable", "format_table",
            "typed_diagnostics"]

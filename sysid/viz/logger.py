@@ -67,6 +67,7 @@ from sysid.estimators.shared.noise import noise_for
 from sysid.io.atomic import atomic_open
 from sysid.io.calibration import (
     FIT_CHECK_KEYS,
+    JOINT_FIT_KEY,
     PARAMETER_NAMES,
     Calibration,
     FitCheck,
@@ -95,9 +96,6 @@ from sysid.viz.blueprint import (
 )
 from sysid.viz.live import current_estimate
 
-#: the diagnostics key of a joint fit's ``FitCheck`` (the systematic family's: both triads in
-#: one fit), logged per estimate as ``/estimators/{name}/fit``
-JOINT_FIT_KEY = "fit"
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
 #: Seconds to wait for a viewer to answer on its port (``connect``; a spawned one: to start).
 VIEWER_WAIT_S = 2.0

@@ -27,7 +27,7 @@ from sysid.estimators.systematic.sequence import (
     sequence_summary,
     unknown_names,
 )
-from sysid.io.calibration import Calibration, Convergence, FitCheck
+from sysid.io.calibration import JOINT_FIT_KEY, Calibration, Convergence, FitCheck
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 
@@ -93,7 +93,7 @@ class SystematicBatchEstimator(SystematicStream):
             self._diagnostics(problem, sol)), sol.scaled_p_covariance)
 
     def _diagnostics(self, problem: Problem, sol: Solution) -> dict[str, Any]:
-        return {"fit": sol.check, "convergence": [sol.convergence],
+        return {JOINT_FIT_KEY: sol.check, "convergence": [sol.convergence],
                 "systematic": {"sequence": sequence_summary(problem.seq),
                                "noise_density": {"arw_rad_sqrt_s": problem.site.arw.tolist(),
                                                  "vrw_mps_sqrt_s": problem.site.vrw.tolist(),

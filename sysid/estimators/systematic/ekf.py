@@ -46,7 +46,7 @@ from sysid.estimators.systematic.sequence import (
     rest_sample,
     sequence_summary,
 )
-from sysid.io.calibration import Calibration, TriadModel
+from sysid.io.calibration import JOINT_FIT_KEY, Calibration, TriadModel
 from sysid.model.chunk import SessionMeta
 from sysid.model.errors import ConfigError
 from sysid.model.frames import Array, exp_so3
@@ -293,7 +293,7 @@ class SystematicEkfEstimator(SystematicStream):
         check = chi2_check(Chi2(self._nis, self._dims - P - 3))
         cal = calibration_from(self.name, p, cov * check.scale**2, self.layout,
                                self.meta.gravity_mps2,
-                               {"fit": check,
+                               {JOINT_FIT_KEY: check,
                                 "systematic": {"sequence": sequence_summary(self.sequence),
                                                "rests_filtered": self._rests_done,
                                                "passes": 1 + self.passes_done,

@@ -34,7 +34,7 @@ from sysid.estimators.systematic.base import (
 )
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import Problem, Run, sequence_summary, whiten
-from sysid.io.calibration import Calibration, Convergence, TriadModel
+from sysid.io.calibration import JOINT_FIT_KEY, Calibration, Convergence, TriadModel
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array, exp_so3
 from sysid.model.strapdown import Layout, Residual, Rounding, right_jacobian
@@ -305,7 +305,7 @@ def _calibration(est: SystematicStream, problem: Problem, p: Array, cov: Array, 
     cov = cov * check.scale**2
     return est.mark_unseen(calibration_from(
         est.name, p, cov, est.layout, est.meta.gravity_mps2,
-        {"fit": check, "convergence": [conv],
+        {JOINT_FIT_KEY: check, "convergence": [conv],
          "systematic": {"sequence": sequence_summary(problem.seq)}}), cov)
 
 
