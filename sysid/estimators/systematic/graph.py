@@ -161,9 +161,10 @@ def _last_call(fn):
     return cached
 
 
-def initial_values(model: GraphModel, n_rests: int, P: int) -> gtsam.Values:
+def initial_values(model: GraphModel, n_rests: int, p0: Array) -> gtsam.Values:
+    """p0 (SI) and zero corrections about the model's attitudes and fractions."""
     v = gtsam.Values()
-    v.insert(P_KEY, np.zeros(P))
+    v.insert(P_KEY, p0 / model.units)
     for k in range(n_rests):
         v.insert(attitude_key(k), np.zeros(3))
         model.insert_fractions(v, k)
@@ -176,6 +177,11 @@ class SystematicGraphEstimator(SystematicStream):
 
     name = "systematic-graph"
 
+    def __init__(self, meta: Any, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto") -> None:
+        super().__init__(meta, extras, noise)
+        self._last_p: Array | None = None
+
     def estimate(self, body: bool = True) -> Calibration:
         return self._solve_once((len(self.sequence.rests),), self._solve)
 
@@ -183,7 +189,9 @@ class SystematicGraphEstimator(SystematicStream):
         key = len(self.sequence.rests)
         try:
             problem = Problem(self.sequence, self.layout, self.site())
-            p0 = np.zeros(self.layout.size)
+            # from the last solution (an estimate after every rest starts near the answer)
+            p0 = np.array(self._last_p) if self._last_p is not None else \
+                np.zeros(self.layout.size)
             C0 = problem.initial_attitudes(p0)
             problem.require_determined(p0, C0, self.name)  # before GTSAM meets a singular one
         except CalibrationError as exc:
@@ -193,10 +201,11 @@ class SystematicGraphEstimator(SystematicStream):
         for k in range(len(self.sequence.rests)):
             graph.push_back(model.factors_of_rest(k))
         try:
-            values, conv = optimize(graph, initial_values(model, key, self.layout.size), self.name)
+            values, conv = optimize(graph, initial_values(model, key, p0), self.name)
             if not conv.converged:
                 raise refusal(conv)
             p, cov, chi2 = model.solution(values, gtsam.Marginals(graph, values), graph)
+            self._last_p = p
         except RuntimeError as exc:  # GTSAM's IndeterminantLinearSystemException
             if "Indeterminate" not in str(exc):
                 raise
