@@ -60,12 +60,13 @@ class SegmentStreamMixin:
         self.samples_seen = 0
         self._solved: tuple[tuple, Calibration] | None = None
 
-    def _solve_once(self, key: tuple, solve: Callable[[], Calibration]) -> Calibration:
-        """``solve()`` on the completed segments, once per (segments completed, ``key``): an
-        estimator that solves on demand costs a copy, not a solve, when it is asked again
-        before another segment completes (a per-chunk loop stays linear in the chunks). Each
-        call returns its own copy; a refusal is not kept (it is raised again)."""
-        stamp = (len(self._segments), *key)
+    def _solve_once(self, key: tuple, solve: Callable[[], Calibration],
+                    progress: int | None = None) -> Calibration:
+        """``solve()`` on the data so far, once per (``progress``: the segments completed
+        unless given, ``key``): an estimator that solves on demand costs a copy, not a solve,
+        when it is asked again before its data grow (a per-chunk loop stays linear in the
+        chunks). Each call returns its own copy; a refusal is not kept (it is raised again)."""
+        stamp = (len(self._segments) if progress is None else progress, *key)
         if self._solved is None or self._solved[0] != stamp:
             self._solved = (stamp, solve())
         return copy.deepcopy(self._solved[1])

@@ -28,6 +28,7 @@ from sysid.estimators.systematic.sequence import (
     unknown_names,
 )
 from sysid.io.calibration import JOINT_FIT_KEY, Calibration, Convergence, FitCheck
+from sysid.model.chunk import SessionMeta
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 
@@ -79,13 +80,22 @@ class SystematicBatchEstimator(SystematicStream):
 
     name = "systematic-batch"
 
+    def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto") -> None:
+        super().__init__(meta, extras, noise)
+        self._last_p: Array | None = None
+
     def estimate(self, body: bool = True) -> Calibration:
-        return self._solve_once((len(self.sequence.rests),), self._solve)
+        # a rate run after the last rest completes a segment but adds nothing to the fit
+        return self._solve_once((), self._solve, progress=len(self.sequence.rests))
 
     def _solve(self) -> Calibration:
         try:
             problem = Problem(self.sequence, self.layout, self.site())
-            sol = solve(problem, np.zeros(self.layout.size), what=self.name)
+            # from the last solution (an estimate after every rest starts near the answer)
+            p0 = self._last_p if self._last_p is not None else np.zeros(self.layout.size)
+            sol = solve(problem, p0, what=self.name)
+            self._last_p = sol.p
         except CalibrationError as exc:
             return self.not_determined(exc)
         return self.mark_unseen(calibration_from(

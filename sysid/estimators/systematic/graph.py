@@ -183,7 +183,8 @@ class SystematicGraphEstimator(SystematicStream):
         self._last_p: Array | None = None
 
     def estimate(self, body: bool = True) -> Calibration:
-        return self._solve_once((len(self.sequence.rests),), self._solve)
+        # a rate run after the last rest completes a segment but adds nothing to the fit
+        return self._solve_once((), self._solve, progress=len(self.sequence.rests))
 
     def _solve(self) -> Calibration:
         key = len(self.sequence.rests)

@@ -350,6 +350,14 @@ def determined_inverse(N: Array, what: str, names: list[str]) -> Array:
     d = np.sqrt(np.diag(N))
     d = np.where(d > 0, d, 1.0)
     Ns = N / np.outer(d, d)
+    try:  # Cholesky first: eigh costs 10-100x more (the batch fit inverts once an iteration)
+        Li = np.linalg.inv(np.linalg.cholesky(Ns))
+        inv = Li.T @ Li
+        # the condition number is at most n trace(Ns^-1) (Ns has a unit diagonal)
+        if len(Ns) * np.trace(inv) < 1.0 / UNSEEN_EIGENVALUE:
+            return inv / np.outer(d, d)
+    except np.linalg.LinAlgError:  # not positive definite: the eigenvalues name why
+        pass
     w, V = np.linalg.eigh(Ns)
     weak = w <= w[-1] * UNSEEN_EIGENVALUE
     if np.any(weak):
