@@ -203,3 +203,25 @@ class SystematicStream(SegmentStreamMixin):
 
 CHUNK_FIELDS = ("t_s", "segment", "mode", "outer_deg", "middle_deg", "inner_deg",
                 "outer_rate_dps", "acc", "gyro")
+
+
+class SolvedOnDemand(SystematicStream):
+    """A systematic estimator that solves at ``estimate()``: once per completed rest (a rate
+    run after the last rest completes a segment but adds nothing to the fit), each solve from
+    the last one's calibration ``last_p`` (SI; an estimate after every rest starts near the
+    answer). Subclasses implement ``_solve``."""
+
+    def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
+                 noise: str = "auto") -> None:
+        super().__init__(meta, extras, noise)
+        self.last_p: Array | None = None
+
+    def estimate(self, body: bool = True) -> Calibration:
+        return self._solve_once((), self._solve, progress=len(self.sequence.rests))
+
+    def start(self) -> Array:
+        """Where the next solve starts: the last solution, else the nominal sensor."""
+        return np.array(self.last_p) if self.last_p is not None else np.zeros(self.layout.size)
+
+    def _solve(self) -> Calibration:  # pragma: no cover - overridden
+        raise NotImplementedError

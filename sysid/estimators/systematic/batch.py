@@ -17,7 +17,7 @@ import numpy as np
 
 from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.fitcheck import chi2_check
-from sysid.estimators.systematic.base import Chi2, SystematicStream
+from sysid.estimators.systematic.base import Chi2, SolvedOnDemand
 from sysid.estimators.systematic.result import calibration_from
 from sysid.estimators.systematic.sequence import (
     Problem,
@@ -28,7 +28,6 @@ from sysid.estimators.systematic.sequence import (
     unknown_names,
 )
 from sysid.io.calibration import JOINT_FIT_KEY, Calibration, Convergence, FitCheck
-from sysid.model.chunk import SessionMeta
 from sysid.model.errors import CalibrationError
 from sysid.model.frames import Array
 
@@ -74,28 +73,17 @@ def solve(problem: Problem, p0: Array, attitudes: list[Array] | None = None,
     return Solution(p, C, cov, chi2_check(Chi2(chi2, m - len(g))), record)
 
 
-class SystematicBatchEstimator(SystematicStream):
+class SystematicBatchEstimator(SolvedOnDemand):
     """The batch fit in the streaming protocol: samples are kept as rests and motions; the
-    fit runs at ``estimate()`` over the rests completed so far (once per completed rest)."""
+    fit runs at ``estimate()`` over the rests completed so far (``SolvedOnDemand``)."""
 
     name = "systematic-batch"
-
-    def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
-                 noise: str = "auto") -> None:
-        super().__init__(meta, extras, noise)
-        self._last_p: Array | None = None
-
-    def estimate(self, body: bool = True) -> Calibration:
-        # a rate run after the last rest completes a segment but adds nothing to the fit
-        return self._solve_once((), self._solve, progress=len(self.sequence.rests))
 
     def _solve(self) -> Calibration:
         try:
             problem = Problem(self.sequence, self.layout, self.site())
-            # from the last solution (an estimate after every rest starts near the answer)
-            p0 = self._last_p if self._last_p is not None else np.zeros(self.layout.size)
-            sol = solve(problem, p0, what=self.name)
-            self._last_p = sol.p
+            sol = solve(problem, self.start(), what=self.name)
+            self.last_p = sol.p
         except CalibrationError as exc:
             return self.not_determined(exc)
         return self.mark_unseen(calibration_from(

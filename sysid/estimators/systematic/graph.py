@@ -29,6 +29,7 @@ from sysid.estimators.shared.graphs import (
 from sysid.estimators.systematic.base import (
     ATTITUDE_PRIOR_RAD,
     Chi2,
+    SolvedOnDemand,
     SystematicStream,
     prior_sigma,
 )
@@ -171,28 +172,17 @@ def initial_values(model: GraphModel, n_rests: int, p0: Array) -> gtsam.Values:
     return v
 
 
-class SystematicGraphEstimator(SystematicStream):
-    """Levenberg-Marquardt over every rest and motion at ``estimate()`` (once per completed
-    rest)."""
+class SystematicGraphEstimator(SolvedOnDemand):
+    """Levenberg-Marquardt over every rest and motion at ``estimate()``
+    (``SolvedOnDemand``)."""
 
     name = "systematic-graph"
-
-    def __init__(self, meta: Any, extras: tuple[str, ...] | list[str] = (),
-                 noise: str = "auto") -> None:
-        super().__init__(meta, extras, noise)
-        self._last_p: Array | None = None
-
-    def estimate(self, body: bool = True) -> Calibration:
-        # a rate run after the last rest completes a segment but adds nothing to the fit
-        return self._solve_once((), self._solve, progress=len(self.sequence.rests))
 
     def _solve(self) -> Calibration:
         key = len(self.sequence.rests)
         try:
             problem = Problem(self.sequence, self.layout, self.site())
-            # from the last solution (an estimate after every rest starts near the answer)
-            p0 = np.array(self._last_p) if self._last_p is not None else \
-                np.zeros(self.layout.size)
+            p0 = self.start()
             C0 = problem.initial_attitudes(p0)
             problem.require_determined(p0, C0, self.name)  # before GTSAM meets a singular one
         except CalibrationError as exc:
@@ -206,7 +196,7 @@ class SystematicGraphEstimator(SystematicStream):
             if not conv.converged:
                 raise refusal(conv)
             p, cov, chi2 = model.solution(values, gtsam.Marginals(graph, values), graph)
-            self._last_p = p
+            self.last_p = p
         except RuntimeError as exc:  # GTSAM's IndeterminantLinearSystemException
             if "Indeterminate" not in str(exc):
                 raise
