@@ -28,6 +28,7 @@ from sysid.analysis.montecarlo import (
     run_montecarlo,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.estimators import NORM_METHODS
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS, Calibration
 from sysid.io.session import write_session
@@ -162,11 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     runs = runs_of(args)
     out = output_dir(args.out_dir)
     if args.methods is None:
-        wanted, skipped = available_methods(None)
+        wanted, skipped = available_methods(None, NORM_METHODS)
         methods = [m for m in (BATCH, *FILTERS) if m in wanted]
         skipped = {k: v for k, v in skipped.items() if k in FILTERS}
     else:
-        methods, skipped = available_methods(args.methods)
+        methods, skipped = available_methods(args.methods, NORM_METHODS)
     if BATCH not in methods:
         methods.insert(0, BATCH)
     filters = [m for m in methods if m != BATCH]

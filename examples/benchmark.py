@@ -382,8 +382,9 @@ def montecarlo_trial(b: Bench) -> list[Row]:
     wall and CPU time; the cost of a 1,000-trial sweep on 2 workers follows."""
     from sysid.analysis.compare import available_methods
     from sysid.analysis.montecarlo import Scenario, TrialSpec, run_trial
+    from sysid.estimators import NORM_METHODS
 
-    methods = tuple(available_methods(None)[0])
+    methods = tuple(available_methods(None, NORM_METHODS)[0])
     sc = Scenario(plan=b.plan)
     run_trial(TrialSpec(0, 0, 999, sc, methods))  # imports, caches
     wall, cpu, parts = [], [], []

@@ -34,6 +34,7 @@ from sysid.analysis.montecarlo import (
     write_summary,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.estimators import NORM_METHODS
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS
 from sysid.model.plans import Plan, load_plan
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     static_total = args.static_total_s or (60.0 if args.quick else 120.0)
     revs = args.revolutions_total or (20 if args.quick else 60)
     out = output_dir(args.out_dir)
-    methods, skipped = available_methods(args.methods)
+    methods, skipped = available_methods(args.methods, NORM_METHODS)
     main_method = "norm-exact" if "norm-exact" in methods else methods[0]
     points = [Scenario(plan=equal_time_plan(n, static_total, revs),
                        angle_error_arcsec=args.angle_error_arcsec) for n in args.plans]

@@ -41,6 +41,7 @@ from sysid.analysis.montecarlo import (
     write_summary,
 )
 from sysid.cli.montecarlo import add_run_arguments, runs_of
+from sysid.estimators import NORM_METHODS
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
 from sysid.io.calibration import PARAMETERS, SENSOR_PARAMETERS
 
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     runs = runs_of(args)
     out = output_dir(args.out_dir)
-    methods, skipped = available_methods(args.methods)
+    methods, skipped = available_methods(args.methods, NORM_METHODS)
     points = sweep_points(Scenario(), "angle_error_arcsec", args.angles_arcsec)
     with client_for(args.scheduler, args.workers) as client:
         res = run_montecarlo(points, runs, methods, args.seed, client,

@@ -450,7 +450,7 @@ def run_montecarlo(points: Sequence[Scenario], runs: int, methods: Sequence[str]
     The table's row order is (point, trial, method, parameter) whatever the execution order."""
     if runs < 1:
         raise ConfigError(f"runs must be >= 1, got {runs}")
-    names, skipped = available_methods(NORM_METHODS if methods is None else methods)
+    names, skipped = available_methods(methods, NORM_METHODS)
     if not names:
         raise ConfigError("no method to run")
     specs = [TrialSpec(seed, p, i, sc, tuple(names)) for p, sc in enumerate(points)
@@ -520,7 +520,7 @@ def measure_speedup(points: Sequence[Scenario], runs: int, methods: Sequence[str
     start-up and worker imports excluded), ``repeats`` times in alternating order (1, 2, 2, 1,
     ...) so that a change in the machine's other load hits both sizes alike; checks that every
     run's results are identical."""
-    names, _ = available_methods(NORM_METHODS if methods is None else methods)
+    names, _ = available_methods(methods, NORM_METHODS)
     times: dict[int, list[float]] = {w: [] for w in workers}
     reference = None
     for r in range(repeats):

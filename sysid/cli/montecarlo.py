@@ -11,7 +11,7 @@ SWEEPS = ("angle_error_arcsec", "accel_noise_g", "gyro_noise_dph", "dwell_s", "r
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from sysid.estimators import METHODS
+    from sysid.estimators import METHODS, NORM_METHODS
 
     p = sub.add_parser("montecarlo", help="seeded Monte Carlo trials and sweeps on dask")
     p.add_argument("--runs", type=int, default=50, help="seeded trials per sweep point")
@@ -20,7 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "settings: angular-position error 60 arcsec)")
     p.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
                    help="methods to run: " + ", ".join(METHODS)
-                   + " (default: every method that imports)")
+                   + " (default: the norm-observation family, "
+                   + ", ".join(NORM_METHODS) + ")")
     p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler "
                    "(default: a local cluster)")
     p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: 2, "
@@ -76,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         write_summary,
     )
     from sysid.cli.output import Outputs
+    from sysid.estimators import NORM_METHODS
     from sysid.model.errors import Interrupted
     from sysid.model.plans import load_plan
 
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     name, values = parse_sweep(args.sweep) if args.sweep else (None, [])
     points = sweep_points(Scenario(plan=args.plan), name, values)
     load_plan(args.plan)  # a bad plan name fails here, with its message
-    names, skipped = available_methods(args.methods)
+    names, skipped = available_methods(args.methods, NORM_METHODS)
     if skipped:
         print(format_skipped(skipped), file=sys.stderr)
     workers = args.workers
