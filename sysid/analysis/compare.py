@@ -56,14 +56,15 @@ class ResultRow(TypedDict):
 
 
 def available_methods(methods: Sequence[str] | None = None,
-                      default: Sequence[str] = tuple(METHODS)) -> tuple[list[str], dict[str, str]]:
+                      default: Sequence[str] | None = None) -> tuple[list[str], dict[str, str]]:
     """The methods to run and the ones skipped (name -> reason).
 
-    ``None`` means every method of ``default`` (every method in ``METHODS``; the Monte Carlo
+    ``None`` means every method of ``default`` (None: every method in ``METHODS``; the Monte Carlo
     runs take ``NORM_METHODS``, as the systematic family costs 10-100x more a trial) whose
     module imports (a method still being written is skipped with the import error as the
     reason); an explicitly requested method that does not import is an error."""
-    names = list(default) if methods is None else list(methods)
+    names = list(methods if methods is not None else default if default is not None
+                 else METHODS)
     ok: list[str] = []
     skipped: dict[str, str] = {}
     for name in names:
