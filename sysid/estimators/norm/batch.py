@@ -82,8 +82,8 @@ def _each_triad(seg: SegmentArrays, meta: SessionMeta, method: str, nm: NoiseEst
              nm.acc_dof),
             ("gyro", "gyro", rt.gyro, _rate_r0(rt, meta), rt.gyro_var, nm.gyro_dof)):
         if name == "gyro" and len(rt) == 0:
-            why[name] = "gyro: no rate runs yet (the gyro norm observation needs the outer axis "\
-                        "turning)"
+            why[name] = ("the session has no rate runs so far (the gyro norm observation needs "
+                         "the outer axis turning)")
             continue
         try:
             f = fit(x, r0, var)
@@ -98,7 +98,8 @@ def _each_triad(seg: SegmentArrays, meta: SessionMeta, method: str, nm: NoiseEst
     cal = Calibration(method, accel, gyro, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
     for name, f in fits.items():
         cal.set_triad_sigma(name, f.covariance)
-    cal.set_unobservable({**why, "body": "needs both triads"})
+    # the body frame first: a refusal then ends with the triad's reason, beside the guard's note
+    cal.set_unobservable({"body": "needs both triads", **why})
     return cal
 
 
