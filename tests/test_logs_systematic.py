@@ -111,9 +111,9 @@ def test_systematic_fit_consistent_with_the_noise(calibrations: dict[str, Calibr
     """The chi-square of the batch's whitened rest and motion residuals agrees with the noise
     stated from the log's rests (unscaled sigmas)."""
     diag = calibrations["systematic-batch"].diagnostics
-    fit = diag["fit"]
-    assert fit["consistent"] and fit["scale"] == 1.0
-    assert 0.7 < fit["chi2"] / fit["dof"] < 1.3
+    fit = diag["fit"]  # a FitCheck (typed on load)
+    assert fit.consistent and fit.scale == 1.0
+    assert fit.chi2 is not None and 0.7 < fit.chi2 / fit.dof < 1.3
     # the densities stated from the log: PSINS's ARW 0.001 deg/sqrt(h), VRW 10 ug/sqrt(Hz)
     noise = diag["systematic"]["noise_density"]
     assert noise["source"] == LOG_NOISE_SOURCE
