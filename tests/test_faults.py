@@ -486,8 +486,8 @@ def test_scale_factor_off_by_10x_in_the_sidecar_is_refused(clean, sensor):
     segment, naming the sidecar key, and too few are left."""
     meta, whole, _ = clean
     if sensor == "accel":
-        want = (r"accelerometer: norm-exact: need at least 9 usable positions, got 0 \(stream "
-                r"guard: 16 refused .*; refused segment\(s\) 0: accelerometer reads a mean norm "
+        want = (r"accelerometer: norm-exact: need at least 9 usable positions, got 0; body: "
+                r"needs both triads \(stream guard: 16 refused .*; refused segment\(s\) 0: accelerometer reads a mean norm "
                 r"of 0.1\d* g, expected 1 g: a dead triad, or a wrong accel_scale_pps_per_g")
     else:
         want = (r"gyro: the session has no rate runs .* \(stream guard: 14 refused .*; refused "
@@ -554,7 +554,8 @@ def test_refusal_message_names_the_refused_segments(clean):
         rows = _rows(whole, seg)
         keep[rows[len(rows) // 2:]] = False
     with pytest.raises(CalibrationError, match=r"gyro: norm-exact: need at least 9 usable "
-                                               r"positions, got 8 \(stream guard: 6 gap "
+                                               r"positions, got 8; body: needs both triads "
+                                               r"\(stream guard: 6 gap "
                                                r"\(\d+ samples\), 6 refused \(\d+ samples\); "
                                                r"refused segment\(s\) 16: rate run cut short: "
                                                r".*; and 3 more\)$"):

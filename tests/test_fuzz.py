@@ -418,8 +418,8 @@ def test_cli_through_a_subprocess(tmp_path, case):
         doc = json.loads(sidecar_path(path).read_text())
         doc["accel_scale_pps_per_g"] = [10 * x for x in doc["accel_scale_pps_per_g"]]
         sidecar_path(path).write_text(json.dumps(doc))
-        want = (r"sysid calibrate: error: body: needs both triads; accel: accelerometer: "
-                r"norm-exact: need at least 9 usable positions, got 0 \(stream guard: 16 "
+        want = (r"sysid calibrate: error: accel: accelerometer: norm-exact: need at least 9 "
+                r"usable positions, got 0; body: needs both triads \(stream guard: 16 "
                 r"refused .*accel_scale_pps_per_g")
     run = subprocess.run([sys.executable, "-m", "sysid.cli", "calibrate", str(path)],
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)

@@ -98,8 +98,7 @@ def _each_triad(seg: SegmentArrays, meta: SessionMeta, method: str, nm: NoiseEst
     cal = Calibration(method, accel, gyro, gravity_mps2=meta.gravity_mps2, diagnostics=diag)
     for name, f in fits.items():
         cal.set_triad_sigma(name, f.covariance)
-    # the body frame first: a refusal then ends with the triad's reason, beside the guard's note
-    cal.set_unobservable({"body": "needs both triads", **why})
+    cal.set_unobservable({**why, "body": "needs both triads"})
     return cal
 
 
