@@ -487,8 +487,9 @@ def test_scale_factor_off_by_10x_in_the_sidecar_is_refused(clean, sensor):
     meta, whole, _ = clean
     if sensor == "accel":
         want = (r"accelerometer: norm-exact: need at least 9 usable positions, got 0; body: "
-                r"needs both triads \(stream guard: 16 refused .*; refused segment\(s\) 0: accelerometer reads a mean norm "
-                r"of 0.1\d* g, expected 1 g: a dead triad, or a wrong accel_scale_pps_per_g")
+                r"needs both triads \(stream guard: 16 refused .*; refused segment\(s\) 0: "
+                r"accelerometer reads a mean norm of 0.1\d* g, expected 1 g: a dead triad, or a "
+                r"wrong accel_scale_pps_per_g")
     else:
         want = (r"gyro: the session has no rate runs .* \(stream guard: 14 refused .*; refused "
                 r"segment\(s\) 16: gyro reads a mean norm of 0.99\d* deg/s, expected 10 deg/s: "
