@@ -88,7 +88,7 @@ def _children(pid: int) -> list[int]:
 def test_ctrl_c_in_montecarlo_is_one_clean_line(tmp_path: Path):
     """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while a local Dask
     cluster runs trials: "interrupted", no traceback of Dask or of its workers."""
-    p = subprocess.Popen([sys.executable, "-m", "sysid", "montecarlo", "--runs", "40",
+    p = subprocess.Popen([sys.executable, "-m", "sysid", "montecarlo", "--runs", "400",
                           "--workers", "1", "--out", str(tmp_path / "m.parquet")],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
@@ -103,8 +103,8 @@ def test_ctrl_c_in_montecarlo_is_one_clean_line(tmp_path: Path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, err
-    assert re.fullmatch(r"sysid montecarlo: interrupted; kept (the \d+ finished trials of 40 in "
-                        r".*m\.parquet, .*|no trial: none of 40 had finished)",
+    assert re.fullmatch(r"sysid montecarlo: interrupted; kept (the \d+ finished trials of 400 in "
+                        r".*m\.parquet, .*|no trial: none of 400 had finished)",
                         err.splitlines()[-1]), err
     assert "Traceback" not in err and "Error" not in err, err
 
@@ -166,12 +166,12 @@ def _interrupt_when(p: subprocess.Popen, ready) -> str:
 
 def test_ctrl_c_in_serial_montecarlo_writes_the_finished_trials(tmp_path: Path):
     out = tmp_path / "m.parquet"
-    p = subprocess.Popen([*SYSID, "montecarlo", "--runs", "40", "--workers", "0",
+    p = subprocess.Popen([*SYSID, "montecarlo", "--runs", "400", "--workers", "0",
                           "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
-    err = _interrupt_when(p, lambda e: re.search(r"montecarlo: \d+/40 trials", e))
+    err = _interrupt_when(p, lambda e: re.search(r"montecarlo: \d+/400 trials", e))
     assert p.returncode == 130, err
-    m = re.fullmatch(rf"sysid montecarlo: interrupted; kept the (\d+) finished trials of 40 in "
+    m = re.fullmatch(rf"sysid montecarlo: interrupted; kept the (\d+) finished trials of 400 in "
                      rf"{re.escape(str(out))}, .*\.md, .*\.csv", err.splitlines()[-1])
     assert m, err
     import pyarrow.parquet as pq
