@@ -266,7 +266,11 @@ def test_rerun_connect_streams_the_file_entities_per_segment(session, tmp_path):
         time.sleep(1.0)
     finally:
         os.killpg(server.pid, signal.SIGINT)
-        server.wait(timeout=30)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # the server, not sysid: what it saved is checked
+            os.killpg(server.pid, signal.SIGTERM)
+            server.wait(timeout=30)
     live, file = read_log(served), read_log(rrd)
     assert set(live.entities) == set(file.entities)
     for n in PARAMETER_NAMES:
