@@ -72,6 +72,19 @@ def test_an_output_folder_that_is_a_file_is_refused_first(tmp_path: Path, capsys
     assert not list(tmp_path.glob("*.compare.*"))
 
 
+def test_a_reader_that_closes_the_pipe_ends_the_command_quietly():
+    """``sysid plan show paper2018 | head -3`` with the reader gone before the first line: no
+    traceback, status 141 (128 + SIGPIPE) as a shell reports it."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # every write then fails (EPIPE), whatever the pipe's buffer
+    try:
+        p = subprocess.run([sys.executable, "-m", "sysid", "plan", "show", "paper2018"],
+                           stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=60)
+    finally:
+        os.close(write_end)
+    assert (p.returncode, p.stderr) == (141, "")
+
+
 def _children(pid: int) -> list[int]:
     out = []
     for d in filter(str.isdigit, os.listdir("/proc")):

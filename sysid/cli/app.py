@@ -3,17 +3,20 @@
 ``run`` (or lazily at the top of a module ``run`` needs), so that ``sysid --help`` starts fast.
 Bad input and refusals (``SysidError``) end in a one-line message and exit status 2; Ctrl-C in
 "interrupted", what was kept, and status 130; anything else is a bug and ends in its traceback,
-status 1."""
+status 1. A reader that closes the pipe early (``sysid ... | head``) ends the command quietly,
+with status 141 as a shell reports a process ended by SIGPIPE."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from importlib import import_module
 from typing import Any
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE
 #: Command modules, in the order ``sysid --help`` lists them.
 COMMANDS = ("simulate", "plan", "label", "calibrate", "compare", "montecarlo", "review", "logs",
             "noise", "export", "import_", "report", "demo")
@@ -50,6 +53,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        status = _dispatch(argv)
+        sys.stdout.flush()  # here, so that a closed pipe is caught, not reported at exit
+    except BrokenPipeError:
+        # the rest of the output goes nowhere, and the interpreter's own flush at exit
+        # finds nothing to complain of
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return EXIT_BROKEN_PIPE
+    return status
+
+
+def _dispatch(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
