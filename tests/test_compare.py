@@ -138,6 +138,16 @@ def test_terminal_cells_never_touch():
     assert f"{v - t:.6g}" == "-5.30271e-06"
 
 
+def test_angles_are_shown_in_arcsec_and_the_values_stay_in_rad():
+    from sysid.io.calibration import format_table
+    from sysid.model.units import ARCSEC
+
+    truth = Calibration.from_truth(paper2018_truth(), 9.8)
+    row = next(line for line in format_table(truth).splitlines() if line.startswith("accel.yx"))
+    assert row.split()[1:3] == ["arcsec", f"{truth.values()['accel.yx'] / ARCSEC:.6g}"]
+    assert truth.values()["accel.yx"] == pytest.approx(1e-4)  # the paper's 1e-4 rad
+
+
 def _refuse_or_break(monkeypatch, exc: Exception, method: str = "norm-linear") -> None:
     """``method``'s batch solver raises ``exc``; the other methods run as ever."""
     from sysid.estimators.norm import batch

@@ -26,7 +26,13 @@ import numpy as np
 from sysid.estimators import METHODS, estimator_class, make_estimator, needs_samples
 from sysid.estimators.runner import SessionPass, run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text, output_dir
-from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.io.calibration import (
+    DISPLAY_UNITS,
+    PARAMETER_NAMES,
+    PARAMETERS,
+    SENSOR_PARAMETERS,
+    Calibration,
+)
 from sysid.io.session import iter_session, read_meta, truth_path
 from sysid.model.chunk import Chunk, SessionMeta
 from sysid.model.errors import ConfigError, SysidError
@@ -151,15 +157,16 @@ class CompareResult:
                             "seconds": run.seconds})
         return out
 
-    def _cell(self, row: ResultRow) -> str:
+    def _cell(self, row: ResultRow, k: float) -> str:
+        """A terminal cell, values scaled by ``k`` (to the display unit)."""
         if self.truth is not None:
-            err, z = row["error"], row["normalised"]
+            err, z = k * row["error"], row["normalised"]
             if not math.isfinite(err):
                 return "-"
             if not math.isfinite(z):
                 return f"{err:+.1e}"
             return f"{err:+.1e} ({z:+.1f})" if abs(z) < 99.95 else f"{err:+.1e} ({z:+.0f})"
-        value, sigma = row["value"], row["sigma"]
+        value, sigma = k * row["value"], k * row["sigma"]
         if not math.isfinite(value):
             return "-"
         return f"{value:.6g}" + (f" ± {sigma:.1e}" if math.isfinite(sigma) else "")
@@ -197,7 +204,7 @@ class CompareResult:
         lines = [f"session {self.session}: {self.duration_s:.0f} s of data, "
                  f"{len(methods)} methods"]
         if self.truth is not None:
-            lines.append("cells: error = estimate - truth (document units), and (error / sigma)")
+            lines.append("cells: error = estimate - truth (in the row's unit), and (error / sigma)")
         else:
             lines.append("cells: estimate ± one-sigma (no truth file beside the session)")
         per_block = max(1, (columns - 24) // width)
@@ -212,8 +219,9 @@ class CompareResult:
             lines.append(f"{'parameter':<17}{'unit':>6} " + "".join(f" {m:>{width - 1}}"
                                                                   for m in block))
             for name, cells in table.items():
-                lines.append(f"{name:<17}{UNITS[name]:>6} " + "".join(
-                    f" {self._cell(cells[m]):>{width - 1}}" for m in block))
+                unit, k = DISPLAY_UNITS[name]
+                lines.append(f"{name:<17}{unit:>6} " + "".join(
+                    f" {self._cell(cells[m], k):>{width - 1}}" for m in block))
         return "\n".join([*lines, "", self.summary()])
 
     def summary(self) -> str:
@@ -254,12 +262,13 @@ class CompareResult:
                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         t = self.truth.values() if self.truth is not None else None
         for name, cells in self._by_parameter().items():
-            row = [f"`{name}`", UNITS[name]] + ([_g(t[name])] if t is not None else [])
+            unit, k = DISPLAY_UNITS[name]
+            row = [f"`{name}`", unit] + ([_g(k * t[name])] if t is not None else [])
             for m in methods:
                 c = cells[m]
-                row += [_g(c["value"]), _g(c["sigma"], 2)]
+                row += [_g(k * c["value"]), _g(k * c["sigma"], 2)]
                 if t is not None:
-                    row += [_g(c["error"], 2), _f(c["normalised"])]
+                    row += [_g(k * c["error"], 2), _f(c["normalised"])]
             lines.append("| " + " | ".join(row) + " |")
         lines += ["", "| method | time | error/sigma (18 sensor parameters) | unification | "
                   "notes |", "|---|---|---|---|---|"]

@@ -40,7 +40,13 @@ from sysid.analysis.compare import available_methods, format_skipped
 from sysid.estimators import NORM_METHODS, make_estimator, needs_samples
 from sysid.estimators.runner import run_on_segments, segment_pass
 from sysid.io.atomic import atomic_open, atomic_write_text
-from sysid.io.calibration import PARAMETER_NAMES, PARAMETERS, SENSOR_PARAMETERS, Calibration
+from sysid.io.calibration import (
+    DISPLAY_UNITS,
+    PARAMETER_NAMES,
+    PARAMETERS,
+    SENSOR_PARAMETERS,
+    Calibration,
+)
 from sysid.model.errors import ConfigError, InputError, SysidError
 from sysid.model.plans import Plan, load_plan
 from sysid.model.units import ARCSEC, DEG
@@ -669,14 +675,15 @@ def format_summary(result: MonteCarloResult, parameters: Sequence[str] | None = 
                     "", "| parameter | unit | CRB | " + " | ".join(result.methods) + " |",
                     "|---|---|---|" + "---|" * len(result.methods)]
         for n in names if per_parameter else []:
+            unit, k = DISPLAY_UNITS[n]
             cells = []
             for m in result.methods:
                 r = s.get(p, m, n)
-                c = _e(r["rms"])
+                c = _e(k * r["rms"])
                 if math.isfinite(r["rms_over_crb"]):
                     c += f" ({r['rms_over_crb']:.2f})"
                 cells.append(c)
-            out.append(f"| `{n}` | {UNITS[n]} | {_e(result.bounds[p].get(n, math.nan))} | "
+            out.append(f"| `{n}` | {unit} | {_e(k * result.bounds[p].get(n, math.nan))} | "
                        + " | ".join(cells) + " |")
         out += ["", "| method | mean NEES (18 sensor parameters) | 95% interval | time per trial "
                 "| trials not ok |", "|---|---|---|---|---|"]

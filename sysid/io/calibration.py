@@ -57,6 +57,10 @@ def _names() -> list[tuple[str, str]]:
 PARAMETERS: tuple[tuple[str, str], ...] = tuple(_names())
 PARAMETER_NAMES = tuple(n for n, _ in PARAMETERS)
 SENSOR_PARAMETERS = PARAMETER_NAMES[:18]
+#: How a table shows each flat parameter to a reader: (unit, factor from the document unit).
+#: Angles in arcsec, as the simulator's flags and the paper state them; the document stays SI.
+DISPLAY_UNITS: dict[str, tuple[str, float]] = {
+    n: ("arcsec", 1.0 / ARCSEC) if u == "rad" else (u, 1.0) for n, u in PARAMETERS}
 
 
 #: ``diagnostics["noise"]["weights"]``: which noise estimate weighted a method's observations
@@ -514,19 +518,20 @@ def _jsonable(obj: Any) -> Any:
 
 def format_table(cal: Calibration, truth: Calibration | None = None,
                  names: tuple[str, ...] = PARAMETER_NAMES) -> str:
-    """A readable table: value, one-sigma and, with a truth, error and error / sigma."""
+    """A readable table: value, one-sigma and, with a truth, error and error / sigma, each in
+    its display unit (``DISPLAY_UNITS``)."""
     v, s = cal.values(), cal.sigmas()
     t = truth.values() if truth is not None else None
-    head = f"{'parameter':<18}{'unit':>6}{'value':>16}{'sigma':>12}"
+    head = f"{'parameter':<18}{'unit':>7}{'value':>16}{'sigma':>12}"
     if t is not None:
         head += f"{'truth':>16}{'error':>12}{'err/sigma':>10}"
     lines = [f"method: {cal.method}", head]
-    units = dict(PARAMETERS)
     for n in names:
-        row = f"{n:<18}{units[n]:>6}{_fmt(v[n], 16)}{_fmt(s[n], 12)}"
+        unit, k = DISPLAY_UNITS[n]
+        row = f"{n:<18}{unit:>7}{_fmt(k * v[n], 16)}{_fmt(k * s[n], 12)}"
         if t is not None:
             err = v[n] - t[n]
-            row += f"{_fmt(t[n], 16)}{_fmt(err, 12)}"
+            row += f"{_fmt(k * t[n], 16)}{_fmt(k * err, 12)}"
             row += f"{err / s[n]:>10.2f}" if s[n] > 0 and math.isfinite(err) else f"{'-':>10}"
         lines.append(row)
     return "\n".join(lines)
@@ -538,7 +543,7 @@ def _fmt(x: float, width: int) -> str:
     return " " + (f"{x:>{width - 1}.6g}" if math.isfinite(x) else f"{'-':>{width - 1}}")
 
 
-__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "FitCheck", "JOINT_FIT_KEY",
-           "PARAMETERS",
+__all__ = ["CALIBRATION_FORMAT", "Calibration", "Convergence", "DISPLAY_UNITS", "FitCheck",
+           "JOINT_FIT_KEY", "PARAMETERS",
            "PARAMETER_NAMES", "Rejection", "SENSOR_PARAMETERS", "Unobservable", "format_table",
            "typed_diagnostics"]
