@@ -269,6 +269,18 @@ def test_pooled_noise_dof_is_the_dof_of_the_mixed_variance():
     assert pooled_noise_dof([0.5, 0.5], [0, 100]) == 400  # stated share: no estimation error
 
 
+def test_the_chi_square_tail_is_scipys():
+    from scipy import special
+
+    from sysid.estimators.shared.fitcheck import chi2_sf
+
+    for dof in (1, 2, 5, 18, 182, 10_000):
+        x = dof * np.array([1e-3, 0.2, 0.9, 1.0, 1.1, 2.0, 5.0])
+        got = [chi2_sf(float(v), dof) for v in x]
+        assert got == pytest.approx(special.chdtrc(dof, x), rel=1e-10, abs=1e-300), dof
+    assert chi2_sf(0.0, 3) == 1.0
+
+
 def test_the_joint_angle_free_f_test_takes_both_triads_noise_dof(paper_session):
     from sysid.estimators.shared.fitcheck import pooled_noise_dof
     from sysid.estimators.shared.noise import noise_for

@@ -17,9 +17,11 @@ from typing import Any
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE
-#: Command modules, in the order ``sysid --help`` lists them.
-COMMANDS = ("simulate", "plan", "label", "calibrate", "compare", "montecarlo", "review", "logs",
-            "noise", "export", "import_", "report", "demo")
+#: Each command's module, in the order ``sysid --help`` lists them.
+COMMANDS = {"simulate": "simulate", "plan": "plan", "label": "label", "calibrate": "calibrate",
+            "compare": "compare", "montecarlo": "montecarlo", "review": "review",
+            "calibrate-log": "logs", "noise": "noise", "export": "export", "import": "import_",
+            "report": "report", "demo": "demo"}
 
 
 class _HelpFormatter(argparse.HelpFormatter):
@@ -40,15 +42,17 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or with ``command`` of that one alone: running a command
+    needs no other command's module (imports and parser: 40 ms of a run)."""
     from sysid import __version__
 
     parser = _Parser(prog="sysid", description="Norm-observation calibration "
                                      "of strapdown IMUs on a three-axis turntable.")
     parser.add_argument("--version", action="version", version=f"sysid {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMANDS:
-        import_module(f"sysid.cli.{name}").add_parser(sub)
+    for name in COMMANDS if command is None else (command,):
+        import_module(f"sysid.cli.{COMMANDS[name]}").add_parser(sub)
     return parser
 
 
@@ -67,7 +71,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(argv: list[str] | None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    # a command named first is parsed by its parser alone; anything else (options before it,
+    # no command, a misspelt one) by the whole
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

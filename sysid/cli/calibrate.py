@@ -10,6 +10,10 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sysid.viz.live import Sink
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -77,7 +81,6 @@ def run(args: argparse.Namespace) -> int:
     from sysid.cli.output import Outputs
     from sysid.estimators import BATCH, SYSTEMATIC_METHODS, make_estimator
     from sysid.estimators.runner import run_estimator
-    from sysid.estimators.systematic.base import parse_extras
     from sysid.io.calibration import format_table
     from sysid.io.session import (
         check_session_path,
@@ -133,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
     if args.method in BATCH:
         opts["unification"] = args.unification
     if args.method in SYSTEMATIC_METHODS:
+        from sysid.estimators.systematic.base import parse_extras
+
         opts["extras"] = parse_extras(args.extras)
     elif args.extras:
         raise ConfigError(f"--extras is for the systematic methods, not {args.method}")
@@ -193,16 +198,18 @@ def _watchers(args: argparse.Namespace, meta, truth, names):
     With only ``--rrd`` the observer thins its estimates on long streams; with anything live
     the estimate after every segment is computed once and goes to every sink. ``names``: the
     flat parameters the method states."""
-    from sysid.viz.live import EstimatesWriter, Progress, SegmentTap, Sink, plan_bounds
-
     sinks: list[Sink] = []
     closers: list[Callable[[], None]] = []
     if args.estimates:
+        from sysid.viz.live import EstimatesWriter
+
         f = sys.stdout if args.estimates == "-" else open(args.estimates, "w")  # noqa: SIM115
         if f is not sys.stdout:
             closers.append(f.close)
         sinks.append(EstimatesWriter(f, names))
     if not args.no_progress and sys.stderr.isatty():
+        from sysid.viz.live import Progress, plan_bounds
+
         steps = len(meta.plan["steps"]) if isinstance(meta.plan, dict) and \
             isinstance(meta.plan.get("steps"), list) else None
         progress = Progress(sys.stderr, steps, plan_bounds(meta), names=names)
@@ -221,4 +228,6 @@ def _watchers(args: argparse.Namespace, meta, truth, names):
             sinks.append(obs.record)
     if not sinks:
         return (obs.on_segment if obs else None), (obs.on_chunk if obs else None), closers, obs
+    from sysid.viz.live import SegmentTap
+
     return SegmentTap(sinks), (obs.on_chunk if obs else None), closers, obs

@@ -26,7 +26,6 @@ from typing import IO, Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
 from sysid.io.atomic import atomic_open, atomic_write_text
@@ -91,8 +90,11 @@ _MAX_LINE_BYTES = 1 << 20
 # Blank lines are errors, not skipped: then data row k is exactly file line k + 2, which turns
 # an array index into the line number of a message.
 _PARSE_OPTIONS = pacsv.ParseOptions(ignore_empty_lines=False)
+# mode is read dictionary-encoded: its few names map to codes in numpy, without
+# pyarrow.compute (45 ms to import)
 _CONVERT_OPTIONS = pacsv.ConvertOptions(
-    column_types=_COLUMN_TYPES, include_columns=list(COLUMNS), null_values=[],
+    column_types={**_COLUMN_TYPES, "mode": pa.dictionary(pa.int32(), pa.string())},
+    include_columns=list(COLUMNS), null_values=[],
     strings_can_be_null=False, quoted_strings_can_be_null=False)
 
 _REQUIRED_KEYS = ("latitude_deg", "gravity_mps2", "sample_rate_hz", "accel_scale_pps_per_g",
@@ -444,7 +446,10 @@ def _batch_to_chunk(path: Path, batch: pa.RecordBatch, first_line: int,
                     prev_t: float) -> Chunk:
     """Validate one parsed block (columns in COLUMNS order) and convert it to a Chunk."""
     cols = {name: batch.column(i) for i, name in enumerate(COLUMNS)}
-    codes = _to_numpy(pc.index_in(cols["mode"], value_set=_MODE_VALUE_SET), -1)
+    mode = cols["mode"]  # a DictionaryArray: indices into the block's distinct names
+    known = np.array([MODE_NAMES.index(m) if m in MODE_NAMES else -1
+                      for m in mode.dictionary.to_pylist()], np.int64)
+    codes = known[_to_numpy(mode.indices, -1)]
     arrays = {c: _to_numpy(cols[c], math.nan) for c in (*_FLOAT_COLUMNS, "segment")}
     arrays["mode"] = codes
     problem = _first_problem(arrays, prev_t, lambda i: repr(cols["mode"][i].as_py()))
@@ -680,6 +685,8 @@ def csv_lines(chunk: Chunk, header: bool = False) -> bytes:
 
 def _record_batch(columns: dict[str, np.ndarray]) -> pa.RecordBatch:
     """The Arrow batch of checked columns, in file order with mode names."""
+    import pyarrow.compute as pc  # the writing path only
+
     columns = {**columns, "segment": columns["segment"].astype(np.int64),
                "mode": pc.take(_MODE_VALUE_SET, pa.array(columns["mode"]))}
     return pa.record_batch([columns[c] for c in COLUMNS], schema=_SCHEMA)

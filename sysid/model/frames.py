@@ -101,14 +101,28 @@ def log_so3(C: ArrayLike) -> Array:
 
 
 def wahba(v_a: ArrayLike, v_b: ArrayLike, weights: ArrayLike | None = None) -> Array:
-    """Exact least-squares rotation ``C_a_b`` minimising ``sum w |v_a - C_a_b v_b|^2`` (SVD).
+    """Exact least-squares rotation ``C_a_b`` minimising ``sum w |v_a - C_a_b v_b|^2`` (SVD of
+    ``sum w v_a v_b^T``, the sign of its last singular vector chosen for a proper rotation:
+    Kabsch; scipy's ``Rotation.align_vectors`` costs 0.3 s to import).
 
     ``v_a``, ``v_b``: shape ``(n, 3)``, n >= 2 non-parallel directions.
     """
-    from scipy.spatial.transform import Rotation
+    a, b = np.asarray(v_a, float), np.asarray(v_b, float)
+    w = np.ones(len(a)) if weights is None else np.asarray(weights, float)
+    U, _, Vt = np.linalg.svd((w[:, None] * a).T @ b)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
 
-    C, _ = Rotation.align_vectors(np.asarray(v_a, float), np.asarray(v_b, float), weights)
-    return C.as_matrix()
+
+def block_diag(*blocks: ArrayLike) -> Array:
+    """The block-diagonal matrix of 2-D ``blocks`` (scipy.linalg's, without its 0.3 s import)."""
+    mats = [np.atleast_2d(np.asarray(m, float)) for m in blocks]
+    out = np.zeros((sum(m.shape[0] for m in mats), sum(m.shape[1] for m in mats)))
+    r = c = 0
+    for m in mats:
+        out[r:r + m.shape[0], c:c + m.shape[1]] = m
+        r, c = r + m.shape[0], c + m.shape[1]
+    return out
 
 
 def flip_lower_cholesky(A: ArrayLike) -> Array:

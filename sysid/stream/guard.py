@@ -69,8 +69,6 @@ from collections.abc import Iterable, Iterator
 from typing import Any
 
 import numpy as np
-from scipy import special
-from scipy.ndimage import median_filter
 
 from sysid.model.chunk import MODE_NAMES, MOVE, RATE, STATIC, Chunk, SessionMeta, concat_chunks
 from sysid.model.earth import rate_norm
@@ -535,7 +533,7 @@ class StreamGuard:
         self._tail_beyond[triad] += np.cumsum(bins[::-1])[::-1][1:]
         with np.errstate(divide="ignore"):  # a sigma of 0 (quantised): no normal tail
             scale = np.outer(sigma / (raw * math.sqrt(2.0)), TAIL_LEVELS)
-        self._tail_normal[triad] += usable.sum(axis=0) @ special.erfc(scale)
+        self._tail_normal[triad] += usable.sum(axis=0) @ _erfc(scale)
         return spike_threshold(int(self._tail_seen[triad]), self._tail_beyond[triad],
                                self._tail_normal[triad], max(int(usable.sum()), 1),
                                self.options["spike_sigma"])
@@ -707,6 +705,8 @@ def _rank_median(p: Array, window: int, lo: int, hi: int) -> Array:
     rows beyond lo:hi that its windows reach are filtered with them."""
     h = window // 2
     a, b = max(lo - h, 0), min(hi + h, len(p))
+    from scipy.ndimage import median_filter  # here: scipy costs 0.3 s to import
+
     out = median_filter(np.ascontiguousarray(p[a:b].T), size=(1, window), mode="mirror").T
     return out[lo - a:hi - a]
 
@@ -770,8 +770,18 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     with np.errstate(divide="ignore", invalid="ignore"):
         nu = var**2 / (wide**2 / nu_white[..., None, :])
     known = ~(nu < 1e6)  # NaN (no white part) and infinite: a known sigma
+    if known.all():  # a stated noise floor: no Student-t, and no scipy to import
+        return t.max(axis=-1)
+    from scipy import special
+
     z = np.where(known, t, -special.ndtri(special.stdtr(np.where(known, 1.0, nu), -t)))
     return z.max(axis=-1)
+
+
+def _erfc(x: Array) -> Array:
+    """The complementary error function, elementwise: math's, as scipy.special costs 0.3 s
+    to import."""
+    return np.asarray(np.frompyfunc(math.erfc, 1, 1)(x), float)
 
 
 def _commanded_problem(c: Chunk, mode: int, tol_deg: float = 0.01) -> str | None:

@@ -7,12 +7,12 @@ noise estimates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import special  # chdtrc, fdtrc: the tails without scipy.stats (0.4 s to import)
 
 from sysid.io.calibration import FitCheck
 from sysid.model.frames import Array
@@ -46,8 +46,12 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
     if chi2 is None or dof <= 0 or not np.isfinite(chi2):
         return untested
     ratio = chi2 / dof
-    p = float(special.fdtrc(dof, noise_dof, ratio) if noise_dof > 0 else
-              special.chdtrc(dof, chi2))
+    if noise_dof > 0:
+        from scipy import special  # fdtrc: the F tail without scipy.stats (0.4 s to import)
+
+        p = float(special.fdtrc(dof, noise_dof, ratio))
+    else:
+        p = chi2_sf(chi2, dof)
     check = replace(untested, p_value=p, consistent=bool(NOISE_TEST_P < p < 1.0 - NOISE_TEST_P))
     if p <= NOISE_TEST_P:
         scale = float(np.sqrt(ratio))
@@ -59,6 +63,41 @@ def chi2_check(fit: FitStatistic, noise_dof: int = 0) -> FitCheck:
             f"residuals smaller than the noise model says: chi2 = {chi2:.3g} for {dof} dof (p = "
             f"{1.0 - p:.2g} low tail); the stated noise may be too large"))
     return check
+
+
+def chi2_sf(chi2: float, dof: int) -> float:
+    """P(X > chi2) for X ~ chi-square(dof): the regularised upper incomplete gamma
+    Q(dof / 2, chi2 / 2), by its series below dof / 2 + 1 and its continued fraction (modified
+    Lentz) above, as in Numerical Recipes 6.2. Relative to scipy's chdtrc within 1e-13 up to
+    100 dof, 1e-10 at 1e5 (the rounding of lgamma); chdtrc costs 0.3 s to import
+    (scipy.special) on a path that needs nothing else of scipy."""
+    a, x = 0.5 * dof, 0.5 * chi2
+    if x <= 0.0:
+        return 1.0
+    front = math.exp(a * math.log(x) - x - math.lgamma(a))
+    if x < a + 1.0:  # P(a, x) = front * sum_n x^n / (a (a + 1) ... (a + n))
+        term = total = 1.0 / a
+        n = a
+        while term > 1e-17 * total:
+            n += 1.0
+            term *= x / n
+            total += term
+        return max(0.0, 1.0 - front * total)
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c, d = 1.0 / tiny, 1.0 / b
+    h = d
+    for i in range(1, 100_000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = b + an / c
+        c = c if abs(c) > tiny else tiny
+        h *= d * c
+        if abs(d * c - 1.0) < 1e-16:
+            break
+    return front * h
 
 
 def pooled_noise_dof(shares: ArrayLike, dofs: ArrayLike) -> int:

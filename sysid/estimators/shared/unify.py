@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import block_diag
 
 from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.lsq import gauss_newton, numeric_jacobian, propagate
@@ -45,7 +44,17 @@ from sysid.io.calibration import Convergence, FitCheck
 from sysid.model.chunk import RATE, STATIC
 from sysid.model.earth import rate_norm
 from sysid.model.errors import CalibrationError
-from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
+from sysid.model.frames import (
+    Array,
+    block_diag,
+    exp_so3,
+    log_so3,
+    rot_x,
+    rot_y,
+    rot_z,
+    skew,
+    wahba,
+)
 from sysid.model.observation import compensation
 from sysid.model.sensors import TriadModel, mounting_dcm, skew_part
 from sysid.model.units import ARCSEC

@@ -42,7 +42,6 @@ from typing import Any
 import gtsam
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.linalg import block_diag
 
 from sysid.estimators.norm.graph.factors import KEYS, UNITS
 from sysid.estimators.shared import unify
@@ -53,7 +52,17 @@ from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import Convergence, FitCheck
 from sysid.model.chunk import RATE, TURNTABLE_ANGLE_SIGMA_KEY, SessionMeta
 from sysid.model.errors import CalibrationError
-from sysid.model.frames import Array, exp_so3, log_so3, rot_x, rot_y, rot_z, skew, wahba
+from sysid.model.frames import (
+    Array,
+    block_diag,
+    exp_so3,
+    log_so3,
+    rot_x,
+    rot_y,
+    rot_z,
+    skew,
+    wahba,
+)
 from sysid.model.observation import compensation
 from sysid.model.sensors import TriadModel
 from sysid.stream.segments import SegmentArrays
