@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gzip
+import os
 import resource
 import subprocess
 import sys
@@ -379,7 +380,9 @@ def montecarlo_trial(b: Bench) -> list[Row]:
     """One Monte Carlo trial of every method on the plan's session, serial, as
     ``montecarlo.run_trial`` runs it: simulate, one shared pass (guard and segment statistics),
     each method on the shared segments. Median over ``max(3, repeats)`` trials after a warm-up,
-    wall and CPU time; the cost of a 1,000-trial sweep on 2 workers follows."""
+    wall and CPU time; the cost of a 1,000-trial sweep on 2 workers follows. Then one trial
+    through the CLI (``sysid montecarlo --workers 0``, the default methods: 12 trials against
+    2, the difference over 10, so that start-up and imports cancel; not with ``--quick``)."""
     from sysid.analysis.compare import available_methods
     from sysid.analysis.montecarlo import Scenario, TrialSpec, run_trial
     from sysid.estimators import NORM_METHODS
@@ -407,6 +410,15 @@ def montecarlo_trial(b: Bench) -> list[Row]:
                         value=f"{np.median([p[name] for p in parts]) * 1e3:.1f} ms",
                         note="wall" if name == "simulation + shared pass" else
                         "wall, its segments and final estimate"))
+    if b.plan.name == "quick":
+        return rows
+    mc = [*SYSID, "montecarlo", "--workers", "0", "--plan", b.plan.name, "--out",
+          str(b.workdir / "mc.parquet")]
+    few, many = (_child_cpu([*mc, "--runs", str(n)], b.workdir) for n in (2, 12))
+    rows.append(Row("Monte Carlo trial", f"through the CLI ({', '.join(methods)})",
+                    value=f"{(many[0] - few[0]) / 10:.3f} s wall, "
+                          f"{(many[1] - few[1]) / 10:.3f} s CPU",
+                    note="(12 trials - 2 trials) / 10, serial; target <= 0.2 s"))
     return rows
 
 
@@ -527,11 +539,17 @@ def suite_figures(b: Bench) -> list[Row]:
     return rows
 
 
+SYSID = [sys.executable, "-m", "sysid"]
+#: A child's environment as an installed package runs: bytecode cached (an environment that
+#: sets PYTHONDONTWRITEBYTECODE would recompile every sysid module on every start).
+_CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def _child_cpu(cmd: list[str], cwd: Path) -> tuple[float, float]:
     """(wall s, CPU s: user + system) of one subprocess run of ``cmd``."""
     before, t0 = resource.getrusage(resource.RUSAGE_CHILDREN), time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                   cwd=cwd)
+                   cwd=cwd, env=_CHILD_ENV)
     wall, after = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
@@ -540,27 +558,26 @@ def newcomer_paths(b: Bench) -> list[Row]:
     """What a user's commands cost whole-process, start-up and imports included: ``sysid
     calibrate FILE`` on the session file (median of ``max(3, repeats)`` runs, as a multiple of
     real time over the plan's dwells and runs and over the file's span), its import time alone
-    (``python -X importtime``: the sum of the top-level imports) and the heavy modules it must
-    not import; and one Monte Carlo trial through the CLI (``sysid montecarlo --workers 0``:
-    12 trials against 2, the difference over 10, so start-up and imports cancel; not with
-    ``--quick``). Wall and CPU (user + system of the child processes)."""
+    (``python -X importtime``: the sum of the top-level imports, the largest) and the heavy
+    modules it must not import. Wall and CPU (user + system of the child processes), after a
+    first run that caches the bytecode."""
     quick = b.plan.name == "quick"
-    sysid_cmd = [sys.executable, "-m", "sysid"]
     session = b.session_file
-    calibrate = [*sysid_cmd, "calibrate", str(session), "--out", str(b.workdir / "np.json")]
+    calibrate = [*SYSID, "calibrate", str(session), "--out", str(b.workdir / "np.json")]
+    _child_cpu(calibrate, b.workdir)  # caches the bytecode
     runs = [_child_cpu(calibrate, b.workdir) for _ in range(1 if quick else max(3, b.repeats))]
     wall, cpu = (float(np.median([r[i] for r in runs])) for i in (0, 1))
     planned_s = sum(step.duration_s for step in b.plan.steps)
     span_s = b.samples / b.meta.sample_rate_hz
     imp = subprocess.run([sys.executable, "-X", "importtime", *calibrate[1:]], check=True,
-                         capture_output=True, text=True, cwd=b.workdir).stderr
+                         capture_output=True, text=True, cwd=b.workdir, env=_CHILD_ENV).stderr
     # "import time: self | cumulative | name", the name indented by its depth
     cells = [line.split("|") for line in imp.splitlines() if line.startswith("import time:")
              and line.count("|") == 2 and line.split("|")[1].strip().isdigit()]
     top = [(int(c[1]), c[2].strip()) for c in cells if not c[2].startswith("  ")]
     loaded = {c[2].strip() for c in cells}
-    heavy = [m for m in ("sysid.stream.simulate", "scipy.signal", "scipy.stats",
-                         "scipy.optimize", "pandas") if m in loaded]
+    heavy = [m for m in ("sysid.stream.simulate", "scipy", "pyarrow.compute", "pandas")
+             if m in loaded]
     biggest = ", ".join(f"{name} {us / 1e6:.2f} s" for us, name in sorted(top)[-3:][::-1])
     rows = [Row("newcomer paths", f"sysid calibrate FILE, whole process ({b.plan.name})",
                 value=f"{wall:.2f} s wall, {cpu:.2f} s CPU",
@@ -570,17 +587,6 @@ def newcomer_paths(b: Bench) -> list[Row]:
             Row("newcomer paths", "  of which imports (python -X importtime)",
                 value=f"{sum(us for us, _ in top) / 1e6:.2f} s",
                 note=f"largest: {biggest}; heavy modules imported: {', '.join(heavy) or 'none'}")]
-    if quick:
-        return rows
-    norm = ("norm-exact", "norm-linear", "traditional", "ekf", "graph", "graph-incremental")
-    mc = [*sysid_cmd, "montecarlo", "--workers", "0", "--plan", b.plan.name, "--out",
-          str(b.workdir / "mc.parquet"), "--methods", *norm]
-    few, many = (_child_cpu([*mc, "--runs", str(n)], b.workdir) for n in (2, 12))
-    rows.append(Row("newcomer paths", f"Monte Carlo trial through the CLI ({b.plan.name}, "
-                    "the six norm methods)",
-                    value=f"{(many[0] - few[0]) / 10:.3f} s wall, "
-                          f"{(many[1] - few[1]) / 10:.3f} s CPU",
-                    note="(12 trials - 2 trials) / 10, serial; target <= 0.2 s"))
     return rows
 
 

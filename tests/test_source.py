@@ -35,15 +35,15 @@ def test_follow_waits_for_a_file_that_appears_after_idle_s(tmp_path: Path):
     np.testing.assert_array_equal(got.acc, whole.acc)
 
 
-def test_calibrate_file_imports_no_simulator_scipy_stats_or_pandas(tmp_path: Path):
+def test_calibrate_file_imports_no_simulator_scipy_or_pandas(tmp_path: Path):
     sim = paper2018_simulator(np.random.default_rng(0))
     session = tmp_path / "s.csv"
     write_session(session, sim.meta, sim.chunks())
     code = ("import sys\nfrom sysid.cli import main\n"
             f"assert main(['calibrate', {str(session)!r}, '--out', "
             f"{str(tmp_path / 'c.json')!r}]) == 0\n"
-            "heavy = ('sysid.stream.simulate', 'sysid.stream.noise', 'scipy.signal', "
-            "'scipy.stats', 'scipy.optimize', 'pandas')\n"
+            "heavy = ('sysid.stream.simulate', 'sysid.stream.noise', 'scipy', "
+            "'pyarrow.compute', 'pandas')\n"
             "print(sorted(m for m in heavy if m in sys.modules))\n")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=300, cwd=tmp_path)
