@@ -290,12 +290,13 @@ def test_the_joint_angle_free_f_test_takes_both_triads_noise_dof(paper_session):
     u = calibrate_segments(segs, sim.meta, noise="data").diagnostics["unification"]
     shares = u["noise_shares"]
     assert shares["accel"] + shares["gyro"] == pytest.approx(1.0)
-    # the rate runs' specific force carries most of the residuals' noise, so its estimate's
-    # dof (from the dwells, far fewer than the gyro's from the rate runs) rules the test
-    assert 0.9 < shares["accel"] < 1.0 and nm.acc_dof < nm.gyro_dof
+    # the rate runs' specific force carries most of the residuals' noise, so the dof of its
+    # estimate (from the dwells) rule the test, not the gyro's few (at 100 Hz its white
+    # noise is a few percent of the quantisation's scatter)
+    assert 0.9 < shares["accel"] < 1.0 and nm.gyro_dof < 10 < nm.acc_dof
     expected = pooled_noise_dof([shares["accel"], shares["gyro"]], [nm.acc_dof, nm.gyro_dof])
     assert u["fit"].noise_dof == expected
-    assert nm.acc_dof <= expected < 1.1 * nm.acc_dof
+    assert 0.9 * nm.acc_dof < expected < 1.1 * nm.acc_dof
 
 
 @pytest.mark.parametrize("method", ["norm-exact", "graph"])
@@ -327,3 +328,41 @@ def test_estimate_solves_once_per_completed_segment_not_per_call(method, monkeyp
         np.testing.assert_array_equal(list(other.values().values()), list(cal.values().values()))
     cal.diagnostics["mutated"] = True
     assert "mutated" not in est.estimate(body=False).diagnostics
+
+
+def test_the_noise_from_the_data_says_when_the_data_hardly_determine_it(paper_session):
+    """At 100 Hz the paper's gyro noise is a few percent of a rate run's within-block scatter
+    (the rest is the counter's quantisation): the document gives its few dof and a warning
+    that says what to do; with the noise stated there is none."""
+    from sysid.estimators.shared.noise import FEW_NOISE_DOF
+
+    sim, segs = paper_session
+    noise = calibrate_segments(segs, sim.meta, noise="data").diagnostics["noise"]
+    assert noise["dof"]["gyro"] < FEW_NOISE_DOF < noise["dof"]["accel"]
+    (warning,) = noise["warnings"]
+    assert warning.startswith(f"gyro white noise: the data determine it on {noise['dof']['gyro']}"
+                              " degree")
+    assert "state gyro_noise_density_radps_sqrt_s in the sidecar" in warning
+    stated = calibrate_segments(segs, sim.meta, noise="stated").diagnostics["noise"]
+    assert stated["dof"] == {"accel": 0, "gyro": 0} and stated["warnings"] == []
+
+
+def test_an_attitude_scatter_no_table_could_have_is_refused_not_estimated(paper_session):
+    """Dwell residuals that no angular scatter explains (here: a noise claimed 100x too small,
+    so the radial residuals stay) end the search at 5.7 deg with the reason, instead of a
+    scatter of tens of degrees (seen: 17 deg, and a theta4 sigma of 8.5 deg, on a 20 Hz
+    session whose accelerometer noise from the data came out at 0.4x)."""
+    from sysid.estimators.norm.batch import fit_triads
+    from sysid.estimators.shared.noise import noise_for
+    from sysid.estimators.shared.unify import estimate_angle_sigma
+    from sysid.stream.segments import SegmentArrays
+
+    sim, segs = paper_session
+    seg = SegmentArrays.from_stats(segs, sim.meta, noise_for(segs, sim.meta, "stated"))
+    fa, _ = fit_triads(seg, sim.meta, "norm-exact")
+    seg.acc_var = seg.acc_var * 1e-4
+    with pytest.raises(CalibrationError, match=r"^frame unification: the dwells scatter about "
+                       r"their attitudes more than the accelerometer noise and a turntable "
+                       r"angular scatter up to 5\.7 deg explain \(chi2 .* for 34 dof\); state "
+                       r"turntable_angle_sigma_rad or the accelerometer noise$"):
+        estimate_angle_sigma(seg, fa, sim.meta.gravity_mps2)

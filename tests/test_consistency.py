@@ -68,18 +68,19 @@ def noise_model(model: str) -> NoiseSpec:
     return NoiseSpec.position_sigma(1e-5, 10.0, 0.01, 36.0, g, **extra)
 
 
-def trial(i: int, model: str, seed: int = 2026) -> tuple[np.ndarray, np.ndarray, dict]:
+def trial(i: int, model: str, seed: int = 2026,
+          rate_hz: float = RATE_HZ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(error, sigma) of the 32 parameters in document units and the diagnostics, session i."""
     rng = np.random.default_rng([seed, i])
     geometry = rng.normal(0.0, 5 * ARCSEC, 6)  # tilt_x0, tilt_y0, perp_mo, perp_mi, zeros
     sim = Simulator(load_plan("paper2018"), _truth(rng),
                     Turntable(TurntableErrors(*geometry, angle_error_rad=ARCMIN)),
-                    paper2018_config(sample_rate_hz=RATE_HZ, noise=noise_model(model)), rng)
+                    paper2018_config(sample_rate_hz=rate_hz, noise=noise_model(model)), rng)
     meta = sim.meta
     if model == "white-unstated":  # noise and angular scatter estimated from the data
         for key in (ACCEL_NOISE_KEY, GYRO_NOISE_KEY, TURNTABLE_ANGLE_SIGMA_KEY):
             del meta.extra[key]
-    cal = calibrate_segments(segment_stats(sim.chunks(), RATE_HZ), meta)
+    cal = calibrate_segments(segment_stats(sim.chunks(), rate_hz), meta)
     e = sim.turntable.errors
     truth = Calibration.from_truth(sim.truth, meta.gravity_mps2, (e.tilt_x0, e.tilt_y0)).values()
     v, s = cal.values(), cal.sigmas()
@@ -127,6 +128,40 @@ def test_every_reported_sigma_is_right_under_a_mild_drifting_bias():
     z = normalised("drift")
     assert np.all(np.isfinite(z))
     assert _out_of_band(z) == {}
+
+
+def test_at_100_hz_the_noise_from_the_data_says_how_little_it_knows():
+    """At 100 Hz, the default rate (the tests above run at 20 Hz, where a 100-sample block
+    holds 5x the white noise), a block of the paper's gyro in a rate run holds 3% white noise
+    beside the counter's end fractions: the data determine the gyro noise on a few degrees of
+    freedom, and its estimate spreads over 0-3x the truth. With the blocks' count for its
+    dof (462; the accelerometer's 144), the fit checks scaled 8 of 120 sessions and the dof
+    claimed a spread of 7% (12%) where it is 105-120% (22-24%). Now the dof are the
+    estimate's own: over 60 sessions the spread of a segment sum's variance ``n s^2 + 1/6``
+    is sqrt(2 / dof) to within 2x (measured 0.70x gyro, 0.78x accelerometer), at most 2
+    sessions are scaled (measured 0), every sigma is finite and every group's RMS
+    error/sigma is in [0.8, 1.25] (measured 0.92-1.13)."""
+    from sysid.stream.segments import QUANT_VAR, NoiseEstimate
+
+    runs = [trial(i, "white-unstated", seed=5, rate_hz=100.0) for i in range(60)]
+    z = np.array([e / s for e, s, _ in runs])
+    assert np.all(np.isfinite(z))
+    for name, sl in GROUPS.items():
+        assert 0.8 <= np.sqrt(np.mean(z[:, sl] ** 2)) <= 1.25, name
+    checks = [[d["accel_fit"], d["gyro_fit"], d["unification"]["fit"]] for _, _, d in runs]
+    assert sum(any(c.scale > 1.0 for c in cs) for cs in checks) <= 2
+    meta = Simulator(load_plan("paper2018"), paper2018_truth(), Turntable(TurntableErrors()),
+                     paper2018_config(sample_rate_hz=100.0), np.random.default_rng(0)).meta
+    for sensor, n, fit in (("accel", 1000, 0), ("gyro", 3600, 1)):
+        key = f"{sensor}_density_{'mps2' if sensor == 'accel' else 'radps'}_sqrt_s"
+        var = np.array([getattr(NoiseEstimate.from_densities(*([d] * 2), meta),
+                                "acc_var" if sensor == "accel" else "gyro_var")
+                        for d in (np.array(r[2]["noise"][key]) for r in runs)])
+        V = n * var + QUANT_VAR  # counts^2 of a dwell's (1000) or a rate run's (3600) sum
+        dof = np.median([cs[fit].noise_dof for cs in checks])
+        spread = np.std(V, axis=0) / np.mean(V, axis=0)
+        assert np.all((0.5 < spread / np.sqrt(2 / dof)) & (spread / np.sqrt(2 / dof) < 2.0)), \
+            (sensor, dof, spread)
 
 
 def test_theta4_unbiased_when_the_turntable_geometry_is_drawn():

@@ -53,6 +53,30 @@ def test_noise_estimate_without_quantisation_matches_the_density():
     np.testing.assert_allclose(noise.gyro_var / stated.gyro_var, 1.0, atol=0.25)
 
 
+def _dwells(rss_per_block, dof=9, m=100, k=12):
+    """k quantised dwell statistics whose block RSS is exactly ``dof`` times
+    ``rss_per_block`` (3,) plus the quantisation's expected share, counts^2."""
+    from sysid.stream.segments import QUANT_VAR, SegmentStats
+
+    q = QUANT_VAR * (dof + 1)
+    rss = dof * np.asarray(rss_per_block, float) + q
+    return [SegmentStats(segment=i, mode=0, n=(dof + 1) * m, block_samples=m, block_dof=dof,
+                         acc_rss=rss, gyro_rss=rss, quant_rss=q) for i in range(k)]
+
+
+def test_a_triad_whose_axes_agree_takes_their_mean_and_says_its_dof():
+    """Three axes of one white noise (m s^2 = 0.5 counts^2 per block; 12 dwells of 9 block
+    dof each) share it, on more dof than one axis's 108 blocks (V = 1000 s^2 + 1/6 = 5.17
+    counts^2: 184 by 2 V^2 / var(V)); an axis with 4x the noise keeps its own, as do the
+    others, and the dof are the least determined axis's."""
+    same = estimate_noise(_dwells([0.5, 0.5, 0.5]))
+    np.testing.assert_allclose(same.acc_var, 0.005, rtol=1e-12)
+    assert 150 < same.acc_dof <= 3 * 108
+    apart = estimate_noise(_dwells([2.0, 0.5, 0.5]))
+    np.testing.assert_allclose(apart.acc_var, [0.02, 0.005, 0.005], rtol=1e-12)
+    assert 30 < apart.acc_dof <= 108
+
+
 def test_block_samples_validation():
     with pytest.raises(ValueError, match="block_samples must be >= 2"):
         SegmentAccumulator(100.0, block_samples=1)

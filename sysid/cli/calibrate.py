@@ -183,14 +183,16 @@ def run(args: argparse.Namespace) -> int:
 
 def fit_notes(cal) -> list[str]:
     """The warnings of a calibration's fit checks (triads, a joint fit, then the frame
-    unification), each said the one way (``FitCheck.note``)."""
+    unification), each said the one way (``FitCheck.note``), then those of its noise (a
+    noise from the data that the data hardly determine, ``noise_warnings``)."""
     from sysid.io.calibration import FitCheck
 
     checks = [(f"{sensor} fit", cal.fit_check(sensor)) for sensor in ("accel", "gyro")]
     checks.append(("joint fit", cal.diagnostics.get("fit")))  # the systematic family's
     checks.append(("frame unification fit", cal.diagnostics.get("unification", {}).get("fit")))
     notes = [c.note(what) for what, c in checks if isinstance(c, FitCheck)]
-    return [n for n in notes if n]
+    noise = [f"warning: {w}" for w in cal.diagnostics.get("noise", {}).get("warnings", [])]
+    return [n for n in notes if n] + noise
 
 
 def _watchers(args: argparse.Namespace, meta, truth, names):

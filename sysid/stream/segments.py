@@ -28,6 +28,8 @@ from sysid.model.units import ARCSEC
 QUANT_VAR = 1.0 / 6.0  # count^2, variance of a carried-fraction sum's error
 JITTER_T = 4.0  # standard errors above 0 at which the jitter estimate is taken
 JITTER_MIN_POINTS = 36  # axes over segments (six dwells) before the jitter is estimated
+#: below this p the three axes of a triad are taken to differ in white noise
+AXES_DIFFER_P = 0.01
 
 
 @dataclass
@@ -144,22 +146,63 @@ class NoiseEstimate:
         return self.sum_variance(seg, "gyro") * k**2
 
 
+def _white_per_segment(segs: list[SegmentStats], sensor: str,
+                       jitter_var_s2: float) -> tuple[Array, Array, Array]:
+    """Each segment's own white-noise estimate and its weight: (v (k, 3) counts^2 per sample,
+    block dof (k,), the Gaussian sampling variance of each v (k, 3)), k the segments.
+
+    ``E[RSS] = dof m s^2 + quant_rss + jitter_var_s2 endpoint_r2``, so v is the rest over
+    ``dof m``; a block's error variance is ``m s^2 + quant_rss / dof``, the model variance
+    ``2 (m s^2 + q)^2 / (dof m^2)`` of a chi-square's."""
+    m = segs[0].block_samples
+    dof = np.array([s.block_dof for s in segs], float)
+    white = np.array([getattr(s, f"{sensor}_rss") - s.quant_rss
+                      - jitter_var_s2 * getattr(s, f"{sensor}_endpoint_r2") for s in segs])
+    v = white / (dof * m)[:, None]
+    pooled = np.maximum(dof @ v / dof.sum(), 0.0)
+    block_var = m * pooled + np.array([s.quant_rss for s in segs])[:, None] / dof[:, None]
+    return v, dof, 2.0 * block_var**2 / (dof * m**2)[:, None]
+
+
 def estimate_noise(segments: list[SegmentStats], jitter_var_s2: float = 0.0) -> NoiseEstimate:
     """Pool the block scatter: accelerometer noise from dwells, gyro noise from rate runs.
 
-    ``E[RSS] = dof m s^2 + quant_rss + jitter_var_s2 endpoint_r2``, so ``s^2`` is the rest
-    over ``dof m`` (floored at 0).
+    Each axis's white variance ``s^2`` is the segments' estimates (``_white_per_segment``)
+    pooled by their block dof, floored at 0. Its sampling variance is the larger of the
+    model's and of the segments' scatter about the pool: where a block holds little white
+    noise next to the counter's two end fractions (100 samples of the paper's gyro in a
+    10 deg/s run: 3%), the fractions' pattern sets the scatter, and one axis's estimate
+    spreads over 0-3x its truth from session to session. Where a triad's three axes agree
+    within that (chi-square, 2 dof, p > ``AXES_DIFFER_P``), their mean is every axis's
+    estimate. The degrees of freedom are those of a segment sum's variance ``V = n s^2 +
+    1/6`` (n the median segment length): ``2 V^2 / var(V)``, at most the blocks behind the
+    estimate, at least 1; the fit checks read them (``chi2_check``).
     """
 
     def pooled(segs: list[SegmentStats], sensor: str) -> tuple[Array, int]:
         segs = [s for s in segs if s.block_dof > 0]
         if not segs:
             return np.full(3, np.nan), 0
-        dof = sum(s.block_dof for s in segs)
-        white = sum(getattr(s, f"{sensor}_rss") - s.quant_rss
-                    - jitter_var_s2 * getattr(s, f"{sensor}_endpoint_r2") for s in segs)
-        m = segs[0].block_samples
-        return np.maximum(white / dof / m, 0.0), dof
+        v, dof, model_var = _white_per_segment(segs, sensor, jitter_var_s2)
+        w = dof / dof.sum()
+        s2 = w @ v
+        var = w**2 @ model_var
+        if len(segs) >= 3:
+            scatter = len(segs) / (len(segs) - 1) * (w**2 @ (v - s2) ** 2)
+            var = np.maximum(var, scatter)
+        # equal weights: a variance read off each estimate would favour the low ones
+        common, spread = float(np.mean(s2)), float(np.mean(var))
+        blocks = dof.sum()
+        if spread == 0.0 or math.exp(-0.5 * float(np.sum((s2 - common) ** 2)) / spread) \
+                > AXES_DIFFER_P:
+            s2, var, blocks = np.full(3, common), np.full(3, spread / 3.0), 3 * blocks
+        s2 = np.maximum(s2, 0.0)
+        n = float(np.median([s.n for s in segs]))
+        sum_var = n * s2 + (QUANT_VAR if segs[0].quantised else 0.0)
+        spread_v = n**2 * var  # var(V); 0: an exact variance, as many dof as blocks
+        effective = np.divide(2.0 * sum_var**2, spread_v, out=np.full(3, np.inf),
+                              where=spread_v > 0.0)
+        return s2, max(1, round(min(float(np.min(effective)), blocks)))
 
     static = [s for s in segments if s.mode != RATE]
     rate = [s for s in segments if s.mode == RATE]

@@ -104,7 +104,7 @@ from sysid.estimators.shared.body import (
 )
 from sysid.estimators.shared.fitcheck import chi2_check
 from sysid.estimators.shared.lsq import propagate
-from sysid.estimators.shared.noise import check_noise_source, noise_for
+from sysid.estimators.shared.noise import check_noise_source, noise_diagnostics, noise_for
 from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import (
     NOISE_WEIGHTS_FINAL,
@@ -685,8 +685,7 @@ class EkfEstimator(SegmentStreamMixin):
         modes = [s.mode for s in self._segments]
         diag: dict[str, Any] = {
             "segments": {"static": modes.count(STATIC), "rate": modes.count(RATE)},
-            "noise": {"source": None if noise is None else noise.source,
-                      "weights": self._weights(noise)},
+            "noise": noise_diagnostics(noise, self.meta, self._weights(noise)),
             "filter": {"path": self._path_name, "state": "K-vectors of eqs 7 and 11 (accel "
                        "outputs / g, gyro outputs / r0)", "gyro_r0_radps": self._state.r0,
                        "updates": used, "pending_segments": self._pending,

@@ -14,12 +14,14 @@ from typing import Any
 import numpy as np
 
 from sysid.io.calibration import NOISE_WEIGHTS_FINAL
-from sysid.model.chunk import SessionMeta
+from sysid.model.chunk import ACCEL_NOISE_KEY, GYRO_NOISE_KEY, SessionMeta
 from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
 from sysid.model.units import ARCSEC
 from sysid.stream.segments import NoiseEstimate, SegmentStats, estimate_jitter, estimate_noise
 
+#: below this many degrees of freedom a noise from the data is said to be poorly determined
+FEW_NOISE_DOF = 10
 #: ``auto`` prefers the sidecar's densities when stated; ``data`` pools the within-segment
 #: scatter; ``stated`` insists on the sidecar's
 NOISE_SOURCES = ("auto", "data", "stated")
@@ -75,9 +77,32 @@ def density(var_counts2: Array, meta: SessionMeta, sensor: str) -> list[float]:
     return (np.sqrt(var_counts2) / k / np.sqrt(dt)).tolist()
 
 
-def noise_diagnostics(nm: NoiseEstimate, meta: SessionMeta,
-                      weights: str = NOISE_WEIGHTS_FINAL) -> dict[str, Any]:
-    """The document's ``diagnostics["noise"]``: source, weights and densities."""
+def noise_warnings(nm: NoiseEstimate) -> list[str]:
+    """What a user should know of a noise taken from the data: a triad's white noise that the
+    data determine on fewer than ``FEW_NOISE_DOF`` degrees of freedom (``estimate_noise``:
+    the counter's quantisation, not the white noise, fills the within-segment scatter), and
+    what it means for the sigmas (a variance on nu dof: its square root off by about
+    1/sqrt(2 nu))."""
+    out = []
+    for name, dof, key in (("accelerometer", nm.acc_dof, ACCEL_NOISE_KEY),
+                           ("gyro", nm.gyro_dof, GYRO_NOISE_KEY)):
+        if nm.source == "data" and 0 < dof < FEW_NOISE_DOF:
+            out.append(f"{name} white noise: the data determine it on {dof} degree"
+                       f"{'s' if dof > 1 else ''} of freedom only (the counter's quantisation "
+                       f"fills the scatter within each segment), so its sigmas are uncertain "
+                       f"by about {100 / np.sqrt(2 * dof):.0f}%; state {key} in the sidecar, "
+                       f"or give --noise FILE from `sysid noise` on a long rest")
+    return out
+
+
+def noise_diagnostics(nm: NoiseEstimate | None, meta: SessionMeta,
+                      weights: str | None = NOISE_WEIGHTS_FINAL) -> dict[str, Any]:
+    """The document's ``diagnostics["noise"]``: source, weights, densities, the degrees of
+    freedom behind them (0: stated) and ``noise_warnings`` (None before there is a noise)."""
+    if nm is None:
+        return {"source": None, "weights": weights}
     return {"source": nm.source, "weights": weights,
             "accel_density_mps2_sqrt_s": density(nm.acc_var, meta, "acc"),
-            "gyro_density_radps_sqrt_s": density(nm.gyro_var, meta, "gyro")}
+            "gyro_density_radps_sqrt_s": density(nm.gyro_var, meta, "gyro"),
+            "dof": {"accel": int(nm.acc_dof), "gyro": int(nm.gyro_dof)},
+            "warnings": noise_warnings(nm)}

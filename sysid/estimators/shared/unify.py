@@ -72,6 +72,9 @@ DEFINITION = ("theta4, lambda4: rotation vectors of C_b_k = expm(-[theta4 x]) an
               "(docs/method.md); the turntable's zero-position and perpendicularity errors are "
               "absorbed by them and carried in their sigmas. tilt_x0, tilt_y0: the outer axis's "
               "tilt from the local vertical, C_n_o = Rx(tilt_x0) Ry(tilt_y0)")
+#: the largest turntable angular-position variance the data-driven estimate searches, rad^2
+#: (1e-2: 5.7 deg RMS, far beyond any calibration table)
+MAX_ANGLE_VAR_RAD2 = 1e-2
 #: sidecar keys of the turntable's geometric error sigmas (rad), beside
 #: ``turntable_angle_sigma_rad`` (the random angular-position error, per position and axis)
 ZERO_SIGMA_KEY = "turntable_zero_sigma_rad"
@@ -382,6 +385,12 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit,
 
     hi = 1e-6
     while excess(hi) > 0.0:
+        if hi >= MAX_ANGLE_VAR_RAD2:
+            raise CalibrationError(
+                f"frame unification: the dwells scatter about their attitudes more than the "
+                f"accelerometer noise and a turntable angular scatter up to "
+                f"{np.degrees(np.sqrt(hi)):.1f} deg explain (chi2 {excess(0.0) + dof:.4g} for "
+                f"{dof} dof); state turntable_angle_sigma_rad or the accelerometer noise")
         hi *= 10.0
     return float(np.sqrt(brentq(excess, 0.0, hi, rtol=1e-6))), dof, conv
 

@@ -37,10 +37,10 @@ from sysid.estimators.norm.triad import MIN_POSITIONS, check_information, exact_
 from sysid.estimators.shared.body import set_body
 from sysid.estimators.shared.fitcheck import chi2_check
 from sysid.estimators.shared.graphs import optimize, prior_factor
-from sysid.estimators.shared.noise import check_noise_source, noise_or_reason
+from sysid.estimators.shared.noise import check_noise_source, noise_diagnostics, noise_or_reason
 from sysid.estimators.shared.partial import finish_partial, nan_calibration
 from sysid.estimators.shared.triadfit import TriadFit
-from sysid.io.calibration import NOISE_WEIGHTS_FINAL, Calibration
+from sysid.io.calibration import Calibration
 from sysid.model.chunk import RATE, STATIC, SessionMeta
 from sysid.model.errors import CalibrationError, ConfigError
 from sysid.model.frames import Array
@@ -110,7 +110,7 @@ def calibrate_graph(segments: list[SegmentStats], meta: SessionMeta, noise: str 
     seg = SegmentArrays.from_stats(segments, meta, nm)
     diag["segments"] = {"static": int(np.sum(seg.mode == STATIC)),
                         "rate": int(np.sum(seg.mode == RATE))}
-    diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL}
+    diag["noise"] = noise_diagnostics(nm, meta)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     obs: dict[str, tuple] = {}
     for sensor in SENSORS:

@@ -52,7 +52,7 @@ from sysid.estimators.norm.triad import MIN_POSITIONS, check_information
 from sysid.estimators.shared.body import set_body
 from sysid.estimators.shared.convergence import Iterations, StoppingRule, step_sigma
 from sysid.estimators.shared.graphs import CONVERGED_SIGMA, prior_factor
-from sysid.estimators.shared.noise import noise_or_reason
+from sysid.estimators.shared.noise import noise_diagnostics, noise_or_reason
 from sysid.estimators.shared.partial import finish_partial
 from sysid.estimators.shared.triadfit import TriadFit
 from sysid.io.calibration import (
@@ -314,9 +314,9 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
             why["noise"] = reason
             return finish_partial(assemble_calibration(self.name, self.meta, {}, why, diag), why,
                                   partial)
-        diag["noise"] = {"source": nm.source, "weights": NOISE_WEIGHTS_FINAL
-                         if nm.source == "stated" or self._final_weights
-                         else NOISE_WEIGHTS_PROVISIONAL}
+        diag["noise"] = noise_diagnostics(nm, self.meta, NOISE_WEIGHTS_FINAL
+                                          if nm.source == "stated" or self._final_weights
+                                          else NOISE_WEIGHTS_PROVISIONAL)
         values, covs, conv = self._solve_copy(*self._graph_copy(nm))
         if conv is not None:
             diag["convergence"] = [conv]
