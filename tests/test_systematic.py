@@ -26,7 +26,7 @@ from sysid.model.strapdown import (
     integrate,
     motion_residual,
     prefix_products,
-    raw_rate_derivative,
+    rate_derivative,
     rest_residual,
 )
 from sysid.stream.simulate import (
@@ -72,7 +72,7 @@ def _motion(rng: np.random.Generator, n: int = 300):
     A_mid = np.concatenate([np.eye(3)[None], A[:-1]]) @ exp_so3(0.5 * dth)
     f_b = np.einsum("nji,j->ni", C0 @ A_mid, np.array([0.0, 0.0, 9.8]))
     raw = Raw(dth + rng.normal(0, 1e-6, (n, 3)), f_b * dt[:, None] + rng.normal(0, 1e-4, (n, 3)),
-              dt, raw_rate_derivative(dth, dt))
+              dt, rate_derivative(dth / dt[:, None], np.cumsum(dt)))
     return raw, C0
 
 

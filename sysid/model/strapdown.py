@@ -124,13 +124,23 @@ class Raw:
         return Raw(self.dtheta[index], self.dv[index], self.dt_s[index], self.dw_dt[index])
 
 
-def raw_rate_derivative(dtheta: Array, dt_s: Array) -> Array:
-    """Central differences of the raw rate dtheta / dt over a stream, rad/s^2, shape (n, 3)
-    (one-sided at the ends)."""
-    w = dtheta / dt_s[:, None]
-    if len(w) < 2:
-        return np.zeros_like(w)
-    return np.gradient(w, np.cumsum(dt_s), axis=0)
+def rate_derivative(w_radps: Array, t_s: Array, before: tuple[Array, float] | None = None,
+                    after: tuple[Array, float] | None = None) -> Array:
+    """Central differences of a piece of the raw rate stream, rad/s^2, shape (n, 3): w_radps
+    (n, 3) at times t_s (n,); ``before`` and ``after`` the (rate (3,), time) of the samples
+    beside the piece, None where the stream ends there (one-sided; 0 for a lone sample)."""
+    n = len(w_radps)
+    if n == 0:
+        return np.zeros((0, 3))
+    w = np.vstack([before[0][None] if before else w_radps[:1], w_radps,
+                   after[0][None] if after else w_radps[-1:]])
+    t = np.concatenate([[before[1] if before else t_s[0]], t_s,
+                        [after[1] if after else t_s[-1]]])
+    span = t[2:] - t[:-2]
+    dw = np.zeros((n, 3))
+    ok = span > 0.0
+    dw[ok] = (w[2:] - w[:-2])[ok] / span[ok, None]
+    return dw
 
 
 @dataclass(frozen=True)
@@ -411,4 +421,4 @@ def rest_residual(comp: Compensated, dt_s: Array, C_k: Array, gravity_n: Array,
 __all__ = ["CORE_SIZE", "EXTRAS", "Compensated", "Interval", "Layout", "Raw", "Residual",
            "Rounding",
            "compensate", "integrate", "motion_residual", "prefix_products",
-           "raw_rate_derivative", "rest_residual", "right_jacobian", "right_jacobian_inverse"]
+           "rate_derivative", "rest_residual", "right_jacobian", "right_jacobian_inverse"]

@@ -28,6 +28,7 @@ from sysid.model.strapdown import (
     compensate,
     integrate,
     motion_residual,
+    rate_derivative,
     rest_residual,
 )
 from sysid.model.units import DEG
@@ -68,7 +69,7 @@ class RestMotionStream:
         self._k_gyro = meta.scale.gyro_pulses_per_rad()
         self._dt0 = 1.0 / meta.sample_rate_hz
         self._held: dict[str, Array] | None = None
-        self._w_before: Array | None = None  # raw rate of the sample before the held one
+        self._before: tuple[Array, float] | None = None  # (rate, time) before the held one
         self._t_last: float | None = None
         self._kind: str | None = None
         self._segment = -1
@@ -105,15 +106,8 @@ class RestMotionStream:
             return []
         w = cur["dtheta"] / cur["dt"][:, None]
         t = cur["t"]
-        w_prev = w[0] if self._w_before is None else self._w_before
-        t_prev = t[0] - cur["dt"][0]
-        w_ext = np.vstack([w_prev[None], w[:m], w[m:m + 1] if not final else w[m - 1:m]])
-        t_ext = np.concatenate([[t_prev], t[:m], t[m:m + 1] if not final else t[m - 1:m]])
-        dw = (w_ext[2:] - w_ext[:-2]) / np.maximum(t_ext[2:] - t_ext[:-2], 1e-12)[:, None]
-        if self._w_before is None:  # one-sided at the stream's ends
-            dw[0] = (w_ext[2] - w_ext[1]) / (t_ext[2] - t_ext[1]) if m > 1 or not final \
-                else 0.0
-        self._w_before = w[m - 1]
+        dw = rate_derivative(w[:m], t[:m], self._before, None if final else (w[m], t[m]))
+        self._before = (w[m - 1], float(t[m - 1]))
         raw = Raw(cur["dtheta"][:m], cur["dv"][:m], cur["dt"][:m], dw)
         rest, seg = cur["rest"], cur["segment"]
         cuts = np.flatnonzero(np.diff(rest[:m].astype(np.int8))) + 1
