@@ -4,10 +4,7 @@ Carlo, checkpoint/resume, chunk-size independence, gating, filterpy reference vs
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,8 +19,6 @@ from sysid.model.errors import CalibrationError
 from sysid.model.plans import Plan, load_plan
 from sysid.stream.segments import segment_stats
 from sysid.stream.simulate import paper2018_simulator
-
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def values(cal: Calibration, names=PARAMETER_NAMES) -> np.ndarray:
@@ -359,14 +354,3 @@ def test_cli_calibrate_with_the_ekf(short, tmp_path, capsys, monkeypatch):
     doc = Calibration.load(tmp_path / "s.ekf.json")
     assert doc.method == "ekf"
     assert "accel.dKx" in capsys.readouterr().out
-
-
-def test_benchmark_quick_runs(capsys, monkeypatch):
-    spec = importlib.util.spec_from_file_location("benchmark", EXAMPLES / "benchmark.py")
-    mod = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "benchmark", mod)  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    assert mod.main(["--quick"]) == 0
-    out = capsys.readouterr().out
-    for text in ("filterpy per-sample path", "fast path", "norm-exact", "peak memory"):
-        assert text in out

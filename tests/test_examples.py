@@ -26,7 +26,8 @@ CASES = {
                                           "batch_vs_filter.compare.md",
                                           "batch_vs_filter.parquet"]),
 }
-BENCHMARKS = ("benchmark",)
+#: benchmark script -> what its --quick table must show
+BENCHMARKS = {"benchmark": ("filterpy per-sample path", "fast path", "norm-exact", "peak memory")}
 
 
 def load(name: str) -> ModuleType:
@@ -54,7 +55,9 @@ def test_benchmark_runs(name: str, tmp_path: Path, capsys):
     source = (EXAMPLES / f"{name}.py").read_text()
     args = ["--quick"] + (["--out-dir", str(tmp_path)] if "--out-dir" in source else [])
     assert load(name).main(args) in (0, None)
-    assert capsys.readouterr().out.strip()
+    out = capsys.readouterr().out
+    missing = [text for text in BENCHMARKS[name] if text not in out]
+    assert out.strip() and not missing, missing
     if "--out-dir" in source:
         written = [p for p in tmp_path.iterdir() if p.is_file()]
         assert written and all(p.stat().st_size > 0 for p in written)
