@@ -5,6 +5,7 @@ docs/development.md, "Commands in the docs"):
   checkout's ``tests/`` and ``examples/`` (so ``../tests/data/...`` names the shipped files);
   the blocks of one page run in order in the same folder; a block tagged ``python`` runs there
   with ``python``; any other tag (``text``, ``bash``, ``toml``, none) is shown, not run;
+  two pages run at a time, each in its own folder;
 - every command of an ``sh`` block states its time in a trailing comment (``# ... 2 s``);
 - nothing is written outside ``try/``: the shipped files stay as they are.
 
@@ -16,6 +17,7 @@ import os
 import re
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -25,7 +27,7 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.M | re.S)
 RUN = ("sh", "python")
 #: a time in a command's comment: "1 s", "0.5 s", "2 min", "about 3 min"
-TIME = re.compile(r"#.*\b\d+(\.\d+)?\s?(s|min)\b")
+TIME = re.compile(r"#.*?\b(\d+(\.\d+)?)\s?(s|min)\b")
 #: commands quick enough to need no stated time
 INSTANT = ("cd ", "mkdir ", "ls", "wait", "cat ", "head ", "rm ")
 
@@ -66,8 +68,15 @@ def _tree(folder: Path) -> dict[str, int]:
     return {str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*")}
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if blocks(p)], ids=lambda p: p.name)
-def test_page_commands_run_as_written(page: Path, tmp_path: Path):
+def stated_s(page: Path) -> float:
+    """The seconds its commands state (``2 min`` counts 120)."""
+    times = [TIME.search(c) for tag, text in blocks(page) if tag == "sh" for c in commands(text)]
+    return sum(float(m[1]) * (60 if m[3] == "min" else 1) for m in times if m)
+
+
+def run_page(page: Path, tmp_path: Path) -> str | None:
+    """Run the page's blocks in order in ``tmp_path/try``; None, or what the first failing
+    block printed."""
     for name in ("tests", "examples", "notebooks", "plans"):
         (tmp_path / name).symlink_to(ROOT / name)
     work = tmp_path / "try"
@@ -80,14 +89,41 @@ def test_page_commands_run_as_written(page: Path, tmp_path: Path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env.update(PATH=f"{shim}{os.pathsep}{os.environ['PATH']}", MPLBACKEND="Agg",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")])))
-    shipped = _tree(ROOT / "tests" / "data")
     for k, (tag, text) in enumerate(blocks(page)):
         cmd = ["bash", "-e", "-o", "pipefail", "-c", text] if tag == "sh" \
             else [sys.executable, "-c", text]
         run = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True,
                              timeout=600, stdin=subprocess.DEVNULL)
-        assert run.returncode == 0, (f"{page.name}, block {k + 1} ({tag}) failed:\n{text}\n"
-                                     f"--- stdout\n{run.stdout[-3000:]}\n--- stderr\n"
-                                     f"{run.stderr[-3000:]}")
-        assert "Traceback" not in run.stderr, f"{page.name}, block {k + 1}:\n{run.stderr}"
+        if run.returncode != 0 or "Traceback" in run.stderr:
+            return (f"{page.name}, block {k + 1} ({tag}) failed (status {run.returncode}):\n"
+                    f"{text}\n--- stdout\n{run.stdout[-3000:]}\n--- stderr\n"
+                    f"{run.stderr[-3000:]}")
+    return None
+
+
+RUN_PAGES = [p for p in PAGES if blocks(p)]
+
+
+@pytest.fixture(scope="module")
+def page_runs(request, tmp_path_factory):
+    """The selected pages, run two at a time (a page is one command after another, mostly one
+    busy process: two fill the two cores), the longest by its stated times first: page name ->
+    future of ``run_page``. The shipped files' state before any ran."""
+    chosen = {item.callspec.params["page"] for item in request.session.items
+              if getattr(item, "originalname", None) == "test_page_commands_run_as_written"}
+    shipped = _tree(ROOT / "tests" / "data")
+    pool = ThreadPoolExecutor(max_workers=2)
+    try:
+        yield shipped, {p.name: pool.submit(run_page, p, tmp_path_factory.mktemp(p.stem))
+                        for p in sorted(chosen, key=stated_s, reverse=True)}
+    finally:
+        pool.shutdown(cancel_futures=True)  # after -x or Ctrl-C: the pages not yet started
+
+
+@pytest.mark.parametrize("page", RUN_PAGES, ids=lambda p: p.name)
+def test_page_commands_run_as_written(page: Path, page_runs):
+    shipped, runs = page_runs
+    failed = runs[page.name].result()
+    assert failed is None, failed
+    # the pages run beside each other: a write lands on whichever checks next
     assert _tree(ROOT / "tests" / "data") == shipped, "a command wrote into tests/data"
