@@ -133,6 +133,7 @@ def plot(res: MonteCarloResult, s: Summary, path: Path) -> None:
                     label=f"paper: {pm}")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.minorticks_off()  # unreadable at this size, and most of the drawing time
         ax.set_title(f"{n} [{UNITS[n]}]", fontsize=9)
         ax.tick_params(labelsize=7)
     for ax in axes[-1]:
