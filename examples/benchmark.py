@@ -487,7 +487,7 @@ TESTS = Path(__file__).resolve().parents[1] / "tests"
 def suite_figures(b: Bench) -> list[Row]:
     """The figures the test suite does not assert because they depend on the machine and the
     package versions: the long-run pipeline's memory (tests/test_longrun.py, guard + EKF +
-    iSAM2 under tracemalloc at 2x and 20x paper2018, or 1x and ``b.grow`` x the quick plan's
+    iSAM2 under tracemalloc at 1x and 10x paper2018, or 1x and ``b.grow`` x the quick plan's
     simulator), and the waits that end a live connection to a port nobody listens on and a Dask
     scheduler that does not answer (tests/test_live.py, tests/test_errors.py)."""
     import importlib.util
@@ -502,7 +502,7 @@ def suite_figures(b: Bench) -> list[Row]:
     longrun = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(longrun)
     quick = b.plan.name == "quick"
-    small_x, large_x = (1, 2) if quick else (2, 20)
+    small_x, large_x = (1, 2) if quick else (1, 10)
     if not quick:
         longrun.measure_memory(1)  # imports and first-call caches are not the stream's
     small, large = longrun.measure_memory(small_x), longrun.measure_memory(large_x)

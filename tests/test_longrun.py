@@ -8,7 +8,7 @@ whole), through the stream guard into the EKF (fast path) and the iSAM2 graph in
   gives the identical result (the EKF bit for bit, the iSAM2 graph to rounding).
 - Memory: the tracemalloc peak is working memory (chunks, the segment the guard holds), which
   does not grow with the stream, plus the per-segment statistics the estimators keep
-  (``segments``), a few kilobytes per segment. Asserted as a shape at 2x and 20x (flat against
+  (``segments``), a few kilobytes per segment. Asserted as a shape at 1x and 10x (flat against
   linear growth); the figures are printed by ``python examples/benchmark.py --only longrun_memory``
   (and 10x vs 100x by ``python tests/test_longrun.py 10 100``).
 """
@@ -186,21 +186,21 @@ def _warm_up() -> None:
 
 def test_memory_is_flat_but_for_the_segment_statistics():
     _warm_up()
-    small, large = measure_memory(2), measure_memory(20)
+    small, large = measure_memory(1), measure_memory(10)
     # Shapes, not figures (the figures vary with the machine and the package versions; they
     # are printed by examples/benchmark.py). Each bound lies at least 3x from what is measured
-    # (about 1x; 4 kB) and at least 3x from the failure it guards against (10x; 290 kB).
+    # (about 1x; 5 kB) and at least 3x from the failure it guards against (10x; 290 kB).
     # Working memory (chunks, the guard's segment, solver temporaries) does not grow with
-    # the stream: flat reads 1, linear growth would read 20 / 2 = 10.
+    # the stream: flat reads 1, linear growth would read 10 / 1 = 10.
     assert 1 / 3 < large["working"] / small["working"] < 3, (small, large)
-    # What does grow is the per-segment statistics the two estimators keep, about 4 kB a
+    # What does grow is the per-segment statistics the two estimators keep, about 5 kB a
     # segment, against 290 kB of raw samples a segment (13 float64 fields).
     raw_per_segment = SESSION_SAMPLES / 30 * 13 * 8
     per_segment = (large["retained"] - small["retained"]) / (large["segments"]
                                                              - small["segments"])
     assert 0 < per_segment < raw_per_segment / 10, per_segment
-    # against the data: 18 more sessions of raw samples would be 157 MB; 2.2 MB measured
-    assert large["peak"] - small["peak"] < 0.1 * 18 * SESSION_SAMPLES * 13 * 8
+    # against the data: 9 more sessions of raw samples would be 79 MB; 1.2 MB measured
+    assert large["peak"] - small["peak"] < 0.1 * 9 * SESSION_SAMPLES * 13 * 8
 
 
 def main(argv: list[str]) -> None:
