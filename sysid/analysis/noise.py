@@ -22,6 +22,7 @@ positive figure is needed. docs/noise.md gives the bounds' measured coverage.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,7 +165,7 @@ def fit_allan(curve: AllanCurve, n: int, rate_hz: float) -> AxisNoise:
         coef, _ = nnls(X * w[:, None], avar * w)
         ref = np.maximum(X @ coef, 1e-300)
         _set_edf(curve, n, rate_hz, _alphas(curve.tau_s, coef))
-    avar_cov = _AvarCovariance(curve.tau_s[k0:], n, rate_hz)
+    avar_cov = _AvarCovariance(curve.tau_s, n, rate_hz, k0)
     for _ in range(2):  # generalised least squares with the estimates' covariance
         L = np.linalg.cholesky(avar_cov(coef))
         coef, _ = nnls(np.linalg.solve(L, X), np.linalg.solve(L, avar))
@@ -198,22 +199,13 @@ class _AvarCovariance:
     2 N^2 + B^2 / (pi f) + K^2 / (2 pi^2 f^2). Octave taus of one record share most of its
     data: neighbouring estimates correlate 0.6-0.9, most at the longest taus, where K is read."""
 
-    def __init__(self, tau: Array, n: int, rate_hz: float) -> None:
-        T = n / rate_hz
-        f = np.arange(1, n // 2 + 1) / T
-        x = math.pi * f[None, :] * tau[:, None]
-        G = np.sin(x) ** 4 / x**2
-        # the sum over frequencies in bins: every frequency up to the 512th, then 1% wide
-        # bins (S varies by under 4% across one), each bin's sum of G_i G_j kept (m, m)
-        edges = np.unique(np.concatenate([np.arange(min(512, len(f))), np.geomspace(
-            min(512, len(f) - 1) or 1, len(f), 700).astype(int)]))
-        edges = edges[edges < len(f)]
-        self.f = np.array([f[a:b].mean() for a, b in zip(edges, np.append(edges[1:], len(f)),
-                                                           strict=True)])
-        self.M = np.stack([G[:, a:b] @ G[:, a:b].T
-                           for a, b in zip(edges, np.append(edges[1:], len(f)), strict=True)])
-        self.tau, self.n = tau, n
-        self.m = np.rint(tau * rate_hz).astype(int)
+    def __init__(self, tau: Array, n: int, rate_hz: float, k0: int = 0) -> None:
+        """The covariance of the estimates at ``tau[k0:]`` (the sums cover every tau: the
+        axes of a rest share them)."""
+        self.f, M = _spectral_sums(tuple(map(float, tau)), n, rate_hz)
+        self.M = M[:, k0:, k0:]
+        self.tau, self.n = tau[k0:], n
+        self.m = np.rint(self.tau * rate_hz).astype(int)
         self._edf: dict[tuple[int, int], float] = {}
 
     def edf(self, alpha: int, m: int) -> float:
@@ -234,6 +226,26 @@ class _AvarCovariance:
                         for a, mi in zip(_alphas(self.tau, coef), self.m, strict=True)])
         sd = model * np.sqrt(2.0 / edf)
         return R * np.outer(sd, sd) + np.diag(1e-12 * sd**2)
+
+
+@functools.lru_cache(maxsize=2)  # the accelerometer's and the gyro's axes share one
+def _spectral_sums(tau: tuple[float, ...], n: int, rate_hz: float) -> tuple[Array, Array]:
+    """``_AvarCovariance``'s frequency bins of n samples: each bin's mean frequency (k,) and
+    its sums of H_i H_j over the taus (k, m, m), read-only."""
+    T = n / rate_hz
+    f = np.arange(1, n // 2 + 1) / T
+    x = math.pi * f[:, None] * np.asarray(tau)[None, :]
+    G = np.sin(x) ** 4 / x**2  # (frequency, tau): a bin is a contiguous block of rows
+    # the sum over frequencies in bins: every frequency up to the 512th, then 1% wide
+    # bins (S varies by under 4% across one), each bin's sum of G_i G_j kept (m, m)
+    edges = np.unique(np.concatenate([np.arange(min(512, len(f))), np.geomspace(
+        min(512, len(f) - 1) or 1, len(f), 700).astype(int)]))
+    edges = edges[edges < len(f)]
+    bins = list(zip(edges, np.append(edges[1:], len(f)), strict=True))
+    f_bins = np.array([f[a:b].mean() for a, b in bins])
+    M = np.stack([G[a:b].T @ G[a:b] for a, b in bins])
+    f_bins.flags.writeable = M.flags.writeable = False
+    return f_bins, M
 
 
 def _coef_covariance(X: Array, C: Array) -> Array:
