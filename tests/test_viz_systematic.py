@@ -180,3 +180,25 @@ def test_calibrate_says_a_failed_joint_fit():
                               "sigmas are scaled by 3.16 to cover it"]
     cal.diagnostics["fit"] = chi2_check(Chi2(400.0, 400))
     assert fit_notes(cal) == []
+
+
+def test_a_re_solving_estimator_is_logged_as_the_stream_grows_by_half(run, tmp_path):
+    """The systematic batch solves every rest again at each estimate: its log takes one after
+    segment 1, 2, 3, 5, 8, 12, ... (the stream grown by ``RESOLVE_GROWTH``) and the final one,
+    so the solves cost O(n) in all; the EKF beside it is logged after every segment (here
+    from the 8th of 19, the first that determines accel.bx)."""
+    from sysid.viz.logger import RESOLVE_GROWTH
+
+    rrd = tmp_path / "c.rrd"
+    result = run_compare(run["session"], ["systematic-batch", METHOD],
+                         observe=lambda meta, truth: RunLogger(rrd, meta, truth))
+    assert [r.error for r in result.runs] == [None, None]
+    log = read_rrd(rrd)
+    seg = {m: log[f"/estimators/{m}/error/accel/bx"]["segment"] for m in ("systematic-batch",
+                                                                          METHOD)}
+    ekf = np.asarray(seg[METHOD])
+    assert len(ekf) >= 10 and np.all(np.diff(ekf) == 1)  # every segment once determined
+    n = int(ekf[-1]) + 1
+    logged = np.asarray(seg["systematic-batch"])
+    grown = logged[1:-1] + 1 >= RESOLVE_GROWTH * (logged[:-2] + 1)
+    assert grown.all() and len(logged) <= 3 + np.log(n) / np.log(RESOLVE_GROWTH)

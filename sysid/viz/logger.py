@@ -96,6 +96,8 @@ from sysid.viz.blueprint import (
 )
 from sysid.viz.live import current_estimate
 
+#: the growth of the stream (segments) between two logged estimates of a re-solving estimator
+RESOLVE_GROWTH = 1.5
 RIG_RATE_HZ = 10.0  # gimbal transforms per second of stream (the viewer interpolates nothing)
 #: Seconds to wait for a viewer to answer on its port (``connect``; a spawned one: to start).
 VIEWER_WAIT_S = 2.0
@@ -274,10 +276,12 @@ class Observer:
         #: reads the samples (the systematic family: its log shows the rests and motions)
         self.stated: tuple[str, ...] | None = None
         self.needs_samples = False
+        self._resolves = False
 
     def _see(self, est: Any) -> None:
         self.stated = tuple(getattr(est, "stated_names", PARAMETER_NAMES))
         self.needs_samples = bool(getattr(est, "needs_samples", False))
+        self._resolves = bool(getattr(est, "resolves_on_estimate", False))
 
     @property
     def residual_sensors(self) -> list[str]:
@@ -313,7 +317,13 @@ class Observer:
     def due(self, segments_seen: int) -> bool:
         """Whether the estimate after ``segments_seen`` segments is logged: every segment up to
         ``1 / spacing`` segments, then every ``spacing * n``-th, so that re-solving
-        estimators (batch) cost O(n) rather than O(n^2) over a long stream."""
+        estimators (batch) cost O(n) rather than O(n^2) over a long stream. An estimator whose
+        every estimate solves the whole stream again at a cost in proportion to it
+        (``resolves_on_estimate``: the systematic batch and graph, a second or more per solve
+        on a 15-minute session) is logged once the segments have grown by
+        ``RESOLVE_GROWTH`` (then every solve costs what all the earlier ones did together)."""
+        if self._resolves:
+            return segments_seen >= RESOLVE_GROWTH * self._estimated_at
         return segments_seen - self._estimated_at >= max(1, int(segments_seen *
                                                                 self._logger.spacing))
 

@@ -211,6 +211,9 @@ class SolvedOnDemand(SystematicStream):
     the last one's calibration ``last_p`` (SI; an estimate after every rest starts near the
     answer). Subclasses implement ``_solve``."""
 
+    #: each estimate solves every rest so far again (the rerun log thins them: viz.logger)
+    resolves_on_estimate = True
+
     def __init__(self, meta: SessionMeta, extras: tuple[str, ...] | list[str] = (),
                  noise: str = "auto") -> None:
         super().__init__(meta, extras, noise)
