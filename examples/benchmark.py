@@ -429,7 +429,7 @@ XSENS = Path(__file__).resolve().parents[1] / "tests" / "data" / "xsens-mti"
 def calibrate_log_cpu(b: Bench) -> list[Row]:
     """Whole-process CPU time (user + system: start-up, imports, reading, detection, both fits,
     the document) of ``sysid calibrate-log --counts`` on the Xsens recording, best of the
-    repeats; the C++ IMU-TK tool takes 0.65 s on the same file."""
+    repeats (one run with --quick); the C++ IMU-TK tool takes 0.65 s on the same file."""
     if not XSENS.is_dir():
         return [Row("calibrate-log", "Xsens MTi, whole process", value="-",
                     note=f"skipped: {XSENS} not found")]
@@ -440,7 +440,7 @@ def calibrate_log_cpu(b: Bench) -> list[Row]:
     cmd = [sys.executable, "-m", "sysid", "calibrate-log", "--accel", str(paths[0]), "--gyro",
            str(paths[1]), "--counts", "--out", str(b.workdir / "xsens.cal.json")]
     best = None
-    for _ in range(max(b.repeats, 3)):
+    for _ in range(1 if b.plan.name == "quick" else max(b.repeats, 3)):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -454,11 +454,13 @@ def systematic(b: Bench) -> list[Row]:
     """The systematic family on PSINS's 19-position sequence (988 s at 100 Hz, PSINS's noise;
     with --quick its rests shortened to 2 s), chunks in memory, one process: targets 100x real
     time for the EKF, 50x for the batch fit and the graphs (PSINS: 5.5 min of CPU for 982 s);
-    then with the three extras (ka2, lever arms, time offset)."""
+    then with the three extras (ka2, lever arms, time offset; with --quick the batch fit
+    alone)."""
     from sysid.stream.simulate import psins19_extras, psins19_simulator, psins19_truth
 
     plan = load_plan("psins19")
-    if b.repeats == 1 and b.samples < 20_000:  # --quick
+    quick = b.repeats == 1 and b.samples < 20_000
+    if quick:
         plan = plan.scaled(dwell_s=2.0)
     sim = psins19_simulator(np.random.default_rng(0), plan=plan)
     chunks = list(sim.chunks(b.chunk_size))
@@ -473,6 +475,8 @@ def systematic(b: Bench) -> list[Row]:
     for extras, meta, cs in (((), sim.meta, chunks),
                              (("quadratic", "lever_arms", "time_offset"), sim_x.meta, chunks_x)):
         for method, target in targets.items():
+            if quick and extras and method != "systematic-batch":
+                continue
             stream_s, est_s = time_run(lambda m=method, e=extras, mt=meta: make_estimator(
                 m, mt, extras=e), lambda c=cs: c, None, b.repeats)
             rows.append(Row("systematic", f"{method}{' + extras' if extras else ''}", n,
