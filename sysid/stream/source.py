@@ -219,6 +219,7 @@ def write_realtime(chunks: Iterable[Chunk], write: Callable[[bytes], object],
             continue
         if t0 is None:
             t0, start = float(chunk.t_s[0]), clock()
+        lines = csv_lines(chunk).splitlines(keepends=True)  # one line a row; formatted at once
         bins = np.floor((chunk.t_s - t0) / step_s).astype(np.int64)
         cuts = np.flatnonzero(np.diff(bins)) + 1
         for a, b in zip([0, *cuts], [*cuts, len(chunk)], strict=True):
@@ -226,7 +227,8 @@ def write_realtime(chunks: Iterable[Chunk], write: Callable[[bytes], object],
             wait = due - clock()
             if wait > 0:
                 sleep(wait)
-            write(csv_lines(chunk[a:b], header=rows == 0))
+            write((csv_lines(chunk[:0], header=True) if rows == 0 else b"")
+                  + b"".join(lines[a:b]))
             rows += b - a
     return rows
 
