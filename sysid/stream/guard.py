@@ -119,6 +119,19 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b - a)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
+def _median(a: Array, axis: int = 0) -> Array:
+    """``np.median(a, axis)`` of finite data, the same values at a fraction of the cost: one
+    order statistic per partition along a contiguous axis (np.median partitions at two, and
+    at the last element for its NaN check, which takes the slow path of the selection)."""
+    part = np.moveaxis(a, axis, -1).copy()  # C-contiguous
+    n = part.shape[-1]
+    k = n // 2
+    part.partition(k, axis=-1)
+    if n % 2:
+        return part[..., k]
+    return (part[..., :k].max(axis=-1) + part[..., k]) / 2.0
+
+
 def _plan_steps(plan: Any) -> list[dict[str, Any]] | None:
     """The plan's steps as dicts, when the sidecar carries the plan (a table, or a name in
     plans/); None when it does not, or the plan cannot be read."""
@@ -438,7 +451,7 @@ class StreamGuard:
             self._report.trimmed[seg_id] = head
             c = concat_chunks([_as_move(c[:head]), c[head:]])
             dt, w = dt[head:], w[head:]
-        kept = c[c.mode != MOVE]
+        kept = c[head:]  # the segment's samples are not moves but for a trimmed head
         return self._check_norm(mode, kept, float(dt.sum())) or \
             self._check_length(step, mode, kept, dt), c
 
@@ -490,11 +503,11 @@ class StreamGuard:
         cand = (z > thr) & usable
         # a flat top (clipped at one value) longer than half the window moves the running
         # median with it: its candidates are the outliers from the segment's median
-        g_dev = p - np.median(p, axis=0)
-        g_sigma = np.maximum(_MAD_SIGMA * np.median(np.abs(g_dev), axis=0), 1.0)
+        g_dev = p - _median(p)
+        g_sigma = np.maximum(_MAD_SIGMA * _median(np.abs(g_dev)), 1.0)
         top = cand | ((np.abs(g_dev) > thr * g_sigma) & usable)
         flat = np.zeros_like(cand)
-        for j in np.flatnonzero(top.any(axis=0)).tolist():
+        for j in _columns_with(top):
             col, cj = pulses[:, j], top[:, j]
             for v in (col[cj].max(), col[cj].min()):
                 hit = cj & (col == v)
@@ -515,7 +528,7 @@ class StreamGuard:
                                                 "(repeated extreme value)"),
             ("spike", spike, peak))
         for kind, mask, what in details:
-            for j in np.flatnonzero(mask.any(axis=0)).tolist():
+            for j in _columns_with(mask):
                 for a, m in _runs(mask[:, j]):
                     self._report.add(Fault(kind, int(index[a]), float(c.t_s[a]), seg_id,
                                            AXES[j], m, what(j, a, m)))
@@ -527,15 +540,18 @@ class StreamGuard:
         sigmas: its residuals ``z`` (n, 3) (where ``usable``) join the pooled tail counts, and
         so does what a normal noise of the unfloored robust sigmas ``raw`` (3,) would put
         beyond each level of ``sigma`` (3,); ``spike_threshold`` reads the threshold."""
-        self._tail_seen[triad] += usable.sum()
+        per_axis = np.ones(len(z)) @ usable  # usable residuals per axis (a bool sum is slow)
+        total = int(per_axis.sum())
+        self._tail_seen[triad] += total
         # bin i holds TAIL_LEVELS[i - 1] < z <= TAIL_LEVELS[i]; beyond level i: bins above i
-        bins = np.bincount(np.searchsorted(TAIL_LEVELS, z[usable]), minlength=len(TAIL_LEVELS) + 1)
+        bins = np.bincount(_octave(z if total == z.size else z[usable]),
+                           minlength=len(TAIL_LEVELS) + 1)
         self._tail_beyond[triad] += np.cumsum(bins[::-1])[::-1][1:]
         with np.errstate(divide="ignore"):  # a sigma of 0 (quantised): no normal tail
             scale = np.outer(sigma / (raw * math.sqrt(2.0)), TAIL_LEVELS)
-        self._tail_normal[triad] += usable.sum(axis=0) @ _erfc(scale)
+        self._tail_normal[triad] += per_axis @ _erfc(scale)
         return spike_threshold(int(self._tail_seen[triad]), self._tail_beyond[triad],
-                               self._tail_normal[triad], max(int(usable.sum()), 1),
+                               self._tail_normal[triad], max(total, 1),
                                self.options["spike_sigma"])
 
     def _unsettled_head(self, seg_id: int, c: Chunk, pulses: Array,
@@ -655,7 +671,7 @@ def spike_z(p: Array, window: int) -> tuple[Array, Array, Array]:
     lead, (n, k) = p.shape[:-2], p.shape[-2:]
     cols = np.moveaxis(p, -2, 0).reshape(n, -1)
     dev = cols - _running_median(cols, window)
-    raw = _MAD_SIGMA * np.median(np.abs(dev), axis=0)
+    raw = _MAD_SIGMA * _median(np.abs(dev))
     z = np.abs(dev) / np.maximum(raw, 1.0)
 
     def back(a: Array) -> Array:
@@ -680,14 +696,14 @@ def _running_median(p: Array, window: int) -> Array:
     if m < 4:
         return _rank_median(p, window, 0, n)
     lead = (n - m * window) // 2  # the blocks centred in the segment
-    med = np.median(p[lead:lead + m * window].reshape(m, window, -1), axis=1)  # (m, k)
+    med = _median(p[lead:lead + m * window].reshape(m, window, -1), axis=1)  # (m, k)
     centres = lead + window * np.arange(m) + (window - 1) / 2
     t = np.arange(n)
     i = np.clip(np.searchsorted(centres, t), 1, m - 1)
     level = med[i - 1] + ((t - centres[i - 1]) / window)[:, None] * (med[i] - med[i - 1])
     # a block median's sigma is about 1.25 s / sqrt(window), s the per-sample sigma (from
     # first differences, robust); its second difference's is sqrt(6) times that
-    s = _MAD_SIGMA * np.median(np.abs(np.diff(p, axis=0)), axis=0) / math.sqrt(2.0)
+    s = _MAD_SIGMA * _median(np.abs(np.diff(p, axis=0))) / math.sqrt(2.0)
     bend = np.abs(med[2:] - 2.0 * med[1:-1] + med[:-2]) > np.maximum(
         4.0 * math.sqrt(6.0) * 1.2533 * s / math.sqrt(window), 1.0)
     rough = np.zeros(m, bool)
@@ -776,6 +792,19 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
 
     z = np.where(known, t, -special.ndtri(special.stdtr(np.where(known, 1.0, nu), -t)))
     return z.max(axis=-1)
+
+
+def _columns_with(mask: np.ndarray) -> list[int]:
+    """The columns of a 2-D mask with a True (a whole-array test first: a column-wise bool
+    reduction is slow, and the mask is nearly always empty)."""
+    return np.flatnonzero(mask.any(axis=0)).tolist() if mask.any() else []
+
+
+def _octave(z: Array) -> np.ndarray:
+    """``np.searchsorted(TAIL_LEVELS, z)`` for z >= 0, from the binary exponent (the levels are
+    powers of two): 0 up to 1, i for 2^(i-1) < z <= 2^i, 11 beyond 1024."""
+    mantissa, exponent = np.frexp(np.minimum(z.ravel(), 2.0 * TAIL_LEVELS[-1]))
+    return np.clip(exponent - (mantissa == 0.5), 0, len(TAIL_LEVELS))
 
 
 def _erfc(x: Array) -> Array:
