@@ -30,6 +30,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +86,10 @@ class Scenario:
         return self.plan if isinstance(self.plan, str) else self.plan.name
 
     def resolved_plan(self) -> Plan:
+        return self._resolved_plan
+
+    @cached_property
+    def _resolved_plan(self) -> Plan:  # read once: every trial of the point simulates it
         plan = load_plan(self.plan) if isinstance(self.plan, str) else self.plan
         if self.dwell_s is None and self.revolutions is None:
             return plan
@@ -150,11 +155,6 @@ class TrialSpec:
         return np.random.default_rng([self.seed, self.point, self.trial])
 
 
-def _truth_of(sim: Simulator) -> Calibration:
-    e = sim.turntable.errors
-    return Calibration.from_truth(sim.truth, sim.meta.gravity_mps2, (e.tilt_x0, e.tilt_y0))
-
-
 def nees(cal: Calibration, truth: Calibration) -> float:
     """Normalised estimation error squared of the 18 sensor parameters: ``e^T P^-1 e`` with
     each triad's 9x9 covariance (SI) when the method gives one, else its one-sigmas."""
@@ -181,17 +181,18 @@ def run_trial(spec: TrialSpec) -> Columns:
     parameter); a method that refuses (``SysidError``) leaves NaN and ``"refused: "`` with the
     refusal's class and message in ``status``. Any other exception is a bug and propagates."""
     sim = spec.scenario.simulator(spec.rng())
+    meta = sim.meta
     # one pass (guard and segment statistics) serves every method: the same data for all
-    shared = segment_pass(sim.meta, sim.chunks(),
+    shared = segment_pass(meta, sim.chunks(),
                           keep_chunks=any(map(needs_samples, spec.methods)))
-    truth = _truth_of(sim)
+    truth = sim.truth_calibration()
     tv = truth.values()
     n = len(PARAMETER_NAMES)
     parts: list[Columns] = []
     for method in spec.methods:
         t0 = time.perf_counter()
         try:
-            res = run_on_segments(make_estimator(method, sim.meta), shared, final=False)
+            res = run_on_segments(make_estimator(method, meta), shared, final=False)
         except SysidError as exc:  # a refused trial is a result: counted, by name
             cal, seconds = None, time.perf_counter() - t0
             status, variant = f"{REFUSED}{type(exc).__name__}: {exc}", ""
