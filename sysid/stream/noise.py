@@ -137,24 +137,24 @@ class _Triad:
         boundaries tb (s, shape (n+1,)): the white part in m/s or rad and each bias times dt."""
         dt = np.diff(tb)
         n = len(dt)
-        out = np.zeros((n, 3))
         # drawn even at zero density, so adding a model leaves the other draws as they were
-        out += self.white((n, 3)) * np.sqrt(dt)[:, None] * self.density
+        out = self.white((n, 3)) * np.sqrt(dt)[:, None] * self.density
         if n == 0:
             return out
-        bias = np.zeros((n, 3))
-        for i, tau in enumerate(self.taus):  # exact discretisation at the nominal rate
-            phi = np.exp(-dt_nominal / tau)
-            w = self.rng.standard_normal((n, 3)) * self.gm_sigma * np.sqrt(1.0 - phi**2)
-            x, _ = lfilter([1.0], [1.0, -phi], w, axis=0, zi=phi * self.gm[i][None, :])
-            bias += x
-            self.gm[i] = x[-1]
-        if self.rw > 0.0:
-            walk = self.walk + np.cumsum(self.rng.standard_normal((n, 3))
-                                         * (self.rw * np.sqrt(dt))[:, None], axis=0)
-            bias += walk
-            self.walk = walk[-1]
-        out += bias * dt[:, None]
+        if len(self.taus) or self.rw > 0.0:
+            bias = np.zeros((n, 3))
+            for i, tau in enumerate(self.taus):  # exact discretisation at the nominal rate
+                phi = np.exp(-dt_nominal / tau)
+                w = self.rng.standard_normal((n, 3)) * self.gm_sigma * np.sqrt(1.0 - phi**2)
+                x, _ = lfilter([1.0], [1.0, -phi], w, axis=0, zi=phi * self.gm[i][None, :])
+                bias += x
+                self.gm[i] = x[-1]
+            if self.rw > 0.0:
+                walk = self.walk + np.cumsum(self.rng.standard_normal((n, 3))
+                                             * (self.rw * np.sqrt(dt))[:, None], axis=0)
+                bias += walk
+                self.walk = walk[-1]
+            out += bias * dt[:, None]
         if np.any(self.temp_slope):  # integral of slope * t over the interval
             out += np.outer(0.5 * (tb[1:] ** 2 - tb[:-1] ** 2), self.temp_slope)
         return out

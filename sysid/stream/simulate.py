@@ -175,6 +175,7 @@ class Simulator:
         self.lat = config.latitude_deg * DEG
         self.w_ie_n = earth_rate_n(self.lat)
         self.lever_k = np.asarray(config.lever_arm_k_m, float)
+        self._lever_k = bool(self.lever_k.any())  # else its terms are zero: not computed
         self.dt = 1.0 / config.sample_rate_hz
 
     @property
@@ -355,8 +356,9 @@ class Simulator:
         if w != 0.0:
             u_k = C_o_k.T[:, 2]
             int_w = int_w + np.outer(dt, w * u_k)
-            centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
-            int_f = int_f + np.outer(dt, centripetal)
+            if self._lever_k:
+                centripetal = np.cross(w * u_k, np.cross(w * u_k, self.lever_k))
+                int_f = int_f + np.outer(dt, centripetal)
             if self._levers:
                 lever_u = self._lever_u(np.zeros((len(dt), 3)),
                                         dt[:, None, None] * np.outer(w * u_k, w * u_k))
@@ -413,15 +415,20 @@ class Simulator:
         rotvec = log_so3(C_k_n0 @ C[1:])  # k-frame increment of the turntable
         C_k_n_mid = np.swapaxes(exp_so3(rotvec / 2), -1, -2) @ C_k_n0
         int_w = rotvec + (C_k_n_mid @ self.w_ie_n) * dt[:, None]
-        w_k = rotvec / dt[:, None]
-        wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
-        lever = np.cross(wdot, self.lever_k) + np.cross(w_k, np.cross(w_k, self.lever_k))
         up = self.g * C_k_n_mid[:, :, 2]  # C_k_n (0, 0, g)
-        int_f = (up + lever) * dt[:, None]
+        lever_u = None
+        if self._lever_k or self._levers:  # the lever arms see the turntable's rate
+            w_k = rotvec / dt[:, None]
+            wdot = np.gradient(w_k, axis=0) / dt[:, None] if len(dt) > 1 else np.zeros_like(w_k)
+            if self._lever_k:
+                up = up + (np.cross(wdot, self.lever_k)
+                           + np.cross(w_k, np.cross(w_k, self.lever_k)))
+            if self._levers:
+                lever_u = self._lever_u(wdot * dt[:, None], dt[:, None, None] * w_k[:, :, None]
+                                        * w_k[:, None, :])
+        int_f = up * dt[:, None]
         if self._tau:
             int_f = int_f - self._tau * self.g * np.diff(C[:, 2, :], axis=0)
-        lever_u = self._lever_u(wdot * dt[:, None], dt[:, None, None] * w_k[:, :, None]
-                                * w_k[:, None, :]) if self._levers else None
         acc, gyr = self._sensor(int_f, int_w, tb, lever_u)
         return self._chunk(tb, -1, MOVE, cmd[1:], np.asarray(outer_rate)[1:] / DEG
                            if np.ndim(outer_rate) else np.full(len(dt), outer_rate / DEG), acc, gyr)
