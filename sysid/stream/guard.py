@@ -108,6 +108,7 @@ SETTLE_SIGMA = 6.5  # dwells; 1e-4 quantiles 5.2-6.5 (jitter), measured max 4.9
 SETTLE_SIGMA_RATE = 8.0  # rate runs; 1e-4 quantiles 5.7-8.0 (jitter), measured max 5.2
 QUANT_VAR = 1.0 / 6.0  # counts^2: error variance of a sum of carried-fraction counts
 _MAD_SIGMA = 1.4826  # sigma of a normal distribution per median absolute deviation
+_SHORT_MEDIAN = 64  # samples: a median of at most this many selects, of more sorts
 _SPAN = 25  # samples per span sum in the white-noise estimate of the settling test
 _MIN_SPANS_ESTIMATED = 10  # spans in the second half to test without a stated noise
 
@@ -120,12 +121,17 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def _median(a: Array, axis: int = 0) -> Array:
-    """``np.median(a, axis)`` of finite data, the same values at a fraction of the cost: one
-    order statistic per partition along a contiguous axis (np.median partitions at two, and
-    at the last element for its NaN check, which takes the slow path of the selection)."""
+    """``np.median(a, axis)`` of finite data, the same values at a fraction of the cost, along
+    a contiguous copy of the axis: a short one (a running median's blocks) by one order
+    statistic per partition (np.median selects two, and the last element for its NaN check,
+    which takes the selection's slow path), a long one sorted (a segment's quantised counts
+    take few values, on which the selection degrades and numpy's vectorised sort does not)."""
     part = np.moveaxis(a, axis, -1).copy()  # C-contiguous
     n = part.shape[-1]
     k = n // 2
+    if n > _SHORT_MEDIAN:
+        part.sort(axis=-1)
+        return part[..., k] if n % 2 else (part[..., k - 1] + part[..., k]) / 2.0
     part.partition(k, axis=-1)
     if n % 2:
         return part[..., k]
@@ -418,8 +424,8 @@ class StreamGuard:
                     f"({n} samples)"), c
         pulses = np.hstack([c.acc, c.gyro])
         bad = self._reject(seg_id, c, index, pulses, w)
-        rows = bad.any(axis=1)
-        if rows.any():
+        if bad.any():
+            rows = bad.any(axis=1)
             frac = rows.sum() / n
             if frac > self.options["max_rejected_fraction"]:
                 kinds = sorted({f.kind for f in self._report.faults if f.segment == seg_id})
@@ -491,11 +497,16 @@ class StreamGuard:
         sigma = np.maximum(raw, 1.0)
         stated = finite & (np.abs(p) >= self._limit - 1.0)
         usable = finite & ~stated
-        thr = np.repeat([self._tail_threshold(t, z[:, k], usable[:, k], raw[k], sigma[k])
+        # per-axis work on contiguous rows (6, n): numpy reduces an (n, 6) array along axis 0
+        # one short row at a time, and a triad's (n, 3) columns are strided
+        z_axes, usable_axes = np.ascontiguousarray(z.T), np.ascontiguousarray(usable.T)
+        thr = np.repeat([self._tail_threshold(t, z_axes[k], usable_axes[k], raw[k], sigma[k])
                          for t, k in ((0, slice(0, 3)), (1, slice(3, 6)))], 3)
         stats = self._report.statistics.setdefault(seg_id, {})
-        worst = int(np.argmax(np.max(z / thr, axis=0, where=usable, initial=0.0)))
-        stats["spike_z"] = float(np.max(z[:, worst], where=usable[:, worst], initial=0.0))
+        ratio = z_axes / thr[:, None]  # >= 0: the largest over the usable ones, 0 if none
+        worst = int(np.argmax((ratio if usable.all() else np.where(usable_axes, ratio, 0.0))
+                              .max(axis=1)))
+        stats["spike_z"] = float(np.max(z_axes[worst], where=usable_axes[worst], initial=0.0))
         stats["spike_threshold"] = float(thr[worst])
         stats["range_fraction"] = (float(np.max(np.abs(p) / self._limit, where=finite,
                                                 initial=0.0))
@@ -537,14 +548,17 @@ class StreamGuard:
     def _tail_threshold(self, triad: int, z: Array, usable: np.ndarray, raw: Array,
                         sigma: Array) -> float:
         """The spike threshold of one triad (0 accelerometer, 1 gyro) for this segment, robust
-        sigmas: its residuals ``z`` (n, 3) (where ``usable``) join the pooled tail counts, and
+        sigmas: its residuals ``z`` (3, n) (where ``usable``) join the pooled tail counts, and
         so does what a normal noise of the unfloored robust sigmas ``raw`` (3,) would put
         beyond each level of ``sigma`` (3,); ``spike_threshold`` reads the threshold."""
-        per_axis = np.ones(len(z)) @ usable  # usable residuals per axis (a bool sum is slow)
+        per_axis = np.count_nonzero(usable, axis=1)
         total = int(per_axis.sum())
         self._tail_seen[triad] += total
         # bin i holds TAIL_LEVELS[i - 1] < z <= TAIL_LEVELS[i]; beyond level i: bins above i
-        bins = np.bincount(_octave(z if total == z.size else z[usable]),
+        # (bin 0 is not needed: most residuals are in it)
+        tail = z > TAIL_LEVELS[0]
+        bins = np.bincount(np.searchsorted(TAIL_LEVELS, z[tail if total == z.size
+                                                          else tail & usable]),
                            minlength=len(TAIL_LEVELS) + 1)
         self._tail_beyond[triad] += np.cumsum(bins[::-1])[::-1][1:]
         with np.errstate(divide="ignore"):  # a sigma of 0 (quantised): no normal tail
@@ -787,24 +801,23 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
         nu = var**2 / (wide**2 / nu_white[..., None, :])
     known = ~(nu < 1e6)  # NaN (no white part) and infinite: a known sigma
     if known.all():  # a stated noise floor: no Student-t, and no scipy to import
-        return t.max(axis=-1)
+        return _max_over_axes(t)
     from scipy import special
 
-    z = np.where(known, t, -special.ndtri(special.stdtr(np.where(known, 1.0, nu), -t)))
-    return z.max(axis=-1)
+    return _max_over_axes(np.where(known, t, -special.ndtri(special.stdtr(
+        np.where(known, 1.0, nu), -t))))
+
+
+def _max_over_axes(a: Array) -> Array:
+    """``a.max(axis=-1)`` over the six axes, as the largest of six contiguous planes: numpy
+    reduces a short last axis one row at a time, 5x slower."""
+    return np.ascontiguousarray(np.moveaxis(a, -1, 0)).max(axis=0)
 
 
 def _columns_with(mask: np.ndarray) -> list[int]:
     """The columns of a 2-D mask with a True (a whole-array test first: a column-wise bool
     reduction is slow, and the mask is nearly always empty)."""
     return np.flatnonzero(mask.any(axis=0)).tolist() if mask.any() else []
-
-
-def _octave(z: Array) -> np.ndarray:
-    """``np.searchsorted(TAIL_LEVELS, z)`` for z >= 0, from the binary exponent (the levels are
-    powers of two): 0 up to 1, i for 2^(i-1) < z <= 2^i, 11 beyond 1024."""
-    mantissa, exponent = np.frexp(np.minimum(z.ravel(), 2.0 * TAIL_LEVELS[-1]))
-    return np.clip(exponent - (mantissa == 0.5), 0, len(TAIL_LEVELS))
 
 
 def _erfc(x: Array) -> Array:
