@@ -484,66 +484,66 @@ class StreamGuard:
         """(n, 6) mask of rejected pulses (non-finite, saturated, spikes), reported. Records
         the statistics ``spike_z`` (the largest |pulse - running median| in robust sigmas
         over the finite, unsaturated pulses) and ``range_fraction`` (the largest |pulse| as a
-        share of the stated range, NaN without one)."""
-        finite = np.isfinite(pulses)
-        p = pulses / w[:, None]  # per nominal interval
+        share of the stated range, NaN without one). The work runs on one contiguous row per
+        axis, (6, n): numpy reduces an (n, 6) array along its samples, and broadcasts a
+        per-axis value over it, one short row at a time."""
+        rows = np.ascontiguousarray(pulses.T)
+        finite = np.isfinite(rows)
+        p = rows / w  # per nominal interval
         nonfinite = ~finite
         if nonfinite.any():
             with warnings.catch_warnings():  # an axis with no finite pulse: median 0
                 warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(np.where(finite, p, np.nan), axis=0)
-            p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0))
-        z, dev, raw = spike_z(p, int(self.options["spike_window"]))
+                med = np.nanmedian(np.where(finite, p, np.nan), axis=1)
+            p = np.where(finite, p, np.where(np.isfinite(med), med, 0.0)[:, None])
+        z, dev, raw = _spike_rows(p, int(self.options["spike_window"]))
         sigma = np.maximum(raw, 1.0)
-        stated = finite & (np.abs(p) >= self._limit - 1.0)
+        stated = finite & (np.abs(p) >= (self._limit - 1.0)[:, None])
         usable = finite & ~stated
-        # per-axis work on contiguous rows (6, n): numpy reduces an (n, 6) array along axis 0
-        # one short row at a time, and a triad's (n, 3) columns are strided
-        z_axes, usable_axes = np.ascontiguousarray(z.T), np.ascontiguousarray(usable.T)
-        thr = np.repeat([self._tail_threshold(t, z_axes[k], usable_axes[k], raw[k], sigma[k])
+        thr = np.repeat([self._tail_threshold(t, z[k], usable[k], raw[k], sigma[k])
                          for t, k in ((0, slice(0, 3)), (1, slice(3, 6)))], 3)
         stats = self._report.statistics.setdefault(seg_id, {})
-        ratio = z_axes / thr[:, None]  # >= 0: the largest over the usable ones, 0 if none
-        worst = int(np.argmax((ratio if usable.all() else np.where(usable_axes, ratio, 0.0))
+        ratio = z / thr[:, None]  # >= 0: the largest over the usable ones, 0 if none
+        worst = int(np.argmax((ratio if usable.all() else np.where(usable, ratio, 0.0))
                               .max(axis=1)))
-        stats["spike_z"] = float(np.max(z_axes[worst], where=usable_axes[worst], initial=0.0))
+        stats["spike_z"] = float(np.max(z[worst], where=usable[worst], initial=0.0))
         stats["spike_threshold"] = float(thr[worst])
-        stats["range_fraction"] = (float(np.max(np.abs(p) / self._limit, where=finite,
+        stats["range_fraction"] = (float(np.max(np.abs(p) / self._limit[:, None], where=finite,
                                                 initial=0.0))
                                    if np.isfinite(self._limit).any() else math.nan)
-        cand = (z > thr) & usable
+        cand = (z > thr[:, None]) & usable
         # a flat top (clipped at one value) longer than half the window moves the running
         # median with it: its candidates are the outliers from the segment's median
-        g_dev = p - _median(p)
-        g_sigma = np.maximum(_MAD_SIGMA * _median(np.abs(g_dev)), 1.0)
-        top = cand | ((np.abs(g_dev) > thr * g_sigma) & usable)
+        g_dev = p - _median(p, axis=1)[:, None]
+        g_sigma = np.maximum(_MAD_SIGMA * _median(np.abs(g_dev), axis=1), 1.0)
+        top = cand | ((np.abs(g_dev) > (thr * g_sigma)[:, None]) & usable)
         flat = np.zeros_like(cand)
-        for j in _columns_with(top):
-            col, cj = pulses[:, j], top[:, j]
-            for v in (col[cj].max(), col[cj].min()):
-                hit = cj & (col == v)
-                if hit.sum() >= 2 and v in (np.nanmax(col), np.nanmin(col)):
-                    flat[:, j] |= hit
+        for j in _rows_with(top):
+            row, tj = rows[j], top[j]
+            for v in (row[tj].max(), row[tj].min()):
+                hit = tj & (row == v)
+                if hit.sum() >= 2 and v in (np.nanmax(row), np.nanmin(row)):
+                    flat[j] |= hit
         spike = cand & ~flat
 
         def peak(j: int, a: int, m: int) -> str:
-            k = a + int(np.argmax(z[a:a + m, j]))
-            return (f"spike_z {z[k, j]:.3g} > threshold {thr[j]:.3g} ({dev[k, j]:+.6g} "
+            k = a + int(np.argmax(z[j, a:a + m]))
+            return (f"spike_z {z[j, k]:.3g} > threshold {thr[j]:.3g} ({dev[j, k]:+.6g} "
                     f"counts from the running median, robust sigma {sigma[j]:.3g})")
 
         details = (
             ("nonfinite", nonfinite, lambda j, a, m: "pulse not finite"),
             ("saturated", stated, lambda j, a, m: "at or beyond the stated range "
                                                   f"({self._limit[j]:.6g} counts/sample)"),
-            ("saturated", flat, lambda j, a, m: f"clipped at {pulses[a, j]:.6g} counts "
+            ("saturated", flat, lambda j, a, m: f"clipped at {rows[j, a]:.6g} counts "
                                                 "(repeated extreme value)"),
             ("spike", spike, peak))
         for kind, mask, what in details:
-            for j in _columns_with(mask):
-                for a, m in _runs(mask[:, j]):
+            for j in _rows_with(mask):
+                for a, m in _runs(mask[j]):
                     self._report.add(Fault(kind, int(index[a]), float(c.t_s[a]), seg_id,
                                            AXES[j], m, what(j, a, m)))
-        return nonfinite | stated | flat | spike
+        return (nonfinite | stated | flat | spike).T
 
     def _tail_threshold(self, triad: int, z: Array, usable: np.ndarray, raw: Array,
                         sigma: Array) -> float:
@@ -683,15 +683,21 @@ def spike_z(p: Array, window: int) -> tuple[Array, Array, Array]:
     max(raw, 1 count). p: pulses per nominal interval, (..., n, k), any leading axes being
     segments (vectorised); z and dev have p's shape, raw (..., k)."""
     lead, (n, k) = p.shape[:-2], p.shape[-2:]
-    cols = np.moveaxis(p, -2, 0).reshape(n, -1)
-    dev = cols - _running_median(cols, window)
-    raw = _MAD_SIGMA * _median(np.abs(dev))
-    z = np.abs(dev) / np.maximum(raw, 1.0)
+    z, dev, raw = _spike_rows(np.ascontiguousarray(np.moveaxis(p, -2, -1)).reshape(-1, n),
+                              window)
 
     def back(a: Array) -> Array:
-        return np.moveaxis(a.reshape(n, *lead, k), 0, -2)
+        return np.moveaxis(a.reshape(*lead, k, n), -1, -2)
 
     return back(z), back(dev), raw.reshape(*lead, k)
+
+
+def _spike_rows(p: Array, window: int) -> tuple[Array, Array, Array]:
+    """``spike_z`` of each row of p, (m, n) C-contiguous: z and dev (m, n), raw (m,)."""
+    dev = p - _median_rows(p, window)
+    raw = _MAD_SIGMA * _median(np.abs(dev), axis=1)
+    z = np.abs(dev) / np.maximum(raw, 1.0)[:, None]
+    return z, dev, raw
 
 
 def _running_median(p: Array, window: int) -> Array:
@@ -705,40 +711,46 @@ def _running_median(p: Array, window: int) -> Array:
     the block medians bend by more than 4 robust sigmas of their second difference (a step,
     a clipped shock, the ends of a short segment), the rank filter gives the exact running
     median, so edges stay sharp."""
-    n = len(p)
+    return _median_rows(np.ascontiguousarray(p.T), window).T
+
+
+def _median_rows(p: Array, window: int) -> Array:
+    """``_running_median`` of each row of p, (k, n) C-contiguous (one contiguous row per
+    column: numpy runs the (n, k) layout's per-column work one short row at a time)."""
+    k, n = p.shape
     m = n // window
     if m < 4:
         return _rank_median(p, window, 0, n)
     lead = (n - m * window) // 2  # the blocks centred in the segment
-    med = _median(p[lead:lead + m * window].reshape(m, window, -1), axis=1)  # (m, k)
+    med = _median(p[:, lead:lead + m * window].reshape(k, m, window), axis=2)  # (k, m)
     centres = lead + window * np.arange(m) + (window - 1) / 2
     t = np.arange(n)
-    i = np.clip(np.searchsorted(centres, t), 1, m - 1)
-    level = med[i - 1] + ((t - centres[i - 1]) / window)[:, None] * (med[i] - med[i - 1])
+    before = np.clip(np.searchsorted(centres, t), 1, m - 1) - 1  # the block centre before
+    level = med[:, before] + (t - centres[before]) / window * np.diff(med, axis=1)[:, before]
     # a block median's sigma is about 1.25 s / sqrt(window), s the per-sample sigma (from
     # first differences, robust); its second difference's is sqrt(6) times that
-    s = _MAD_SIGMA * _median(np.abs(np.diff(p, axis=0))) / math.sqrt(2.0)
-    bend = np.abs(med[2:] - 2.0 * med[1:-1] + med[:-2]) > np.maximum(
-        4.0 * math.sqrt(6.0) * 1.2533 * s / math.sqrt(window), 1.0)
+    s = _MAD_SIGMA * _median(np.abs(np.diff(p, axis=1)), axis=1) / math.sqrt(2.0)
+    bend = np.abs(med[:, 2:] - 2.0 * med[:, 1:-1] + med[:, :-2]) > np.maximum(
+        4.0 * math.sqrt(6.0) * 1.2533 * s / math.sqrt(window), 1.0)[:, None]
     rough = np.zeros(m, bool)
-    for j in np.flatnonzero(bend.any(axis=1)).tolist():  # block j + 1 bends: j .. j + 2 exact
+    for j in np.flatnonzero(bend.any(axis=0)).tolist():  # block j + 1 bends: j .. j + 2 exact
         rough[j:j + 3] = True
     for a, b in _runs(rough):
         lo = 0 if a == 0 else lead + a * window
         hi = n if a + b == m else lead + (a + b) * window
-        level[lo:hi] = _rank_median(p, window, lo, hi)
+        level[:, lo:hi] = _rank_median(p, window, lo, hi)
     return level
 
 
 def _rank_median(p: Array, window: int, lo: int, hi: int) -> Array:
-    """The exact running median (mirrored at the segment's ends) of rows lo:hi of p: the
-    rows beyond lo:hi that its windows reach are filtered with them."""
+    """The exact running median (mirrored at the segment's ends) of columns lo:hi of each row
+    of p (k, n): the columns beyond lo:hi that its windows reach are filtered with them."""
     h = window // 2
-    a, b = max(lo - h, 0), min(hi + h, len(p))
+    a, b = max(lo - h, 0), min(hi + h, p.shape[1])
     from scipy.ndimage import median_filter  # here: scipy costs 0.3 s to import
 
-    out = median_filter(np.ascontiguousarray(p[a:b].T), size=(1, window), mode="mirror").T
-    return out[lo - a:hi - a]
+    out = median_filter(np.ascontiguousarray(p[:, a:b]), size=(1, window), mode="mirror")
+    return out[:, lo - a:hi - a]
 
 
 def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
@@ -814,10 +826,10 @@ def _max_over_axes(a: Array) -> Array:
     return np.ascontiguousarray(np.moveaxis(a, -1, 0)).max(axis=0)
 
 
-def _columns_with(mask: np.ndarray) -> list[int]:
-    """The columns of a 2-D mask with a True (a whole-array test first: a column-wise bool
-    reduction is slow, and the mask is nearly always empty)."""
-    return np.flatnonzero(mask.any(axis=0)).tolist() if mask.any() else []
+def _rows_with(mask: np.ndarray) -> list[int]:
+    """The rows of a 2-D mask with a True (the whole mask tested first: it is nearly always
+    empty)."""
+    return np.flatnonzero(mask.any(axis=1)).tolist() if mask.any() else []
 
 
 def _erfc(x: Array) -> Array:
