@@ -805,6 +805,8 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     var = np.where(floor, var[..., q:q + 1, :], var)
     wide = np.where(floor, wide[..., q:q + 1, :], wide)
     t = np.abs(np.cumsum(r[..., :half, :], axis=-2)) / np.sqrt(var)
+    if np.all(white_var > 0):  # a stated noise floor: sigma known, no Student-t
+        return _max_over_axes(t)
     # |D_h| / sigma is Student-t where sigma is estimated: its Satterthwaite degrees of
     # freedom (the endpoint part, from every sample of the half, taken as known); mapped to
     # the normal deviate of the same tail probability, so one threshold holds whatever the
@@ -812,7 +814,7 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     with np.errstate(divide="ignore", invalid="ignore"):
         nu = var**2 / (wide**2 / nu_white[..., None, :])
     known = ~(nu < 1e6)  # NaN (no white part) and infinite: a known sigma
-    if known.all():  # a stated noise floor: no Student-t, and no scipy to import
+    if known.all():  # no scipy to import
         return _max_over_axes(t)
     from scipy import special
 
