@@ -23,6 +23,7 @@ from sysid.model.errors import InputError
 from sysid.model.frames import exp_so3
 from sysid.model.plans import icosahedron_vertices
 from sysid.model.turntable import Turntable, ideal_up_k
+from sysid.model.units import ARCSEC
 from sysid.stream.simulate import paper2018_simulator
 from sysid.viz import logger as viz
 from sysid.viz.blueprint import param_path
@@ -217,6 +218,10 @@ def test_summary_lists_entities_time_range_and_final_estimates(run):
     row = next(line for line in text.splitlines() if line.strip().startswith("gyro.bz "))
     assert row.split()[1:] == ["deg/h", f"{v:.6g}", f"{sg:.3g}", f"{tr:.6g}",
                                f"{(v - tr) / sg:+.2f}", "ok" if abs((v - tr) / sg) <= 3 else "OUT"]
+    # angles as the tables show them: arcsec (the log and the document stay in rad)
+    row = next(line for line in text.splitlines() if line.strip().startswith("body.theta4_x "))
+    v = cal.values()["body.theta4_x"]
+    assert row.split()[1:3] == ["arcsec", f"{v / ARCSEC:.6g}"]
     assert "events: none" in text
 
 

@@ -316,6 +316,7 @@ class CompareResult:
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         truth = self.truth is not None
         for ax, (name, cells) in zip(axes.flat, table.items(), strict=False):
+            unit, k = DISPLAY_UNITS[name]  # the estimates in the tables' units
             if truth:
                 z = {m: cells[m]["normalised"] for m in methods}
                 core = [abs(v) for m, v in z.items() if m != BASELINE and math.isfinite(v)]
@@ -337,11 +338,11 @@ class CompareResult:
                 ax.set_ylim(-lim, lim)
             else:
                 for i, m in enumerate(methods):
-                    y, s = cells[m]["value"], cells[m]["sigma"]
+                    y, s = k * cells[m]["value"], k * cells[m]["sigma"]
                     if math.isfinite(y):
                         ax.errorbar([i], [y], yerr=[s] if math.isfinite(s) else None, fmt="o",
                                     color=colors[i % len(colors)], capsize=3, ms=4)
-            ax.set_title(f"{name} [{UNITS[name]}]", fontsize=8)
+            ax.set_title(f"{name} [{unit}]", fontsize=8)
             ax.set_xticks(range(len(methods)))
             ax.set_xticklabels([])
             ax.set_xlim(-0.5, len(methods) - 0.5)

@@ -18,7 +18,7 @@ import pyarrow as pa
 from rerun.chunk import RrdReader
 
 from sysid.io.atomic import atomic_open, output_dir
-from sysid.io.calibration import PARAMETER_NAMES
+from sysid.io.calibration import DISPLAY_UNITS, PARAMETER_NAMES
 from sysid.model.errors import InputError
 from sysid.model.frames import Array
 from sysid.viz.blueprint import BASELINE, GROUPS, UNITS, kind_rows
@@ -178,8 +178,9 @@ def format_summary(summary: dict[str, Any], detail: bool = True) -> str:
             truth = p.get("truth", math.nan)
             z = (p["value"] - truth) / p["sigma"] if p["sigma"] > 0 else math.nan
             mark = "" if not math.isfinite(z) else "  ok" if abs(z) <= SIGMA_BAND else "  OUT"
-            lines.append(f"  {flat:<18}{UNITS[flat]:>6}{_num(p['value'], 14)}"
-                         f"{_num(p['sigma'], 11, '.3g')}{_num(truth, 14)}"
+            unit, k = DISPLAY_UNITS[flat]
+            lines.append(f"  {flat:<18}{unit:>6}{_num(k * p['value'], 14)}"
+                         f"{_num(k * p['sigma'], 11, '.3g')}{_num(k * truth, 14)}"
                          f"{_num(z, 11, '+.2f')}{mark}")
         events = summary["events"].get(name, [])
         lines.append(f"  events ({len(events)}):" if events else "  events: none")
