@@ -1,7 +1,7 @@
 """Monte Carlo consistency of every reported number: for all 32 parameters of the document
 (``PARAMETERS``: both triads, body m_ij, theta4, lambda4, the tilt) the RMS of error / sigma
-over 200 seeded sessions lies in [0.8, 1.25], per noise model; and a bias that drifts through
-the session is flagged and scaled, not silently trusted.
+over 200 seeded sessions (100 for the slow noise models) lies in [0.8, 1.25], per noise model;
+and a bias that drifts through the session is flagged and scaled, not silently trusted.
 
 Each session draws its own truth (around the paper's), its turntable's zero, perpendicularity
 and tilt errors (normal, 5 arcsec: the uncertainty the unification carries by default) and its
@@ -34,6 +34,10 @@ from sysid.stream.segments import segment_stats
 from sysid.stream.simulate import Simulator, paper2018_config, paper2018_truth
 
 RUNS = 200
+#: sessions per model where the white-noise model is not the point: one parameter's RMS of
+#: err/sigma then has a standard error of about 0.07, so [0.8, 1.25] is -2.9 to +3.6 of them
+#: (Student-t's heavy tails keep RUNS: at 100 its extremes read 0.826 and 1.202)
+HEAVY_RUNS = 100
 RATE_HZ = 20.0
 #: the mild bias random walk of issue 13 (gyro rad/s/sqrt(s), accelerometer in g/sqrt(s))
 MILD_GYRO_RW, MILD_ACCEL_RW_G = 1.6e-4 * DEG_PER_H, 1.6e-7
@@ -115,8 +119,10 @@ def test_every_reported_sigma_is_right_under_heavier_noise(model):
     """Student-t white noise (4 dof, same RMS); gyro bias instability 1e-3 deg/h and
     accelerometer 1e-6 g (flicker over 1-1000 s); 2 us and 100 us RMS sample-time jitter
     (estimated from the pulses, ``estimate_jitter``: without it the gyro's RMS error/sigma
-    at 100 us was 1.50, up to 2.12 for one parameter, and 1.35 already at 10 us)."""
-    z = normalised(model)
+    at 100 us was 1.50, up to 2.12 for one parameter, and 1.35 already at 10 us). 100
+    sessions each but Student-t's, 200 (measured extremes 0.876-1.130 over the 32
+    parameters at 100)."""
+    z = normalised(model, RUNS if model == "student-t" else HEAVY_RUNS)
     assert np.all(np.isfinite(z))
     assert _out_of_band(z) == {}
 
@@ -124,8 +130,8 @@ def test_every_reported_sigma_is_right_under_heavier_noise(model):
 @pytest.mark.slow
 def test_every_reported_sigma_is_right_under_a_mild_drifting_bias():
     """A bias random walk of 1.6e-4 deg/h/sqrt(s) and 1.6e-7 g/sqrt(s): below what the noise
-    model tests can see, and harmless to the sigmas."""
-    z = normalised("drift")
+    model tests can see, and harmless to the sigmas (100 sessions; extremes 0.916-1.168)."""
+    z = normalised("drift", HEAVY_RUNS)
     assert np.all(np.isfinite(z))
     assert _out_of_band(z) == {}
 
