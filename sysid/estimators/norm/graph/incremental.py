@@ -162,6 +162,7 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         self._init_stream(meta, block_samples)
         self._pending: list[int] = []
         self._pool: dict[int, SegmentStats] = {}
+        self._observed: dict[int, tuple[tuple, tuple[str, Array, float, Array]]] = {}
         self._reset()
 
     def _reset(self) -> None:
@@ -214,10 +215,20 @@ class IncrementalGraphEstimator(SegmentStreamMixin):
         p.gyro_endpoint_r2 = p.gyro_endpoint_r2 + seg.gyro_endpoint_r2
 
     def _observation(self, pos: int, nm: NoiseEstimate) -> tuple[str, Array, float, Array]:
+        """(sensor, mean x, norm r0, variances of x) of the segment at ``pos`` under ``nm``;
+        kept per segment with the noise estimate it was made under, as folding it and copying
+        the graph ask again (its arrays are shared: not to be changed)."""
+        noise = (tuple(nm.acc_var), tuple(nm.gyro_var), nm.acc_dof, nm.gyro_dof, nm.source,
+                 nm.jitter_var_s2)
+        kept = self._observed.get(pos)
+        if kept is not None and kept[0] == noise:
+            return kept[1]
         arr = SegmentArrays.from_stats([self._segments[pos]], self.meta, nm)
         sensor = "accel" if arr.mode[0] == STATIC else "gyro"
         x, r0, var, _ = norm_observations(arr, sensor, self.meta)
-        return sensor, x[0], float(r0[0]), var[0]
+        out = sensor, x[0], float(r0[0]), var[0]
+        self._observed[pos] = (noise, out)
+        return out
 
     def _factor(self, pos: int, sigma: float, nm: NoiseEstimate) -> gtsam.CustomFactor:
         sensor, x, r0, _ = self._observation(pos, nm)
