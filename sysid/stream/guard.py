@@ -803,10 +803,10 @@ def settle_z(X: Array, pulses: Array, w: Array, white_var: Array) -> Array:
     q = half // 4
     floor = var[..., q:q + 1, :] > var
     var = np.where(floor, var[..., q:q + 1, :], var)
-    wide = np.where(floor, wide[..., q:q + 1, :], wide)
     t = np.abs(np.cumsum(r[..., :half, :], axis=-2)) / np.sqrt(var)
     if np.all(white_var > 0):  # a stated noise floor: sigma known, no Student-t
         return _max_over_axes(t)
+    wide = np.where(floor, wide[..., q:q + 1, :], wide)
     # |D_h| / sigma is Student-t where sigma is estimated: its Satterthwaite degrees of
     # freedom (the endpoint part, from every sample of the half, taken as known); mapped to
     # the normal deviate of the same tail probability, so one threshold holds whatever the
