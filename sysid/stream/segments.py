@@ -391,26 +391,33 @@ class SegmentAccumulator:
         cuts = np.flatnonzero(np.diff(idx, prepend=-1))
         sums = np.add.reduceat(rows, cuts, axis=0)
         sums[0] += self._block
-        for s in sums[:-1]:
-            self._close_block(s)
-        last = sums[-1]
-        if int(round(last[0])) == m:
-            self._close_block(last)
-            last = np.zeros(9)
-        self._block = last
+        full = len(sums) if int(round(sums[-1, 0])) == m else len(sums) - 1
+        self._close_blocks(sums[:full])
+        self._block = np.zeros(9) if full == len(sums) else sums[-1]
 
     def _block_count(self) -> int:
         return int(round(self._block[0]))
 
-    def _close_block(self, s: Array) -> None:
-        w = s[:3]  # regressors of a block sum: count, sum cos(outer), sum sin(outer)
-        self._gram += np.outer(w, w)
-        self._cross += np.outer(w, s[3:])
-        self._sq += s[3:] ** 2
-        if self._prev_w is not None:
-            self._lag += np.outer(self._prev_w, w)
-        self._prev_w = w
-        self._nblocks += 1
+    def _close_blocks(self, S: Array) -> None:
+        """Add the sums of complete blocks, S (b, 9), to the segment's block statistics, block
+        by block in order: each statistic is one reduction along the blocks of its running
+        value and the blocks' terms (numpy adds along a leading axis one row after the other,
+        as a loop over the blocks would)."""
+        if not len(S):
+            return
+        W, P = S[:, :3], S[:, 3:]  # regressors of a block sum: count, sum cos, sum sin(outer)
+
+        def running(total: Array, terms: Array) -> Array:
+            return np.add.reduce(np.concatenate([total[None], terms]), axis=0)
+
+        self._gram = running(self._gram, W[:, :, None] * W[:, None, :])
+        self._cross = running(self._cross, W[:, :, None] * P[:, None, :])
+        self._sq = running(self._sq, P**2)
+        prev = W[:-1] if self._prev_w is None else np.vstack([self._prev_w, W[:-1]])
+        if len(prev):
+            self._lag = running(self._lag, prev[:, :, None] * W[-len(prev):, None, :])
+        self._prev_w = W[-1].copy()
+        self._nblocks += len(S)
 
     def _close(self) -> SegmentStats:
         seg = self._open
