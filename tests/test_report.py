@@ -58,6 +58,20 @@ def test_the_page_is_complete_and_self_contained(report: Path) -> None:
     assert not re.search(r"<script|<link|(src|href)=['\"]?(https?:|//|file:)", text, re.I)
 
 
+def test_the_page_says_how_well_the_noise_is_known(report: Path, tmp_path) -> None:
+    """Stated densities: 0 dof; the noise taken from this 100 Hz run's data: the gyro's few dof
+    and the warning of the calibration's document, in the page's alarm style."""
+    assert "degrees of freedom: accelerometer 0, gyro 0 (0: stated)" in report.read_text()
+    cal, page = tmp_path / "data.json", tmp_path / "data.html"
+    session = report.parent / "run.csv"
+    assert main(["calibrate", str(session), "--noise", "data", "--out", str(cal)]) == 0
+    assert main(["report", str(cal), "--session", str(session), "--out", str(page)]) == 0
+    text = page.read_text()
+    assert re.search(r"degrees of freedom: accelerometer [1-9]\d*, gyro [1-9] \(0: stated\)",
+                     text)
+    assert "<p class=bad>gyro white noise: the data determine it on " in text
+
+
 def test_without_its_session_the_page_says_what_is_missing(report: Path, tmp_path) -> None:
     cal = report.with_name("run.cal.json")
     alone = tmp_path / "alone.cal.json"

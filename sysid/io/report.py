@@ -253,8 +253,14 @@ def _fits(cal: Calibration) -> str:
         rows.append(_fit_row(f"frame unification ({uni.get('variant', '')})",
                              f if isinstance(f, dict) else vars(f)))
     noise = diag.get("noise", {})
-    text = (f"<p class=note>Noise: {_e(noise.get('source', '?'))}; weights: "
-            f"{_e(noise.get('weights', '?'))}.</p>") if isinstance(noise, dict) else ""
+    text = ""
+    if isinstance(noise, dict):
+        dof = noise.get("dof")
+        known = (f"; degrees of freedom: accelerometer {dof.get('accel')}, gyro "
+                 f"{dof.get('gyro')} (0: stated)") if isinstance(dof, dict) else ""
+        text = (f"<p class=note>Noise: {_e(noise.get('source', '?'))}; weights: "
+                f"{_e(noise.get('weights', '?'))}{_e(known)}.</p>"
+                + "".join(f"<p class=bad>{_e(w)}</p>" for w in noise.get("warnings", [])))
     return text + _table(["fit", "chi2", "dof", "p-value", "consistent", "sigmas scaled by",
                           "warning"], rows, left=1, text_last=True)
 
