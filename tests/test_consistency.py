@@ -5,8 +5,10 @@ and a bias that drifts through the session is flagged and scaled, not silently t
 
 Each session draws its own truth (around the paper's), its turntable's zero, perpendicularity
 and tilt errors (normal, 5 arcsec: the uncertainty the unification carries by default) and its
-1' angular-position errors. 20 Hz sampling with the paper's densities: the same statistics as
-100 Hz at a fifth of the simulation cost. Noise models (``noise_model``, the simulator's
+1' angular-position errors. 20 Hz sampling with the paper's densities: the segment means'
+statistics of 100 Hz at a fifth of the simulation cost, but not the noise estimate's (a block of
+100 samples holds 5x the white noise beside the same quantisation), so the noise taken from
+the data is also tested at 100 Hz. Noise models (``noise_model``, the simulator's
 ``NoiseSpec``): white, white without stated densities or angular scatter, and marked slow,
 Student-t, flicker, sample-time jitter (2 and 100 us) and a bias random walk (mild and ten
 times that).
