@@ -123,9 +123,10 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 def _median(a: Array, axis: int = 0) -> Array:
     """``np.median(a, axis)`` of finite data, the same values at a fraction of the cost, along
     a contiguous copy of the axis: a short one (a running median's blocks) by one order
-    statistic per partition (np.median selects two, and the last element for its NaN check,
-    which takes the selection's slow path), a long one sorted (a segment's quantised counts
-    take few values, on which the selection degrades and numpy's vectorised sort does not)."""
+    statistic per partition (np.median selects the middle one or two and the last element,
+    its NaN check, which takes the selection's slow path), a long one sorted (a segment's
+    quantised counts take few values, on which the selection degrades and numpy's vectorised
+    sort does not)."""
     part = np.moveaxis(a, axis, -1).copy()  # C-contiguous
     n = part.shape[-1]
     k = n // 2
