@@ -148,20 +148,15 @@ class NoiseEstimate:
 
 def _white_per_segment(segs: list[SegmentStats], sensor: str,
                        jitter_var_s2: float) -> tuple[Array, Array, Array]:
-    """Each segment's own white-noise estimate and its weight: (v (k, 3) counts^2 per sample,
-    block dof (k,), the Gaussian sampling variance of each v (k, 3)), k the segments.
-
-    ``E[RSS] = dof m s^2 + quant_rss + jitter_var_s2 endpoint_r2``, so v is the rest over
-    ``dof m``; a block's error variance is ``m s^2 + quant_rss / dof``, the model variance
-    ``2 (m s^2 + q)^2 / (dof m^2)`` of a chi-square's."""
+    """Each segment's own white-noise estimate: (v (k, 3) counts^2 per sample, its block dof
+    (k,), the quantisation's expected part of a block's error variance (k,), counts^2), k
+    the segments. ``E[RSS] = dof m s^2 + quant_rss + jitter_var_s2 endpoint_r2``, so v is the
+    rest over ``dof m``."""
     m = segs[0].block_samples
     dof = np.array([s.block_dof for s in segs], float)
     white = np.array([getattr(s, f"{sensor}_rss") - s.quant_rss
                       - jitter_var_s2 * getattr(s, f"{sensor}_endpoint_r2") for s in segs])
-    v = white / (dof * m)[:, None]
-    pooled = np.maximum(dof @ v / dof.sum(), 0.0)
-    block_var = m * pooled + np.array([s.quant_rss for s in segs])[:, None] / dof[:, None]
-    return v, dof, 2.0 * block_var**2 / (dof * m**2)[:, None]
+    return white / (dof * m)[:, None], dof, np.array([s.quant_rss for s in segs]) / dof
 
 
 def estimate_noise(segments: list[SegmentStats], jitter_var_s2: float = 0.0) -> NoiseEstimate:
@@ -183,10 +178,13 @@ def estimate_noise(segments: list[SegmentStats], jitter_var_s2: float = 0.0) -> 
         segs = [s for s in segs if s.block_dof > 0]
         if not segs:
             return np.full(3, np.nan), 0
-        v, dof, model_var = _white_per_segment(segs, sensor, jitter_var_s2)
+        v, dof, q_block = _white_per_segment(segs, sensor, jitter_var_s2)
+        m = segs[0].block_samples
         w = dof / dof.sum()
         s2 = w @ v
-        var = w**2 @ model_var
+        # a chi-square's: a block's error variance is m s^2 + its quantisation part
+        block_var = m * np.maximum(s2, 0.0) + q_block[:, None]
+        var = w**2 @ (2.0 * block_var**2 / (dof * m**2)[:, None])
         if len(segs) >= 3:
             scatter = len(segs) / (len(segs) - 1) * (w**2 @ (v - s2) ** 2)
             var = np.maximum(var, scatter)

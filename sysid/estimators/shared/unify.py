@@ -377,7 +377,8 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit,
         r = r0 + Jq @ dq
         return float(r @ Wb @ r) - dof
 
-    if excess(0.0) <= 0.0:
+    excess_at_0 = excess(0.0)
+    if excess_at_0 <= 0.0:
         return 0.0, dof, conv
     # here: scipy.optimize costs 0.3 s to import, and only a session without a stated
     # turntable scatter needs it
@@ -389,7 +390,7 @@ def estimate_angle_sigma(seg: SegmentArrays, accel: TriadFit,
             raise CalibrationError(
                 f"frame unification: the dwells scatter about their attitudes more than the "
                 f"accelerometer noise and a turntable angular scatter up to "
-                f"{np.degrees(np.sqrt(hi)):.1f} deg explain (chi2 {excess(0.0) + dof:.4g} for "
+                f"{np.degrees(np.sqrt(hi)):.1f} deg explain (chi2 {excess_at_0 + dof:.4g} for "
                 f"{dof} dof); state turntable_angle_sigma_rad or the accelerometer noise")
         hi *= 10.0
     return float(np.sqrt(brentq(excess, 0.0, hi, rtol=1e-6))), dof, conv
